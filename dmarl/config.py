@@ -1,0 +1,404 @@
+"""Mission configuration: frozen dataclasses, named presets, TOML loading.
+
+Every field has a default and a docstring. A config is written whole into every recording
+(``to_dict``) and read back with ``from_dict``, which rejects unknown keys and bad values,
+naming the key and what is allowed. Imports: standard library only (tomllib).
+
+Conventions (used everywhere in dmarl):
+- World frame: right-handed, metres, Z up, the ground is the plane z = 0.
+- Faces of the object are named by the outward direction of their normal:
+  ``+x``, ``-x``, ``+y``, ``-y``.
+- A grid cell is ``(row, col)``; row 0 is the top row (highest altitude), col 0 is the
+  left-most column as seen by the drone facing the face.
+- Actions: 0 Left (col - 1), 1 Right (col + 1), 2 Up (row - 1), 3 Down (row + 1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+from dmarl.errors import ConfigError
+
+FACES: tuple[str, ...] = ("+x", "-x", "+y", "-y")
+ACTIONS: tuple[str, ...] = ("left", "right", "up", "down")
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    rows: int = 3
+    """Number of viewpoint rows on each face (row 0 is the top)."""
+    cols: int = 3
+    """Number of viewpoint columns on each face (col 0 is the left as the drone sees it)."""
+    cell_m: float = 0.5
+    """Distance between neighbouring viewpoints, metres (one move = one cell)."""
+
+    def validate(self) -> None:
+        _check(self.rows >= 1 and self.cols >= 1, "grid.rows/grid.cols", "integers >= 1")
+        _check(self.rows * self.cols >= 2, "grid.rows*grid.cols", "at least 2 cells")
+        _check(self.cell_m > 0, "grid.cell_m", "a positive number of metres")
+
+    @property
+    def cells(self) -> int:
+        return self.rows * self.cols
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    width: int = 640
+    """Picture width, pixels."""
+    height: int = 480
+    """Picture height, pixels."""
+    fx: float = 500.0
+    """Focal length along x, pixels (pinhole; COLMAP model PINHOLE)."""
+    fy: float = 500.0
+    """Focal length along y, pixels."""
+    cx: float = 320.0
+    """Principal point x, pixels."""
+    cy: float = 240.0
+    """Principal point y, pixels."""
+    tilt_deg: float = 45.0
+    """Camera pitch below the horizontal, degrees (the paper's Bebop 2 flew at 45 down)."""
+    standoff_m: float = 2.0
+    """Horizontal distance from the face to the plane of viewpoints, metres."""
+    jpeg_quality: int = 92
+    """JPEG quality of recorded pictures (1-100)."""
+
+    def validate(self) -> None:
+        _check(self.width >= 16 and self.height >= 16, "camera.width/height", ">= 16 pixels")
+        _check(self.fx > 0 and self.fy > 0, "camera.fx/fy", "positive focal lengths in pixels")
+        _check(0 <= self.cx <= self.width, "camera.cx", f"0..{self.width}")
+        _check(0 <= self.cy <= self.height, "camera.cy", f"0..{self.height}")
+        _check(0 <= self.tilt_deg < 90, "camera.tilt_deg", "0 <= tilt < 90 degrees")
+        _check(self.standoff_m > 0, "camera.standoff_m", "a positive number of metres")
+        _check(1 <= self.jpeg_quality <= 100, "camera.jpeg_quality", "1..100")
+
+
+@dataclass(frozen=True)
+class BoxSpec:
+    center: tuple[float, float, float] = (0.0, 0.0, 0.5)
+    """Centre of the box, world metres (z up)."""
+    size: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Edge lengths along x, y, z, metres."""
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    name: str = "boxes"
+    """Human-readable scene name."""
+    boxes: tuple[BoxSpec, ...] = (
+        BoxSpec(center=(0.0, 0.0, 0.45), size=(1.6, 1.2, 0.9)),
+        BoxSpec(center=(0.25, 0.15, 1.15), size=(0.8, 0.7, 0.5)),
+        BoxSpec(center=(-0.45, -0.2, 1.1), size=(0.5, 0.6, 0.4)),
+    )
+    """Axis-aligned textured boxes that make up the object; its faces are those of the
+    bounding box of all boxes."""
+    ground_size_m: float = 16.0
+    """Side of the square textured ground centred on the object, metres."""
+    texture_px_per_m: float = 400.0
+    """Texture resolution on box faces, pixels per metre."""
+    featureless: bool = False
+    """Render every surface a flat grey (a scene with no usable features; for tests)."""
+    pose_jitter_m: float = 0.02
+    """Standard deviation of the per-visit position error of a simulated drone, metres
+    (0 = a revisit gives exactly the same picture)."""
+    pose_jitter_deg: float = 0.5
+    """Standard deviation of the per-visit attitude error, degrees."""
+    jitter_variants: int = 4
+    """Number of distinct jittered renders cached per viewpoint (revisits pick one)."""
+
+    def validate(self) -> None:
+        _check(len(self.boxes) >= 1, "scene.boxes", "at least one box")
+        for i, b in enumerate(self.boxes):
+            _check(all(s > 0 for s in b.size), f"scene.boxes[{i}].size", "positive sizes")
+            _check(b.center[2] - b.size[2] / 2 >= -1e-9, f"scene.boxes[{i}]", "a box on or above the ground (z >= 0)")
+        _check(self.ground_size_m > 0, "scene.ground_size_m", "a positive number")
+        _check(self.texture_px_per_m > 0, "scene.texture_px_per_m", "a positive number")
+        _check(self.pose_jitter_m >= 0 and self.pose_jitter_deg >= 0, "scene.pose_jitter_*", ">= 0")
+        _check(self.jitter_variants >= 1, "scene.jitter_variants", "an integer >= 1")
+
+
+@dataclass(frozen=True)
+class DroneConfig:
+    name: str = "drone_0"
+    """Agent id of the drone (PettingZoo agent name, recording topic prefix)."""
+    face: str = "+x"
+    """Face of the object this drone scans: one of +x, -x, +y, -y."""
+    start: tuple[int, int] = (-1, 0)
+    """Start cell (row, col); negative indices count from the end, (-1, 0) = bottom-left."""
+    link: str = "sim"
+    """Drone link: 'sim' (simulator) or 'bebop' (Parrot Bebop 2 through pyparrot)."""
+    ip_address: str = "192.168.42.1"
+    """IP address of a real drone (link 'bebop' only)."""
+
+    def validate(self, grid: GridConfig) -> None:
+        _check(self.face in FACES, f"drones[{self.name}].face", ", ".join(FACES))
+        _check(self.link in ("sim", "bebop"), f"drones[{self.name}].link", "sim, bebop")
+        r, c = self.start
+        _check(-grid.rows <= r < grid.rows and -grid.cols <= c < grid.cols,
+               f"drones[{self.name}].start", f"a cell inside the {grid.rows}x{grid.cols} grid")
+
+    def start_cell(self, grid: GridConfig) -> tuple[int, int]:
+        return (self.start[0] % grid.rows, self.start[1] % grid.cols)
+
+
+ExistingReading = Literal["picture", "database"]
+IllegalRule = Literal["stay", "terminate"]
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    max_visit: int = 10
+    """A cell visited more than this many times before the move gives reward -1 (paper)."""
+    hamming_threshold: int = 64
+    """A descriptor is new when its Hamming distance to every stored one exceeds this
+    (bits of 256); chosen from measured ORB match distances, see docs/features.md."""
+    existing: ExistingReading = "picture"
+    """What |E| in the reward min(1, |N|/|E|) counts: 'picture' = the picture's own
+    descriptors (reward = share of the picture that is new; default), 'database' = the
+    descriptors already in the mission database (the paper's literal wording)."""
+    illegal_penalty: float = -1.0
+    """Reward of a move that would leave the grid (the drone stays where it is)."""
+    illegal_rule: IllegalRule = "stay"
+    """What an illegal move does: 'stay' (stay in place, penalise) or 'terminate' (penalise
+    and end the drone's episode). A real drone link never executes an illegal move."""
+
+    def validate(self) -> None:
+        _check(self.max_visit >= 1, "reward.max_visit", "an integer >= 1")
+        _check(0 <= self.hamming_threshold < 256, "reward.hamming_threshold", "0..255 bits")
+        _check(self.existing in get_args(ExistingReading), "reward.existing", "picture, database")
+        _check(-1.0 <= self.illegal_penalty <= 0.0, "reward.illegal_penalty", "-1..0")
+        _check(self.illegal_rule in get_args(IllegalRule), "reward.illegal_rule", "stay, terminate")
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    max_steps: int = 20
+    """Moves per drone per episode before it is truncated."""
+    end_when_covered: bool = True
+    """End a drone's episode once every cell of its face has been visited."""
+    n_features: int = 500
+    """ORB features extracted per picture."""
+
+    def validate(self) -> None:
+        _check(self.max_steps >= 1, "episode.max_steps", "an integer >= 1")
+        _check(16 <= self.n_features <= 10000, "episode.n_features", "16..10000")
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    preset: str = "paper-boxes"
+    """Name of the preset this config started from ('custom' for hand-written TOML)."""
+    seed: int = 0
+    """Seed of everything stochastic in a mission (policy sampling, jitter, textures)."""
+    grid: GridConfig = field(default_factory=GridConfig)
+    """Viewpoint grid, the same on every face."""
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    """Camera intrinsics and mounting."""
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    """The simulated object and ground."""
+    drones: tuple[DroneConfig, ...] = (
+        DroneConfig(name="drone_0", face="+x"),
+        DroneConfig(name="drone_1", face="+y"),
+    )
+    """The drones; each scans one face."""
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    """Reward function parameters."""
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    """Episode limits and feature extraction."""
+
+    def validate(self) -> MissionConfig:
+        _check(len(self.drones) >= 1, "drones", "at least one drone")
+        names = [d.name for d in self.drones]
+        _check(len(set(names)) == len(names), "drones[].name", "distinct names")
+        faces = [d.face for d in self.drones]
+        _check(len(set(faces)) == len(faces), "drones[].face", "one drone per face")
+        self.grid.validate()
+        self.camera.validate()
+        self.scene.validate()
+        for d in self.drones:
+            d.validate(self.grid)
+        self.reward.validate()
+        self.episode.validate()
+        return self
+
+    @property
+    def agents(self) -> tuple[str, ...]:
+        return tuple(d.name for d in self.drones)
+
+    def replace(self, **changes: Any) -> MissionConfig:
+        return dataclasses.replace(self, **changes).validate()
+
+
+def _check(ok: bool, key: str, allowed: str) -> None:
+    if not ok:
+        raise ConfigError(f"bad value for {key}: expected {allowed}")
+
+
+# ----------------------------------------------------------------------------- presets
+
+
+def _paper_boxes() -> MissionConfig:
+    """The paper's real flight: a pile of boxes as 4 faces, 2 drones on adjacent faces,
+    3x3 cells of 0.5 m, camera pitched 45 degrees down."""
+    return MissionConfig(preset="paper-boxes")
+
+
+def _house() -> MissionConfig:
+    """A larger building: 4 faces, 4 drones, 5x5 grids."""
+    return MissionConfig(
+        preset="house",
+        grid=GridConfig(rows=5, cols=5, cell_m=1.0),
+        camera=CameraConfig(tilt_deg=20.0, standoff_m=5.0),
+        scene=SceneConfig(
+            name="house",
+            boxes=(
+                BoxSpec(center=(0.0, 0.0, 2.0), size=(6.0, 5.0, 4.0)),
+                BoxSpec(center=(0.0, 0.0, 4.75), size=(4.0, 3.0, 1.5)),
+                BoxSpec(center=(2.0, 1.5, 5.0), size=(0.6, 0.6, 1.6)),
+            ),
+            ground_size_m=40.0,
+            texture_px_per_m=120.0,
+            pose_jitter_m=0.05,
+        ),
+        drones=tuple(DroneConfig(name=f"drone_{i}", face=f) for i, f in enumerate(FACES)),
+        episode=EpisodeConfig(max_steps=60),
+    )
+
+
+def _tiny() -> MissionConfig:
+    """A fast mission for tests: 2 drones, 2x3 grids, small pictures."""
+    return MissionConfig(
+        preset="tiny",
+        grid=GridConfig(rows=2, cols=3, cell_m=0.5),
+        camera=CameraConfig(width=160, height=120, fx=125.0, fy=125.0, cx=80.0, cy=60.0),
+        scene=SceneConfig(texture_px_per_m=120.0, ground_size_m=10.0),
+        episode=EpisodeConfig(max_steps=10, n_features=200),
+    )
+
+
+PRESETS: dict[str, typing.Callable[[], MissionConfig]] = {
+    "paper-boxes": _paper_boxes,
+    "house": _house,
+    "tiny": _tiny,
+}
+
+
+def preset(name: str) -> MissionConfig:
+    """The named preset, validated."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
+    return PRESETS[name]().validate()
+
+
+# ----------------------------------------------------------------------------- dict / TOML
+
+
+def to_dict(obj: Any) -> Any:
+    """A plain JSON/TOML-friendly dict of a config (tuples become lists)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (tuple, list)):
+        return [to_dict(v) for v in obj]
+    return obj
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    origin = get_origin(tp)
+    if origin is Literal:
+        allowed = get_args(tp)
+        if value not in allowed:
+            raise ConfigError(f"bad value for {key}: {value!r}; allowed: {', '.join(map(str, allowed))}")
+        return value
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        if not isinstance(value, dict):
+            raise ConfigError(f"bad value for {key}: expected a table of {tp.__name__} fields")
+        return _build(tp, value, key)
+    if origin is tuple:
+        args = get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"bad value for {key}: expected a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"bad value for {key}: expected a list of {len(args)} values")
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(f"unsupported config type at {key}")  # pragma: no cover
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"bad value for {key}: {value!r}; expected true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"bad value for {key}: {value!r}; expected an integer")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"bad value for {key}: {value!r}; expected a number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"bad value for {key}: {value!r}; expected a string")
+        return value
+    raise ConfigError(f"unsupported config type at {key}")  # pragma: no cover
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(
+            f"unknown config key {where}{unknown[0]}: allowed keys are {', '.join(names)}"
+        )
+    kwargs = {}
+    for name in names:
+        if name in data:
+            key = f"{prefix}.{name}" if prefix else name
+            kwargs[name] = _coerce(data[name], hints[name], key)
+    return cls(**kwargs)
+
+
+def from_dict(data: dict[str, Any], base: MissionConfig | None = None) -> MissionConfig:
+    """A validated config from a dict, on top of ``base`` (or the preset it names).
+
+    Tables are merged field by field into the base; lists (boxes, drones) replace it.
+    """
+    data = dict(data)
+    if base is None:
+        base = preset(str(data.get("preset", "paper-boxes")))
+    merged = _merge(to_dict(base), data)
+    cfg: MissionConfig = _build(MissionConfig, merged, "")
+    return cfg.validate()
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def load_toml(path: Path) -> MissionConfig:
+    """Load a mission TOML file (keys as in ``to_dict``; ``preset`` picks the base)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} not found") from None
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {path}: {e.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path} is not valid TOML: {e}") from None
+    return from_dict(data)

@@ -1,0 +1,218 @@
+"""The multi-drone scanning mission as a PettingZoo ``ParallelEnv``.
+
+Each agent is one drone flying the grid of one face. Observation: the paper's state
+(one-hot current cell + visit counts, ``dmarl.core.grid.encode_observation``); actions
+Left/Right/Up/Down. All drones share one descriptor database per episode; within a step,
+drones move in the order of ``possible_agents`` and each picture is checked against the
+database as the drones before it left it. An illegal move (leaving the grid) is never sent
+to the link: the drone stays in place, takes no picture and earns the illegal penalty
+(``reward.illegal_rule = "terminate"`` also ends its episode).
+
+Per-agent ``infos`` carry what a recorder needs: the cell, the legal mask for the next
+move, the reward parts, and the ``Capture`` of the picture just taken (``None`` when none).
+
+    from dmarl import make_env
+    env = make_env("tiny")
+    obs, infos = env.reset(seed=0)
+
+Imports: numpy, gymnasium/pettingzoo (spaces, base class), dmarl.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from dmarl.config import MissionConfig, preset
+from dmarl.core import grid
+from dmarl.core import reward as rw
+from dmarl.core.geometry import Pose
+from dmarl.core.grid import Cell
+from dmarl.drones.link import DroneLink
+from dmarl.features.novelty import DescriptorDatabase
+
+U8 = npt.NDArray[np.uint8]
+F32 = npt.NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class CaptureInfo:
+    """A picture taken during a step, with its features and their novelty."""
+
+    image: U8
+    pose: Pose
+    variant: int
+    cell: Cell
+    keypoints: F32
+    """(N, 4) float32: x, y, size, angle_deg."""
+    descriptors: U8
+    """(N, 32) uint8: 256-bit ORB descriptors."""
+    new_mask: npt.NDArray[np.bool_]
+    """(N,) which descriptors were new to the mission database."""
+    database_size_before: int
+
+
+def _features(image: U8, n_features: int) -> tuple[F32, U8]:
+    from dmarl.features import cv
+
+    return cv.extract_orb(image, n_features)
+
+
+class MissionEnv(ParallelEnv[str, F32, int]):
+    """A scanning mission: one agent per drone, one face each."""
+
+    metadata: dict[str, Any] = {"name": "dmarl_mission_v0", "render_modes": []}  # noqa: RUF012 (PettingZoo API)
+
+    def __init__(self, cfg: MissionConfig, links: Sequence[DroneLink] | None = None) -> None:
+        self.cfg = cfg.validate()
+        self.possible_agents = list(cfg.agents)
+        self.agents: list[str] = []
+        if links is None:
+            links = sim_links(cfg)
+        self.links: dict[str, DroneLink] = {link.name: link for link in links}
+        if set(self.links) != set(self.possible_agents):
+            raise ValueError("one link per configured drone is required")
+        self.rows, self.cols = cfg.grid.rows, cfg.grid.cols
+        n = grid.observation_size(self.rows, self.cols)
+        self._obs_space = spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)
+        self._act_space = spaces.Discrete(grid.N_ACTIONS)
+        self._feature_cache: dict[tuple[str, str, Cell, int], tuple[F32, U8]] = {}
+        self.rng = np.random.default_rng(cfg.seed)
+        self.database = DescriptorDatabase(cfg.reward.hamming_threshold)
+        self.visits: dict[str, npt.NDArray[np.int64]] = {}
+        self.cells: dict[str, Cell] = {}
+        self.steps: dict[str, int] = {}
+        self.starts: dict[str, Cell] = {d.name: d.start_cell(cfg.grid) for d in cfg.drones}
+        self._taken_off = False
+
+    # -- PettingZoo API -------------------------------------------------------------
+
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self._obs_space
+
+    def action_space(self, agent: str) -> spaces.Discrete:
+        return self._act_space
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, F32], dict[str, dict[str, Any]]]:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.agents = list(self.possible_agents)
+        self.database = DescriptorDatabase(self.cfg.reward.hamming_threshold)
+        infos: dict[str, dict[str, Any]] = {}
+        for agent in self.agents:
+            link = self.links[agent]
+            if not self._taken_off:
+                link.connect()
+            link.takeoff(self.starts[agent])
+            self.cells[agent] = self.starts[agent]
+            self.visits[agent] = np.zeros((self.rows, self.cols), dtype=np.int64)
+            self.steps[agent] = 0
+            cap = self._capture(agent)
+            self.visits[agent][self.cells[agent]] += 1
+            infos[agent] = self._info(agent, cap, None, illegal=False)
+        self._taken_off = True
+        return {a: self._observe(a) for a in self.agents}, infos
+
+    def step(
+        self, actions: dict[str, int]
+    ) -> tuple[
+        dict[str, F32], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]
+    ]:
+        obs: dict[str, F32] = {}
+        rewards: dict[str, float] = {}
+        terms: dict[str, bool] = {}
+        truncs: dict[str, bool] = {}
+        infos: dict[str, dict[str, Any]] = {}
+        for agent in list(self.agents):
+            action = int(actions[agent])
+            cell = self.cells[agent]
+            self.steps[agent] += 1
+            legal = grid.legal_mask(cell, self.rows, self.cols)
+            visits = self.visits[agent]
+            cap: CaptureInfo | None = None
+            terminated = False
+            if not legal[action]:
+                parts = rw.illegal(self.cfg.reward, int(visits[cell]))
+                terminated = self.cfg.reward.illegal_rule == "terminate"
+            else:
+                self.cells[agent] = self.links[agent].move(action)
+                target = self.cells[agent]
+                before = int(visits[target])
+                cap = self._capture(agent)
+                n_desc = len(cap.descriptors)
+                n_new = int(cap.new_mask.sum())
+                n_exist = rw.existing_count(self.cfg.reward, n_desc, cap.database_size_before)
+                parts = rw.reward(self.cfg.reward, before, n_new, n_exist)
+                visits[target] += 1
+            if self.cfg.episode.end_when_covered and bool(np.all(visits > 0)):
+                terminated = True
+            truncated = not terminated and self.steps[agent] >= self.cfg.episode.max_steps
+            obs[agent] = self._observe(agent)
+            rewards[agent] = parts.reward
+            terms[agent] = terminated
+            truncs[agent] = truncated
+            infos[agent] = self._info(agent, cap, parts, illegal=not legal[action])
+        self.agents = [a for a in self.agents if not (terms[a] or truncs[a])]
+        return obs, rewards, terms, truncs, infos
+
+    def close(self) -> None:
+        for link in self.links.values():
+            link.close()
+
+    # -- internals ------------------------------------------------------------------
+
+    def _observe(self, agent: str) -> F32:
+        return grid.encode_observation(self.cells[agent], self.visits[agent], self.cfg.reward.max_visit)
+
+    def _info(self, agent: str, cap: CaptureInfo | None, parts: rw.RewardParts | None, illegal: bool) -> dict[str, Any]:
+        return {
+            "cell": self.cells[agent],
+            "legal_mask": grid.legal_mask(self.cells[agent], self.rows, self.cols),
+            "reward_parts": parts,
+            "capture": cap,
+            "illegal": illegal,
+            "step": self.steps[agent],
+            "visits": self.visits[agent].copy(),
+            "database_size": len(self.database),
+        }
+
+    def _capture(self, agent: str) -> CaptureInfo:
+        link = self.links[agent]
+        pic = link.capture(self.rng)
+        key = (link.kind, link.face, self.cells[agent], pic.variant)
+        feats = self._feature_cache.get(key) if link.kind == "sim" else None
+        if feats is None:
+            feats = _features(pic.image, self.cfg.episode.n_features)
+            if link.kind == "sim":
+                self._feature_cache[key] = feats
+        kps, desc = feats
+        before = len(self.database)
+        mask = self.database.check_and_add(desc)
+        return CaptureInfo(pic.image, pic.pose, pic.variant, self.cells[agent], kps, desc, mask, before)
+
+
+def sim_links(cfg: MissionConfig) -> list[DroneLink]:
+    """One simulated link per configured drone, sharing one scene and render cache."""
+    from dmarl.drones.sim import SimLink
+    from dmarl.world.render import ViewCache
+    from dmarl.world.scene import build_scene
+
+    scene = build_scene(cfg)
+    views = ViewCache(cfg, scene)
+    return [SimLink(d.name, d.face, cfg.grid, cfg.scene, views) for d in cfg.drones]
+
+
+def make_env(cfg: MissionConfig | str = "paper-boxes", *, seed: int | None = None) -> MissionEnv:
+    """The PettingZoo ParallelEnv of a simulated mission (a preset name or a config)."""
+    mission = preset(cfg) if isinstance(cfg, str) else cfg
+    if seed is not None:
+        mission = mission.replace(seed=seed)
+    return MissionEnv(mission)

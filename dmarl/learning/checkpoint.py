@@ -1,0 +1,108 @@
+"""Policy checkpoints: safetensors weights plus the config they were trained with.
+
+A checkpoint is one .safetensors file; its metadata holds ``dmarl_checkpoint`` (format
+version), ``obs_dim``, ``hidden`` (JSON list), ``grid`` ("RxC") and ``train_config``
+(JSON). Nothing is ever unpickled. Imports: torch, safetensors.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+from dmarl.errors import CheckpointError
+from dmarl.learning.network import PolicyNetwork
+
+FORMAT_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    network: PolicyNetwork
+    grid: tuple[int, int]
+    train_config: dict[str, Any]
+    data: bytes
+    """The file's bytes (attached to recordings)."""
+
+    @property
+    def sha256(self) -> str:
+        return hashlib.sha256(self.data).hexdigest()
+
+
+def to_bytes(net: PolicyNetwork, grid: tuple[int, int], train_config: dict[str, Any] | None = None) -> bytes:
+    meta = {
+        "dmarl_checkpoint": FORMAT_VERSION,
+        "obs_dim": str(net.obs_dim),
+        "hidden": json.dumps(list(net.hidden)),
+        "grid": f"{grid[0]}x{grid[1]}",
+        "train_config": json.dumps(train_config or {}, sort_keys=True),
+    }
+    tensors = {k: v.detach().contiguous().clone() for k, v in net.state_dict().items()}
+    data: bytes = st_save(tensors, metadata=meta)
+    return data
+
+
+def save(path: Path, net: PolicyNetwork, grid: tuple[int, int], train_config: dict[str, Any] | None = None) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_bytes(to_bytes(net, grid, train_config))
+    tmp.replace(path)
+    return path
+
+
+def from_bytes(data: bytes, source: str = "checkpoint") -> Checkpoint:
+    try:
+        tensors = st_load(data)
+    except (SafetensorError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{source} is not a dmarl policy checkpoint (not a safetensors file: {e})") from None
+    meta = _metadata(data)
+    if meta.get("dmarl_checkpoint") != FORMAT_VERSION:
+        raise CheckpointError(f"{source} is a safetensors file but not a dmarl policy checkpoint (format {FORMAT_VERSION})")
+    try:
+        obs_dim = int(meta["obs_dim"])
+        hidden = [int(h) for h in json.loads(meta["hidden"])]
+        r, c = (int(x) for x in meta["grid"].split("x"))
+        train_config = json.loads(meta.get("train_config", "{}"))
+    except (KeyError, ValueError) as e:
+        raise CheckpointError(f"{source} has unreadable checkpoint metadata ({e})") from None
+    net = PolicyNetwork(obs_dim, hidden)
+    try:
+        net.load_state_dict(tensors, strict=True)
+    except RuntimeError:
+        raise CheckpointError(f"{source}: weights do not match the network its metadata describes") from None
+    net.eval()
+    return Checkpoint(net, (r, c), train_config, data)
+
+
+def load(path: Path) -> Checkpoint:
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {path} not found") from None
+    except OSError as e:
+        raise CheckpointError(f"cannot read checkpoint {path}: {e.strerror}") from None
+    return from_bytes(data, str(path))
+
+
+def _metadata(data: bytes) -> dict[str, str]:
+    # safetensors layout: 8-byte little-endian header length, then a JSON header.
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8 : 8 + n])
+    meta = header.get("__metadata__", {})
+    return {str(k): str(v) for k, v in meta.items()}
+
+
+def check_fits(ckpt: Checkpoint, rows: int, cols: int, source: str) -> None:
+    if ckpt.grid != (rows, cols):
+        raise CheckpointError(
+            f"{source} was trained for a {ckpt.grid[0]}x{ckpt.grid[1]} grid but the mission's grid is "
+            f"{rows}x{cols}: train one for this grid (dmarl pretrain --grid {rows}x{cols})"
+        )

@@ -1,0 +1,198 @@
+"""Policies a mission can fly: random, sweep, greedy, and the shared network.
+
+Every policy answers ``act(agent, obs, legal, rng)`` with the action, the behaviour
+probabilities over the 4 actions and the log-probability of the action taken; these are
+recorded with every step so offline learning can re-weight logged episodes.
+``load_policy(spec, cfg)`` resolves a CLI ``--policy`` value.
+Imports: numpy; torch lazily (network policies only).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from dmarl.config import MissionConfig
+from dmarl.core import grid
+from dmarl.errors import CheckpointError
+
+if TYPE_CHECKING:
+    from dmarl.learning.checkpoint import Checkpoint
+
+Obs = npt.NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class ActionChoice:
+    action: int
+    probs: tuple[float, float, float, float]
+    logp: float
+
+
+class Policy(Protocol):
+    name: str
+    """Name recorded in the recording's metadata (random, sweep, greedy, a checkpoint path)."""
+
+    def reset(self, starts: dict[str, grid.Cell]) -> None:
+        """Called at each episode start with every agent's start cell."""
+
+    def act(self, agent: str, obs: Obs, legal: tuple[bool, ...], rng: np.random.Generator) -> ActionChoice:
+        """Pick the agent's next action."""
+        ...
+
+    @property
+    def checkpoint(self) -> bytes | None:
+        """The checkpoint file's bytes (attached to recordings), or None."""
+        ...
+
+
+def _deterministic(action: int) -> ActionChoice:
+    probs = [0.0] * grid.N_ACTIONS
+    probs[action] = 1.0
+    return ActionChoice(action, (probs[0], probs[1], probs[2], probs[3]), 0.0)
+
+
+class RandomPolicy:
+    """Uniform over the 4 actions, legal or not (the paper's untrained baseline)."""
+
+    name = "random"
+    checkpoint = None
+
+    def reset(self, starts: dict[str, grid.Cell]) -> None:
+        pass
+
+    def act(self, agent: str, obs: Obs, legal: tuple[bool, ...], rng: np.random.Generator) -> ActionChoice:
+        a = int(rng.integers(grid.N_ACTIONS))
+        return ActionChoice(a, (0.25, 0.25, 0.25, 0.25), math.log(0.25))
+
+
+class SweepPolicy:
+    """Boustrophedon over the face from the start cell (the classic survey pattern)."""
+
+    name = "sweep"
+    checkpoint = None
+
+    def __init__(self, rows: int, cols: int) -> None:
+        self.rows, self.cols = rows, cols
+        self.starts: dict[str, grid.Cell] = {}
+
+    def reset(self, starts: dict[str, grid.Cell]) -> None:
+        self.starts = dict(starts)
+
+    def act(self, agent: str, obs: Obs, legal: tuple[bool, ...], rng: np.random.Generator) -> ActionChoice:
+        cell = grid.decode_cell(obs, self.rows, self.cols)
+        return _deterministic(grid.sweep_action(cell, self.rows, self.cols, self.starts.get(agent, cell)))
+
+
+class GreedyPolicy:
+    """Move to the least-visited legal neighbour (ties: Left, Right, Up, Down order)."""
+
+    name = "greedy"
+    checkpoint = None
+
+    def __init__(self, rows: int, cols: int) -> None:
+        self.rows, self.cols = rows, cols
+
+    def reset(self, starts: dict[str, grid.Cell]) -> None:
+        pass
+
+    def act(self, agent: str, obs: Obs, legal: tuple[bool, ...], rng: np.random.Generator) -> ActionChoice:
+        n = self.rows * self.cols
+        cell = grid.decode_cell(obs, self.rows, self.cols)
+        visits = obs[n:]
+        best, best_v = -1, math.inf
+        for a in range(grid.N_ACTIONS):
+            if not legal[a]:
+                continue
+            r, c = grid.move(cell, a)
+            v = float(visits[r * self.cols + c])
+            if v < best_v:
+                best, best_v = a, v
+        return _deterministic(best)
+
+
+class NetworkPolicy:
+    """The shared policy network; actions sampled from its softmax (never argmax)."""
+
+    def __init__(self, ckpt: Checkpoint, name: str) -> None:
+        import torch
+
+        self._torch = torch
+        self.ckpt = ckpt
+        self.net = ckpt.network
+        self.name = name
+
+    @property
+    def checkpoint(self) -> bytes | None:
+        return self.ckpt.data
+
+    def reset(self, starts: dict[str, grid.Cell]) -> None:
+        pass
+
+    def probabilities(self, obs: Obs) -> npt.NDArray[np.float64]:
+        torch = self._torch
+        with torch.no_grad():
+            p = self.net(torch.from_numpy(np.asarray(obs, dtype=np.float32))).double().numpy()
+        return np.asarray(p, dtype=np.float64)
+
+    def act(self, agent: str, obs: Obs, legal: tuple[bool, ...], rng: np.random.Generator) -> ActionChoice:
+        p = self.probabilities(obs)
+        p = p / p.sum()
+        a = int(rng.choice(grid.N_ACTIONS, p=p))
+        return ActionChoice(a, (float(p[0]), float(p[1]), float(p[2]), float(p[3])), float(math.log(max(p[a], 1e-300))))
+
+
+def default_checkpoint_path(rows: int, cols: int) -> Path | None:
+    """The trained checkpoint shipped in the package for this grid size, if any."""
+    ref = resources.files("dmarl") / "data" / f"policy_{rows}x{cols}.safetensors"
+    path = Path(str(ref))
+    return path if path.is_file() else None
+
+
+POLICY_NAMES = ("default", "random", "sweep", "greedy", "untrained")
+
+
+def load_policy(spec: str, cfg: MissionConfig, seed: int = 0) -> Policy:
+    """Resolve a ``--policy`` value: a name in POLICY_NAMES or a checkpoint path.
+
+    ``default`` is the trained checkpoint shipped for the mission's grid size; where none
+    ships for that size it falls back to ``sweep`` (say so to the user).
+    """
+    rows, cols = cfg.grid.rows, cfg.grid.cols
+    if spec == "random":
+        return RandomPolicy()
+    if spec == "sweep":
+        return SweepPolicy(rows, cols)
+    if spec == "greedy":
+        return GreedyPolicy(rows, cols)
+    from dmarl.learning import checkpoint as ck
+
+    if spec == "untrained":
+        import torch
+
+        from dmarl.learning.network import PolicyNetwork
+
+        torch.manual_seed(seed)
+        net = PolicyNetwork(grid.observation_size(rows, cols))
+        data = ck.to_bytes(net, (rows, cols), {"untrained": True, "seed": seed})
+        return NetworkPolicy(ck.from_bytes(data, "untrained network"), "untrained")
+    if spec == "default":
+        path = default_checkpoint_path(rows, cols)
+        if path is None:
+            return SweepPolicy(rows, cols)
+        ckpt = ck.load(path)
+        return NetworkPolicy(ckpt, f"default:{path.name}")
+    path = Path(spec)
+    if not path.exists():
+        raise CheckpointError(
+            f"unknown policy {spec!r}: expected one of {', '.join(POLICY_NAMES)} or a checkpoint file"
+        )
+    ckpt = ck.load(path)
+    ck.check_fits(ckpt, rows, cols, str(path))
+    return NetworkPolicy(ckpt, str(path))

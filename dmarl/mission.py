@@ -1,0 +1,348 @@
+"""The mission controller (the paper's central server): flies episodes with one shared
+policy and turns every step into events for the recorder.
+
+It holds the policy, the environment (which holds the drone links and the shared
+descriptor database) and, optionally, a recording writer. Simulated time is a
+deterministic clock, so a simulated mission is a function of (config, seed, policy).
+Imports: numpy, dmarl (the writer is passed in; this module does no file I/O itself).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from dmarl import __version__
+from dmarl.config import MissionConfig, to_dict
+from dmarl.core import grid
+from dmarl.env import CaptureInfo, MissionEnv
+from dmarl.learning.policies import Policy
+from dmarl.log import events as ev
+
+STEP_NS = 2_000_000_000
+"""Simulated duration of one mission step (every drone moves once), nanoseconds."""
+
+
+class EventSink(Protocol):
+    def write(self, event: ev.Event) -> None: ...
+
+    def flush_step(self) -> None: ...
+
+
+@dataclass
+class Trajectory:
+    """One drone's episode, as on-policy learning needs it."""
+
+    observations: list[npt.NDArray[np.float32]] = field(default_factory=list)
+    actions: list[int] = field(default_factory=list)
+    probs: list[tuple[float, float, float, float]] = field(default_factory=list)
+    logps: list[float] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    illegal: int = 0
+    pictures: int = 0
+    new_features: int = 0
+
+
+@dataclass
+class EpisodeResult:
+    episode: int
+    trajectories: dict[str, Trajectory]
+    coverage: dict[str, float]
+    database_size: int
+    pictures: int
+
+    @property
+    def returns(self) -> dict[str, float]:
+        return {a: float(sum(t.rewards)) for a, t in self.trajectories.items()}
+
+    @property
+    def lengths(self) -> dict[str, int]:
+        return {a: len(t.actions) for a, t in self.trajectories.items()}
+
+
+@dataclass
+class MissionResult:
+    episodes: list[EpisodeResult]
+    status: str
+    wall_s: float
+
+    @property
+    def steps(self) -> int:
+        return sum(sum(e.lengths.values()) for e in self.episodes)
+
+    @property
+    def pictures(self) -> int:
+        return sum(e.pictures for e in self.episodes)
+
+    @property
+    def new_features(self) -> int:
+        return sum(t.new_features for e in self.episodes for t in e.trajectories.values())
+
+
+def policy_sha256(policy: Policy) -> str:
+    data = policy.checkpoint
+    return hashlib.sha256(data).hexdigest() if data is not None else ""
+
+
+def recording_metadata(cfg: MissionConfig, policy: Policy) -> dict[str, str]:
+    """The metadata record of a recording: enough for it to explain itself."""
+    return {
+        "schema_version": str(ev.SCHEMA_VERSION),
+        "dmarl_version": __version__,
+        "preset": cfg.preset,
+        "seed": str(cfg.seed),
+        "config_json": json.dumps(to_dict(cfg), sort_keys=True),
+        "policy": policy.name,
+        "policy_sha256": policy_sha256(policy),
+        "reward_existing": cfg.reward.existing,
+        "hamming_threshold": str(cfg.reward.hamming_threshold),
+    }
+
+
+class Mission:
+    """Flies ``episodes`` episodes of ``cfg`` with ``policy``, sending events to ``sink``."""
+
+    def __init__(
+        self,
+        cfg: MissionConfig,
+        policy: Policy,
+        sink: EventSink | None = None,
+        env: MissionEnv | None = None,
+        t0_ns: int = 0,
+    ) -> None:
+        self.cfg = cfg
+        self.policy = policy
+        self.sink = sink
+        self.env = env if env is not None else MissionEnv(cfg)
+        seeds = np.random.SeedSequence(cfg.seed).spawn(2)
+        self.env.rng = np.random.default_rng(seeds[0])
+        self.policy_rng = np.random.default_rng(seeds[1])
+        self.t_ns = t0_ns
+        self._jpeg_cache: dict[tuple[str, tuple[int, int], int], bytes] = {}
+        self._faces = {d.name: d.face for d in cfg.drones}
+
+    # -- events ---------------------------------------------------------------------
+
+    def _emit(self, event: ev.Event) -> None:
+        if self.sink is not None:
+            self.sink.write(event)
+
+    def _jpeg(self, agent: str, cap: CaptureInfo) -> bytes:
+        from dmarl.features import cv
+
+        key = (self._faces[agent], cap.cell, cap.variant)
+        kind = self.env.links[agent].kind
+        data = self._jpeg_cache.get(key) if kind == "sim" else None
+        if data is None:
+            data = cv.encode_jpeg(cap.image, self.cfg.camera.jpeg_quality)
+            if kind == "sim":
+                self._jpeg_cache[key] = data
+        return data
+
+    def _capture_event(self, agent: str, episode: int, step: int, cap: CaptureInfo) -> ev.Capture:
+        cam = self.cfg.camera
+        return ev.Capture(
+            t_ns=self.t_ns,
+            drone=agent,
+            episode=episode,
+            step=step,
+            face=self._faces[agent],
+            row=cap.cell[0],
+            col=cap.cell[1],
+            variant=cap.variant,
+            jpeg=self._jpeg(agent, cap),
+            width=int(cap.image.shape[1]),
+            height=int(cap.image.shape[0]),
+            fx=cam.fx,
+            fy=cam.fy,
+            cx=cam.cx,
+            cy=cam.cy,
+            pose=cap.pose,
+            keypoints=cap.keypoints,
+            descriptors=cap.descriptors,
+            new_mask=cap.new_mask,
+        )
+
+    def _visit_event(self, agent: str, episode: int, step: int, visits: npt.NDArray[np.int64]) -> ev.VisitGrid:
+        return ev.VisitGrid(
+            t_ns=self.t_ns,
+            drone=agent,
+            episode=episode,
+            step=step,
+            rows=self.cfg.grid.rows,
+            cols=self.cfg.grid.cols,
+            counts=tuple(int(v) for v in visits.reshape(-1)),
+        )
+
+    def start(self) -> None:
+        meta = recording_metadata(self.cfg, self.policy)
+        self._emit(
+            ev.MissionStart(
+                t_ns=self.t_ns,
+                schema_version=ev.SCHEMA_VERSION,
+                dmarl_version=__version__,
+                preset=self.cfg.preset,
+                seed=self.cfg.seed,
+                config_json=meta["config_json"],
+                policy=self.policy.name,
+                policy_sha256=meta["policy_sha256"],
+                agents=self.cfg.agents,
+                links=tuple(self.env.links[a].kind for a in self.cfg.agents),
+            )
+        )
+
+    def finish(self, status: str, episodes: list[EpisodeResult]) -> None:
+        self._emit(
+            ev.MissionEnd(
+                t_ns=self.t_ns,
+                status=status,
+                episodes=len(episodes),
+                steps=sum(sum(e.lengths.values()) for e in episodes),
+                pictures=sum(e.pictures for e in episodes),
+            )
+        )
+        if self.sink is not None:
+            self.sink.flush_step()
+
+    # -- flying ---------------------------------------------------------------------
+
+    def run_episode(self, episode: int, on_step: Callable[[], None] | None = None) -> EpisodeResult:
+        env = self.env
+        obs, infos = env.reset()
+        self.policy.reset(dict(env.starts))
+        trajs = {a: Trajectory() for a in env.possible_agents}
+        pictures = 0
+        self._emit(
+            ev.EpisodeStart(
+                t_ns=self.t_ns,
+                episode=episode,
+                cells=tuple(v for a in env.possible_agents for v in env.starts[a]),
+            )
+        )
+        for agent in env.possible_agents:
+            cap = infos[agent]["capture"]
+            assert cap is not None
+            pictures += 1
+            trajs[agent].pictures += 1
+            trajs[agent].new_features += int(cap.new_mask.sum())
+            self._emit(self._capture_event(agent, episode, 0, cap))
+            self._emit(self._visit_event(agent, episode, 0, infos[agent]["visits"]))
+        if self.sink is not None:
+            self.sink.flush_step()
+        legal = {a: infos[a]["legal_mask"] for a in env.agents}
+        while env.agents:
+            self.t_ns += STEP_NS
+            choices = {a: self.policy.act(a, obs[a], legal[a], self.policy_rng) for a in env.agents}
+            before = {a: env.cells[a] for a in env.agents}
+            acting = list(env.agents)
+            next_obs, rewards, terms, truncs, infos = env.step({a: c.action for a, c in choices.items()})
+            for agent in acting:
+                info, choice, traj = infos[agent], choices[agent], trajs[agent]
+                parts = info["reward_parts"]
+                cap = info["capture"]
+                traj.observations.append(obs[agent])
+                traj.actions.append(choice.action)
+                traj.probs.append(choice.probs)
+                traj.logps.append(choice.logp)
+                traj.rewards.append(rewards[agent])
+                traj.illegal += int(info["illegal"])
+                step = info["step"]
+                self._emit(
+                    ev.Step(
+                        t_ns=self.t_ns,
+                        drone=agent,
+                        episode=episode,
+                        step=step,
+                        observation=tuple(float(x) for x in obs[agent]),
+                        action=choice.action,
+                        action_probs=choice.probs,
+                        logp=choice.logp,
+                        legal_mask=tuple(legal[agent]),
+                        cell_before=before[agent],
+                        cell_after=info["cell"],
+                        illegal=bool(info["illegal"]),
+                        picture=cap is not None,
+                        reward=float(rewards[agent]),
+                        reward_case=parts.case,
+                        visits_before=parts.visits_before,
+                        n_descriptors=0 if cap is None else len(cap.descriptors),
+                        n_new=parts.n_new,
+                        n_existing=parts.n_existing,
+                        terminated=bool(terms[agent]),
+                        truncated=bool(truncs[agent]),
+                    )
+                )
+                if cap is not None:
+                    pictures += 1
+                    traj.pictures += 1
+                    traj.new_features += int(cap.new_mask.sum())
+                    self._emit(self._capture_event(agent, episode, step, cap))
+                self._emit(self._visit_event(agent, episode, step, info["visits"]))
+                legal[agent] = info["legal_mask"]
+            obs = next_obs
+            if self.sink is not None:
+                self.sink.flush_step()
+            if on_step is not None:
+                on_step()
+        coverage = {a: grid.coverage(env.visits[a]) for a in env.possible_agents}
+        result = EpisodeResult(episode, trajs, coverage, len(env.database), pictures)
+        self.t_ns += STEP_NS
+        self._emit(
+            ev.EpisodeEnd(
+                t_ns=self.t_ns,
+                episode=episode,
+                drones=tuple(env.possible_agents),
+                returns=tuple(result.returns[a] for a in env.possible_agents),
+                lengths=tuple(result.lengths[a] for a in env.possible_agents),
+                coverage=tuple(coverage[a] for a in env.possible_agents),
+                pictures=pictures,
+                database_size=len(env.database),
+            )
+        )
+        if self.sink is not None:
+            self.sink.flush_step()
+        return result
+
+    def run(self, episodes: int, on_step: Callable[[], None] | None = None) -> MissionResult:
+        """Fly ``episodes`` episodes; every drone lands at the end, on error and on Ctrl-C."""
+        t = time.perf_counter()
+        results: list[EpisodeResult] = []
+        self.start()
+        status = "failed"
+        try:
+            for e in range(episodes):
+                results.append(self.run_episode(e, on_step))
+            status = "completed"
+        except KeyboardInterrupt:
+            status = "interrupted"
+            raise
+        finally:
+            for link in self.env.links.values():
+                try:
+                    link.land()
+                except Exception as exc:  # landing must be tried on every drone
+                    self._emit(ev.Fault(t_ns=self.t_ns, drone=link.name, kind="land", message=str(exc)))
+            self.finish(status, results)
+        return MissionResult(results, status, time.perf_counter() - t)
+
+
+def summary_dict(cfg: MissionConfig, result: MissionResult) -> dict[str, Any]:
+    """The short summary ``dmarl fly`` prints."""
+    last = result.episodes[-1] if result.episodes else None
+    return {
+        "drones": list(cfg.agents),
+        "episodes": len(result.episodes),
+        "steps": result.steps,
+        "pictures": result.pictures,
+        "new_features": result.new_features,
+        "coverage": {} if last is None else {cfg.drones[i].face: last.coverage[a] for i, a in enumerate(cfg.agents)},
+        "status": result.status,
+        "wall_s": round(result.wall_s, 3),
+    }
