@@ -1,0 +1,5 @@
+"""``python -m dmarl`` = the ``dmarl`` command."""
+
+from dmarl.cli import main
+
+main()

@@ -1,0 +1,136 @@
+"""The real commands, run as a user runs them (subprocesses of ``python -m dmarl``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from dmarl.log import events as ev
+from dmarl.log.mcap_io import open_recording
+
+
+def dmarl(*args: str, cwd: Path | None = None, check: bool = True) -> subprocess.CompletedProcess[str]:
+    proc = subprocess.run(
+        [sys.executable, "-m", "dmarl", *args], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_help_does_not_import_heavy_libraries() -> None:
+    code = (
+        "import sys, dmarl.cli; heavy = [m for m in ('torch', 'cv2', 'mcap', 'rerun', 'pycolmap', 'pyparrot',"
+        " 'skimage', 'faiss', 'matplotlib') if m in sys.modules]; print(heavy)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+    assert "fly" in dmarl("--help").stdout
+
+
+def test_fly_tiny_then_inspect(tmp_path: Path) -> None:
+    rec = tmp_path / "tiny.mcap"
+    out = dmarl("fly", "--preset", "tiny", "--out", str(rec), "--seed", "3", "--policy", "random").stdout
+    assert "pictures" in out and str(rec) in out and "coverage" in out
+    info = json.loads(dmarl("inspect", str(rec), "--json").stdout)
+    for key in ("steps", "pictures", "drones", "episodes"):
+        assert key in info
+    assert info["episodes"] == 1 and info["drones"] == ["drone_0", "drone_1"] and info["complete"]
+    steps = [e for e in open_recording(rec).events() if isinstance(e, ev.Step)]
+    assert info["steps"] == len(steps) > 0
+    assert info["pictures"] == 2 + sum(s.picture for s in steps)
+
+
+def test_fly_writes_under_recordings_by_default(tmp_path: Path) -> None:
+    out = json.loads(dmarl("fly", "--preset", "tiny", "--policy", "sweep", "--json", cwd=tmp_path).stdout)
+    path = tmp_path / out["recording"]
+    assert path.parent.name == "recordings" and path.suffix == ".mcap" and path.is_file()
+    assert out["steps"] == 2 * 5 and all(
+        c == 1.0 for c in out["coverage"].values()
+    )  # sweep covers 2x3 in 5 moves
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["fly", "--preset", "castle"], "unknown preset 'castle'"),
+        (["fly", "--config", "nope.toml"], "nope.toml not found"),
+        (["fly", "--preset", "tiny", "--policy", "nonsense"], "unknown policy 'nonsense'"),
+        (["inspect", "missing.mcap"], "not found"),
+    ],
+)
+def test_bad_input_gives_one_clear_line_and_exit_1(tmp_path: Path, args: list[str], needle: str) -> None:
+    proc = dmarl(*args, cwd=tmp_path, check=False)
+    assert proc.returncode == 1
+    assert needle in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_bad_config_value_names_key_and_allowed_values(tmp_path: Path) -> None:
+    (tmp_path / "m.toml").write_text('preset = "tiny"\n[reward]\nexisting = "all"\n')
+    proc = dmarl("fly", "--config", "m.toml", cwd=tmp_path, check=False)
+    assert proc.returncode == 1 and "reward.existing" in proc.stderr and "picture, database" in proc.stderr
+
+
+def test_corrupt_files_are_refused_cleanly(tmp_path: Path) -> None:
+    (tmp_path / "junk.mcap").write_bytes(b"this is not mcap at all" * 10)
+    proc = dmarl("inspect", "junk.mcap", cwd=tmp_path, check=False)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr and "MCAP" in proc.stderr
+    (tmp_path / "bad.safetensors").write_bytes(b"\x00" * 64)
+    proc = dmarl("fly", "--preset", "tiny", "--policy", "bad.safetensors", cwd=tmp_path, check=False)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr and "checkpoint" in proc.stderr
+    assert not (tmp_path / "recordings").exists()  # nothing half-written
+
+
+def test_sigkill_loses_at_most_the_step_in_flight(tmp_path: Path) -> None:
+    rec = tmp_path / "killed.mcap"
+    args = [
+        "fly",
+        "--preset",
+        "tiny",
+        "--policy",
+        "random",
+        "--seed",
+        "9",
+        "--episodes",
+        "200",
+        "--out",
+        str(rec),
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dmarl", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 400_000):
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert rec.stat().st_size >= 400_000, "the mission did not get far enough to test a crash"
+
+    info = json.loads(dmarl("inspect", str(rec), "--json").stdout)
+    assert not info["complete"]
+    fixed = tmp_path / "fixed.mcap"
+    assert "recovered" in dmarl("recover", str(rec), "--out", str(fixed)).stdout
+    kept = list(open_recording(fixed).events())
+    assert open_recording(fixed).complete
+    assert isinstance(kept[-1], ev.MissionEnd) and kept[-1].status == "interrupted"
+
+    # The same config and seed flown to completion: what survived is an exact prefix of it.
+    full_rec = tmp_path / "full.mcap"
+    n_eps = max(e.episode for e in kept if isinstance(e, ev.EpisodeStart)) + 1
+    dmarl(*args[:-4], "--episodes", str(n_eps), "--out", str(full_rec))
+    full = [ev.event_to_dict(e) for e in open_recording(full_rec).events()]
+    got = [ev.event_to_dict(e) for e in kept[:-1]]
+    assert got == full[: len(got)]
+    # what was kept ends on a whole mission step: every drone's move of the last kept step
+    steps_full = [(e["episode"], e["step"]) for e in full if e["type"] == "Step"]
+    steps_kept = [(e["episode"], e["step"]) for e in got if e["type"] == "Step"]
+    assert len(steps_kept) > 20
+    assert steps_kept.count(steps_kept[-1]) == steps_full.count(steps_kept[-1])

@@ -1,0 +1,94 @@
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from dmarl import config as c
+from dmarl.errors import ConfigError
+
+
+@pytest.mark.parametrize("name", list(c.PRESETS))
+def test_presets_validate_and_round_trip(name: str) -> None:
+    cfg = c.preset(name)
+    assert c.from_dict(c.to_dict(cfg)) == cfg
+
+
+def test_paper_boxes_is_the_papers_flight() -> None:
+    cfg = c.preset("paper-boxes")
+    assert (cfg.grid.rows, cfg.grid.cols, cfg.grid.cell_m) == (3, 3, 0.5)
+    assert cfg.camera.tilt_deg == 45.0
+    assert len(cfg.drones) == 2
+    faces = {d.face for d in cfg.drones}
+    assert faces in ({"+x", "+y"}, {"+x", "-y"}, {"-x", "+y"}, {"-x", "-y"})  # adjacent faces
+    assert c.preset("house").grid.rows == 5 and len(c.preset("house").drones) == 4
+
+
+def test_every_field_has_a_default_and_a_docstring() -> None:
+    import ast
+    import inspect
+
+    tree = ast.parse(inspect.getsource(c))
+    classes = {n.name: n for n in tree.body if isinstance(n, ast.ClassDef)}
+    for cls in (
+        c.GridConfig,
+        c.CameraConfig,
+        c.SceneConfig,
+        c.BoxSpec,
+        c.DroneConfig,
+        c.RewardConfig,
+        c.EpisodeConfig,
+        c.MissionConfig,
+    ):
+        body = classes[cls.__name__].body
+        documented = {
+            stmt.target.id
+            for stmt, nxt in zip(body, body[1:])
+            if isinstance(stmt, ast.AnnAssign)
+            and isinstance(stmt.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        }
+        for f in dataclasses.fields(cls):
+            assert f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING, (
+                f.name
+            )
+            assert f.name in documented, f"{cls.__name__}.{f.name} has no docstring"
+
+
+def test_unknown_key_is_rejected_naming_the_key_and_allowed_ones() -> None:
+    with pytest.raises(ConfigError, match=r"grid\.rowz.*rows, cols, cell_m"):
+        c.from_dict({"grid": {"rowz": 4}})
+
+
+@pytest.mark.parametrize(
+    ("data", "needle"),
+    [
+        ({"reward": {"existing": "both"}}, "reward.existing.*picture, database"),
+        ({"reward": {"illegal_rule": "bounce"}}, "reward.illegal_rule.*stay, terminate"),
+        ({"grid": {"rows": 0}}, "grid.rows"),
+        ({"grid": {"rows": "three"}}, "grid.rows.*integer"),
+        ({"camera": {"tilt_deg": 95}}, "camera.tilt_deg"),
+        ({"drones": [{"name": "a", "face": "top"}]}, r"drones\[a\]\.face.*\+x, -x, \+y, -y"),
+        ({"preset": "castle"}, "unknown preset 'castle'.*paper-boxes, house, tiny"),
+    ],
+)
+def test_bad_values_are_rejected_with_the_allowed_values(data: dict[str, object], needle: str) -> None:
+    with pytest.raises(ConfigError, match=needle):
+        c.from_dict(data)
+
+
+def test_toml_loading(tmp_path: Path) -> None:
+    p = tmp_path / "m.toml"
+    p.write_text('preset = "tiny"\nseed = 7\n[grid]\nrows = 3\n[[drones]]\nname = "a"\nface = "-x"\n')
+    cfg = c.load_toml(p)
+    assert cfg.seed == 7 and cfg.grid.rows == 3 and cfg.grid.cols == 3  # cols kept from tiny
+    assert [d.name for d in cfg.drones] == ["a"]
+    with pytest.raises(ConfigError, match="not found"):
+        c.load_toml(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("grid = [")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        c.load_toml(bad)

@@ -1,0 +1,54 @@
+from __future__ import annotations
+
+import pytest
+
+from dmarl.config import preset
+from dmarl.learning.policies import load_policy
+from dmarl.log import events as ev
+from dmarl.mission import Mission
+
+
+class ListSink:
+    def __init__(self) -> None:
+        self.events: list[ev.Event] = []
+        self.flushes = 0
+
+    def write(self, event: ev.Event) -> None:
+        self.events.append(event)
+
+    def flush_step(self) -> None:
+        self.flushes += 1
+
+
+def fly(policy: str, seed: int, episodes: int = 2) -> ListSink:
+    cfg = preset("tiny").replace(seed=seed)
+    sink = ListSink()
+    Mission(cfg, load_policy(policy, cfg, seed=seed), sink=sink).run(episodes)
+    return sink
+
+
+@pytest.mark.parametrize("policy", ["random", "untrained"])
+def test_same_config_and_seed_give_the_same_event_stream(policy: str) -> None:
+    a, b = fly(policy, 5), fly(policy, 5)
+    assert [ev.event_to_dict(e) for e in a.events] == [ev.event_to_dict(e) for e in b.events]
+    c = fly(policy, 6)
+    assert [ev.event_to_dict(e) for e in a.events] != [ev.event_to_dict(e) for e in c.events]
+
+
+def test_event_stream_structure() -> None:
+    sink = fly("random", 1, episodes=2)
+    kinds = [type(e).__name__ for e in sink.events]
+    assert kinds[0] == "MissionStart" and kinds[-1] == "MissionEnd"
+    assert kinds.count("EpisodeStart") == 2 and kinds.count("EpisodeEnd") == 2
+    steps = [e for e in sink.events if isinstance(e, ev.Step)]
+    caps = [e for e in sink.events if isinstance(e, ev.Capture)]
+    # one start picture per drone per episode + one per legal move
+    assert len(caps) == 2 * 2 + sum(s.picture for s in steps)
+    assert all(s.picture != s.illegal for s in steps)
+    for s in steps:
+        assert len(s.action_probs) == 4 and abs(sum(s.action_probs) - 1) < 1e-9
+        assert -1.0 <= s.reward <= 1.0
+    # every step is flushed: at most the step in flight is lost on a crash
+    assert sink.flushes >= len({(s.episode, s.step) for s in steps})
+    end = sink.events[-1]
+    assert isinstance(end, ev.MissionEnd) and end.status == "completed" and end.steps == len(steps)
