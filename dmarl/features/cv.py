@@ -1,0 +1,223 @@
+"""OpenCV edge of dmarl: binary feature extraction, image codecs, brute-force matching.
+
+This is the only module of the package that imports ``cv2`` (ruff's ``banned-api`` keeps it
+so). Everything here takes and returns numpy arrays; images are RGB ``uint8`` (H, W, 3)
+everywhere in dmarl, and the RGB <-> BGR swap OpenCV needs happens only inside this module.
+
+- :func:`extract_orb`: ORB = oriented FAST keypoints + rotated BRIEF descriptors, 256 bits
+  (32 bytes) each, the BRIEF family the paper's novelty reward uses.
+- :func:`extract_brief`: plain (unrotated) BRIEF-32 on the same keypoints; needs
+  ``opencv-contrib-python-headless`` (``cv2.xfeatures2d``), which is optional: see
+  :func:`available_methods` and :func:`extract_features`.
+- :func:`encode_jpeg` / :func:`decode_jpeg`, :func:`encode_png` / :func:`decode_png`:
+  picture codecs for recordings; undecodable bytes raise :class:`~dmarl.errors.RecordingError`.
+- :func:`bf_min_distances`: ``cv2.BFMatcher(NORM_HAMMING)`` nearest distances, the baseline
+  that :mod:`dmarl.features.novelty` is tested and benchmarked against.
+
+Imports: numpy, cv2, dmarl.errors.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from dmarl.errors import ConfigError, RecordingError
+
+U8 = npt.NDArray[np.uint8]
+F32 = npt.NDArray[np.float32]
+I64 = npt.NDArray[np.int64]
+
+FeatureMethod = Literal["orb", "brief"]
+
+DESCRIPTOR_BYTES = 32
+"""Bytes per descriptor: 256-bit ORB / BRIEF-32."""
+DESCRIPTOR_BITS = 8 * DESCRIPTOR_BYTES
+
+NO_MATCH_DISTANCE = DESCRIPTOR_BITS + 1
+"""What :func:`bf_min_distances` reports against an empty database: more than any distance."""
+
+_JPEG_SOI = b"\xff\xd8\xff"
+_JPEG_EOI = b"\xff\xd9"
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"IEND\xaeB`\x82"
+
+
+# ----------------------------------------------------------------------------- features
+
+
+def available_methods() -> tuple[FeatureMethod, ...]:
+    """Feature methods this OpenCV build offers: always ``orb``; ``brief`` with contrib."""
+    xf = getattr(cv2, "xfeatures2d", None)
+    if xf is not None and hasattr(xf, "BriefDescriptorExtractor_create"):
+        return ("orb", "brief")
+    return ("orb",)
+
+
+def extract_features(image_rgb: U8, n_features: int, method: FeatureMethod = "orb") -> tuple[F32, U8]:
+    """Keypoints and 256-bit descriptors of a picture by the named method (see module doc)."""
+    if method == "orb":
+        return extract_orb(image_rgb, n_features)
+    if method == "brief":
+        return extract_brief(image_rgb, n_features)
+    raise ConfigError(f"unknown feature method {method!r}: expected one of {', '.join(available_methods())}")
+
+
+def extract_orb(image_rgb: U8, n_features: int, *, upright: bool = False) -> tuple[F32, U8]:
+    """ORB keypoints and descriptors of an RGB picture.
+
+    Returns ``(keypoints, descriptors)``: keypoints float32 (N, 4) with columns x, y (pixels,
+    origin at the top-left pixel's centre as OpenCV), size (pixels) and angle (degrees,
+    0..360, OpenCV's convention); descriptors uint8 (N, 32), one 256-bit ORB descriptor per
+    row. ``N <= n_features``, strongest keypoints first (by FAST/Harris response, ties kept in
+    OpenCV's order). A featureless picture gives N = 0 with the same shapes. The result is a
+    deterministic function of the pixels and ``n_features``.
+    """
+    gray = _to_gray(image_rgb)
+    orb = cv2.ORB.create(nfeatures=_check_n_features(n_features))
+    if not upright:
+        kps, desc = orb.detectAndCompute(gray, None)
+        return _pack(kps, desc, n_features)
+    kps = [
+        cv2.KeyPoint(k.pt[0], k.pt[1], k.size, 0.0, k.response, k.octave, k.class_id)
+        for k in orb.detect(gray, None)
+    ]
+    kps, desc = orb.compute(gray, kps)
+    return _pack(kps, desc, n_features)
+
+
+def extract_brief(image_rgb: U8, n_features: int) -> tuple[F32, U8]:
+    """Plain BRIEF-32 (256-bit, not rotated) descriptors on ORB's keypoints.
+
+    Same output as :func:`extract_orb`. Needs ``cv2.xfeatures2d`` (opencv-contrib); without it
+    raises :class:`~dmarl.errors.ConfigError`. Plain BRIEF is not rotation invariant; the
+    drones keep a fixed heading, which is where the paper used it.
+    """
+    if "brief" not in available_methods():
+        raise ConfigError(
+            "feature method 'brief' needs cv2.xfeatures2d (opencv-contrib-python-headless, which"
+            " replaces opencv-python-headless); this OpenCV build offers: " + ", ".join(available_methods())
+        )
+    gray = _to_gray(image_rgb)
+    detector = cv2.ORB.create(nfeatures=_check_n_features(n_features))
+    kps = detector.detect(gray, None)
+    brief = cv2.xfeatures2d.BriefDescriptorExtractor_create(DESCRIPTOR_BYTES)  # type: ignore[attr-defined]
+    kps, desc = brief.compute(gray, kps)
+    return _pack(kps, desc, n_features)
+
+
+def _check_n_features(n_features: int) -> int:
+    if isinstance(n_features, bool) or not isinstance(n_features, int | np.integer) or n_features < 1:
+        raise ValueError(f"n_features must be a positive integer, got {n_features!r}")
+    return int(n_features)
+
+
+def _to_gray(image_rgb: U8) -> U8:
+    img = np.asarray(image_rgb)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"expected an RGB uint8 image of shape (H, W, 3), got {img.dtype} {img.shape}")
+    return np.asarray(cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY), dtype=np.uint8)
+
+
+def _pack(kps: Sequence[cv2.KeyPoint], desc: object, n_features: int) -> tuple[F32, U8]:
+    """Keypoint table and descriptors, strongest first, at most ``n_features``."""
+    if desc is None or len(kps) == 0:
+        return np.zeros((0, 4), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
+    keypoints = np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in kps], dtype=np.float32).reshape(-1, 4)
+    descriptors = np.ascontiguousarray(desc, dtype=np.uint8).reshape(-1, DESCRIPTOR_BYTES)
+    order = np.argsort(-np.array([k.response for k in kps], dtype=np.float64), kind="stable")[:n_features]
+    return np.ascontiguousarray(keypoints[order]), np.ascontiguousarray(descriptors[order])
+
+
+# ----------------------------------------------------------------------------- codecs
+
+
+def encode_jpeg(image_rgb: U8, quality: int) -> bytes:
+    """JPEG bytes of an RGB uint8 picture at ``quality`` (1..100)."""
+    if not 1 <= int(quality) <= 100:
+        raise ValueError(f"JPEG quality must be 1..100, got {quality}")
+    return _encode(image_rgb, ".jpg", [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+
+
+def decode_jpeg(data: bytes) -> U8:
+    """RGB uint8 (H, W, 3) picture from JPEG bytes; anything else raises RecordingError."""
+    raw = bytes(data)
+    if not raw.startswith(_JPEG_SOI):
+        raise RecordingError(f"picture is not JPEG: expected bytes starting FF D8 FF, found {_head(raw)}")
+    if not raw.rstrip(b"\x00").endswith(_JPEG_EOI):
+        raise RecordingError(f"JPEG picture of {len(raw)} bytes is truncated: no end-of-image marker FF D9")
+    return _decode(raw, "JPEG")
+
+
+def encode_png(image_rgb: U8) -> bytes:
+    """Lossless PNG bytes of an RGB uint8 picture."""
+    return _encode(image_rgb, ".png", [])
+
+
+def decode_png(data: bytes) -> U8:
+    """RGB uint8 (H, W, 3) picture from PNG bytes; anything else raises RecordingError."""
+    raw = bytes(data)
+    if not raw.startswith(_PNG_SIGNATURE):
+        raise RecordingError(
+            f"picture is not PNG: expected the PNG signature 89 50 4E 47, found {_head(raw)}"
+        )
+    if not raw.endswith(_PNG_IEND):
+        raise RecordingError(f"PNG picture of {len(raw)} bytes is truncated: no IEND chunk at its end")
+    return _decode(raw, "PNG")
+
+
+def _head(raw: bytes) -> str:
+    return f"bytes {raw[:8].hex(' ').upper()}" if raw else "no bytes"
+
+
+def _encode(image_rgb: U8, ext: str, params: list[int]) -> bytes:
+    img = np.asarray(image_rgb)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"expected an RGB uint8 image of shape (H, W, 3), got {img.dtype} {img.shape}")
+    bgr = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(ext, bgr, params)
+    if not ok:  # pragma: no cover - OpenCV fails only on impossible inputs rejected above
+        raise ValueError(f"OpenCV could not encode a {img.shape} image as {ext}")
+    return bytes(np.asarray(buf).tobytes())
+
+
+def _decode(raw: bytes, kind: str) -> U8:
+    try:
+        bgr = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error as e:
+        raise RecordingError(f"{kind} picture of {len(raw)} bytes cannot be decoded: {e.msg}") from None
+    if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3:
+        raise RecordingError(f"{kind} picture of {len(raw)} bytes cannot be decoded (corrupt data)")
+    return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+
+
+# ----------------------------------------------------------------------------- matching
+
+
+def bf_min_distances(query: U8, db: U8) -> I64:
+    """Hamming distance from each query descriptor to its nearest database descriptor.
+
+    ``cv2.BFMatcher(cv2.NORM_HAMMING)`` with k = 1: the brute-force reference. ``query`` is
+    uint8 (N, 32), ``db`` uint8 (M, 32); returns int64 (N,). Against an empty database every
+    distance is :data:`NO_MATCH_DISTANCE` (257), so ``> threshold`` calls every query new.
+    """
+    q = _check_descriptors(query, "query")
+    d = _check_descriptors(db, "db")
+    out = np.full(len(q), NO_MATCH_DISTANCE, dtype=np.int64)
+    if len(q) == 0 or len(d) == 0:
+        return out
+    matches = cv2.BFMatcher(cv2.NORM_HAMMING).match(q, d)
+    for m in matches:
+        out[m.queryIdx] = round(m.distance)
+    return out
+
+
+def _check_descriptors(desc: U8, name: str) -> U8:
+    a = np.asarray(desc)
+    if a.dtype != np.uint8 or a.ndim != 2 or a.shape[1] != DESCRIPTOR_BYTES:
+        raise ValueError(f"{name}: expected uint8 descriptors of shape (N, 32), got {a.dtype} {a.shape}")
+    return np.ascontiguousarray(a)

@@ -1,0 +1,314 @@
+"""The mission descriptor database and its exact Hamming novelty check (pure, no I/O).
+
+A 256-bit descriptor is *new* when its Hamming distance to every descriptor already stored
+exceeds the threshold (``reward.hamming_threshold``); an empty database calls everything
+new. :meth:`DescriptorDatabase.check_and_add` judges a whole picture against the database as
+it was before that picture, then inserts all of the picture's new descriptors (two new
+descriptors of the same picture that are close to each other are both inserted).
+
+Exactness: the answer is the brute-force answer, ``min_j d(q, x_j) > threshold``, computed
+without approximation. Speed comes from three things that cannot change the answer:
+
+1. a fast exact kernel: ``faiss.hammings`` (the full query x block distance matrix, SIMD
+   popcount; about 2x faster per pair than ``IndexBinaryFlat.search``) on blocks of the
+   stored descriptors, spread over worker threads (faiss releases the GIL);
+2. early exit per query: a query is "seen" as soon as one stored descriptor lies within the
+   threshold, so it leaves the scan at the first block that holds such a witness; blocks are
+   scanned newest first, where the pictures overlapping the current one usually are;
+3. an exact-duplicate index (a hash set of the stored 32-byte strings): a revisit that
+   renders the very same picture finds its witnesses without any scan.
+
+A query is only ever called "seen" with a concrete stored descriptor within the threshold,
+and only called "new" after every stored descriptor was compared, so the answer does not
+depend on the block order, the thread schedule or the backend. Without faiss a pure numpy
+kernel (``np.bitwise_count`` on uint64 words) gives the same answers, 20-40x slower.
+
+Imports: numpy, faiss (optional), dmarl.errors.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from dmarl.errors import ConfigError
+
+_faiss: Any
+try:  # faiss-cpu is a declared dependency, but the numpy kernel keeps dmarl usable without it
+    _faiss = importlib.import_module("faiss")
+except ImportError:  # pragma: no cover - exercised only where faiss is missing
+    _faiss = None
+
+U8 = npt.NDArray[np.uint8]
+BoolArray = npt.NDArray[np.bool_]
+I32 = npt.NDArray[np.int32]
+I64 = npt.NDArray[np.int64]
+
+Backend = Literal["auto", "faiss", "numpy"]
+
+DESCRIPTOR_BYTES = 32
+DESCRIPTOR_BITS = 8 * DESCRIPTOR_BYTES
+
+_FAISS_BLOCK = 2048
+"""Stored descriptors per faiss block: the (queries x block) int32 distance matrix of a
+500-descriptor picture is 4 MB, about one core's L2 cache; blocks this size also give early
+exit a fine grain."""
+_NUMPY_BLOCK = 256
+"""Stored descriptors per numpy block: bounds the (queries x block x 4) uint64 temporary."""
+_PARALLEL_MIN_PAIRS = 2_000_000
+"""Below this many query x stored pairs one thread is faster than handing work to a pool."""
+_PROBE = 32
+"""Queries settled first to learn which blocks hold a picture's witnesses."""
+_PROBE_MIN_BLOCKS = 4
+"""Below this many blocks the probe cannot save enough to pay for itself."""
+_MIN_CAPACITY = 1024
+
+
+def faiss_available() -> bool:
+    """Whether the faiss kernel can be used (faiss imports and passes a self-check)."""
+    return _faiss_ok()
+
+
+_FAISS_CHECKED: list[bool] = []
+
+
+def _faiss_ok() -> bool:
+    if not _FAISS_CHECKED:
+        _FAISS_CHECKED.append(_faiss is not None and _faiss_self_check())
+    return _FAISS_CHECKED[0]
+
+
+def _faiss_self_check() -> bool:
+    """Compare faiss.hammings with the numpy kernel on a fixed case (guards ABI drift)."""
+    rng = np.random.default_rng(12345)
+    a = rng.integers(0, 256, (7, DESCRIPTOR_BYTES), dtype=np.uint8)
+    b = rng.integers(0, 256, (9, DESCRIPTOR_BYTES), dtype=np.uint8)
+    try:
+        got = _faiss_min_distances(a, b, np.empty(a.shape[0] * b.shape[0], np.int32))
+    except Exception:  # pragma: no cover - a broken faiss install; fall back to numpy
+        return False
+    return bool(np.array_equal(got, _numpy_min_distances(a, b)))
+
+
+def _faiss_min_distances(q: U8, block: U8, scratch: I32) -> I32:
+    nq, nb = q.shape[0], block.shape[0]
+    dis = scratch[: nq * nb].reshape(nq, nb)
+    sp = _faiss.swig_ptr
+    _faiss.hammings(sp(q), sp(block), nq, nb, DESCRIPTOR_BYTES, sp(dis))
+    out: I32 = dis.min(axis=1)
+    return out
+
+
+def _numpy_min_distances(q: U8, block: U8) -> I32:
+    if hasattr(np, "bitwise_count"):  # numpy >= 2.0
+        x = q.view(np.uint64)[:, None, :] ^ block.view(np.uint64)[None, :, :]
+        d = np.bitwise_count(x).sum(axis=2, dtype=np.int32)
+    else:  # pragma: no cover - numpy 1.26
+        d = _POPCOUNT8[q[:, None, :] ^ block[None, :, :]].sum(axis=2, dtype=np.int32)
+    out: I32 = d.min(axis=1)
+    return out
+
+
+_POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """A process-wide pool of worker threads (a cache of threads, no state that affects results)."""
+    with _POOLS_LOCK:
+        if workers not in _POOLS:
+            _POOLS[workers] = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="dmarl-novelty")
+        return _POOLS[workers]
+
+
+def _default_threads() -> int:
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(8, usable))
+
+
+class DescriptorDatabase:
+    """The mission-wide set of 256-bit descriptors with an exact novelty test.
+
+    ``threshold``: a descriptor is new when its Hamming distance to every stored descriptor is
+    strictly greater than this (bits, 0..255). ``backend``: ``"faiss"``, ``"numpy"`` or
+    ``"auto"`` (faiss when available); every backend gives the same answers. ``threads``:
+    worker threads for large scans (default: the CPUs this process may use, at most 8).
+    """
+
+    def __init__(self, threshold: int, *, backend: Backend = "auto", threads: int | None = None) -> None:
+        if isinstance(threshold, bool) or not isinstance(threshold, int | np.integer):
+            raise ConfigError(f"bad value for reward.hamming_threshold: {threshold!r}; expected an integer")
+        if not 0 <= int(threshold) < DESCRIPTOR_BITS:
+            raise ConfigError(f"bad value for reward.hamming_threshold: {threshold}; expected 0..255 bits")
+        if backend not in ("auto", "faiss", "numpy"):
+            raise ConfigError(f"unknown novelty backend {backend!r}: expected auto, faiss or numpy")
+        if backend == "faiss" and not _faiss_ok():
+            raise ConfigError(
+                "novelty backend 'faiss' requested, but faiss is not importable: pip install faiss-cpu"
+            )
+        if threads is not None and threads < 1:
+            raise ConfigError(f"novelty threads must be >= 1, got {threads}")
+        self._threshold = int(threshold)
+        self._backend: Literal["faiss", "numpy"] = "faiss" if backend != "numpy" and _faiss_ok() else "numpy"
+        self._threads = int(threads) if threads is not None else _default_threads()
+        self._buf: U8 = np.zeros((_MIN_CAPACITY, DESCRIPTOR_BYTES), dtype=np.uint8)
+        self._n = 0
+        self._exact: set[bytes] = set()
+
+    # ------------------------------------------------------------------ properties
+
+    @property
+    def threshold(self) -> int:
+        """Hamming threshold in bits: new means distance > threshold to every stored one."""
+        return self._threshold
+
+    @property
+    def backend(self) -> Literal["faiss", "numpy"]:
+        """The kernel in use."""
+        return self._backend
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __repr__(self) -> str:
+        return f"DescriptorDatabase(threshold={self._threshold}, n={self._n}, backend={self._backend!r})"
+
+    def descriptors(self) -> U8:
+        """The stored descriptors, uint8 (M, 32), in insertion order (a read-only view)."""
+        view = self._buf[: self._n]
+        view.flags.writeable = False
+        return view
+
+    def copy(self) -> DescriptorDatabase:
+        """An independent database with the same contents and settings."""
+        other = DescriptorDatabase(self._threshold, backend=self._backend, threads=self._threads)
+        other._buf = self._buf.copy()
+        other._n = self._n
+        other._exact = set(self._exact)
+        return other
+
+    # ------------------------------------------------------------------ operations
+
+    def add(self, desc: U8) -> None:
+        """Insert descriptors (uint8 (N, 32)) unconditionally."""
+        d = _check(desc)
+        n_new = self._n + d.shape[0]
+        if n_new > self._buf.shape[0]:
+            grown = np.zeros((max(n_new, 2 * self._buf.shape[0]), DESCRIPTOR_BYTES), dtype=np.uint8)
+            grown[: self._n] = self._buf[: self._n]
+            self._buf = grown
+        self._buf[self._n : n_new] = d
+        self._n = n_new
+        self._exact.update(row.tobytes() for row in d)
+
+    def is_new(self, desc: U8) -> BoolArray:
+        """Per descriptor (uint8 (N, 32)): True when every stored one is more than ``threshold`` away."""
+        q = _check(desc)
+        new = np.ones(q.shape[0], dtype=bool)
+        if q.shape[0] == 0 or self._n == 0:
+            return new
+        # exact duplicates are witnesses at distance 0, found without a scan
+        seen = np.fromiter((row.tobytes() in self._exact for row in q), dtype=bool, count=q.shape[0])
+        self._scan(q, seen)
+        new &= ~seen
+        return new
+
+    def check_and_add(self, desc: U8) -> BoolArray:
+        """Novelty of a picture's descriptors, then insert the new ones; returns the mask.
+
+        Novelty is judged against the database as it was before this call: descriptors of the
+        same picture are not compared with each other, and every new one is inserted.
+        """
+        q = _check(desc)
+        new = self.is_new(q)
+        self.add(q[new])
+        return new
+
+    # ------------------------------------------------------------------ the scan
+
+    def _scan(self, q: U8, seen: BoolArray) -> None:
+        """Set ``seen[i]`` for every query with a stored descriptor within the threshold."""
+        step = _FAISS_BLOCK if self._backend == "faiss" else _NUMPY_BLOCK
+        # blocks of the stored array, newest first: the pictures just before this one overlap it most
+        blocks = [(max(0, hi - step), hi) for hi in range(self._n, 0, -step)]
+        todo = ~seen
+        n_todo = int(todo.sum())
+        if n_todo == 0:
+            return
+        if n_todo >= 2 * _PROBE and len(blocks) >= _PROBE_MIN_BLOCKS:
+            # Probe: settle a spread sample of the queries first and count in which blocks
+            # their witnesses lie; the witnesses of one picture cluster in the few earlier
+            # pictures that overlap it, so the rest of the queries visit those blocks first.
+            # The probe queries are settled for good (seen, or compared with every block).
+            idx = np.flatnonzero(todo)
+            probe = np.zeros_like(todo)
+            probe[idx[np.linspace(0, idx.size - 1, _PROBE).astype(np.int64)]] = True
+            hits = np.zeros(len(blocks), dtype=np.int64)
+            self._run(q, seen, probe, blocks, hits)
+            order = np.argsort(-hits, kind="stable")  # most witnesses first, ties newest first
+            blocks = [blocks[i] for i in order]
+            todo &= ~probe
+        self._run(q, seen, todo, blocks, None)
+
+    def _run(
+        self, q: U8, seen: BoolArray, todo: BoolArray, blocks: list[tuple[int, int]], hits: I64 | None
+    ) -> None:
+        """Scan ``blocks`` for the queries in ``todo`` (early exit per query), on worker threads."""
+        workers = self._threads
+        if int(todo.sum()) * self._n < _PARALLEL_MIN_PAIRS:
+            workers = 1
+        workers = max(1, min(workers, len(blocks)))
+        # Each worker takes every workers-th block (so all of them walk the block order
+        # together) and shares the `seen` mask: a worker only ever sets True, for a query with
+        # a witness in its block, so the race is benign and the result schedule-independent.
+        numbered = list(enumerate(blocks))
+        parts = [numbered[w::workers] for w in range(workers)]
+        if workers == 1:
+            self._scan_blocks(q, seen, todo, parts[0], hits)
+            return
+        futures = [_pool(workers).submit(self._scan_blocks, q, seen, todo, part, hits) for part in parts]
+        for f in futures:
+            f.result()
+
+    def _scan_blocks(
+        self,
+        q: U8,
+        seen: BoolArray,
+        todo: BoolArray,
+        blocks: list[tuple[int, tuple[int, int]]],
+        hits: I64 | None,
+    ) -> None:
+        kernel: Callable[[U8, U8], I32]
+        if self._backend == "faiss":
+            step = max(hi - lo for _, (lo, hi) in blocks)
+            scratch = np.empty(int(todo.sum()) * step, dtype=np.int32)
+
+            def kernel(a: U8, b: U8) -> I32:
+                return _faiss_min_distances(a, b, scratch)
+        else:
+            kernel = _numpy_min_distances
+        buf, th = self._buf, self._threshold
+        for i, (lo, hi) in blocks:
+            live = np.flatnonzero(todo & ~seen)
+            if live.size == 0:
+                return
+            found = live[kernel(np.ascontiguousarray(q[live]), buf[lo:hi]) <= th]
+            seen[found] = True
+            if hits is not None:
+                hits[i] += found.size
+
+
+def _check(desc: Any) -> U8:
+    a = np.asarray(desc)
+    if a.dtype != np.uint8 or a.ndim != 2 or a.shape[1] != DESCRIPTOR_BYTES:
+        raise ValueError(f"expected uint8 descriptors of shape (N, 32), got {a.dtype} {a.shape}")
+    return np.ascontiguousarray(a)
