@@ -200,14 +200,32 @@ class MissionEnv(ParallelEnv[str, F32, int]):
 
 
 def sim_links(cfg: MissionConfig) -> list[DroneLink]:
-    """One simulated link per configured drone, sharing one scene and render cache."""
-    from dmarl.drones.sim import SimLink
+    """One link per configured drone: simulated ones share one scene and render cache;
+    ``link = "bebop"`` drones get a Bebop 2 link behind the safety layer (geofence,
+    watchdog, battery and altitude limits; see docs/hardware.md)."""
     from dmarl.world.render import ViewCache
     from dmarl.world.scene import build_scene
+    from dmarl.world.viewpoints import viewpoint_pose
 
     scene = build_scene(cfg)
-    views = ViewCache(cfg, scene)
-    return [SimLink(d.name, d.face, cfg.grid, cfg.scene, views) for d in cfg.drones]
+    views: ViewCache | None = None
+    links: list[DroneLink] = []
+    for d in cfg.drones:
+        if d.link == "bebop":
+            from dmarl.drones.bebop import BebopLink
+            from dmarl.drones.safety import SafeLink, SafetyLimits
+
+            def poses(cell: Cell, _face: str = d.face) -> Pose:
+                return viewpoint_pose(cfg, scene, _face, cell)
+
+            bebop = BebopLink(d.name, d.face, cfg.grid, cfg.camera, poses=poses, ip_address=d.ip_address)
+            links.append(SafeLink(bebop, cfg.grid, SafetyLimits()))
+        else:
+            from dmarl.drones.sim import SimLink
+
+            views = views if views is not None else ViewCache(cfg, scene)
+            links.append(SimLink(d.name, d.face, cfg.grid, cfg.scene, views))
+    return links
 
 
 def make_env(cfg: MissionConfig | str = "paper-boxes", *, seed: int | None = None) -> MissionEnv:

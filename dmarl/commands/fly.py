@@ -88,6 +88,8 @@ def fly(
         except KeyboardInterrupt:
             console.print(f"interrupted: the recording so far is kept in {path}")
             raise
+        finally:
+            mission.env.close()
     summary = summary_dict(cfg, result)
     summary["policy"] = pol.name
     summary["recording"] = str(path)

@@ -22,7 +22,9 @@ class SimLink:
 
     kind = "sim"
 
-    def __init__(self, name: str, face: str, grid_cfg: GridConfig, scene_cfg: SceneConfig, views: ViewCache) -> None:
+    def __init__(
+        self, name: str, face: str, grid_cfg: GridConfig, scene_cfg: SceneConfig, views: ViewCache
+    ) -> None:
         self.name, self.face = name, face
         self.rows, self.cols = grid_cfg.rows, grid_cfg.cols
         self.variants = max(1, scene_cfg.jitter_variants)
