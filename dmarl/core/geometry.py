@@ -86,7 +86,8 @@ def rotation_about(axis: npt.ArrayLike, angle_rad: float) -> F64:
     a = np.asarray(axis, dtype=np.float64)
     a = a / np.linalg.norm(a)
     k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle_rad) * k + (1 - np.cos(angle_rad)) * (k @ k)
+    out: F64 = np.eye(3) + np.sin(angle_rad) * k + (1 - np.cos(angle_rad)) * (k @ k)
+    return out
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> F64:

@@ -2,11 +2,11 @@
 
 Role: turn a ``SceneConfig`` and a seed into one texture image per visible box face and one
 for the ground. COLMAP places a picture one period wrong on a periodic texture, so nothing
-here tiles: every photo is cut into disjoint strips ("pieces"), each piece is used once per
-round, and a piece used a second time (only when a scene has more faces than pieces) is
-mirrored, which changes every ORB/SIFT descriptor it yields. The ground is a Voronoi mosaic
-of the remaining pieces (random rotation, scale and tint per tile) blended with a seeded,
-non-periodic grain so that the wide ground still has fine detail.
+here tiles: every photo is cut into a grid of disjoint landscape "pieces", each box face
+gets its own piece, and a piece used a second time (only when a scene has more faces than
+pieces) is mirrored, which changes every ORB/SIFT descriptor it yields. The ground is a
+Voronoi mosaic of the remaining pieces (random rotation, scale and tint per tile) blended
+with a seeded, non-periodic grain so that the wide ground still has fine detail.
 
 Only photos whose files ship inside the scikit-image wheel are used (``skimage/data/*``);
 the file is checked on disk before its loader is called, so pooch never downloads anything.
@@ -66,8 +66,6 @@ class PhotoSource:
     """Files the loader reads from the ``skimage/data`` folder (all must be present)."""
     tier: int
     """1 = feature-rich photo for box faces; 2 = used on the ground only."""
-    center_crop: float = 1.0
-    """Keep only this central fraction of each side (retina: drop the black border)."""
 
 
 PHOTO_SOURCES: tuple[PhotoSource, ...] = (
@@ -93,7 +91,8 @@ PHOTO_SOURCES: tuple[PhotoSource, ...] = (
 @dataclass(frozen=True, eq=False)
 class Texture:
     image: U8
-    """(h, w, 3) RGB image; row 0 is the surface's top edge, column 0 its left edge."""
+    """(h, w, 3) RGB image; row 0 is the surface's top edge and column 0 its left edge as
+    a viewer in front of the surface sees it."""
     origin: str
     """Where the pixels came from (photo, piece, transform), for docs and debugging."""
 
@@ -102,7 +101,7 @@ class Texture:
 class SceneTextures:
     faces: Mapping[tuple[int, str], Texture]
     """Texture of each visible box face, keyed by (box index, box face in ``BOX_FACES``).
-    Bottom faces resting on the ground have none (they are never seen)."""
+    Faces covered everywhere (e.g. bottoms resting on the ground) have none."""
     ground: Texture
     """The ground square; row 0 at y = +side/2, column 0 at x = -side/2."""
     face_px_per_m: float
@@ -188,10 +187,6 @@ def load_photo(name: str) -> U8:
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, axis=2)
     img = img[:, :, :3]
-    if src.center_crop < 1.0:
-        h, w = img.shape[:2]
-        ch, cw = int(h * src.center_crop), int(w * src.center_crop)
-        img = img[(h - ch) // 2 : (h - ch) // 2 + ch, (w - cw) // 2 : (w - cw) // 2 + cw]
     out = np.ascontiguousarray(img, dtype=np.uint8)
     out.setflags(write=False)
     return out
