@@ -1,9 +1,266 @@
-"""CLI commands of this group (placeholder module until its commands land)."""
+"""``dmarl replay`` (refold, verify, what-if), ``dmarl view`` (Rerun) and ``dmarl doctor``.
+
+Thin commands: each opens the recording, calls one library function (dmarl.replay,
+dmarl.viz.rerun_view) and prints a short rich summary or JSON. Heavy imports happen inside
+the commands. A divergence (replay --verify) or a problem (doctor) exits with code 1.
+"""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
 import typer
+
+from dmarl.errors import ConfigError
+
+if TYPE_CHECKING:
+    from dmarl.replay.replayer import ReplayResult
+
+RecordingArg = Annotated[Path, typer.Argument(help="An .mcap recording.")]
+
+
+def _progress(total: int, label: str, disable: bool) -> Any:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(
+        TextColumn(label),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=True,
+        disable=disable,
+    )
+
+
+def _result_dict(path: Path, res: ReplayResult, with_steps: bool) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "recording": str(path),
+        "preset": res.cfg.preset,
+        "drones": list(res.cfg.agents),
+        "links": list(res.links),
+        "events": res.events,
+        "replay_s": round(res.wall_s, 4),
+        "log_s": res.log_s,
+        "episodes": [e.to_dict() for e in res.episodes],
+    }
+    if with_steps:
+        out["steps"] = [
+            {
+                "episode": o.step.episode,
+                "step": o.step.step,
+                "drone": o.step.drone,
+                "mission_step": o.mission_step,
+                "action": o.step.action,
+                "cell": list(o.step.cell_after),
+                "illegal": o.step.illegal,
+                "reward": o.step.reward,
+                "reward_recomputed": o.parts.reward,
+                "case": o.parts.case,
+                "n_new": o.parts.n_new,
+                "return": o.ret_logged,
+                "database_size": o.database_size,
+            }
+            for o in res.steps
+        ]
+    if res.what_if is not None:
+        out["what_if"] = {
+            "changes": {k: {"recorded": a, "what_if": b} for k, (a, b) in res.what_if_changes.items()},
+            "returns": [r.to_dict() for r in res.what_if],
+        }
+    if res.verify is not None:
+        out["verify"] = res.verify.to_dict()
+    return out
+
+
+def replay(
+    recording: RecordingArg,
+    verify: Annotated[
+        bool,
+        typer.Option("--verify", help="Recompute rewards, action probabilities and (simulated) pictures."),
+    ] = False,
+    reward_config: Annotated[
+        Path | None, typer.Option(help="What-if: TOML with a [reward] table; returns under it, side by side.")
+    ] = None,
+    drone: Annotated[str | None, typer.Option(help="Only this drone.")] = None,
+    start: Annotated[
+        int | None, typer.Option(min=0, help="First step (within each episode) to show.")
+    ] = None,
+    end: Annotated[int | None, typer.Option(min=0, help="Last step (within each episode) to show.")] = None,
+    rate: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0, help="Stream to a Rerun viewer at this multiple of real time (0 = as fast as possible)."
+        ),
+    ] = None,
+    no_render: Annotated[
+        bool, typer.Option("--no-render", help="With --verify: do not re-render pictures.")
+    ] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Refold a recording step by step (visits, database, returns); --verify proves it reproduces."""
+    from dmarl.log.mcap_io import open_recording
+    from dmarl.replay.replayer import Selection, event_total, recording_config
+    from dmarl.replay.replayer import replay as run_replay
+    from dmarl.replay.whatif import load_reward_config
+
+    rec = open_recording(recording)
+    cfg = recording_config(rec)
+    sel = Selection(drone, start, end).check(cfg)
+    reward_cfg = load_reward_config(reward_config, cfg) if reward_config is not None else None
+    observer = None
+    viewer = None
+    if rate is not None:
+        from dmarl.viz import rerun_view
+
+        viewer = rerun_view.LiveViewer(recording, rec, cfg, rate)
+        observer = viewer.observe
+    with _progress(event_total(rec), "replaying", as_json or rate is not None) as progress:
+        task = progress.add_task("replay", total=event_total(rec))
+        res = run_replay(
+            rec,
+            sel,
+            verify=verify,
+            rerender=not no_render,
+            reward_cfg=reward_cfg,
+            observer=observer,
+            progress=lambda n: progress.update(task, completed=n),
+        )
+    if viewer is not None:
+        viewer.close()
+    if as_json:
+        typer.echo(json.dumps(_result_dict(recording, res, not sel.everything), indent=2))
+    else:
+        _print(recording, res, not sel.everything)
+    if res.verify is not None and not res.verify.ok:
+        raise typer.Exit(code=1)
+
+
+def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    con.print(
+        f"[bold]dmarl replay[/] {path}: preset {res.cfg.preset}, drones {', '.join(res.cfg.agents)}, "
+        f"{res.events} events refolded in {res.wall_s:.2f} s (flight: {res.log_s:.0f} s of log time)"
+    )
+    if with_steps and res.steps:
+        steps = Table("ep", "step", "drone", "act", "cell", "reward", "recomp", "case", "new", "return", "db")
+        for o in res.steps:
+            s = o.step
+            cell = f"{s.cell_after[0]},{s.cell_after[1]}"
+            action = "illegal" if s.illegal else "LRUD"[s.action]
+            steps.add_row(
+                str(s.episode), str(s.step), s.drone, action, cell, f"{s.reward:.3f}",
+                f"{o.parts.reward:.3f}", o.parts.case, str(o.parts.n_new), f"{o.ret_logged:.3f}",
+                str(o.database_size),
+            )  # fmt: skip
+        con.print(steps)
+    what_if = {(r.episode, r.drone): r for r in res.what_if or []}
+    cols = ["episode", "drone", "steps", "pictures", "new features", "coverage", "return"]
+    if res.what_if is not None:
+        cols.append("what-if return")
+    table = Table(*cols)
+    for e in res.episodes:
+        for d, t in e.drones.items():
+            if with_steps and res.steps and d not in {o.step.drone for o in res.steps}:
+                continue
+            row = [str(e.episode), d, str(t.steps), str(t.pictures), str(t.new_features),
+                   f"{100 * t.coverage:.0f}%", f"{t.return_logged:.3f}"]  # fmt: skip
+            if res.what_if is not None:
+                w = what_if.get((e.episode, d))
+                row.append("" if w is None else f"{w.what_if:.3f}")
+            table.add_row(*row)
+    con.print(table)
+    if res.what_if_changes:
+        con.print(
+            "what-if: " + ", ".join(f"reward.{k} {a} -> {b}" for k, (a, b) in res.what_if_changes.items())
+        )
+    elif res.what_if is not None:
+        con.print("what-if: the reward config is the recording's own (returns are the logged ones)")
+    v = res.verify
+    if v is None:
+        return
+    c = v.checked
+    checked = (
+        f"{c['steps']} steps and rewards, {c['probabilities']} action probabilities, "
+        f"{c['pictures']} pictures ({c['renders']} views re-rendered)"
+    )
+    for why in v.skipped:
+        con.print(f"[yellow]not checked[/]: {why}")
+    if v.ok:
+        con.print(f"[green]verify: OK[/] - {checked} reproduce exactly")
+    else:
+        more = f" (+{len(v.divergences) - 1} more)" if len(v.divergences) > 1 else ""
+        con.print(f"[red]verify: FAILED[/] - first divergence: {v.first}{more}")
+
+
+def view(
+    recording: RecordingArg,
+    save: Annotated[
+        Path | None, typer.Option(help="Write an .rrd file here instead of opening the viewer.")
+    ] = None,
+) -> None:
+    """Review a recording in the Rerun viewer (or save an .rrd headless with --save)."""
+    from dmarl.log.mcap_io import open_recording
+    from dmarl.replay.replayer import event_total
+    from dmarl.viz import rerun_view
+
+    rec = open_recording(recording)
+    if save is not None and save.suffix != ".rrd":
+        raise ConfigError(f"--save {save}: expected a path ending in .rrd")
+    total = event_total(rec)
+    with _progress(total, "logging to rerun", False) as progress:
+        task = progress.add_task("view", total=total)
+        if save is not None:
+            save.parent.mkdir(parents=True, exist_ok=True)
+            res = rerun_view.write_rrd(recording, save, on_event=lambda _e: progress.advance(task))
+        else:
+            res = rerun_view.spawn_viewer(recording, on_event=lambda _e: progress.advance(task))
+    cloud = f", reconstruction {res.cloud_points} points" if res.cloud_points else ""
+    where = f"wrote {res.path}" if res.path is not None else "sent to the Rerun viewer"
+    typer.echo(f"{where}: {res.events} events in {res.seconds:.2f} s{cloud}")
+
+
+def doctor(
+    recording: RecordingArg,
+    no_decode: Annotated[bool, typer.Option("--no-decode", help="Do not decode the pictures.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
+) -> None:
+    """Validate a recording (schemas, time, steps, pictures, metadata, episodes); list every problem."""
+    from rich.console import Console
+
+    from dmarl.replay.doctor import diagnose
+
+    report = diagnose(recording, decode_pictures=not no_decode)
+    if as_json:
+        typer.echo(json.dumps(report.to_dict(), indent=2))
+    else:
+        con = Console()
+        c = report.counts
+        con.print(
+            f"[bold]dmarl doctor[/] {recording}: {c.get('Step', 0)} steps, {c.get('Capture', 0)} pictures, "
+            f"{c.get('EpisodeStart', 0)} episodes, {c.get('channels', 0)} channels"
+        )
+        for note in report.notes:
+            con.print(f"  note: {note}", markup=False)
+        for p in report.problems:
+            con.print(f"  [red]problem[/] {p.check}: ", end="")
+            con.print(p.message, markup=False)
+        if report.ok:
+            con.print("[green]no problems found[/]")
+        else:
+            con.print(f"[red]{len(report.problems)} problem(s)[/]")
+    if not report.ok:
+        raise typer.Exit(code=1)
 
 
 def register(app: typer.Typer) -> None:
     """Add this group's commands to the app."""
+    app.command()(replay)
+    app.command()(view)
+    app.command()(doctor)

@@ -1,0 +1,195 @@
+"""Oracles that `dmarl replay --verify` checks a recording against, beyond the fold.
+
+The fold (:mod:`dmarl.replay.fold`) recomputes the rewards and every derived field from the
+logged descriptors. This module adds the checks that need more than the events:
+
+- :class:`PolicyOracle`: the behaviour policy's action probabilities, recomputed from each
+  step's logged observation. A network policy is rebuilt from the checkpoint attached to the
+  recording (whose SHA-256 must match the metadata's ``policy_sha256``); the built-in
+  policies (random, sweep, greedy) are rebuilt from their name. The log-probability of the
+  logged action is recomputed from those probabilities; for a deterministic policy the
+  logged action must be the one it picks.
+- :class:`RenderOracle`: for a simulated drone, the picture is rendered again from the
+  recorded face, cell and jitter variant, and its pose, JPEG bytes, ORB keypoints and
+  descriptors are compared exactly with the logged ones.
+
+Every check answers a list of :class:`~dmarl.replay.fold.Divergence`; none raises on a
+mismatch. Imports: numpy, dmarl (torch lazily through dmarl.learning for network policies,
+cv2 only through dmarl.features.cv, the renderer through dmarl.world).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dmarl.config import MissionConfig
+from dmarl.core import grid
+from dmarl.errors import DmarlError
+from dmarl.log import events as ev
+from dmarl.replay.fold import Divergence, short
+
+if TYPE_CHECKING:
+    from dmarl.learning.policies import Policy
+    from dmarl.world.render import ViewCache
+
+POLICY_ATTACHMENT = "policy.safetensors"
+"""Name of the attachment that holds the policy checkpoint."""
+NETWORK_TOLERANCE = 1e-9
+"""Largest difference allowed between a logged and a recomputed network probability (or
+log-probability). On the machine that flew the mission the two are bit-identical; another
+CPU's vectorised float kernels may differ in the last bits, which this absorbs."""
+BUILTIN_POLICIES = ("random", "sweep", "greedy")
+
+
+def _div(e: ev.Step | ev.Capture, name: str, logged: Any, got: Any) -> Divergence:
+    return Divergence(e.episode, e.step, e.drone, name, short(logged), short(got), type(e).__name__)
+
+
+class PolicyOracle:
+    """Recomputes the behaviour policy's probabilities for logged steps."""
+
+    def __init__(self, policy: Policy, network: bool) -> None:
+        self.policy = policy
+        self.network = network
+        self.tolerance = NETWORK_TOLERANCE if network else 0.0
+        self._scratch = np.random.default_rng(0)  # only feeds act()'s sampling; its action is unused
+
+    @staticmethod
+    def from_recording(
+        cfg: MissionConfig, metadata: Mapping[str, str], attachments: Sequence[tuple[str, str, bytes]]
+    ) -> tuple[PolicyOracle | None, str | None, list[Divergence]]:
+        """(oracle, why there is none, problems with the attached checkpoint)."""
+        name = metadata.get("policy", "")
+        blobs = [data for n, _, data in attachments if n == POLICY_ATTACHMENT]
+        problems: list[Divergence] = []
+        if blobs:
+            data = blobs[0]
+            want = metadata.get("policy_sha256", "")
+            got = hashlib.sha256(data).hexdigest()
+            if want != got:
+                problems.append(Divergence(-1, -1, "", "policy_sha256", want or "''", got, "metadata"))
+            from dmarl.learning import checkpoint as ck
+            from dmarl.learning.policies import NetworkPolicy
+
+            try:
+                ckpt = ck.from_bytes(data, f"attachment {POLICY_ATTACHMENT}")
+                ck.check_fits(ckpt, cfg.grid.rows, cfg.grid.cols, f"attachment {POLICY_ATTACHMENT}")
+            except DmarlError as e:
+                problems.append(
+                    Divergence(-1, -1, "", "policy checkpoint", POLICY_ATTACHMENT, str(e), "attachment")
+                )
+                return None, f"the attached checkpoint does not load: {e}", problems
+            return PolicyOracle(NetworkPolicy(ckpt, name), network=True), None, problems
+        if name in BUILTIN_POLICIES:
+            from dmarl.learning.policies import load_policy
+
+            return PolicyOracle(load_policy(name, cfg, seed=cfg.seed), network=False), None, problems
+        return (
+            None,
+            f"policy {name!r} has no checkpoint attached: action probabilities not recomputed",
+            problems,
+        )
+
+    def reset(self, starts: dict[str, grid.Cell]) -> None:
+        self.policy.reset(starts)
+
+    def check(self, s: ev.Step) -> list[Divergence]:
+        obs = np.asarray(s.observation, dtype=np.float32)
+        legal = tuple(s.legal_mask)
+        choice = self.policy.act(s.drone, obs, legal, self._scratch)
+        probs = choice.probs
+        out: list[Divergence] = []
+        if len(s.action_probs) != len(probs) or any(
+            abs(a - b) > self.tolerance for a, b in zip(s.action_probs, probs, strict=False)
+        ):
+            out.append(_div(s, "action_probs", s.action_probs, probs))
+            return out
+        if 0 <= s.action < len(probs):
+            logp = math.log(max(probs[s.action], 1e-300))
+            if abs(s.logp - logp) > self.tolerance:
+                out.append(_div(s, "logp", s.logp, logp))
+        if max(probs) == 1.0 and s.action != choice.action:
+            out.append(_div(s, "action", s.action, choice.action))
+        return out
+
+
+@dataclass
+class _Render:
+    jpeg: bytes
+    pose: Any
+    keypoints: np.ndarray[Any, Any]
+    descriptors: np.ndarray[Any, Any]
+
+
+class RenderOracle:
+    """Re-renders simulated pictures and re-extracts their features."""
+
+    def __init__(self, cfg: MissionConfig, views: ViewCache | None = None) -> None:
+        if views is None:
+            from dmarl.world.render import ViewCache
+            from dmarl.world.scene import build_scene
+
+            views = ViewCache(cfg, build_scene(cfg))
+        self.cfg = cfg
+        self.views = views
+        self.faces = {d.name: d.face for d in cfg.drones}
+        self._cache: dict[tuple[str, int, int, int], _Render] = {}
+        self.rendered = 0
+
+    def _render(self, face: str, row: int, col: int, variant: int) -> _Render:
+        key = (face, row, col, variant)
+        found = self._cache.get(key)
+        if found is None:
+            from dmarl.features import cv
+
+            img, pose = self.views.get(face, (row, col), variant)
+            kps, desc = cv.extract_orb(np.asarray(img), self.cfg.episode.n_features)
+            found = _Render(cv.encode_jpeg(np.asarray(img), self.cfg.camera.jpeg_quality), pose, kps, desc)
+            self._cache[key] = found
+            self.rendered += 1
+        return found
+
+    def check(self, c: ev.Capture) -> list[Divergence]:
+        out: list[Divergence] = []
+        face = self.faces.get(c.drone)
+        if face is None:
+            return [_div(c, "drone", c.drone, "a configured drone")]
+        if c.face != face:
+            out.append(_div(c, "face", c.face, face))
+        cam = self.cfg.camera
+        for name, want in (("width", cam.width), ("height", cam.height)):
+            if getattr(c, name) != want:
+                out.append(_div(c, name, getattr(c, name), want))
+        for name, fwant in (("fx", cam.fx), ("fy", cam.fy), ("cx", cam.cx), ("cy", cam.cy)):
+            if getattr(c, name) != fwant:
+                out.append(_div(c, name, getattr(c, name), fwant))
+        if not (grid.inside((c.row, c.col), self.cfg.grid.rows, self.cfg.grid.cols)):
+            out.append(
+                _div(
+                    c, "cell", (c.row, c.col), f"a cell of the {self.cfg.grid.rows}x{self.cfg.grid.cols} grid"
+                )
+            )
+            return out
+        try:
+            r = self._render(face, c.row, c.col, c.variant)
+        except DmarlError as e:
+            out.append(_div(c, "variant", c.variant, str(e)))
+            return out
+        if not (
+            np.array_equal(c.pose.rotation, r.pose.rotation)
+            and np.array_equal(c.pose.translation, r.pose.translation)
+        ):
+            out.append(_div(c, "pose", c.pose.translation, r.pose.translation))
+        if c.jpeg != r.jpeg:
+            out.append(_div(c, "jpeg", f"{len(c.jpeg)} bytes", f"{len(r.jpeg)} bytes, different"))
+        if c.keypoints.shape != r.keypoints.shape or not np.array_equal(c.keypoints, r.keypoints):
+            out.append(_div(c, "keypoints", c.keypoints, r.keypoints))
+        if c.descriptors.shape != r.descriptors.shape or not np.array_equal(c.descriptors, r.descriptors):
+            out.append(_div(c, "descriptors", f"{c.n} descriptors", f"{len(r.descriptors)}, not all equal"))
+        return out

@@ -1,0 +1,164 @@
+"""Golden recordings (recordings/golden/): they stay readable, fly again event for event,
+verify, and a deliberately altered copy fails naming the step that was altered.
+
+When an upstream change (renderer, ORB, threshold, policies, reward, schema) is intended,
+regenerate them with ``.venv/bin/python tools/regen_golden.py`` and commit the result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from dmarl.cli import app
+from dmarl.config import from_dict
+from dmarl.log import events as ev
+from dmarl.log.mcap_io import RecordingWriter, open_recording
+from dmarl.replay import golden
+from dmarl.replay.replayer import recording_config
+
+GOLDEN_DIR = Path(__file__).resolve().parent.parent / "recordings" / "golden"
+REGEN = "regenerate them with `.venv/bin/python tools/regen_golden.py` if the change is intended"
+SPECS = {s.name: s for s in golden.GOLDENS}
+runner = CliRunner()
+
+
+def golden_path(name: str) -> Path:
+    return GOLDEN_DIR / f"{name}.mcap"
+
+
+def rewrite(src: Path, dst: Path, change: Callable[[ev.Event], ev.Event | None]) -> Path:
+    """A copy of a recording with each event passed through ``change`` (None drops it)."""
+    rec = open_recording(src)
+    with RecordingWriter(dst, rec.metadata, rec.attachments, fsync=False) as w:
+        for e in rec.events():
+            out = change(e)
+            if out is not None:
+                w.write(out)
+                w.flush_step()
+    return dst
+
+
+@pytest.mark.parametrize("name", sorted(SPECS))
+def test_golden_is_small_and_read_by_todays_reader(name: str) -> None:
+    path = golden_path(name)
+    assert path.stat().st_size <= 1_100_000
+    rec = open_recording(path)
+    assert rec.complete
+    assert rec.schema_version in ev.READABLE_SCHEMA_VERSIONS
+    want = golden.load_dump(path.with_suffix(".json"))
+    got = golden.dump(rec)
+    assert want["format"] == golden.DUMP_FORMAT
+    assert got["metadata"] == want["metadata"]
+    assert got["attachments"] == want["attachments"]
+    diff = golden.first_difference(want["events"], got["events"])
+    assert diff is None, f"{name}: today's reader reads {diff}"
+    cfg = recording_config(rec)
+    assert cfg.preset == "tiny" and len(cfg.drones) == 2
+
+
+@pytest.mark.parametrize("name", sorted(SPECS))
+def test_golden_flies_again_event_for_event(name: str) -> None:
+    dump = golden.load_dump(golden_path(name).with_suffix(".json"))
+    meta = dump["metadata"]
+    cfg = from_dict(json.loads(meta["config_json"]))
+    episodes = sum(e["type"] == "EpisodeStart" for e in dump["events"])
+    events, metadata, checkpoint = golden.fly_config(cfg, meta["policy"], episodes)
+    got = golden.without_versions([ev.event_to_dict(e) for e in events])
+    diff = golden.first_difference(golden.without_versions(dump["events"]), got)
+    assert diff is None, f"{name} no longer flies the same: {diff}; {REGEN}"
+    assert {k: v for k, v in metadata.items() if k != "dmarl_version"} == {
+        k: v for k, v in meta.items() if k not in ("dmarl_version", "created_utc")
+    }
+    assert [a["sha256"] for a in dump["attachments"]] == (
+        [] if checkpoint is None else [hashlib.sha256(checkpoint).hexdigest()]
+    )
+
+
+@pytest.mark.parametrize("name", sorted(SPECS))
+def test_golden_verifies_and_passes_the_doctor(name: str) -> None:
+    res = runner.invoke(app, ["replay", str(golden_path(name)), "--verify", "--json"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output)["verify"]
+    assert report["ok"] and report["divergences"] == 0
+    checked = report["checked"]
+    assert checked["steps"] > 0 and checked["probabilities"] == checked["steps"]
+    assert checked["pictures"] > checked["steps"] / 2 and checked["renders"] > 0
+    assert report["skipped"] == []
+    doc = runner.invoke(app, ["doctor", str(golden_path(name))])
+    assert doc.exit_code == 0, doc.output
+    assert "no problems found" in doc.output
+
+
+def _verify_fails(path: Path) -> dict[str, object]:
+    res = runner.invoke(app, ["replay", str(path), "--verify", "--json"])
+    assert res.exit_code == 1, res.output
+    first = json.loads(res.output)["verify"]["first_divergence"]
+    assert isinstance(first, dict)
+    return first
+
+
+def test_an_altered_reward_fails_naming_its_step(tmp_path: Path) -> None:
+    def change(e: ev.Event) -> ev.Event:
+        if isinstance(e, ev.Step) and (e.episode, e.step, e.drone) == (1, 4, "drone_1"):
+            return dataclasses.replace(e, reward=e.reward - 0.25)
+        return e
+
+    path = rewrite(golden_path("tiny_random_s2"), tmp_path / "altered.mcap", change)
+    first = _verify_fails(path)
+    assert (first["episode"], first["step"], first["drone"], first["field"]) == (1, 4, "drone_1", "reward")
+    text = runner.invoke(app, ["replay", str(path), "--verify"])
+    assert text.exit_code == 1
+    assert "episode 1 step 4 drone drone_1: Step.reward" in " ".join(text.output.split())
+
+
+def test_altered_descriptors_fail_naming_their_picture(tmp_path: Path) -> None:
+    def change(e: ev.Event) -> ev.Event:
+        if isinstance(e, ev.Capture) and (e.episode, e.step, e.drone) == (0, 2, "drone_0"):
+            d = np.array(e.descriptors)
+            d[0] ^= 0xFF  # one descriptor, every bit flipped
+            return dataclasses.replace(e, descriptors=d)
+        return e
+
+    path = rewrite(golden_path("tiny_sweep_s1"), tmp_path / "altered.mcap", change)
+    first = _verify_fails(path)
+    assert (first["episode"], first["step"], first["drone"]) == (0, 2, "drone_0")
+    assert first["field"] in ("descriptors", "new_mask")
+
+
+def test_altered_action_probabilities_fail_against_the_attached_checkpoint(tmp_path: Path) -> None:
+    def change(e: ev.Event) -> ev.Event:
+        if isinstance(e, ev.Step) and (e.episode, e.step, e.drone) == (0, 3, "drone_0"):
+            p = list(e.action_probs)
+            p[0], p[1] = p[1], p[0]
+            return dataclasses.replace(e, action_probs=tuple(p))
+        return e
+
+    src = golden_path("tiny_untrained_s3")
+    assert [a[0] for a in open_recording(src).attachments] == ["policy.safetensors"]
+    first = _verify_fails(rewrite(src, tmp_path / "altered.mcap", change))
+    assert (first["episode"], first["step"], first["drone"], first["field"]) == (
+        0,
+        3,
+        "drone_0",
+        "action_probs",
+    )
+
+
+def test_first_difference_names_event_and_field() -> None:
+    a = [{"type": "Step", "episode": 0, "step": 3, "drone": "drone_1", "reward": 1.0, "n_new": 5}]
+    b = [{"type": "Step", "episode": 0, "step": 3, "drone": "drone_1", "reward": 0.5, "n_new": 4}]
+    diff = golden.first_difference(a, b)
+    assert diff is not None and diff.startswith(
+        "event 0 (Step, episode 0 step 3 drone_1): n_new expected 5, got 4"
+    )
+    assert "reward" in diff
+    assert golden.first_difference(a, a) is None
+    assert golden.first_difference(a, a + a) == "1 events expected, 2 got"
