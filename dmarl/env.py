@@ -64,7 +64,7 @@ def _features(image: U8, n_features: int) -> tuple[F32, U8]:
     return cv.extract_orb(image, n_features)
 
 
-class MissionEnv(ParallelEnv[str, F32, int]):
+class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzoo ships no type hints
     """A scanning mission: one agent per drone, one face each."""
 
     metadata: dict[str, Any] = {"name": "dmarl_mission_v0", "render_modes": []}  # noqa: RUF012 (PettingZoo API)
