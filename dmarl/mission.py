@@ -101,6 +101,8 @@ def recording_metadata(cfg: MissionConfig, policy: Policy) -> dict[str, str]:
         "config_json": json.dumps(to_dict(cfg), sort_keys=True),
         "policy": policy.name,
         "policy_sha256": policy_sha256(policy),
+        "agents": ",".join(cfg.agents),
+        "links": ",".join(d.link for d in cfg.drones),
         "reward_existing": cfg.reward.existing,
         "hamming_threshold": str(cfg.reward.hamming_threshold),
     }

@@ -8,7 +8,8 @@ mission clock) and a ``topic`` class variable; per-drone topics hold ``{drone}``
 
 Field kinds (see ``FieldSpec``): ``int``, ``float``, ``bool``, ``str``, ``bytes``, tuples of
 those (variable length, or fixed length such as a ``(row, col)`` cell), a ``Pose`` and numpy
-arrays declared with ``array_field`` (stored as compact little-endian bytes, never as lists).
+arrays declared with ``field(metadata=array_meta(...))`` (stored as compact little-endian
+bytes, never as lists).
 Constructors coerce numpy scalars and sequences to the declared Python types, so events
 compare, hash and serialise the same whatever built them.
 

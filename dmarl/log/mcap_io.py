@@ -145,7 +145,7 @@ class RecordingWriter:
 
     def __init__(
         self,
-        path: Path,
+        path: Path | str,
         metadata: Mapping[str, str],
         attachments: Sequence[tuple[str, str, bytes]] = (),
         *,
@@ -522,8 +522,12 @@ class _EventStream:
                 elif isinstance(rec, Message):
                     topic, schema_name = channels.get(rec.channel_id, ("", ""))
                     ev = decoder.feed(topic, schema_name, rec.log_time, rec.sequence, rec.data)
-                    if ev is not None:
+                    if ev is None:
+                        continue
+                    if self.salvage:
                         yield from guard.push(ev, chunk)
+                    else:  # a finished recording: nothing to hold back
+                        yield ev, chunk
             self.stopped, self.good_bytes = recs.error, recs.good_bytes
             if self.stopped is not None and not self.salvage:
                 raise CorruptRecording(

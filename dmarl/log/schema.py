@@ -19,7 +19,6 @@ into events. Imports: numpy, protobuf, foxglove_schemas_protobuf, dmarl.log.even
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -127,7 +126,6 @@ for _cls in EVENT_TYPES:
         continue  # written as foxglove.Grid only
     _POOL.Add(_event_file(_cls))
     _DMARL_CLASSES[_cls] = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(message_name(_cls)))
-DmarlPose: Any = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.Pose"))
 
 _EVENT_BY_MESSAGE: dict[str, type[Event]] = {message_name(c): c for c in _DMARL_CLASSES}
 
@@ -437,12 +435,3 @@ class EventDecoder:
             cx=k[2],
             cy=k[5],
         )
-
-
-def decode_all(messages: Iterator[tuple[str, str, int, int, bytes]]) -> Iterator[Event]:
-    """Events of (topic, schema name, log time, sequence, data) tuples in file order."""
-    dec = EventDecoder()
-    for m in messages:
-        ev = dec.feed(*m)
-        if ev is not None:
-            yield ev
