@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
@@ -47,10 +46,25 @@ def to_bytes(net: PolicyNetwork, grid: tuple[int, int], train_config: dict[str, 
     }
     tensors = {k: v.detach().contiguous().clone() for k, v in net.state_dict().items()}
     data: bytes = st_save(tensors, metadata=meta)
-    return data
+    return _canonical(data)
 
 
-def save(path: Path, net: PolicyNetwork, grid: tuple[int, int], train_config: dict[str, Any] | None = None) -> Path:
+def _canonical(data: bytes) -> bytes:
+    """The same file with its JSON header's keys sorted: safetensors writes the metadata
+    in hash-map order, which differs between calls, and a checkpoint's hash must be a
+    function of its content (recordings carry it)."""
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8 : 8 + n])
+    meta = header.pop("__metadata__", {})
+    ordered = {"__metadata__": dict(sorted(meta.items())), **dict(sorted(header.items()))}
+    text = json.dumps(ordered, separators=(",", ":")).encode("utf-8")
+    text += b" " * (-len(text) % 8)
+    return len(text).to_bytes(8, "little") + text + data[8 + n :]
+
+
+def save(
+    path: Path, net: PolicyNetwork, grid: tuple[int, int], train_config: dict[str, Any] | None = None
+) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_bytes(to_bytes(net, grid, train_config))
@@ -62,10 +76,14 @@ def from_bytes(data: bytes, source: str = "checkpoint") -> Checkpoint:
     try:
         tensors = st_load(data)
     except (SafetensorError, ValueError, RuntimeError) as e:
-        raise CheckpointError(f"{source} is not a dmarl policy checkpoint (not a safetensors file: {e})") from None
+        raise CheckpointError(
+            f"{source} is not a dmarl policy checkpoint (not a safetensors file: {e})"
+        ) from None
     meta = _metadata(data)
     if meta.get("dmarl_checkpoint") != FORMAT_VERSION:
-        raise CheckpointError(f"{source} is a safetensors file but not a dmarl policy checkpoint (format {FORMAT_VERSION})")
+        raise CheckpointError(
+            f"{source} is a safetensors file but not a dmarl policy checkpoint (format {FORMAT_VERSION})"
+        )
     try:
         obs_dim = int(meta["obs_dim"])
         hidden = [int(h) for h in json.loads(meta["hidden"])]

@@ -145,7 +145,9 @@ class NetworkPolicy:
         p = self.probabilities(obs)
         p = p / p.sum()
         a = int(rng.choice(grid.N_ACTIONS, p=p))
-        return ActionChoice(a, (float(p[0]), float(p[1]), float(p[2]), float(p[3])), float(math.log(max(p[a], 1e-300))))
+        return ActionChoice(
+            a, (float(p[0]), float(p[1]), float(p[2]), float(p[3])), float(math.log(max(p[a], 1e-300)))
+        )
 
 
 def default_checkpoint_path(rows: int, cols: int) -> Path | None:
@@ -178,8 +180,7 @@ def load_policy(spec: str, cfg: MissionConfig, seed: int = 0) -> Policy:
 
         from dmarl.learning.network import PolicyNetwork
 
-        torch.manual_seed(seed)
-        net = PolicyNetwork(grid.observation_size(rows, cols))
+        net = PolicyNetwork(grid.observation_size(rows, cols), generator=torch.Generator().manual_seed(seed))
         data = ck.to_bytes(net, (rows, cols), {"untrained": True, "seed": seed})
         return NetworkPolicy(ck.from_bytes(data, "untrained network"), "untrained")
     if spec == "default":

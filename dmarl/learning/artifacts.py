@@ -1,0 +1,66 @@
+"""The files a training run leaves: checkpoint, curves (JSON) and learning-curve PNG.
+
+``save_run`` writes ``NAME.safetensors`` with ``NAME.curves.json`` and ``NAME.png``
+beside it (the PNG next to the checkpoint, as the CLI promises). ``load_curves`` reads the
+JSON back for comparison plots. Imports: json, dmarl.learning.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dmarl.errors import CheckpointError
+from dmarl.learning import checkpoint as ck
+from dmarl.learning.network import PolicyNetwork
+from dmarl.learning.plots import plot_curves
+
+
+@dataclass(frozen=True)
+class RunFiles:
+    checkpoint: Path
+    curves: Path
+    plot: Path
+
+
+def curves_path(checkpoint: Path) -> Path:
+    return checkpoint.with_suffix(".curves.json")
+
+
+def plot_path(checkpoint: Path) -> Path:
+    return checkpoint.with_suffix(".png")
+
+
+def save_run(
+    out: Path,
+    net: PolicyNetwork,
+    grid: tuple[int, int],
+    train_config: Mapping[str, Any],
+    curves: Mapping[str, Sequence[float] | Sequence[int]],
+    title: str,
+) -> RunFiles:
+    """Write the checkpoint, its curves and their picture; the paths."""
+    if out.suffix != ".safetensors":
+        out = out.with_name(out.name + ".safetensors")
+    ck.save(out, net, grid, dict(train_config))
+    cp = curves_path(out)
+    cp.write_text(json.dumps({"title": title, **curves}, indent=1, default=float) + "\n", encoding="utf-8")
+    png = plot_curves({k: [float(x) for x in v] for k, v in curves.items()}, plot_path(out), title)
+    return RunFiles(out, cp, png)
+
+
+def load_curves(path: Path) -> dict[str, list[float]]:
+    """Curves saved by ``save_run`` (give the checkpoint or the .curves.json path)."""
+    p = path if path.name.endswith(".curves.json") else curves_path(path)
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CheckpointError(
+            f"no learning curves at {p} (expected the .curves.json a training run writes)"
+        ) from None
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"cannot read learning curves {p}: {e}") from None
+    return {k: list(v) for k, v in data.items() if isinstance(v, list)}

@@ -1,0 +1,251 @@
+"""Pretraining: REINFORCE on the vectorised grid world (the paper's first stage).
+
+Each update is one batch of ``batch_episodes`` episodes stepping at once in a
+``VecGridWorld``; the network picks every episode's action in one forward pass, actions are
+sampled from its softmax with an explicit ``torch.Generator``. ``pretrain_naive`` is the
+same algorithm as a plain per-step Python loop (one episode, one step, one forward pass at
+a time), kept as the reference and the benchmark baseline (tools/bench_train.py).
+Pure: no I/O and no clock; progress is reported through a callback. Imports: torch,
+numpy, dmarl.core, dmarl.learning.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from dmarl.learning.curves import Curves
+from dmarl.learning.gridworld import GridWorld, GridWorldConfig, VecGridWorld
+from dmarl.learning.network import PolicyNetwork
+from dmarl.learning.reinforce import EpisodeBatch, ReinforceConfig, make_optimizer, update
+
+Progress = Callable[[int, int], None]
+"""Called as progress(episodes_done, episodes_total) after each update."""
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Everything a pretraining run depends on (written into the checkpoint)."""
+
+    episodes: int = 10_000
+    """Episodes in total; updates = ceil(episodes / batch_episodes)."""
+    world: GridWorldConfig = field(default_factory=GridWorldConfig)
+    """The grid world and its visit-only reward."""
+    reinforce: ReinforceConfig = field(default_factory=ReinforceConfig)
+    """REINFORCE hyper-parameters."""
+    hidden: tuple[int, ...] = (64,)
+    """Hidden layer widths of a fresh network."""
+    seed: int = 0
+    """Seed of the network's initialisation and of every sampled action and start cell."""
+
+    def validate(self) -> PretrainConfig:
+        from dmarl.errors import ConfigError
+
+        if self.episodes < 1:
+            raise ConfigError(f"bad value for episodes: {self.episodes}; expected an integer >= 1")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ConfigError(f"bad value for hidden: {self.hidden}; expected widths >= 1")
+        self.world.validate()
+        self.reinforce.validate()
+        return self
+
+    @property
+    def updates(self) -> int:
+        return math.ceil(self.episodes / self.reinforce.batch_episodes)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["stage"] = "pretrain"
+        return d
+
+
+@dataclass
+class PretrainResult:
+    net: PolicyNetwork
+    curves: Curves
+
+
+@dataclass(frozen=True)
+class RolloutStats:
+    coverage: torch.Tensor
+    """Share of cells visited per episode (n,)."""
+    clean_full: torch.Tensor
+    """True where the episode covered every cell with no illegal move (n,)."""
+
+
+def rollout(
+    net: PolicyNetwork, env: VecGridWorld, generator: torch.Generator
+) -> tuple[EpisodeBatch, RolloutStats]:
+    """Run ``env.n`` whole episodes at once with actions sampled from ``net``."""
+    obs = env.reset(generator)
+    obs_l, act_l, rew_l, mask_l, ill_l = [], [], [], [], []
+    any_illegal = torch.zeros(env.n, dtype=torch.bool)
+    with torch.no_grad():
+        for _ in range(env.cfg.max_steps):
+            alive = env.active
+            probs = net(obs)
+            actions = torch.multinomial(probs, 1, generator=generator).squeeze(1)
+            out = env.step(actions)
+            obs_l.append(obs)
+            act_l.append(actions)
+            rew_l.append(out.reward)
+            mask_l.append(alive)
+            ill_l.append(out.illegal)
+            any_illegal |= out.illegal
+            obs = out.obs
+            if not bool(env.active.any()):
+                break
+    batch = EpisodeBatch(
+        obs=torch.stack(obs_l, dim=1),
+        actions=torch.stack(act_l, dim=1),
+        rewards=torch.stack(rew_l, dim=1),
+        mask=torch.stack(mask_l, dim=1),
+        illegal=torch.stack(ill_l, dim=1),
+    )
+    cov = env.coverage()
+    return batch, RolloutStats(coverage=cov, clean_full=(cov >= 1.0) & ~any_illegal)
+
+
+def new_network(cfg: PretrainConfig, generator: torch.Generator) -> PolicyNetwork:
+    return PolicyNetwork(cfg.world.obs_dim, cfg.hidden, generator=generator)
+
+
+def pretrain(
+    cfg: PretrainConfig,
+    net: PolicyNetwork | None = None,
+    progress: Progress | None = None,
+) -> PretrainResult:
+    """Pretrain ``net`` (or a fresh network) for ``cfg.episodes`` episodes, vectorised."""
+    cfg.validate()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    net = net if net is not None else new_network(cfg, gen)
+    _check_fits(net, cfg)
+    opt = make_optimizer(net, cfg.reinforce)
+    curves = Curves()
+    done = 0
+    while done < cfg.episodes:
+        n = min(cfg.reinforce.batch_episodes, cfg.episodes - done)
+        env = VecGridWorld(cfg.world, n)
+        batch, rs = rollout(net, env, gen)
+        st = update(net, opt, batch, cfg.reinforce)
+        done += n
+        curves.add(done, st.return_mean, st.length_mean, st.illegal_rate, float(rs.coverage.mean()))
+        if progress is not None:
+            progress(done, cfg.episodes)
+    net.eval()
+    return PretrainResult(net, curves)
+
+
+def _pad_episodes(
+    episodes: list[tuple[list[np.ndarray], list[int], list[float], list[bool]]], obs_dim: int
+) -> EpisodeBatch:
+    n = len(episodes)
+    t = max(len(e[1]) for e in episodes)
+    obs = torch.zeros(n, t, obs_dim)
+    actions = torch.zeros(n, t, dtype=torch.int64)
+    rewards = torch.zeros(n, t)
+    mask = torch.zeros(n, t, dtype=torch.bool)
+    illegal = torch.zeros(n, t, dtype=torch.bool)
+    for b, (o, a, r, ill) in enumerate(episodes):
+        k = len(a)
+        obs[b, :k] = torch.from_numpy(np.stack(o))
+        actions[b, :k] = torch.tensor(a)
+        rewards[b, :k] = torch.tensor(r)
+        mask[b, :k] = True
+        illegal[b, :k] = torch.tensor(ill)
+    return EpisodeBatch(obs, actions, rewards, mask, illegal=illegal)
+
+
+def pretrain_naive(
+    cfg: PretrainConfig,
+    net: PolicyNetwork | None = None,
+    progress: Progress | None = None,
+) -> PretrainResult:
+    """The same algorithm as ``pretrain`` as a plain per-step Python loop (reference)."""
+    cfg.validate()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    net = net if net is not None else new_network(cfg, gen)
+    _check_fits(net, cfg)
+    opt = make_optimizer(net, cfg.reinforce)
+    world = GridWorld(cfg.world)
+    fixed = cfg.world.start_cell()
+    curves = Curves()
+    done = 0
+    while done < cfg.episodes:
+        n = min(cfg.reinforce.batch_episodes, cfg.episodes - done)
+        episodes = []
+        coverage = 0.0
+        for _ in range(n):
+            if fixed is None:
+                i = int(torch.randint(cfg.world.cells, (1,), generator=gen))
+                start = (i // cfg.world.cols, i % cfg.world.cols)
+            else:
+                start = fixed
+            obs = world.reset(start)
+            o_l, a_l, r_l, ill_l = [], [], [], []
+            finished = False
+            while not finished:
+                with torch.no_grad():
+                    probs = net(torch.from_numpy(obs))
+                a = int(torch.multinomial(probs, 1, generator=gen))
+                nxt, r, finished, illegal = world.step(a)
+                o_l.append(obs)
+                a_l.append(a)
+                r_l.append(r)
+                ill_l.append(illegal)
+                obs = nxt
+            coverage += float(np.count_nonzero(world.visits)) / world.visits.size
+            episodes.append((o_l, a_l, r_l, ill_l))
+        st = update(net, opt, _pad_episodes(episodes, cfg.world.obs_dim), cfg.reinforce)
+        done += n
+        curves.add(done, st.return_mean, st.length_mean, st.illegal_rate, coverage / n)
+        if progress is not None:
+            progress(done, cfg.episodes)
+    net.eval()
+    return PretrainResult(net, curves)
+
+
+def _check_fits(net: PolicyNetwork, cfg: PretrainConfig) -> None:
+    from dmarl.errors import CheckpointError
+
+    if net.obs_dim != cfg.world.obs_dim:
+        raise CheckpointError(
+            f"the initial network takes observations of size {net.obs_dim} but a "
+            f"{cfg.world.rows}x{cfg.world.cols} grid needs {cfg.world.obs_dim}"
+        )
+
+
+@dataclass(frozen=True)
+class GridEvaluation:
+    """Sampled (not argmax) episodes of a policy in the grid world."""
+
+    episodes: int
+    clean_full_rate: float
+    """Share of episodes that covered every cell with no illegal move."""
+    coverage_mean: float
+    illegal_per_episode: float
+    length_mean: float
+    return_mean: float
+
+
+def evaluate_gridworld(
+    net: PolicyNetwork, world: GridWorldConfig, episodes: int, generator: torch.Generator
+) -> GridEvaluation:
+    """Run ``episodes`` sampled episodes at once and summarise them."""
+    env = VecGridWorld(world, episodes)
+    batch, rs = rollout(net, env, generator)
+    m = batch.mask
+    assert batch.illegal is not None
+    return GridEvaluation(
+        episodes=episodes,
+        clean_full_rate=float(rs.clean_full.to(torch.float32).mean()),
+        coverage_mean=float(rs.coverage.mean()),
+        illegal_per_episode=float((batch.illegal & m).sum(-1).to(torch.float32).mean()),
+        length_mean=float(m.sum(-1).to(torch.float32).mean()),
+        return_mean=float((batch.rewards * m).sum(-1).mean()),
+    )

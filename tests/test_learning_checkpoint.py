@@ -1,0 +1,112 @@
+"""Checkpoints: round trip, refusal of corrupt or foreign files and of other grids, and the
+policies a mission loads from them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from dmarl.config import preset
+from dmarl.core import grid
+from dmarl.errors import CheckpointError
+from dmarl.learning import checkpoint as ck
+from dmarl.learning.network import PolicyNetwork
+from dmarl.learning.policies import NetworkPolicy, load_policy
+
+
+def make_net(rows: int = 2, cols: int = 3, seed: int = 0) -> PolicyNetwork:
+    return PolicyNetwork(
+        grid.observation_size(rows, cols), (8,), generator=torch.Generator().manual_seed(seed)
+    )
+
+
+def test_round_trip_keeps_weights_grid_and_config(tmp_path: Path) -> None:
+    net = make_net()
+    path = ck.save(tmp_path / "p.safetensors", net, (2, 3), {"lr": 0.01})
+    back = ck.load(path)
+    assert back.grid == (2, 3) and back.train_config == {"lr": 0.01} and back.network.hidden == (8,)
+    x = torch.rand(5, 12, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(net(x), back.network(x))
+    assert back.sha256 == ck.load(path).sha256 and len(back.sha256) == 64
+
+
+def test_seeded_networks_are_reproducible_and_differ_by_seed() -> None:
+    a, b, c = make_net(seed=1), make_net(seed=1), make_net(seed=2)
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters(), strict=True))
+    assert not all(torch.equal(p, q) for p, q in zip(a.parameters(), c.parameters(), strict=True))
+
+
+@pytest.mark.parametrize(
+    ("mangle", "needle"),
+    [
+        (lambda data: data[: len(data) // 2], "not a dmarl policy checkpoint"),
+        (lambda data: b"\x00" * 3, "not a dmarl policy checkpoint"),
+        (lambda data: b"hello, I am a text file\n" * 10, "not a dmarl policy checkpoint"),
+    ],
+)
+def test_corrupt_checkpoint_gives_a_clear_error(tmp_path: Path, mangle: object, needle: str) -> None:
+    good = ck.save(tmp_path / "good.safetensors", make_net(), (2, 3))
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(mangle(good.read_bytes()))  # type: ignore[operator]
+    with pytest.raises(CheckpointError, match=needle) as info:
+        ck.load(bad)
+    assert str(bad) in str(info.value)
+
+
+def test_a_foreign_safetensors_file_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "other.safetensors"
+    save_file({"w": torch.zeros(3)}, str(path))
+    with pytest.raises(CheckpointError, match="not a dmarl policy checkpoint"):
+        ck.load(path)
+
+
+def test_missing_checkpoint_is_reported(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="not found"):
+        ck.load(tmp_path / "nope.safetensors")
+
+
+def test_weights_that_do_not_match_the_metadata_are_refused(tmp_path: Path) -> None:
+    data = ck.to_bytes(make_net(), (2, 3))
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8 : 8 + n])
+    header["__metadata__"]["hidden"] = "[16]"
+    new_header = json.dumps(header).encode()
+    new_header += b" " * (-len(new_header) % 8)
+    forged = len(new_header).to_bytes(8, "little") + new_header + data[8 + n :]
+    with pytest.raises(CheckpointError, match="do not match"):
+        ck.from_bytes(forged, "forged")
+
+
+def test_checkpoint_of_another_grid_names_both_grids(tmp_path: Path) -> None:
+    path = ck.save(tmp_path / "p33.safetensors", make_net(3, 3), (3, 3))
+    with pytest.raises(CheckpointError, match=r"3x3 grid but the mission's grid is 2x3"):
+        load_policy(str(path), preset("tiny"))
+
+
+def test_network_policy_samples_from_its_softmax(tmp_path: Path) -> None:
+    path = ck.save(tmp_path / "p.safetensors", make_net(), (2, 3))
+    pol = load_policy(str(path), preset("tiny"))
+    assert isinstance(pol, NetworkPolicy) and pol.checkpoint == path.read_bytes()
+    visits = np.zeros((2, 3), dtype=np.int64)
+    visits[1, 0] = 1
+    obs = grid.encode_observation((1, 0), visits, 10)
+    rng = np.random.default_rng(0)
+    choices = [pol.act("drone_0", obs, (False, True, True, False), rng) for _ in range(400)]
+    probs = np.array(choices[0].probs)
+    assert probs.sum() == pytest.approx(1.0)
+    for c in choices[:5]:
+        assert c.logp == pytest.approx(np.log(c.probs[c.action]))
+    freq = np.bincount([c.action for c in choices], minlength=4) / len(choices)
+    assert np.abs(freq - probs).max() < 0.08
+
+
+def test_untrained_policy_is_seeded() -> None:
+    a = load_policy("untrained", preset("tiny"), seed=5)
+    b = load_policy("untrained", preset("tiny"), seed=5)
+    c = load_policy("untrained", preset("tiny"), seed=6)
+    assert a.checkpoint == b.checkpoint != c.checkpoint

@@ -1,0 +1,155 @@
+"""The pretraining grid world and pretraining: the vectorised world equals the plain one,
+a short seeded run measurably teaches the rules, runs are reproducible."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from dmarl.core import grid
+from dmarl.errors import CheckpointError, ConfigError
+from dmarl.learning.gridworld import GridWorld, GridWorldConfig, VecGridWorld, pretrain_reward
+from dmarl.learning.network import PolicyNetwork
+from dmarl.learning.pretrain import (
+    PretrainConfig,
+    evaluate_gridworld,
+    new_network,
+    pretrain,
+    pretrain_naive,
+    rollout,
+)
+from dmarl.learning.reinforce import ReinforceConfig
+
+
+def test_pretrain_reward_cases() -> None:
+    cfg = GridWorldConfig(max_visit=2, revisit=-0.1)
+    assert pretrain_reward(cfg, 0, legal=True) == 1.0
+    assert pretrain_reward(cfg, 1, legal=True) == -0.1
+    assert pretrain_reward(cfg, 2, legal=True) == -0.1
+    assert pretrain_reward(cfg, 3, legal=True) == -1.0
+    assert pretrain_reward(cfg, 0, legal=False) == -1.0
+
+
+@pytest.mark.parametrize(
+    "world",
+    [
+        GridWorldConfig(rows=3, cols=3, max_steps=20, max_visit=2),
+        GridWorldConfig(rows=2, cols=3, max_steps=9, illegal_rule="terminate"),
+        GridWorldConfig(rows=4, cols=2, max_steps=12, start=(-1, 0), end_when_covered=False),
+    ],
+)
+def test_vectorised_world_equals_the_plain_python_world(world: GridWorldConfig) -> None:
+    n = 64
+    rng = np.random.default_rng(0)
+    actions = rng.integers(0, 4, size=(world.max_steps, n))
+    env = VecGridWorld(world, n)
+    obs = env.reset(torch.Generator().manual_seed(0))
+    plain = [GridWorld(world) for _ in range(n)]
+    plain_obs = [
+        p.reset((int(c) // world.cols, int(c) % world.cols)) for p, c in zip(plain, env.cell, strict=True)
+    ]
+    assert torch.equal(obs, torch.from_numpy(np.stack(plain_obs)))
+    for t in range(world.max_steps):
+        out = env.step(torch.from_numpy(actions[t]))
+        for i, p in enumerate(plain):
+            if p.done:
+                assert float(out.reward[i]) == 0.0 and not bool(out.done[i])
+                continue
+            o, r, done, illegal = p.step(int(actions[t, i]))
+            assert float(out.reward[i]) == pytest.approx(r)
+            assert bool(out.done[i]) == done and bool(out.illegal[i]) == illegal
+            assert torch.equal(out.obs[i], torch.from_numpy(o))
+    assert not bool(env.active.any())
+    cov = env.coverage()
+    for i, p in enumerate(plain):
+        assert float(cov[i]) == pytest.approx(grid.coverage(p.visits))
+
+
+def test_observation_is_the_simulators_encoding() -> None:
+    world = GridWorldConfig(rows=3, cols=4, start=(1, 2))
+    env = VecGridWorld(world, 1)
+    obs = env.reset(torch.Generator())
+    visits = np.zeros((3, 4), dtype=np.int64)
+    visits[1, 2] = 1
+    assert np.array_equal(obs[0].numpy(), grid.encode_observation((1, 2), visits, world.max_visit))
+
+
+def test_a_rollout_is_the_same_episodes_replayed_in_the_plain_world() -> None:
+    world = GridWorldConfig(rows=3, cols=3, max_steps=15)
+    net = PolicyNetwork(world.obs_dim, generator=torch.Generator().manual_seed(0))
+    env = VecGridWorld(world, 32)
+    batch, stats = rollout(net, env, torch.Generator().manual_seed(5))
+    assert batch.illegal is not None
+    for i in range(32):
+        k = int(batch.mask[i].sum())
+        assert torch.all(batch.mask[i, :k]) and not torch.any(batch.mask[i, k:])
+        start = grid.decode_cell(batch.obs[i, 0].numpy(), 3, 3)
+        p = GridWorld(world)
+        p.reset(start)
+        for t in range(k):
+            assert np.array_equal(p.observation(), batch.obs[i, t].numpy())
+            _, r, done, illegal = p.step(int(batch.actions[i, t]))
+            assert float(batch.rewards[i, t]) == pytest.approx(r) and bool(batch.illegal[i, t]) == illegal
+            assert done == (t == k - 1)
+        assert float(stats.coverage[i]) == pytest.approx(grid.coverage(p.visits))
+
+
+def short_config(seed: int = 0, episodes: int = 3000) -> PretrainConfig:
+    return PretrainConfig(
+        episodes=episodes,
+        world=GridWorldConfig(rows=3, cols=3, max_steps=20),
+        reinforce=ReinforceConfig(lr=1e-2, baseline="mean", batch_episodes=100),
+        seed=seed,
+    )
+
+
+def test_short_seeded_pretraining_teaches_the_rules() -> None:
+    cfg = short_config()
+    before = evaluate_gridworld(
+        new_network(cfg, torch.Generator().manual_seed(0)), cfg.world, 1000, torch.Generator().manual_seed(7)
+    )
+    result = pretrain(cfg)
+    after = evaluate_gridworld(result.net, cfg.world, 1000, torch.Generator().manual_seed(7))
+    # untrained: ~6.5 illegal moves per episode, ~74% coverage, ~0% clean full coverage
+    assert after.illegal_per_episode < 0.25 * before.illegal_per_episode
+    assert after.coverage_mean > before.coverage_mean + 0.08
+    assert after.clean_full_rate > before.clean_full_rate + 0.15
+    assert len(result.curves.return_mean) == cfg.updates == 30
+    assert result.curves.return_mean[-1] > result.curves.return_mean[0] + 2.0
+    assert result.curves.illegal_rate[-1] < result.curves.illegal_rate[0]
+
+
+def test_pretraining_is_a_function_of_its_seed() -> None:
+    a = pretrain(short_config(seed=3, episodes=300)).net
+    b = pretrain(short_config(seed=3, episodes=300)).net
+    c = pretrain(short_config(seed=4, episodes=300)).net
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters(), strict=True))
+    assert not all(torch.equal(p, q) for p, q in zip(a.parameters(), c.parameters(), strict=True))
+
+
+def test_the_naive_loop_runs_the_same_algorithm_and_learns() -> None:
+    cfg = short_config(episodes=600)
+    result = pretrain_naive(cfg)
+    assert result.curves.episodes == [100 * (i + 1) for i in range(6)]
+    assert result.curves.illegal_rate[-1] < result.curves.illegal_rate[0]
+
+
+def test_last_batch_may_be_partial() -> None:
+    cfg = dataclasses.replace(short_config(episodes=250))
+    assert pretrain(cfg).curves.episodes == [100, 200, 250]
+
+
+def test_a_network_for_another_grid_is_refused() -> None:
+    cfg = short_config(episodes=100)
+    with pytest.raises(CheckpointError, match="3x3 grid needs 18"):
+        pretrain(cfg, PolicyNetwork(12))
+
+
+def test_bad_world_config_is_refused() -> None:
+    with pytest.raises(ConfigError, match="start"):
+        GridWorldConfig(rows=2, cols=2, start=(5, 0)).validate()
+    with pytest.raises(ConfigError, match="revisit"):
+        GridWorldConfig(revisit=-3.0).validate()

@@ -1,0 +1,179 @@
+"""Training in the simulator, evaluation against baselines, and the learning CLI commands."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import typer
+from typer.testing import CliRunner
+
+from dmarl.commands import learn
+from dmarl.config import MissionConfig, preset
+from dmarl.env import MissionEnv
+from dmarl.learning import checkpoint as ck
+from dmarl.learning.evaluate import evaluate
+from dmarl.learning.policies import load_policy
+from dmarl.learning.reinforce import ReinforceConfig
+from dmarl.learning.simtrain import LivePolicy, SimTrainConfig, new_network, train_in_sim, update_seed
+from dmarl.log import events as ev
+from dmarl.log.mcap_io import open_recording
+
+
+@pytest.fixture(scope="module")
+def tiny_env() -> tuple[MissionConfig, MissionEnv]:
+    cfg = preset("tiny")
+    return cfg, MissionEnv(cfg)
+
+
+def app() -> typer.Typer:
+    a = typer.Typer()
+    learn.register(a)
+    return a
+
+
+def test_sim_training_makes_one_update_per_batch_and_is_seeded(
+    tiny_env: tuple[MissionConfig, MissionEnv],
+) -> None:
+    cfg, env = tiny_env
+    tc = SimTrainConfig(updates=2, reinforce=ReinforceConfig(lr=0.01, batch_episodes=4), seed=3)
+    a = train_in_sim(cfg, tc, env=env)
+    b = train_in_sim(cfg, tc, env=env)
+    assert a.curves.episodes == [4, 8]  # 2 mission episodes x 2 drones per update
+    assert all(torch.equal(p, q) for p, q in zip(a.net.parameters(), b.net.parameters(), strict=True))
+    assert a.curves.return_mean == b.curves.return_mean
+    assert all(0.0 <= c <= 1.0 for c in a.curves.coverage_mean)
+    assert all(n > 0 for n in a.curves.new_per_picture)
+
+
+def test_recorded_training_rollouts_carry_the_policy_that_flew_them(
+    tiny_env: tuple[MissionConfig, MissionEnv], tmp_path: Path
+) -> None:
+    from contextlib import contextmanager
+
+    from dmarl.log.mcap_io import RecordingWriter
+    from dmarl.mission import recording_metadata
+
+    cfg, env = tiny_env
+    paths: list[Path] = []
+
+    @contextmanager
+    def sink(u: int, cfg_u: MissionConfig, policy: LivePolicy):  # type: ignore[no-untyped-def]
+        path = tmp_path / f"u{u}.mcap"
+        paths.append(path)
+        data = policy.checkpoint
+        assert data is not None
+        with RecordingWriter(
+            path, recording_metadata(cfg_u, policy), [("policy.safetensors", "x", data)]
+        ) as w:
+            yield w
+
+    tc = SimTrainConfig(updates=2, reinforce=ReinforceConfig(lr=0.05, batch_episodes=2), seed=1)
+    train_in_sim(cfg, tc, env=env, sink_factory=sink)
+    hashes = []
+    for u, path in enumerate(paths):
+        rec = open_recording(path)
+        assert rec.metadata["seed"] == str(update_seed(1, u))
+        ((_, _, data),) = rec.attachments
+        ckpt = ck.from_bytes(data)
+        hashes.append(ckpt.sha256)
+        assert rec.metadata["policy_sha256"] == ckpt.sha256
+        step = next(e for e in rec.events() if isinstance(e, ev.Step))
+        with torch.no_grad():
+            p = ckpt.network(torch.tensor(step.observation, dtype=torch.float32)).double().numpy()
+        assert np.allclose(p, step.action_probs, atol=1e-6)
+    assert hashes[0] != hashes[1]  # the update between them changed the weights
+
+
+def test_evaluate_reports_baselines_honestly(tiny_env: tuple[MissionConfig, MissionEnv]) -> None:
+    cfg, env = tiny_env
+    sweep = evaluate(cfg, load_policy("sweep", cfg), 3, seed=0, env=env)
+    rand = evaluate(cfg, load_policy("random", cfg), 3, seed=0, env=env)
+    assert sweep.samples == 6 and sweep.coverage.mean == 1.0 and sweep.full_coverage_rate == 1.0
+    assert sweep.length.mean == 5.0 and sweep.illegal_total == 0 and sweep.returns.ci95 >= 0
+    assert rand.illegal.mean > 0 and rand.coverage.mean < 1.0
+    for face, h in sweep.heatmaps.items():
+        assert face in ("+x", "+y") and h.shape == (2, 3) and np.all(h == 1.0)
+    d = sweep.to_dict()
+    for key in ("return_mean", "length_mean", "coverage_mean", "illegal_moves", "new_per_picture_mean"):
+        assert key in d
+    again = evaluate(cfg, load_policy("random", cfg), 3, seed=0, env=env)
+    assert again.to_dict() == rand.to_dict()
+
+
+def test_evaluate_cli_prints_json_and_draws_heatmaps(tmp_path: Path) -> None:
+    heat = tmp_path / "heat.png"
+    args = [
+        "evaluate",
+        "--policy",
+        "sweep",
+        "--preset",
+        "tiny",
+        "--episodes",
+        "2",
+        "--json",
+        "--heatmap",
+        str(heat),
+    ]
+    result = CliRunner().invoke(app(), args)
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.output)
+    assert data["coverage_mean"] == 1.0 and data["illegal_moves"] == 0.0 and data["episodes"] == 2
+    assert heat.is_file() and heat.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_train_cli_from_a_pretrained_checkpoint_and_records(tmp_path: Path) -> None:
+    pre = tmp_path / "pre.safetensors"
+    r = CliRunner().invoke(
+        app(), ["pretrain", "--grid", "2x3", "--episodes", "300", "--out", str(pre), "--eval-episodes", "50"]
+    )
+    assert r.exit_code == 0, r.output
+    assert pre.is_file() and pre.with_suffix(".png").is_file()
+    meta = ck.load(pre).train_config
+    assert meta["stage"] == "pretrain" and meta["world"]["rows"] == 2 and meta["world"]["max_steps"] == 10
+    out, rec = tmp_path / "trained.safetensors", tmp_path / "rec"
+    r = CliRunner().invoke(
+        app(),
+        [
+            "train",
+            "--preset",
+            "tiny",
+            "--init",
+            str(pre),
+            "--updates",
+            "2",
+            "--batch-episodes",
+            "2",
+            "--out",
+            str(out),
+            "--record",
+            str(rec),
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    trained = ck.load(out)
+    assert trained.grid == (2, 3) and trained.train_config["init"] == str(pre)
+    assert sorted(p.name for p in rec.glob("*.mcap")) == ["train_0000.mcap", "train_0001.mcap"]
+    assert out.with_suffix(".curves.json").is_file()
+
+
+def test_pretrain_refuses_a_bad_grid_in_one_line() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "dmarl", "pretrain", "--grid", "3by3"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 1
+    assert proc.stderr.strip() == "error: bad grid '3by3': expected ROWSxCOLS, e.g. 3x3"
+
+
+def test_train_refuses_a_checkpoint_of_another_grid(tmp_path: Path) -> None:
+    other = ck.save(tmp_path / "p55.safetensors", new_network(preset("house"), (8,), 0), (5, 5))
+    r = CliRunner().invoke(app(), ["train", "--preset", "tiny", "--init", str(other), "--updates", "1"])
+    assert r.exit_code != 0 and "5x5 grid but the mission's grid is 2x3" in str(r.exception)
