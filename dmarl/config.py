@@ -116,7 +116,11 @@ class SceneConfig:
         _check(len(self.boxes) >= 1, "scene.boxes", "at least one box")
         for i, b in enumerate(self.boxes):
             _check(all(s > 0 for s in b.size), f"scene.boxes[{i}].size", "positive sizes")
-            _check(b.center[2] - b.size[2] / 2 >= -1e-9, f"scene.boxes[{i}]", "a box on or above the ground (z >= 0)")
+            _check(
+                b.center[2] - b.size[2] / 2 >= -1e-9,
+                f"scene.boxes[{i}]",
+                "a box on or above the ground (z >= 0)",
+            )
         _check(self.ground_size_m > 0, "scene.ground_size_m", "a positive number")
         _check(self.texture_px_per_m > 0, "scene.texture_px_per_m", "a positive number")
         _check(self.pose_jitter_m >= 0 and self.pose_jitter_deg >= 0, "scene.pose_jitter_*", ">= 0")
@@ -140,8 +144,11 @@ class DroneConfig:
         _check(self.face in FACES, f"drones[{self.name}].face", ", ".join(FACES))
         _check(self.link in ("sim", "bebop"), f"drones[{self.name}].link", "sim, bebop")
         r, c = self.start
-        _check(-grid.rows <= r < grid.rows and -grid.cols <= c < grid.cols,
-               f"drones[{self.name}].start", f"a cell inside the {grid.rows}x{grid.cols} grid")
+        _check(
+            -grid.rows <= r < grid.rows and -grid.cols <= c < grid.cols,
+            f"drones[{self.name}].start",
+            f"a cell inside the {grid.rows}x{grid.cols} grid",
+        )
 
     def start_cell(self, grid: GridConfig) -> tuple[int, int]:
         return (self.start[0] % grid.rows, self.start[1] % grid.cols)
@@ -327,7 +334,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
             raise ConfigError(f"bad value for {key}: expected a list of {len(args)} values")
-        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
     if origin in (typing.Union, types.UnionType):
         raise ConfigError(f"unsupported config type at {key}")  # pragma: no cover
     if tp is bool:
@@ -355,9 +362,7 @@ def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
     unknown = sorted(set(data) - set(names))
     if unknown:
         where = f"{prefix}." if prefix else ""
-        raise ConfigError(
-            f"unknown config key {where}{unknown[0]}: allowed keys are {', '.join(names)}"
-        )
+        raise ConfigError(f"unknown config key {where}{unknown[0]}: allowed keys are {', '.join(names)}")
     kwargs = {}
     for name in names:
         if name in data:

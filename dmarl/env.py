@@ -123,9 +123,7 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
 
     def step(
         self, actions: dict[str, int]
-    ) -> tuple[
-        dict[str, F32], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]
-    ]:
+    ) -> tuple[dict[str, F32], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]]:
         obs: dict[str, F32] = {}
         rewards: dict[str, float] = {}
         terms: dict[str, bool] = {}
@@ -172,7 +170,9 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
     def _observe(self, agent: str) -> F32:
         return grid.encode_observation(self.cells[agent], self.visits[agent], self.cfg.reward.max_visit)
 
-    def _info(self, agent: str, cap: CaptureInfo | None, parts: rw.RewardParts | None, illegal: bool) -> dict[str, Any]:
+    def _info(
+        self, agent: str, cap: CaptureInfo | None, parts: rw.RewardParts | None, illegal: bool
+    ) -> dict[str, Any]:
         return {
             "cell": self.cells[agent],
             "legal_mask": grid.legal_mask(self.cells[agent], self.rows, self.cols),

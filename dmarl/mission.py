@@ -172,7 +172,9 @@ class Mission:
             new_mask=cap.new_mask,
         )
 
-    def _visit_event(self, agent: str, episode: int, step: int, visits: npt.NDArray[np.int64]) -> ev.VisitGrid:
+    def _visit_event(
+        self, agent: str, episode: int, step: int, visits: npt.NDArray[np.int64]
+    ) -> ev.VisitGrid:
         return ev.VisitGrid(
             t_ns=self.t_ns,
             drone=agent,
@@ -344,7 +346,9 @@ def summary_dict(cfg: MissionConfig, result: MissionResult) -> dict[str, Any]:
         "steps": result.steps,
         "pictures": result.pictures,
         "new_features": result.new_features,
-        "coverage": {} if last is None else {cfg.drones[i].face: last.coverage[a] for i, a in enumerate(cfg.agents)},
+        "coverage": {}
+        if last is None
+        else {cfg.drones[i].face: last.coverage[a] for i, a in enumerate(cfg.agents)},
         "status": result.status,
         "wall_s": round(result.wall_s, 3),
     }

@@ -27,6 +27,7 @@ def test_paper_boxes_is_the_papers_flight() -> None:
 
 def test_every_field_has_a_default_and_a_docstring() -> None:
     import ast
+    import itertools
     import inspect
 
     tree = ast.parse(inspect.getsource(c))
@@ -44,7 +45,7 @@ def test_every_field_has_a_default_and_a_docstring() -> None:
         body = classes[cls.__name__].body
         documented = {
             stmt.target.id
-            for stmt, nxt in zip(body, body[1:])
+            for stmt, nxt in itertools.pairwise(body)
             if isinstance(stmt, ast.AnnAssign)
             and isinstance(stmt.target, ast.Name)
             and isinstance(nxt, ast.Expr)

@@ -52,7 +52,7 @@ def test_illegal_moves_are_penalised_and_never_sent_to_a_link(rule: str) -> None
     env.reset(seed=0)
     start = env.cells["drone_0"]  # bottom-left: Left and Down are illegal
     assert grid.legal_mask(start, 2, 3) == (False, True, True, False)
-    obs, rew, term, trunc, infos = env.step({"drone_0": grid.LEFT, "drone_1": grid.RIGHT})
+    _, rew, term, _, infos = env.step({"drone_0": grid.LEFT, "drone_1": grid.RIGHT})
     assert rew["drone_0"] == -1.0 and infos["drone_0"]["illegal"] and infos["drone_0"]["capture"] is None
     assert env.cells["drone_0"] == start
     assert ("drone_0", grid.LEFT) not in spy.sent and ("drone_1", grid.RIGHT) in spy.sent

@@ -22,12 +22,17 @@ from dmarl.world.viewpoints import viewpoint_pose
 
 def test_mission_with_an_emulated_bebop_records_and_never_sends_illegal_moves(tmp_path: Path) -> None:
     base = preset("tiny")
-    cfg = base.replace(drones=(DroneConfig(name="drone_0", face="+x", link="bebop"), DroneConfig(name="drone_1", face="+y")))
+    cfg = base.replace(
+        drones=(DroneConfig(name="drone_0", face="+x", link="bebop"), DroneConfig(name="drone_1", face="+y"))
+    )
     scene = build_scene(cfg)
     views = ViewCache(cfg, scene)
     conn = EmulatedConnection()
     bebop = BebopLink(
-        "drone_0", "+x", cfg.grid, cfg.camera,
+        "drone_0",
+        "+x",
+        cfg.grid,
+        cfg.camera,
         poses=lambda cell: viewpoint_pose(cfg, scene, "+x", cell),
         connection=conn,
         frames=CallableFrames(views.renderer.render),
@@ -49,8 +54,8 @@ def test_mission_with_an_emulated_bebop_records_and_never_sends_illegal_moves(tm
     climb, cell_moves = moves[0], moves[1:]  # the first moveBy climbs to the start cell
     assert climb.args["dZ"] < 0
     assert len(cell_moves) == len(legal_moves)  # illegal moves never reached the drone
-    for cmd, step in zip(cell_moves, legal_moves):
+    for cmd, step in zip(cell_moves, legal_moves, strict=True):
         d = {0: ("dY", -0.5), 1: ("dY", 0.5), 2: ("dZ", -0.5), 3: ("dZ", 0.5)}[step.action]
         assert abs(cmd.args[d[0]] - d[1]) < 1e-6
-    start = [e for e in open_recording(path).events() if isinstance(e, ev.MissionStart)][0]
+    start = next(e for e in open_recording(path).events() if isinstance(e, ev.MissionStart))
     assert start.links == ("bebop", "sim")

@@ -65,7 +65,9 @@ def realistic_descriptors(n: int, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([real, extra])[:n]
 
 
-def bench_novelty(db_size: int, query: np.ndarray, data: np.ndarray, threshold: int, repeats: int) -> tuple[float, float, bool]:
+def bench_novelty(
+    db_size: int, query: np.ndarray, data: np.ndarray, threshold: int, repeats: int
+) -> tuple[float, float, bool]:
     db = DescriptorDatabase(threshold)
     db.add(data[:db_size])
     ours, theirs = [], []
@@ -132,9 +134,13 @@ def main() -> None:
     print(f"  with recording    {out['steps_per_s']:8.2f} drone-steps/s")
     print(f"  without recording {out['steps_per_s_no_record']:8.2f} drone-steps/s")
     print(f"  recording overhead {out['recording_overhead_pct']:+.2f} % (target <= 5 %)")
-    print(f"novelty check, 500 descriptors per picture (threshold {threshold}), exact: {out['novelty_exact']}")
+    print(
+        f"novelty check, 500 descriptors per picture (threshold {threshold}), exact: {out['novelty_exact']}"
+    )
     print(f"  db 10k : dmarl {n10:7.2f} ms   cv2.BFMatcher {b10:7.2f} ms   ({b10 / n10:.1f}x)")
-    print(f"  db 100k: dmarl {n100:7.2f} ms   cv2.BFMatcher {b100:7.2f} ms   ({b100 / n100:.1f}x, target >= 5x)")
+    print(
+        f"  db 100k: dmarl {n100:7.2f} ms   cv2.BFMatcher {b100:7.2f} ms   ({b100 / n100:.1f}x, target >= 5x)"
+    )
 
 
 if __name__ == "__main__":

@@ -12,7 +12,9 @@ import typer
 from dmarl.errors import ConfigError
 
 
-def load_config(preset_name: str | None, config: Path | None, seed: int | None, episodes_max_steps: int | None = None) -> Any:
+def load_config(
+    preset_name: str | None, config: Path | None, seed: int | None, episodes_max_steps: int | None = None
+) -> Any:
     """The mission config from --preset / --config / --seed (shared by every command)."""
     from dmarl import config as cfgmod
 
@@ -46,12 +48,19 @@ def _human_size(n: int) -> str:
 def fly(
     preset: Annotated[str | None, typer.Option(help="Mission preset: paper-boxes, house, tiny.")] = None,
     config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
-    out: Annotated[Path | None, typer.Option(help="Recording to write (default recordings/<utc>_<preset>.mcap).")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Recording to write (default recordings/<utc>_<preset>.mcap).")
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed (overrides the config's).")] = None,
     policy: Annotated[
-        str, typer.Option(help="default (shipped trained policy), random, sweep, greedy, untrained, or a checkpoint file.")
+        str,
+        typer.Option(
+            help="default (shipped trained policy), random, sweep, greedy, untrained, or a checkpoint file."
+        ),
     ] = "default",
-    episodes: Annotated[int, typer.Option(min=1, help="Episodes to fly (each a fresh scan of the object).")] = 1,
+    episodes: Annotated[
+        int, typer.Option(min=1, help="Episodes to fly (each a fresh scan of the object).")
+    ] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Fly a mission (simulated by default) and record every step to an MCAP file."""
@@ -72,13 +81,20 @@ def fly(
         raise ConfigError(f"{path} already exists: choose another --out (recordings are never overwritten)")
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = recording_metadata(cfg, pol)
-    attachments = [] if pol.checkpoint is None else [("policy.safetensors", "application/octet-stream", pol.checkpoint)]
+    attachments = (
+        [] if pol.checkpoint is None else [("policy.safetensors", "application/octet-stream", pol.checkpoint)]
+    )
     total = episodes * cfg.episode.max_steps
     with (
         RecordingWriter(path, meta, attachments) as writer,
         Progress(
-            TextColumn("flying"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-            console=console, transient=True, disable=as_json,
+            TextColumn("flying"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            console=console,
+            transient=True,
+            disable=as_json,
         ) as progress,
     ):
         task = progress.add_task("fly", total=total)
@@ -100,7 +116,8 @@ def fly(
     out_console = Console()
     cov = ", ".join(f"{face} {100 * c:.0f}%" for face, c in summary["coverage"].items())
     out_console.print(
-        f"[bold]dmarl fly[/] {cfg.preset}: {len(cfg.drones)} drones ({', '.join(cfg.agents)}), policy {pol.name}\n"
+        f"[bold]dmarl fly[/] {cfg.preset}: {len(cfg.drones)} drones ({', '.join(cfg.agents)}), "
+        f"policy {pol.name}\n"
         f"  episodes {summary['episodes']}, steps {summary['steps']}, pictures {summary['pictures']}, "
         f"new features {summary['new_features']}\n"
         f"  coverage per face (last episode): {cov}\n"

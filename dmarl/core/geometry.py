@@ -43,7 +43,10 @@ class Pose:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Pose):
             return NotImplemented
-        return bool(np.array_equal(self.rotation, other.rotation) and np.array_equal(self.translation, other.translation))
+        return bool(
+            np.array_equal(self.rotation, other.rotation)
+            and np.array_equal(self.translation, other.translation)
+        )
 
     def __hash__(self) -> int:  # pragma: no cover - poses are not used as keys
         return hash((self.rotation.tobytes(), self.translation.tobytes()))
