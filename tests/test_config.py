@@ -27,8 +27,8 @@ def test_paper_boxes_is_the_papers_flight() -> None:
 
 def test_every_field_has_a_default_and_a_docstring() -> None:
     import ast
-    import itertools
     import inspect
+    import itertools
 
     tree = ast.parse(inspect.getsource(c))
     classes = {n.name: n for n in tree.body if isinstance(n, ast.ClassDef)}
