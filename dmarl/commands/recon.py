@@ -1,9 +1,257 @@
-"""CLI commands of this group (placeholder module until its commands land)."""
+"""``dmarl reconstruct``: a COLMAP model, a PLY and scores from a recording (or a folder).
+
+Thin: parse options, call :mod:`dmarl.recon.recording` / :mod:`dmarl.recon.batch`, print a
+short rich summary (or JSON). pycolmap and numpy are imported inside the command, so
+``dmarl --help`` stays fast. Errors are ``DmarlError``s; the app's ``main`` prints them.
+"""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
 import typer
+
+from dmarl.errors import ReconstructionError
+
+_STAGE_TEXT = {
+    "read": "reading the recording",
+    "write": "writing pictures",
+    "extract": "SIFT extraction",
+    "match": "matching pairs",
+    "map": "mapping",
+    "export": "exporting the model",
+    "dense": "dense stereo (CUDA)",
+    "densify": "densifying on the CPU",
+    "score": "scoring against the true scene",
+}
+CPU_DENSE_NOTE = (
+    "pycolmap has no CUDA here: no patch-match stereo; the known-pose model was densified on the CPU"
+)
+
+
+def reconstruct(
+    path: Annotated[Path, typer.Argument(help="A .mcap recording, or a folder of them with --all.")],
+    out: Annotated[
+        Path | None, typer.Option(help="Folder for the model (default: beside the recording).")
+    ] = None,
+    poses: Annotated[
+        str | None,
+        typer.Option(help="known (triangulate with the recorded poses) or free (SfM). Default: picked."),
+    ] = None,
+    pairs: Annotated[
+        str | None, typer.Option(help="exhaustive, spatial or sequential pairing. Default: picked.")
+    ] = None,
+    mapper: Annotated[str, typer.Option(help="Free-pose mapper: incremental or global.")] = "incremental",
+    tau: Annotated[float, typer.Option(help="F-score distance threshold, metres.")] = 0.02,
+    all_: Annotated[bool, typer.Option("--all", help="Rebuild every recording in the folder PATH.")] = False,
+    jobs: Annotated[
+        int | None, typer.Option(min=1, help="--all: models built at once (default: cores / 2).")
+    ] = None,
+    force: Annotated[bool, typer.Option(help="--all: rebuild up-to-date models too.")] = False,
+    engine: Annotated[
+        str, typer.Option(help="--all: process (local pool) or ray (optional extra).")
+    ] = "process",
+    dense: Annotated[
+        str,
+        typer.Option(help="auto (CUDA patch-match, else CPU for known poses), cuda, cpu or off."),
+    ] = "auto",
+    seed: Annotated[int, typer.Option(help="Seed of COLMAP's RANSAC and mapper.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", help="Show COLMAP's own log.")] = False,
+) -> None:
+    """Rebuild a COLMAP model (and PLY) from a recording; score it against the true scene
+    for simulated recordings. Outputs go beside the recording: <stem>.colmap/, <stem>.ply,
+    <stem>.recon.json."""
+    from dmarl.recon.data import DENSE_MODES, MAPPERS, PAIR_MODES, POSE_MODES, ReconOptions
+
+    if poses is not None and poses not in POSE_MODES:
+        raise ReconstructionError(f"bad --poses {poses!r}: expected one of {', '.join(POSE_MODES)}")
+    if pairs is not None and pairs not in PAIR_MODES:
+        raise ReconstructionError(f"bad --pairs {pairs!r}: expected one of {', '.join(PAIR_MODES)}")
+    if mapper not in MAPPERS:
+        raise ReconstructionError(f"bad --mapper {mapper!r}: expected one of {', '.join(MAPPERS)}")
+    if dense not in DENSE_MODES:
+        raise ReconstructionError(f"bad --dense {dense!r}: expected one of {', '.join(DENSE_MODES)}")
+    if engine not in ("process", "ray"):
+        raise ReconstructionError(f"bad --engine {engine!r}: expected process or ray")
+    if not tau > 0:
+        raise ReconstructionError(f"bad --tau {tau}: expected a positive distance in metres")
+    options = ReconOptions(
+        poses=poses,
+        pairs=pairs,
+        mapper=mapper,
+        dense=dense,
+        seed=seed,
+        verbose=verbose,
+    )
+    if all_:
+        _reconstruct_all(path, out, options, tau, jobs, force, engine, as_json)
+        return
+    if path.is_dir():
+        raise ReconstructionError(
+            f"{path} is a folder: give a recording, or add --all to rebuild every one in it"
+        )
+    summary = _reconstruct_one(path, out, options, tau, as_json or verbose)
+    if as_json:
+        typer.echo(json.dumps(summary, indent=2))
+    else:
+        _print_summary(summary)
+
+
+def _reconstruct_one(path: Path, out: Path | None, options: Any, tau: float, quiet: bool) -> dict[str, Any]:
+    from rich.console import Console
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    from dmarl.recon.recording import rebuild_recording
+
+    console = Console(stderr=True)
+    with Progress(
+        SpinnerColumn(),
+        TextColumn("{task.description}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+        disable=quiet or not console.is_terminal,
+    ) as progress:
+        task = progress.add_task("starting", total=None)
+
+        def on_stage(stage: str) -> None:
+            progress.update(task, description=f"{path.name}: {_STAGE_TEXT.get(stage, stage)}")
+
+        return rebuild_recording(path, out, options, tau, on_stage=on_stage)
+
+
+def _fmt(x: Any, nd: int = 3) -> str:
+    return "-" if x is None else f"{x:.{nd}f}" if isinstance(x, float) else str(x)
+
+
+def _print_summary(s: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    con.print(f"[bold]dmarl reconstruct[/] {s['recording']}")
+    con.print(f"  choice: {s['choice']}")
+    con.print(
+        f"  pictures {s['pictures']} (of {s['captures']} captures), registered {s['registered']}, "
+        f"3D points {s['points']}, mean reprojection error {s['mean_reprojection_error_px']:.3f} px, "
+        f"mean track length {s['mean_track_length']:.2f}"
+    )
+    joined = "one connected model" if s["connected"] else f"NOT one connected model: {s['model_sizes']}"
+    con.print(
+        f"  pairs matched {s['pairs_matched']}, verified {s['pairs_verified']}; "
+        f"models {s['models']} ({joined})"
+    )
+    for ce in s.get("center_error") or []:
+        con.print(
+            f"  model {ce['model']}: camera centres after similarity alignment: median {ce['median_m']} m, "
+            f"max {ce['max_m']} m over {ce['cameras']} cameras"
+        )
+    secs = ", ".join(f"{k} {v:.1f}" for k, v in s["seconds"].items())
+    con.print(f"  seconds: {secs}")
+    score = s.get("score")
+    if score:
+        t = Table(title=f"scores at tau = {score['tau_m'] * 100:g} cm (true scene)", show_edge=False)
+        for col in ("surface", "points", "samples", "accuracy (m)", "precision", "completeness", "F-score"):
+            t.add_column(col, justify="right" if col != "surface" else "left")
+        rows = [("flown faces " + ",".join(score["flown_faces"]), score["flown"])]
+        rows += [(k, v) for k, v in score["faces"].items()]
+        rows.append(("all seen surface", score["seen_surface"]))
+        for name, f in rows:
+            t.add_row(
+                name,
+                str(f["points"]),
+                str(f["samples"]),
+                _fmt(f["accuracy_m"], 4),
+                _fmt(f["precision"]),
+                _fmt(f["completeness"]),
+                _fmt(f["fscore"]),
+            )
+        con.print(t)
+    elif s.get("simulated") is False:
+        con.print("  not a simulated recording: no ground truth to score against")
+    for note in s.get("notes") or []:
+        con.print(f"  note: {note}")
+    if s["dense"] == "cpu":
+        con.print(f"  {CPU_DENSE_NOTE}: {s['dense_points']} dense points")
+    con.print(f"  model {s['project']}  point cloud {s['ply']} ({s['cloud_points']} points)")
+
+
+def _reconstruct_all(
+    folder: Path,
+    out: Path | None,
+    options: Any,
+    tau: float,
+    jobs: int | None,
+    force: bool,
+    engine: str,
+    as_json: bool,
+) -> None:
+    from dataclasses import asdict
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from dmarl.recon import colmap
+    from dmarl.recon.batch import find_recordings, rebuild_all
+
+    total = len(find_recordings(folder))
+    if total == 0:
+        raise ReconstructionError(f"{folder} holds no .mcap recordings: nothing to rebuild")
+    console = Console(stderr=True)
+    with Progress(
+        TextColumn("rebuilding"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+        disable=as_json or not console.is_terminal,
+    ) as progress:
+        task = progress.add_task("all", total=total)
+        rows = rebuild_all(
+            folder,
+            out,
+            options,
+            tau,
+            jobs=jobs,
+            force=force,
+            engine=engine,  # type: ignore[arg-type]  # checked by the caller
+            on_done=lambda _row: progress.advance(task),
+        )
+    if as_json:
+        typer.echo(json.dumps([asdict(r) for r in rows], indent=2))
+    else:
+        t = Table(title=f"dmarl reconstruct --all {folder}", show_edge=False)
+        for col in ("recording", "status", "pictures", "registered", "points", "F-score", "seconds"):
+            t.add_column(col, justify="left" if col in ("recording", "status") else "right")
+        for r in rows:
+            t.add_row(
+                Path(r.recording).name,
+                r.status,
+                _fmt(r.pictures),
+                _fmt(r.registered),
+                _fmt(r.points),
+                _fmt(r.fscore),
+                _fmt(r.seconds, 1),
+            )
+        con = Console()
+        con.print(t)
+        for r in rows:
+            if r.status == "failed":
+                con.print(f"  {Path(r.recording).name}: {r.message}")
+        if options.dense == "auto" and not colmap.has_cuda():
+            con.print(
+                "pycolmap has no CUDA here: known-pose models were densified on the CPU, "
+                "free-pose models are sparse only"
+            )
+    if any(r.status == "failed" for r in rows):
+        raise typer.Exit(code=1)
 
 
 def register(app: typer.Typer) -> None:
-    """Add this group's commands to the app."""
+    """Add ``reconstruct`` to the app."""
+    app.command("reconstruct")(reconstruct)

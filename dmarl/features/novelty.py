@@ -7,21 +7,24 @@ it was before that picture, then inserts all of the picture's new descriptors (t
 descriptors of the same picture that are close to each other are both inserted).
 
 Exactness: the answer is the brute-force answer, ``min_j d(q, x_j) > threshold``, computed
-without approximation. Speed comes from three things that cannot change the answer:
+without approximation. Speed comes from four things that cannot change the answer:
 
-1. a fast exact kernel: ``faiss.hammings`` (the full query x block distance matrix, SIMD
-   popcount; about 2x faster per pair than ``IndexBinaryFlat.search``) on blocks of the
-   stored descriptors, spread over worker threads (faiss releases the GIL);
-2. early exit per query: a query is "seen" as soon as one stored descriptor lies within the
-   threshold, so it leaves the scan at the first block that holds such a witness; blocks are
-   scanned newest first, where the pictures overlapping the current one usually are;
-3. an exact-duplicate index (a hash set of the stored 32-byte strings): a revisit that
-   renders the very same picture finds its witnesses without any scan.
+1. a fast exact kernel: ``faiss.hammings`` (the full query x block distance matrix with a
+   SIMD popcount, about 2x faster per pair than ``IndexBinaryFlat.search``) on blocks of
+   2048 stored descriptors, spread over worker threads (faiss releases the GIL);
+2. early exit per query: a query is settled as "seen" at the first block that holds a
+   stored descriptor within the threshold (a witness) and leaves the scan;
+3. block order: blocks are scanned newest first, and a probe of 32 queries, settled first,
+   counts which blocks hold their witnesses; the rest of the picture visits those blocks
+   first (a picture's witnesses lie in the few earlier pictures that overlap it);
+4. an exact-duplicate index (a hash set of the stored 32-byte strings): a revisit that
+   renders the very same picture finds those witnesses without any scan.
 
-A query is only ever called "seen" with a concrete stored descriptor within the threshold,
-and only called "new" after every stored descriptor was compared, so the answer does not
-depend on the block order, the thread schedule or the backend. Without faiss a pure numpy
-kernel (``np.bitwise_count`` on uint64 words) gives the same answers, 20-40x slower.
+A query is only called "seen" with a concrete stored descriptor within the threshold, and
+only called "new" after it was compared with every stored descriptor, so the answer does not
+depend on the block order, the probe, the thread schedule or the backend. Without faiss a
+pure numpy kernel (``np.bitwise_count`` on uint64 words) gives the same answers, 20-60x
+slower (see docs/features.md for measured speeds).
 
 Imports: numpy, faiss (optional), dmarl.errors.
 """
@@ -60,8 +63,8 @@ _FAISS_BLOCK = 2048
 """Stored descriptors per faiss block: the (queries x block) int32 distance matrix of a
 500-descriptor picture is 4 MB, about one core's L2 cache; blocks this size also give early
 exit a fine grain."""
-_NUMPY_BLOCK = 256
-"""Stored descriptors per numpy block: bounds the (queries x block x 4) uint64 temporary."""
+_NUMPY_BLOCK = 1024
+"""Stored descriptors per numpy block: the (queries x block) uint64 temporary is 4 MB."""
 _PARALLEL_MIN_PAIRS = 2_000_000
 """Below this many query x stored pairs one thread is faster than handing work to a pool."""
 _PROBE = 32
@@ -107,12 +110,22 @@ def _faiss_min_distances(q: U8, block: U8, scratch: I32) -> I32:
 
 
 def _numpy_min_distances(q: U8, block: U8) -> I32:
-    if hasattr(np, "bitwise_count"):  # numpy >= 2.0
-        x = q.view(np.uint64)[:, None, :] ^ block.view(np.uint64)[None, :, :]
-        d = np.bitwise_count(x).sum(axis=2, dtype=np.int32)
-    else:  # pragma: no cover - numpy 1.26
+    nq, nb = q.shape[0], block.shape[0]
+    if not hasattr(np, "bitwise_count"):  # pragma: no cover - numpy < 2.0: a byte lookup table
         d = _POPCOUNT8[q[:, None, :] ^ block[None, :, :]].sum(axis=2, dtype=np.int32)
-    out: I32 = d.min(axis=1)
+        out_lut: I32 = d.min(axis=1)
+        return out_lut
+    # word by word into preallocated (queries x block) arrays: a reduction over a trailing
+    # axis of 4 words is several times slower in numpy than four elementwise passes
+    q64, b64 = q.view(np.uint64), block.view(np.uint64)
+    xor = np.empty((nq, nb), np.uint64)
+    bits = np.empty((nq, nb), np.uint8)
+    acc = np.zeros((nq, nb), np.uint16)  # up to 256: does not fit uint8
+    for w in range(DESCRIPTOR_BYTES // 8):
+        np.bitwise_xor(q64[:, w : w + 1], b64[None, :, w], out=xor)
+        np.bitwise_count(xor, out=bits)
+        np.add(acc, bits, out=acc)
+    out: I32 = acc.min(axis=1).astype(np.int32)
     return out
 
 

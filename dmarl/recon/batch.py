@@ -1,0 +1,156 @@
+"""Rebuild every recording of a folder: skip up-to-date models, run the rest in parallel.
+
+A model is up to date when its ``<stem>.recon.json`` names the same source (same size and
+modification time, or failing that the same SHA-256: a copied or touched file is not
+rebuilt) and the same options, and its PLY and COLMAP project exist. Models run in worker
+processes (``concurrent.futures`` with the ``spawn`` start method; COLMAP's threads are split
+between them), or on a Ray cluster with ``engine="ray"`` when Ray is installed (the
+optional scale-out engine of DESIGN.md 9). Imports: dmarl.recon, dmarl.errors (ray lazily).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Literal
+
+from dmarl.errors import DmarlError, ReconstructionError
+from dmarl.recon.data import ReconOptions
+from dmarl.recon.recording import Outputs, fingerprint, options_key, rebuild_recording
+
+Engine = Literal["process", "ray"]
+THREADS_PER_JOB = 2
+"""COLMAP threads per model when the jobs are chosen automatically (SIFT and matching scale
+well to 2 threads; more models at once use the cores better than more threads per model)."""
+
+
+@dataclass
+class BatchRow:
+    recording: str
+    status: str
+    """built, up-to-date or failed."""
+    pictures: int | None = None
+    registered: int | None = None
+    points: int | None = None
+    fscore: float | None = None
+    seconds: float | None = None
+    message: str = ""
+
+
+def find_recordings(folder: Path) -> list[Path]:
+    """The ``.mcap`` recordings directly inside ``folder``, sorted by name."""
+    if not folder.is_dir():
+        raise ReconstructionError(f"{folder} is not a folder: --all rebuilds every recording in a folder")
+    return sorted(p for p in folder.iterdir() if p.suffix == ".mcap" and p.is_file())
+
+
+def up_to_date(recording: Path, outputs: Outputs, options: ReconOptions, tau_m: float) -> bool:
+    """Whether the model beside ``recording`` was built from this file with these options."""
+    if not (
+        outputs.summary.is_file() and outputs.ply.is_file() and (outputs.project / "sparse" / "0").is_dir()
+    ):
+        return False
+    try:
+        old = json.loads(outputs.summary.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return False
+    src = old.get("source") or {}
+    if old.get("options") != json.loads(json.dumps(options_key(options, tau_m))):
+        return False
+    st = recording.stat()
+    if src.get("size") != st.st_size:
+        return False
+    if src.get("mtime_ns") == st.st_mtime_ns:
+        return True
+    return bool(src.get("sha256") == fingerprint(recording)["sha256"])
+
+
+def _row(summary: dict[str, Any], path: Path, status: str) -> BatchRow:
+    return BatchRow(
+        recording=str(path),
+        status=status,
+        pictures=summary.get("pictures"),
+        registered=summary.get("registered"),
+        points=summary.get("points"),
+        fscore=summary.get("fscore"),
+        seconds=(summary.get("seconds") or {}).get("total"),
+    )
+
+
+def rebuild_one(path: Path, out_dir: Path | None, options: ReconOptions, tau_m: float) -> BatchRow:
+    """One recording, errors reported in the row (what a worker runs)."""
+    t0 = time.perf_counter()
+    try:
+        summary = rebuild_recording(path, out_dir, options, tau_m)
+    except DmarlError as e:
+        return BatchRow(str(path), "failed", seconds=round(time.perf_counter() - t0, 3), message=str(e))
+    return _row(summary, path, "built")
+
+
+def rebuild_all(
+    folder: Path,
+    out_dir: Path | None = None,
+    options: ReconOptions | None = None,
+    tau_m: float = 0.02,
+    jobs: int | None = None,
+    force: bool = False,
+    engine: Engine = "process",
+    on_done: Callable[[BatchRow], None] | None = None,
+) -> list[BatchRow]:
+    """Rebuild every recording in ``folder`` that is not up to date; a row per recording."""
+    opts = options or ReconOptions()
+    rows: dict[Path, BatchRow] = {}
+    todo: list[Path] = []
+    for rec in find_recordings(folder):
+        outputs = Outputs.beside(rec, out_dir)
+        if not force and up_to_date(rec, outputs, opts, tau_m):
+            old = json.loads(outputs.summary.read_text(encoding="utf-8"))
+            rows[rec] = _row(old, rec, "up-to-date")
+            if on_done is not None:
+                on_done(rows[rec])
+        else:
+            todo.append(rec)
+    cores = os.cpu_count() or 1
+    n_jobs = max(1, min(len(todo), jobs if jobs is not None else max(1, cores // THREADS_PER_JOB)))
+    threads = opts.num_threads if opts.num_threads > 0 else max(1, cores // n_jobs)
+    job_opts = replace(opts, num_threads=threads)
+    if engine == "ray":
+        for row in _run_ray(todo, out_dir, job_opts, tau_m):
+            rows[Path(row.recording)] = row
+            if on_done is not None:
+                on_done(row)
+    elif n_jobs == 1:
+        for rec in todo:
+            rows[rec] = rebuild_one(rec, out_dir, job_opts, tau_m)
+            if on_done is not None:
+                on_done(rows[rec])
+    elif todo:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx) as pool:
+            futures = {pool.submit(rebuild_one, rec, out_dir, job_opts, tau_m): rec for rec in todo}
+            for fut in as_completed(futures):
+                rec = futures[fut]
+                rows[rec] = fut.result()
+                if on_done is not None:
+                    on_done(rows[rec])
+    return [rows[p] for p in sorted(rows)]
+
+
+def _run_ray(todo: list[Path], out_dir: Path | None, options: ReconOptions, tau_m: float) -> list[BatchRow]:
+    try:
+        import ray  # optional scale-out engine
+    except ImportError:
+        raise ReconstructionError(
+            "--engine ray needs Ray, which is not installed: pip install 'ray>=2.9' (or use --engine process)"
+        ) from None
+    if not ray.is_initialized():
+        ray.init(ignore_reinit_error=True, log_to_driver=False)
+    remote = ray.remote(num_cpus=max(1, options.num_threads))(rebuild_one)
+    refs = [remote.remote(rec, out_dir, options, tau_m) for rec in todo]
+    return list(ray.get(refs))

@@ -1,0 +1,248 @@
+"""From a recording to a scored model: the pictures it holds, the rebuild, the files beside it.
+
+``load_pictures`` reads a recording's ``Capture`` events (through the reader of
+:mod:`dmarl.log.mcap_io`, never raw MCAP) into pipeline inputs; byte-identical pictures (a
+simulated drone revisiting a cell shows a cached render again) are used once.
+``rebuild_recording`` runs :func:`dmarl.recon.pipeline.reconstruct`, scores simulated
+recordings against the true scene (:mod:`dmarl.recon.truth`) and stores the outputs beside
+the recording:
+
+- ``<stem>.colmap/``: the COLMAP project (``database.db``, ``images/``, ``sparse/0/``,
+  ``dense/`` with CUDA);
+- ``<stem>.ply``: the point cloud in world metres (what ``dmarl view`` shows);
+- ``<stem>.recon.json``: the summary, scores and the source's fingerprint (size, mtime,
+  SHA-256) and options, which ``--all`` uses to skip up-to-date models.
+
+Imports: numpy, dmarl (config, log reader, world, recon).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from dmarl import __version__
+from dmarl.config import MissionConfig, from_dict
+from dmarl.errors import ConfigError, ReconstructionError
+from dmarl.recon.data import ImageInput, Intrinsics, ReconOptions, ReconResult
+
+DEFAULT_TAU_M = 0.02
+"""Distance threshold of the F-score, metres (2 cm)."""
+SUMMARY_VERSION = 1
+"""Version of the ``.recon.json`` layout."""
+_FACE_CODE = {"+x": "px", "-x": "mx", "+y": "py", "-y": "my"}
+
+
+@dataclass
+class RecordingPictures:
+    """The pictures of one recording, ready for the pipeline."""
+
+    images: list[ImageInput]
+    intrinsics: Intrinsics
+    config: MissionConfig | None
+    """The mission config written in the recording (None if it cannot be read back)."""
+    captures: int
+    """Capture events in the recording (>= len(images): duplicates are used once)."""
+    simulated: bool
+    """Every drone flew the simulator link: the true scene is known and the model is scored."""
+
+
+@dataclass(frozen=True)
+class Outputs:
+    """Where a recording's model goes (see the module doc)."""
+
+    project: Path
+    ply: Path
+    summary: Path
+
+    @staticmethod
+    def beside(recording: Path, out_dir: Path | None = None) -> Outputs:
+        base = (out_dir if out_dir is not None else recording.parent) / recording.stem
+        return Outputs(
+            project=base.with_name(base.name + ".colmap"),
+            ply=base.with_name(base.name + ".ply"),
+            summary=base.with_name(base.name + ".recon.json"),
+        )
+
+
+def picture_name(index: int, drone: str, face: str, row: int, col: int) -> str:
+    """File name of a recorded picture in the model: ``0007_drone_1_py_r2c0.jpg``."""
+    return f"{index:04d}_{drone}_{_FACE_CODE.get(face, 'na')}_r{row}c{col}.jpg"
+
+
+def load_pictures(path: Path) -> RecordingPictures:
+    """The distinct pictures of a recording with their poses, cells and intrinsics."""
+    from dmarl.log.events import Capture
+    from dmarl.log.mcap_io import open_recording
+
+    rec = open_recording(path)
+    config = _config_of(rec.metadata)
+    images: list[ImageInput] = []
+    seen: set[bytes] = set()
+    intrinsics: Intrinsics | None = None
+    captures = 0
+    events = 0
+    for event in rec.events():
+        events += 1
+        if not isinstance(event, Capture):
+            continue
+        captures += 1
+        k = Intrinsics(event.width, event.height, event.fx, event.fy, event.cx, event.cy)
+        if intrinsics is None:
+            intrinsics = k
+        elif k != intrinsics:
+            raise ReconstructionError(
+                f"{path}: pictures with different intrinsics ({intrinsics} and {k}): "
+                "expected one camera for the whole recording"
+            )
+        digest = hashlib.sha256(event.jpeg).digest()
+        if digest in seen:
+            continue
+        seen.add(digest)
+        images.append(
+            ImageInput(
+                name=picture_name(len(images), event.drone, event.face, event.row, event.col),
+                jpeg=event.jpeg,
+                pose=event.pose,
+                face=event.face,
+                cell=(event.row, event.col),
+                drone=event.drone,
+                t_ns=event.t_ns,
+            )
+        )
+    if intrinsics is None:
+        state = "" if rec.complete else " (the recording was cut short)"
+        raise ReconstructionError(
+            f"{path} holds no pictures (0 Capture events among {events} events{state}): "
+            "nothing to reconstruct; record a mission with `dmarl fly`"
+        )
+    if len(images) < 2:
+        raise ReconstructionError(
+            f"no usable pictures in {path}: its {captures} captures hold {len(images)} distinct picture(s), "
+            "so nothing can be triangulated (a featureless scene looks the same from everywhere); "
+            "expected pictures of textured surfaces from several viewpoints"
+        )
+    simulated = config is not None and all(d.link == "sim" for d in config.drones)
+    return RecordingPictures(images, intrinsics, config, captures, simulated)
+
+
+def _config_of(metadata: dict[str, str]) -> MissionConfig | None:
+    raw = metadata.get("config_json", "")
+    if not raw:
+        return None
+    try:
+        return from_dict(json.loads(raw))
+    except (json.JSONDecodeError, ConfigError):
+        return None
+
+
+def fingerprint(path: Path) -> dict[str, Any]:
+    """Size, modification time and SHA-256 of a file (what ``--all`` compares)."""
+    st = path.stat()
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": h.hexdigest()}
+
+
+def options_key(options: ReconOptions, tau_m: float) -> dict[str, Any]:
+    """The options that change a model or its score (verbosity does not)."""
+    d = asdict(options)
+    d.pop("verbose", None)
+    d.pop("num_threads", None)
+    d["tau_m"] = tau_m
+    return d
+
+
+def rebuild_recording(
+    path: Path,
+    out_dir: Path | None = None,
+    options: ReconOptions | None = None,
+    tau_m: float = DEFAULT_TAU_M,
+    on_stage: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Rebuild a recording's model beside it (or in ``out_dir``); the summary as written."""
+    opts = options or ReconOptions()
+    if not tau_m > 0:
+        raise ReconstructionError(f"bad --tau {tau_m}: expected a positive distance in metres")
+    path = Path(path)
+    t0 = time.perf_counter()
+    source = fingerprint(path) if path.is_file() else None
+    if on_stage is not None:
+        on_stage("read")
+    pics = load_pictures(path)
+    outputs = Outputs.beside(path, out_dir)
+    result = _run(pics, outputs, opts, on_stage)
+    summary: dict[str, Any] = {
+        "summary_version": SUMMARY_VERSION,
+        "recording": str(path),
+        "source": source,
+        "options": options_key(opts, tau_m),
+        "dmarl_version": __version__,
+        "captures": pics.captures,
+        **result.summary(),
+        "simulated": pics.simulated,
+        "fscore": None,
+        "completeness": None,
+        "precision": None,
+        "accuracy_m": None,
+        "score": None,
+    }
+    if pics.simulated and pics.config is not None:
+        if on_stage is not None:
+            on_stage("score")
+        ts = time.perf_counter()
+        score = score_result(pics, result, tau_m)
+        summary["seconds"]["score"] = round(time.perf_counter() - ts, 3)
+        summary.update(score)
+    summary["seconds"]["total"] = round(time.perf_counter() - t0, 3)
+    summary["ply"] = str(outputs.ply)
+    summary["project"] = str(outputs.project)
+    tmp = outputs.summary.with_name(outputs.summary.name + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, outputs.summary)
+    return summary
+
+
+def _run(
+    pics: RecordingPictures,
+    outputs: Outputs,
+    opts: ReconOptions,
+    on_stage: Callable[[str], None] | None,
+) -> ReconResult:
+    from dmarl.recon.pipeline import reconstruct
+
+    return reconstruct(
+        pics.images, pics.intrinsics, outputs.project, opts, ply_path=outputs.ply, on_stage=on_stage
+    )
+
+
+def score_result(pics: RecordingPictures, result: ReconResult, tau_m: float) -> dict[str, Any]:
+    """Scores of a model of a simulated recording (JSON-ready; see dmarl.recon.truth)."""
+    from dmarl.recon import truth
+    from dmarl.world.scene import build_scene
+
+    assert pics.config is not None
+    scene = build_scene(pics.config)
+    poses = [im.pose for im in pics.images if im.pose is not None]
+    ref = truth.seen_reference(scene, poses, pics.intrinsics, truth.sample_spacing(tau_m))
+    faces = sorted({im.face for im in pics.images if im.face})
+    out: dict[str, Any] = {}
+    if result.aligned:
+        cs = truth.score_against_scene(scene, result.xyz, ref, tau_m, faces).to_dict()
+        out = {k: cs[k] for k in ("fscore", "completeness", "precision", "accuracy_m")}
+        out["score"] = cs
+    else:
+        out["score"] = None
+        out["score_note"] = "the model could not be aligned to the world: not scored"
+    if result.poses == "free":
+        # the pipeline aligned each model to the recorded centres, which are the true ones here
+        out["camera_center_error"] = result.center_errors
+    return out

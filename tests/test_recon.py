@@ -1,0 +1,282 @@
+"""dmarl reconstruct: pair selection, scoring, ground truth, the pipeline, the CLI, --all.
+
+The end-to-end tests fly the ``tiny`` preset (2 drones, 2x3 cells, 160x120 pictures) with
+the sweep policy and rebuild it with the defaults (known poses, CPU densification). At
+160x120 the model's median error is about 1.3 cm, so its floor is stated at tau = 10 cm:
+measured F-score 0.91 there (0.69 for the sparse points alone); the floor is 0.8. (The
+640x480 paper-boxes figures are in docs/reconstruct.md.)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from dmarl.cli import app
+from dmarl.config import preset
+from dmarl.core.geometry import Pose
+from dmarl.errors import ReconstructionError
+from dmarl.recon import pairs, scoring, truth
+from dmarl.recon.data import ImageInput, Intrinsics, ReconOptions
+from dmarl.recon.pipeline import choose_modes, reconstruct
+from dmarl.recon.recording import Outputs
+from dmarl.world.render import ViewCache
+from dmarl.world.scene import build_scene
+
+TINY_TAU_M = 0.1
+TINY_FSCORE_FLOOR = 0.8
+
+runner = CliRunner()
+
+
+# ----------------------------------------------------------------------------- pure parts
+
+
+def test_exhaustive_pairs_are_every_pair() -> None:
+    assert pairs.exhaustive_pairs(4) == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+
+
+def test_spatial_pairs_take_nearest_and_skip_opposite_views() -> None:
+    # a row of 10 cameras 1 m apart looking +y, and one far camera looking -y at the same spot
+    centers = np.array([[x, 0.0, 0.0] for x in range(10)] + [[0.5, 0.0, 0.0]])
+    axes = np.array([[0.0, 1.0, 0.0]] * 10 + [[0.0, -1.0, 0.0]])
+    got = pairs.spatial_pairs(centers, axes, neighbors=2, max_angle_deg=90.0)
+    assert all(i < j for i, j in got)
+    assert len(got) <= 11 * 2
+    assert (4, 5) in got and (5, 6) in got and (3, 5) not in got and (0, 9) not in got
+    assert not any(10 in p for p in got), "a camera looking the other way is never paired"
+    assert len(pairs.spatial_pairs(centers, axes, neighbors=2)) > len(got)
+
+
+def test_sequential_pairs_stay_within_a_drone_in_time_order() -> None:
+    groups = ["a", "b", "a", "b", "a"]
+    times = [0, 0, 2, 1, 1]
+    got = pairs.sequential_pairs(groups, times, overlap=1)
+    # drone a in time order: 0 (t0), 4 (t1), 2 (t2); drone b: 1, 3
+    assert got == [(0, 4), (1, 3), (2, 4)]
+
+
+def test_nearest_within_equals_brute_force() -> None:
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-1, 1, size=(300, 3))
+    r = rng.uniform(-1, 1, size=(200, 3))
+    d, i = scoring.nearest_within(q, r, 0.3)
+    full = np.linalg.norm(q[:, None] - r[None], axis=2)
+    best = full.min(1)
+    near = best < 0.3
+    np.testing.assert_allclose(d[near], best[near])
+    np.testing.assert_array_equal(i[near], full.argmin(1)[near])
+    assert np.all(np.isinf(d[~near])) and np.all(i[~near] == -1)
+
+
+def test_umeyama_recovers_a_similarity() -> None:
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(20, 3))
+    q = rng.normal(size=4)
+    rot = Pose.from_quat_xyzw(q, np.zeros(3)).rotation
+    dst = 2.5 * src @ rot.T + np.array([1.0, -2.0, 0.5])
+    sim = scoring.umeyama(src, dst)
+    assert sim.scale == pytest.approx(2.5)
+    np.testing.assert_allclose(sim.apply(src), dst, atol=1e-9)
+    err, _ = scoring.center_error(src, dst)
+    assert err.median_m < 1e-9
+    with pytest.raises(ValueError, match="collinear"):
+        scoring.umeyama(np.outer(np.arange(5.0), [1.0, 0.0, 0.0]), np.outer(np.arange(5.0), [0.0, 1.0, 0.0]))
+
+
+def test_score_cloud_perfect_and_shifted() -> None:
+    g = np.linspace(0, 1, 51)
+    yy, zz = np.meshgrid(g, g)
+    samples = np.stack([np.zeros(yy.size), yy.ravel(), zz.ravel()], axis=1)
+    labels = np.array(["+x"] * len(samples))
+    perfect = scoring.score_cloud(samples, np.zeros(len(samples)), samples, labels, 0.02)
+    assert perfect.fscore == pytest.approx(1.0) and perfect.accuracy_m == 0.0
+    half = samples[samples[:, 1] <= 0.5]
+    s = scoring.score_cloud(half, np.zeros(len(half)), samples, labels, 0.02)
+    assert s.precision == 1.0 and 0.5 < s.completeness < 0.56
+    shifted = samples + np.array([0.05, 0.0, 0.0])
+    bad = scoring.score_cloud(
+        shifted, np.full(len(samples), 0.05), samples, labels, 0.02, assign_radius_m=0.1
+    )
+    assert bad.precision == 0.0 and bad.completeness == 0.0 and bad.fscore == 0.0
+    assert bad.faces["+x"].accuracy_m == pytest.approx(0.05)
+
+
+def test_seen_reference_is_the_flown_side_only() -> None:
+    cfg = preset("tiny")
+    scene = build_scene(cfg)
+    cache = ViewCache(cfg, scene)
+    poses = [cache.pose("+x", (r, c)) for r in range(cfg.grid.rows) for c in range(cfg.grid.cols)]
+    cam = cfg.camera
+    k = Intrinsics(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    ref = truth.seen_reference(scene, poses, k, 0.02)
+    labels = set(ref.labels.tolist())
+    assert "+x" in labels
+    assert labels <= {"+x", "top", "+y", "-y"}, "the far side is never seen from +x"
+    assert "-x" not in labels and "ground" not in labels
+    # everything seen lies on the true surface
+    assert scene.distance_to_surface(ref.samples).max() < 1e-9
+
+
+def _image(name: str, pose: Pose | None) -> ImageInput:
+    return ImageInput(name=name, rgb=np.zeros((4, 4, 3), dtype=np.uint8), pose=pose)
+
+
+def test_choose_modes_prefers_known_poses_and_explains() -> None:
+    pose = Pose(np.eye(3), np.zeros(3))
+    with_poses = [_image(f"{i}.png", pose) for i in range(5)]
+    p, q, why = choose_modes(with_poses, ReconOptions())
+    assert (p, q) == ("known", "exhaustive") and "poses known" in why
+    many = [_image(f"{i}.png", pose) for i in range(100)]
+    assert choose_modes(many, ReconOptions())[1] == "spatial"
+    no_pose = [_image(f"{i}.png", None) for i in range(100)]
+    assert choose_modes(no_pose, ReconOptions())[:2] == ("free", "sequential")
+    with pytest.raises(ReconstructionError, match="--poses known needs every picture's pose"):
+        choose_modes(no_pose, ReconOptions(poses="known"))
+    with pytest.raises(ReconstructionError, match="--pairs spatial needs recorded positions"):
+        choose_modes(no_pose, ReconOptions(pairs="spatial"))
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+def _fly(tmp: Path, name: str, extra: list[str]) -> Path:
+    out = tmp / f"{name}.mcap"
+    result = runner.invoke(app, ["fly", *extra, "--policy", "sweep", "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny_rec(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, object]]:
+    folder = tmp_path_factory.mktemp("recs")
+    rec = _fly(folder, "tiny", ["--preset", "tiny"])
+    result = runner.invoke(app, ["reconstruct", str(rec), "--tau", str(TINY_TAU_M), "--json"])
+    assert result.exit_code == 0, result.output
+    return rec, json.loads(result.output)
+
+
+def test_tiny_recording_reconstructs_every_picture(tiny_rec: tuple[Path, dict[str, object]]) -> None:
+    rec, s = tiny_rec
+    assert s["pictures"] == s["registered"] == 12
+    assert s["poses"] == "known" and s["connected"] is True
+    assert isinstance(s["points"], int) and s["points"] > 100
+    assert isinstance(s["fscore"], float) and s["fscore"] >= TINY_FSCORE_FLOOR
+    for key in ("completeness", "accuracy_m", "mean_reprojection_error_px", "mean_track_length", "seconds"):
+        assert key in s
+    assert set(s["seconds"]) >= {"extract", "match", "map"}  # type: ignore[call-overload]
+    out = Outputs.beside(rec)
+    assert (out.project / "sparse" / "0" / "points3D.bin").is_file()
+    assert (out.project / "database.db").is_file() and len(list((out.project / "images").iterdir())) == 12
+    assert json.loads(out.summary.read_text())["points"] == s["points"]
+    from dmarl.recon.ply import read_ply
+
+    xyz, rgb = read_ply(out.ply)
+    assert len(xyz) == s["cloud_points"] and rgb.dtype == np.uint8
+    assert s["dense"] == "cpu" and s["cloud_points"] == s["points"] + s["dense_points"]
+
+
+def test_all_skips_up_to_date_models(tiny_rec: tuple[Path, dict[str, object]]) -> None:
+    from dmarl.recon.batch import rebuild_all
+
+    rec, s = tiny_rec
+    opts = ReconOptions()
+    rows = rebuild_all(rec.parent, options=opts, tau_m=TINY_TAU_M)
+    assert [(Path(r.recording).name, r.status) for r in rows] == [("tiny.mcap", "up-to-date")]
+    assert rows[0].points == s["points"]
+    st = rec.stat()
+    os.utime(rec, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # touched, same bytes
+    assert rebuild_all(rec.parent, options=opts, tau_m=TINY_TAU_M)[0].status == "up-to-date"
+    result = runner.invoke(app, ["reconstruct", str(rec.parent), "--all", "--tau", str(TINY_TAU_M)])
+    assert result.exit_code == 0, result.output
+    assert "up-to-date" in result.output and "tiny.mcap" in result.output
+
+
+def test_featureless_scene_gives_a_clear_error(tmp_path: Path) -> None:
+    cfg = preset("tiny")
+    toml = tmp_path / "flat.toml"
+    toml.write_text('preset = "tiny"\n[scene]\nfeatureless = true\n')
+    rec = _fly(tmp_path, "flat", ["--config", str(toml)])
+    with pytest.raises(ReconstructionError, match=r"no usable pictures.*featureless"):
+        from dmarl.recon.recording import rebuild_recording
+
+        rebuild_recording(rec)
+    assert cfg.scene.featureless is False
+
+
+def test_cli_prints_one_line_for_a_recording_without_pictures(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dmarl.cli import main
+    from dmarl.learning.policies import load_policy
+    from dmarl.log.mcap_io import RecordingWriter
+    from dmarl.mission import recording_metadata
+
+    cfg = preset("tiny")
+    rec = tmp_path / "empty.mcap"
+    with RecordingWriter(rec, recording_metadata(cfg, load_policy("sweep", cfg))):
+        pass
+    monkeypatch.setattr(sys, "argv", ["dmarl", "reconstruct", str(rec)])
+    with pytest.raises(SystemExit) as exc:
+        main()
+    assert exc.value.code == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "holds no pictures" in err and "Traceback" not in err
+
+
+def test_folder_without_all_and_bad_mode_are_refused(tmp_path: Path) -> None:
+    r = runner.invoke(app, ["reconstruct", str(tmp_path)])
+    assert isinstance(r.exception, ReconstructionError) and "add --all" in str(r.exception)
+    r = runner.invoke(app, ["reconstruct", str(tmp_path / "x.mcap"), "--poses", "guess"])
+    assert isinstance(r.exception, ReconstructionError) and "bad --poses" in str(r.exception)
+    r = runner.invoke(app, ["reconstruct", str(tmp_path), "--all"])
+    assert isinstance(r.exception, ReconstructionError) and "no .mcap recordings" in str(r.exception)
+
+
+def test_free_poses_align_to_the_recorded_centres(tmp_path: Path) -> None:
+    # one face of the tiny scene, rendered directly: incremental SfM, then Umeyama alignment
+    cfg = preset("tiny")
+    scene = build_scene(cfg)
+    cache = ViewCache(cfg, scene)
+    images = []
+    for r in range(cfg.grid.rows):
+        for c in range(cfg.grid.cols):
+            img, pose = cache.get("+x", (r, c))
+            images.append(
+                ImageInput(name=f"{r}{c}.png", rgb=np.array(img), pose=pose, face="+x", cell=(r, c))
+            )
+    cam = cfg.camera
+    k = Intrinsics(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    res = reconstruct(images, k, tmp_path / "free", ReconOptions(poses="free", dense="off"))
+    assert res.poses == "free" and res.models >= 1 and res.aligned
+    assert res.center_errors and res.center_errors[0]["median_m"] < 0.05
+
+
+def test_depth_prior_is_exact_on_a_plane_and_voxels_merge() -> None:
+    from dmarl.recon import mvs
+
+    rng = np.random.default_rng(3)
+    uv = rng.uniform(0, 100, size=(400, 2))
+    inv_z = 0.3 + 0.002 * uv[:, 0] - 0.001 * uv[:, 1]  # a plane: 1/z affine in (u, v)
+    rows, cols = np.arange(1, 100, 3), np.arange(1, 100, 3)
+    got = mvs.prior_inverse_depth(uv, inv_z, rows, cols, max_edge=40.0)
+    cc, rr = np.meshgrid(cols + 0.5, rows + 0.5)
+    want = 0.3 + 0.002 * cc - 0.001 * rr
+    inside = np.isfinite(got)
+    assert inside.mean() > 0.8
+    np.testing.assert_allclose(got[inside], want[inside], atol=1e-9)
+    assert np.all(np.isnan(mvs.prior_inverse_depth(uv, inv_z, rows, cols, max_edge=1.0)))
+    xyz, rgb = mvs.merge_voxels(
+        np.array([[0.001, 0.001, 0.001], [0.003, 0.003, 0.003], [0.5, 0.5, 0.5]]),
+        np.array([[0, 0, 0], [100, 100, 100], [7, 7, 7]], dtype=np.uint8),
+        0.01,
+    )
+    assert len(xyz) == 2
+    np.testing.assert_allclose(xyz[0], [0.002, 0.002, 0.002])
+    assert rgb[0].tolist() == [50, 50, 50]

@@ -1,0 +1,221 @@
+"""Benchmark of `dmarl reconstruct`: what a mission's pictures are worth as a 3D model.
+
+On one simulated scene (same config and seed for every run):
+
+1. **policies**: a sweep of every cell, the random policy and the trained policy
+   (``default``: the shipped checkpoint, or sweep where none ships) each fly one recorded
+   episode; each recording is rebuilt with known poses: pictures, registered, points,
+   F-score / completeness / precision at tau, seconds.
+2. **poses**: the sweep recording rebuilt with known poses, free poses (incremental) and free
+   poses (global): time, models (one connected model?), camera-centre error after
+   similarity alignment, F-score.
+3. **joining faces**: free poses on the sweep pictures plus ``--transitions`` viewpoints on
+   the arc around each corner between flown faces (world.corner_transition_poses),
+   rendered by the simulator: does SfM now make one connected model?
+4. **pairing** (``--pairs-preset``, default house): the sweep recording of that preset
+   rebuilt with exhaustive and with spatial pairing: matching time, pairs, F-score.
+
+Recordings go through the real writer and reader. Run:
+``.venv/bin/python tools/bench_recon.py [--preset paper-boxes] [--out bench.json]``.
+Timings are wall-clock on whatever the machine is doing; user CPU seconds are printed too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dmarl.config import MissionConfig, preset
+from dmarl.learning.policies import load_policy
+from dmarl.log.mcap_io import RecordingWriter
+from dmarl.mission import Mission, recording_metadata
+from dmarl.recon.data import ImageInput, PairMode, ReconOptions
+from dmarl.recon.pipeline import reconstruct
+from dmarl.recon.recording import load_pictures, rebuild_recording, score_result
+from dmarl.world.render import Renderer
+from dmarl.world.scene import build_scene
+from dmarl.world.viewpoints import corner_transition_poses
+
+
+def cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    c = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime + c.ru_utime + c.ru_stime
+
+
+def fly(cfg: MissionConfig, policy: str, path: Path) -> str:
+    pol = load_policy(policy, cfg, seed=cfg.seed)
+    attachments = (
+        [] if pol.checkpoint is None else [("policy.safetensors", "application/octet-stream", pol.checkpoint)]
+    )
+    with RecordingWriter(path, recording_metadata(cfg, pol), attachments) as writer:
+        Mission(cfg, pol, sink=writer).run(1)
+    return pol.name
+
+
+def row(summary: dict[str, Any]) -> dict[str, Any]:
+    keys = (
+        "captures",
+        "pictures",
+        "registered",
+        "points",
+        "fscore",
+        "completeness",
+        "precision",
+        "accuracy_m",
+    )
+    out = {k: summary.get(k) for k in keys}
+    out.update(
+        poses=summary["poses"],
+        pairs=summary["pairs"],
+        models=summary["models"],
+        connected=summary["connected"],
+        pairs_matched=summary["pairs_matched"],
+        seconds=summary["seconds"],
+        center_error=summary.get("camera_center_error"),
+    )
+    return out
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def bench_policies(cfg: MissionConfig, tmp: Path, tau: float) -> tuple[dict[str, Any], Path]:
+    out: dict[str, Any] = {}
+    sweep_path = tmp / "sweep.mcap"
+    for policy in ("sweep", "random", "default"):
+        path = tmp / f"{policy}.mcap"
+        name = fly(cfg, policy, path)
+        t0 = time.perf_counter()
+        s = rebuild_recording(path, tmp / "models", ReconOptions(poses="known"), tau)
+        out[policy] = {"policy": name, **row(s), "wall_s": round(time.perf_counter() - t0, 2)}
+        log(f"policy {policy:8s} ({name}): {json.dumps(out[policy])}")
+    return out, sweep_path
+
+
+def bench_poses(sweep: Path, tmp: Path, tau: float) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for label, opts in (
+        ("known-sparse", ReconOptions(poses="known", dense="off")),
+        ("known-cpu-dense", ReconOptions(poses="known", dense="cpu")),
+        ("free-incremental", ReconOptions(poses="free", mapper="incremental", dense="off")),
+        ("free-global", ReconOptions(poses="free", mapper="global", dense="off")),
+    ):
+        c0, t0 = cpu_s(), time.perf_counter()
+        s = rebuild_recording(sweep, tmp / f"poses-{label}", opts, tau)
+        out[label] = {**row(s), "wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(cpu_s() - c0, 2)}
+        log(f"poses {label:17s}: {json.dumps(out[label])}")
+    return out
+
+
+def bench_transitions(cfg: MissionConfig, sweep: Path, tmp: Path, tau: float, n: int) -> dict[str, Any]:
+    pics = load_pictures(sweep)
+    scene = build_scene(cfg)
+    renderer = Renderer(scene, cfg.camera)
+    faces = sorted({d.face for d in cfg.drones})
+    extra: list[ImageInput] = []
+    corners = [(a, b) for i, a in enumerate(faces) for b in faces[i + 1 :] if a[1] != b[1]]
+    for a, b in corners:
+        for k, pose in enumerate(corner_transition_poses(cfg, scene, a, b, n)):
+            name = f"{len(pics.images) + len(extra):04d}_corner_{a[1]}{b[1]}_{k}.png"
+            extra.append(ImageInput(name=name, rgb=renderer.render(pose), pose=pose, face="", drone="corner"))
+    pics.images = pics.images + extra
+    t0 = time.perf_counter()
+    res = reconstruct(
+        pics.images, pics.intrinsics, tmp / "transitions", ReconOptions(poses="free", dense="off")
+    )
+    scored = score_result(pics, res, tau)
+    out = {
+        "corners": [f"{a}|{b}" for a, b in corners],
+        "transition_views_per_corner": n,
+        "pictures": res.pictures,
+        "registered": res.registered,
+        "models": res.models,
+        "model_sizes": res.model_sizes,
+        "connected": res.connected,
+        "center_error": res.center_errors,
+        "fscore": scored.get("fscore"),
+        "seconds": {k: round(v, 2) for k, v in res.seconds.items()},
+        "wall_s": round(time.perf_counter() - t0, 2),
+    }
+    log(f"free poses + {n} corner views: {json.dumps(out)}")
+    return out
+
+
+def bench_pairing(preset_name: str, tmp: Path, tau: float, seed: int) -> dict[str, Any]:
+    cfg = preset(preset_name).replace(seed=seed)
+    path = tmp / f"{preset_name}-sweep.mcap"
+    fly(cfg, "sweep", path)
+    out: dict[str, Any] = {}
+    modes: tuple[PairMode, ...] = ("spatial", "exhaustive")
+    for mode in modes:
+        c0, t0 = cpu_s(), time.perf_counter()
+        s = rebuild_recording(
+            path, tmp / f"pairs-{mode}", ReconOptions(poses="known", pairs=mode, dense="off"), tau
+        )
+        out[mode] = {**row(s), "wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(cpu_s() - c0, 2)}
+        log(f"{preset_name} pairs {mode:10s}: {json.dumps(out[mode])}")
+    ex, sp = out["exhaustive"]["seconds"]["match"], out["spatial"]["seconds"]["match"]
+    out["match_speedup"] = round(ex / sp, 2) if sp > 0 else None
+    fs_ex, fs_sp = out["exhaustive"]["fscore"], out["spatial"]["fscore"]
+    out["fscore_change"] = None if fs_ex is None or fs_sp is None else round(fs_sp - fs_ex, 4)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="paper-boxes")
+    ap.add_argument("--pairs-preset", default="house", help="preset of the pairing comparison ('' to skip)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tau", type=float, default=0.02)
+    ap.add_argument(
+        "--transitions", type=int, default=5, help="corner views per pair of adjacent flown faces"
+    )
+    ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    ap.add_argument("--keep", type=Path, default=None, help="keep recordings and models in this folder")
+    ap.add_argument(
+        "--sections",
+        default="policies,poses,transitions,pairing",
+        help="comma-separated sections to run",
+    )
+    args = ap.parse_args()
+    cfg = preset(args.preset).replace(seed=args.seed)
+    results: dict[str, Any] = {"preset": args.preset, "seed": args.seed, "tau_m": args.tau}
+    sections = set(args.sections.split(","))
+    with tempfile.TemporaryDirectory() as td:
+        tmp = args.keep if args.keep is not None else Path(td)
+        tmp.mkdir(parents=True, exist_ok=True)
+        sweep = tmp / "sweep.mcap"
+        if "policies" in sections:
+            results["policies"], sweep = bench_policies(cfg, tmp, args.tau)
+        elif sections & {"poses", "transitions"}:
+            sweep.unlink(missing_ok=True)
+            fly(cfg, "sweep", sweep)
+        if "poses" in sections:
+            results["poses"] = bench_poses(sweep, tmp, args.tau)
+        if "transitions" in sections:
+            results["transitions"] = bench_transitions(cfg, sweep, tmp, args.tau, args.transitions)
+        if "pairing" in sections and args.pairs_preset:
+            results["pairing"] = {
+                "preset": args.pairs_preset,
+                **bench_pairing(args.pairs_preset, tmp, args.tau, args.seed),
+            }
+    text = json.dumps(
+        results, indent=2, default=lambda o: o.tolist() if isinstance(o, np.ndarray) else str(o)
+    )
+    if args.out is not None:
+        args.out.write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
