@@ -44,9 +44,13 @@ for _module in (fly, learn, replay, recon):
 
 
 def main() -> None:
-    """Console entry point: DmarlError -> one line, exit 1; Ctrl-C -> exit 130."""
+    """Console entry point: DmarlError -> one line, exit 1; Ctrl-C -> exit 130.
+
+    Typer's standalone mode prints usage errors itself and turns ``typer.Exit(code)`` into
+    the process's exit code; a DmarlError passes through it to here.
+    """
     try:
-        app(standalone_mode=False)
+        app()
     except DmarlError as e:
         typer.echo(f"error: {e}", err=True)
         sys.exit(1)

@@ -134,3 +134,21 @@ def test_sigkill_loses_at_most_the_step_in_flight(tmp_path: Path) -> None:
     steps_kept = [(e["episode"], e["step"]) for e in got if e["type"] == "Step"]
     assert len(steps_kept) > 20
     assert steps_kept.count(steps_kept[-1]) == steps_full.count(steps_kept[-1])
+
+
+def test_usage_errors_and_failed_checks_exit_non_zero_without_a_traceback(tmp_path: Path) -> None:
+    proc = dmarl("fly", "--bogus", check=False)
+    assert proc.returncode == 2 and "No such option" in proc.stderr and "Traceback" not in proc.stderr
+    proc = dmarl("inspect", check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    (tmp_path / "x.mcap").write_text("hello, not a recording")
+    proc = dmarl("doctor", str(tmp_path / "x.mcap"), check=False)
+    assert proc.returncode == 1 and "1 problem" in proc.stdout
+
+
+def test_view_without_a_display_says_what_to_do_instead_of_hanging(monkeypatch: pytest.MonkeyPatch) -> None:
+    for var in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(var, raising=False)
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+    proc = dmarl("view", str(golden), check=False)
+    assert proc.returncode == 1 and "--save" in proc.stderr and "Traceback" not in proc.stderr

@@ -29,6 +29,7 @@ Imports: numpy, rerun, dmarl.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -516,7 +517,10 @@ class LiveViewer:
             if save is not None:
                 self.stream.save(save, default_blueprint=bp)
             elif spawn:
+                require_display()
                 rr.spawn(executable_path=viewer_executable(), default_blueprint=bp, recording=self.stream)
+        except DmarlError:
+            raise
         except Exception as e:  # rerun raises its own kinds for unwritable paths, missing viewer
             target = save if save is not None else "the Rerun viewer"
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
@@ -564,6 +568,18 @@ def _run(recording: Path, save: Path | None, on_event: Callable[[ev.Event], None
 def write_rrd(recording: Path, out: Path, on_event: Callable[[ev.Event], None] | None = None) -> ViewResult:
     """Write the Rerun review of ``recording`` to ``out`` (headless), with its blueprint."""
     return _run(Path(recording), Path(out), on_event)
+
+
+def require_display() -> None:
+    """Refuse to spawn the native viewer where it cannot open a window: without a display
+    the spawned viewer never binds its port and the SDK waits for it forever."""
+    if sys.platform.startswith("linux") and not any(
+        os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")
+    ):
+        raise DmarlError(
+            "no display to open the Rerun viewer on (DISPLAY is not set): use --save FILE.rrd "
+            "and open it with `rerun FILE.rrd` on a machine with a screen"
+        )
 
 
 def spawn_viewer(recording: Path, on_event: Callable[[ev.Event], None] | None = None) -> ViewResult:
