@@ -13,6 +13,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -154,7 +155,7 @@ def _fly(tmp: Path, name: str, extra: list[str]) -> Path:
 
 
 @pytest.fixture(scope="module")
-def tiny_rec(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, object]]:
+def tiny_rec(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     folder = tmp_path_factory.mktemp("recs")
     rec = _fly(folder, "tiny", ["--preset", "tiny"])
     result = runner.invoke(app, ["reconstruct", str(rec), "--tau", str(TINY_TAU_M), "--json"])
@@ -162,7 +163,7 @@ def tiny_rec(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, 
     return rec, json.loads(result.output)
 
 
-def test_tiny_recording_reconstructs_every_picture(tiny_rec: tuple[Path, dict[str, object]]) -> None:
+def test_tiny_recording_reconstructs_every_picture(tiny_rec: tuple[Path, dict[str, Any]]) -> None:
     rec, s = tiny_rec
     assert s["pictures"] == s["registered"] == 12
     assert s["poses"] == "known" and s["connected"] is True
@@ -170,7 +171,7 @@ def test_tiny_recording_reconstructs_every_picture(tiny_rec: tuple[Path, dict[st
     assert isinstance(s["fscore"], float) and s["fscore"] >= TINY_FSCORE_FLOOR
     for key in ("completeness", "accuracy_m", "mean_reprojection_error_px", "mean_track_length", "seconds"):
         assert key in s
-    assert set(s["seconds"]) >= {"extract", "match", "map"}  # type: ignore[call-overload]
+    assert set(s["seconds"]) >= {"extract", "match", "map"}
     out = Outputs.beside(rec)
     assert (out.project / "sparse" / "0" / "points3D.bin").is_file()
     assert (out.project / "database.db").is_file() and len(list((out.project / "images").iterdir())) == 12
@@ -182,7 +183,7 @@ def test_tiny_recording_reconstructs_every_picture(tiny_rec: tuple[Path, dict[st
     assert s["dense"] == "cpu" and s["cloud_points"] == s["points"] + s["dense_points"]
 
 
-def test_all_skips_up_to_date_models(tiny_rec: tuple[Path, dict[str, object]]) -> None:
+def test_all_skips_up_to_date_models(tiny_rec: tuple[Path, dict[str, Any]]) -> None:
     from dmarl.recon.batch import rebuild_all
 
     rec, s = tiny_rec
@@ -196,6 +197,22 @@ def test_all_skips_up_to_date_models(tiny_rec: tuple[Path, dict[str, object]]) -
     result = runner.invoke(app, ["reconstruct", str(rec.parent), "--all", "--tau", str(TINY_TAU_M)])
     assert result.exit_code == 0, result.output
     assert "up-to-date" in result.output and "tiny.mcap" in result.output
+
+
+@pytest.mark.slow
+def test_all_builds_in_parallel_worker_processes(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    from dmarl.recon.batch import rebuild_all
+
+    rec, s = tiny_rec
+    for name in ("a.mcap", "b.mcap"):
+        (tmp_path / name).write_bytes(rec.read_bytes())
+    (tmp_path / "notes.txt").write_text("not a recording")
+    rows = rebuild_all(tmp_path, options=ReconOptions(), tau_m=TINY_TAU_M, jobs=2)
+    assert [(Path(r.recording).name, r.status) for r in rows] == [("a.mcap", "built"), ("b.mcap", "built")]
+    assert all(r.registered == 12 and r.points == s["points"] for r in rows)
+    assert (tmp_path / "a.ply").is_file() and (tmp_path / "b.colmap" / "sparse" / "0").is_dir()
 
 
 def test_featureless_scene_gives_a_clear_error(tmp_path: Path) -> None:

@@ -80,6 +80,7 @@ def row(summary: dict[str, Any]) -> dict[str, Any]:
         connected=summary["connected"],
         pairs_matched=summary["pairs_matched"],
         seconds=summary["seconds"],
+        cpu_seconds=summary.get("cpu_seconds"),
         center_error=summary.get("camera_center_error"),
     )
     return out
@@ -159,13 +160,13 @@ def bench_pairing(preset_name: str, tmp: Path, tau: float, seed: int) -> dict[st
     modes: tuple[PairMode, ...] = ("spatial", "exhaustive")
     for mode in modes:
         c0, t0 = cpu_s(), time.perf_counter()
-        s = rebuild_recording(
-            path, tmp / f"pairs-{mode}", ReconOptions(poses="known", pairs=mode, dense="off"), tau
-        )
+        s = rebuild_recording(path, tmp / f"pairs-{mode}", ReconOptions(poses="known", pairs=mode), tau)
         out[mode] = {**row(s), "wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(cpu_s() - c0, 2)}
         log(f"{preset_name} pairs {mode:10s}: {json.dumps(out[mode])}")
     ex, sp = out["exhaustive"]["seconds"]["match"], out["spatial"]["seconds"]["match"]
     out["match_speedup"] = round(ex / sp, 2) if sp > 0 else None
+    ex_c, sp_c = out["exhaustive"]["cpu_seconds"]["match"], out["spatial"]["cpu_seconds"]["match"]
+    out["match_cpu_speedup"] = round(ex_c / sp_c, 2) if sp_c > 0 else None
     fs_ex, fs_sp = out["exhaustive"]["fscore"], out["spatial"]["fscore"]
     out["fscore_change"] = None if fs_ex is None or fs_sp is None else round(fs_sp - fs_ex, 4)
     return out

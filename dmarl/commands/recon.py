@@ -26,9 +26,7 @@ _STAGE_TEXT = {
     "densify": "densifying on the CPU",
     "score": "scoring against the true scene",
 }
-CPU_DENSE_NOTE = (
-    "pycolmap has no CUDA here: no patch-match stereo; the known-pose model was densified on the CPU"
-)
+CPU_DENSE_NOTE = "pycolmap has no CUDA here: no patch-match stereo; the model was densified on the CPU"
 
 
 def reconstruct(
@@ -55,7 +53,7 @@ def reconstruct(
     ] = "process",
     dense: Annotated[
         str,
-        typer.Option(help="auto (CUDA patch-match, else CPU for known poses), cuda, cpu or off."),
+        typer.Option(help="auto (CUDA patch-match, else the CPU densifier), cuda, cpu or off."),
     ] = "auto",
     seed: Annotated[int, typer.Option(help="Seed of COLMAP's RANSAC and mapper.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
@@ -151,6 +149,8 @@ def _print_summary(s: dict[str, Any]) -> None:
         )
     secs = ", ".join(f"{k} {v:.1f}" for k, v in s["seconds"].items())
     con.print(f"  seconds: {secs}")
+    cpu = ", ".join(f"{k} {v:.1f}" for k, v in (s.get("cpu_seconds") or {}).items())
+    con.print(f"  CPU seconds (all threads): {cpu}")
     score = s.get("score")
     if score:
         t = Table(title=f"scores at tau = {score['tau_m'] * 100:g} cm (true scene)", show_edge=False)
@@ -245,8 +245,8 @@ def _reconstruct_all(
                 con.print(f"  {Path(r.recording).name}: {r.message}")
         if options.dense == "auto" and not colmap.has_cuda():
             con.print(
-                "pycolmap has no CUDA here: known-pose models were densified on the CPU, "
-                "free-pose models are sparse only"
+                "pycolmap has no CUDA here: models in the world frame were densified on the CPU, "
+                "the others are sparse only"
             )
     if any(r.status == "failed" for r in rows):
         raise typer.Exit(code=1)

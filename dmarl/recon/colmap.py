@@ -304,7 +304,10 @@ def read_model(model_dir: Path, name_index: Mapping[str, int]) -> SparseModel:
         mean_track_length=float(rec.compute_mean_track_length()) if n else 0.0,
         observations=int(rec.compute_num_observations()),
     )
-    return SparseModel(stats, xyz, rgb, err, tracks, registered, centers)
+    rotations = np.array(
+        [np.asarray(rec.image(i).cam_from_world().matrix())[:, :3].T for i in reg_ids], dtype=np.float64
+    ).reshape(-1, 3, 3)
+    return SparseModel(stats, xyz, rgb, err, tracks, registered, centers, rotations)
 
 
 def dense(

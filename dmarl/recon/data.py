@@ -106,7 +106,8 @@ class ReconOptions:
     """Threads for COLMAP (-1 = all cores)."""
     dense: DenseMode = "auto"
     """Dense stage: ``auto`` = patch-match stereo where pycolmap has CUDA, else the CPU
-    densifier for known poses (free poses stay sparse); ``cuda``, ``cpu`` or ``off``."""
+    densifier for a model in the world frame (known poses, or free poses aligned to the
+    recorded ones; otherwise sparse only); ``cuda``, ``cpu`` or ``off``."""
     seed: int = 0
     """Seed of COLMAP's RANSAC and mapper (free-pose runs are then repeatable)."""
     verbose: bool = False
@@ -141,6 +142,8 @@ class SparseModel:
     """Indices of the input pictures this model registered."""
     centers: npt.NDArray[np.float64]
     """Camera centres of the registered pictures (len(registered), 3), model frame."""
+    rotations: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    """Camera-to-world rotations of the registered pictures (len(registered), 3, 3), model frame."""
 
 
 @dataclass
@@ -181,6 +184,8 @@ class ReconResult:
     """Camera centres of the registered pictures, in the frame of ``xyz``."""
     aligned: bool = True
     """Whether ``xyz`` is in the world frame (always for known poses)."""
+    cpu_seconds: dict[str, float] = field(default_factory=dict)
+    """Process CPU seconds per stage (all threads; wall ``seconds`` suffer on a busy machine)."""
     center_errors: list[dict[str, Any]] = field(default_factory=list)
     """Free poses: camera-centre error of each model after similarity alignment to the
     recorded centres (see :func:`dmarl.recon.scoring.center_error`)."""
@@ -205,6 +210,7 @@ class ReconResult:
             "aligned": self.aligned,
             "center_error": self.center_errors,
             "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
+            "cpu_seconds": {k: round(v, 3) for k, v in self.cpu_seconds.items()},
             "dense": self.dense,
             "dense_points": self.dense_points,
             "cloud_points": self.cloud_points,

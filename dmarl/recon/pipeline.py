@@ -11,8 +11,9 @@ Stages, each timed (``ReconResult.seconds``) and announced through ``on_stage``:
 5. ``export``: ``<out>/sparse/0`` (COLMAP model; free runs may add ``sparse/1`` ...) and
    the PLY of the points in the world frame;
 6. ``dense`` / ``densify``: patch-match stereo + fusion into ``<out>/dense/fused.ply``
-   where pycolmap has CUDA; without CUDA, known-pose models are densified on the CPU
-   (:mod:`dmarl.recon.mvs`, into ``<out>/dense/cpu_dense.ply``); free-pose models stay
+   where pycolmap has CUDA; without CUDA, a model in the world frame (known poses, or the
+   largest free-pose model aligned to the recorded poses) is densified on the CPU
+   (:mod:`dmarl.recon.mvs`, into ``<out>/dense/cpu_dense.ply``); otherwise the model stays
    sparse and the result says so. The PLY holds the sparse and the dense points.
 
 The output folder is a standard COLMAP project (``database.db``, ``images/``,
@@ -34,7 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from dmarl.core.geometry import intrinsics_matrix
+from dmarl.core.geometry import Pose, intrinsics_matrix
 from dmarl.errors import ReconstructionError
 from dmarl.recon import colmap, mvs
 from dmarl.recon import pairs as pairing
@@ -50,7 +51,7 @@ from dmarl.recon.data import (
     SparseModel,
 )
 from dmarl.recon.ply import write_ply
-from dmarl.recon.scoring import center_error
+from dmarl.recon.scoring import Similarity, center_error
 
 STAGES: tuple[str, ...] = ("write", "extract", "match", "map", "export", "dense", "densify")
 
@@ -152,17 +153,20 @@ def _check_inputs(images: Sequence[ImageInput], intrinsics: Intrinsics) -> None:
 class _Timer:
     def __init__(self, on_stage: StageCallback | None) -> None:
         self.seconds: dict[str, float] = {}
+        self.cpu_seconds: dict[str, float] = {}
+        """Process CPU time per stage (all threads): comparable on a busy machine."""
         self.on_stage = on_stage
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
         if self.on_stage is not None:
             self.on_stage(name)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+            self.cpu_seconds[name] = self.cpu_seconds.get(name, 0.0) + time.process_time() - c0
 
 
 def _cam_from_world(im: ImageInput) -> npt.NDArray[np.float64]:
@@ -272,7 +276,7 @@ def reconstruct(
                     f"the model has no 3D points ({verified} verified pairs): expected pictures that overlap"
                 )
         dense_state, dense_xyz, dense_rgb = _dense(
-            opts, poses, images, model_dirs, models, image_dir, out_dir, intrinsics, timer
+            opts, poses, images, model_dirs, models, image_dir, out_dir, intrinsics, timer, result
         )
         with timer.stage("export"):
             cloud_xyz = np.concatenate([result.xyz, dense_xyz])
@@ -300,6 +304,7 @@ def reconstruct(
         model_sizes=[m.stats.registered for m in models],
         connected=len(models) == 1 and models[0].stats.registered == len(images),
         seconds=timer.seconds,
+        cpu_seconds=timer.cpu_seconds,
         dense=dense_state,
         dense_points=len(dense_xyz),
         cloud_points=len(cloud_xyz),
@@ -322,6 +327,7 @@ def _dense(
     out_dir: Path,
     intrinsics: Intrinsics,
     timer: _Timer,
+    assembled: _Assembled,
 ) -> tuple[str, npt.NDArray[np.float64], npt.NDArray[np.uint8]]:
     """The dense stage: (state, points, colours) to add to the cloud (see the module doc)."""
     empty = (np.zeros((0, 3)), np.zeros((0, 3), dtype=np.uint8))
@@ -330,25 +336,46 @@ def _dense(
         return ("off", *empty)
     if opts.dense == "cuda" and not cuda:
         raise ReconstructionError("--dense cuda: this pycolmap has no CUDA (use --dense auto, cpu or off)")
-    if opts.dense == "cpu" and poses != "known":
-        raise ReconstructionError("--dense cpu densifies known-pose models only: use --poses known")
+    if opts.dense == "cpu" and poses != "known" and assembled.similarity is None:
+        raise ReconstructionError(
+            "--dense cpu needs a model in the world frame: known poses, or free poses aligned to recorded"
+            " ones"
+        )
     if cuda and opts.dense in ("auto", "cuda"):
         with timer.stage("dense"):
             xyz, rgb = colmap.dense(
                 model_dirs[0], image_dir, out_dir / "dense", out_dir / "dense" / "fused.ply"
             )
-        # fused points are in the model's frame: the world frame only with known poses
-        return ("cuda", xyz, rgb) if poses == "known" else ("cuda", *empty)
-    if poses != "known":
+        # fused points are in the model's frame: world with known poses, else via the similarity
+        if poses == "known":
+            return "cuda", xyz, rgb
+        return ("cuda", assembled.similarity.apply(xyz), rgb) if assembled.similarity else ("cuda", *empty)
+    model = models[0]
+    sim = assembled.similarity
+    if poses == "known":
+        used = list(range(len(images)))
+        pose_list = [im.pose for im in images if im.pose is not None]
+        sparse_xyz = model.xyz
+    elif sim is not None:
+        # the largest free-pose model, brought into the world by its similarity
+        used = [int(i) for i in model.registered]
+        pose_list = [
+            Pose(sim.rotation @ r, c) for r, c in zip(model.rotations, sim.apply(model.centers), strict=True)
+        ]
+        sparse_xyz = sim.apply(model.xyz)
+    else:
         return ("sparse-only", *empty)
+    position = {img: n for n, img in enumerate(used)}
+    tracks = [
+        np.array([position[int(i)] for i in t if int(i) in position], dtype=np.int64)
+        for t in model.track_images
+    ]
     with timer.stage("densify"):
-        rgbs = [colmap.read_rgb(image_dir / im.name) for im in images]
+        rgbs = [colmap.read_rgb(image_dir / images[i].name) for i in used]
         grays = [(rgb.astype(np.float32) @ _GREY).astype(np.float32) for rgb in rgbs]
         k = intrinsics_matrix(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
-        model = models[0]
-        pose_list = [im.pose for im in images if im.pose is not None]
         threads = opts.num_threads if opts.num_threads > 0 else (os.cpu_count() or 1)
-        xyz, rgb = mvs.densify(grays, rgbs, pose_list, k, model.xyz, model.track_images, threads=threads)
+        xyz, rgb = mvs.densify(grays, rgbs, pose_list, k, sparse_xyz, tracks, threads=threads)
         (out_dir / "dense").mkdir(exist_ok=True)
         write_ply(out_dir / "dense" / "cpu_dense.ply", xyz, rgb)
     return "cpu", xyz, rgb
@@ -358,7 +385,7 @@ _GREY = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 SPARSE_ONLY_NOTE = (
     "pycolmap has no CUDA here: only the sparse model is built (dense patch-match stereo needs CUDA; "
-    "the CPU densifier needs known poses)"
+    "the CPU densifier needs a model in the world frame)"
 )
 
 
@@ -387,6 +414,8 @@ class _Assembled:
         self.aligned = True
         self.notes: list[str] = []
         self.center_errors: list[dict[str, Any]] = []
+        self.similarity: Similarity | None = None
+        """World-from-model similarity of the largest free-pose model (None if unaligned)."""
 
 
 def _assemble(images: Sequence[ImageInput], models: list[SparseModel], poses: PoseMode) -> _Assembled:
@@ -408,6 +437,8 @@ def _assemble(images: Sequence[ImageInput], models: list[SparseModel], poses: Po
                 sim = None
         if sim is not None:
             placed.append((m, sim.apply(m.xyz), sim.apply(m.centers)))
+            if k == 0:
+                out.similarity = sim
         elif k == 0:
             out.aligned = False
             placed.append((m, m.xyz, m.centers))

@@ -178,8 +178,10 @@ def rebuild_recording(
     if on_stage is not None:
         on_stage("read")
     pics = load_pictures(path)
+    read_s = time.perf_counter() - t0
     outputs = Outputs.beside(path, out_dir)
     result = _run(pics, outputs, opts, on_stage)
+    result.seconds = {"read": read_s, **result.seconds}
     summary: dict[str, Any] = {
         "summary_version": SUMMARY_VERSION,
         "recording": str(path),
