@@ -83,7 +83,8 @@ def replay(
         typer.Option("--verify", help="Recompute rewards, action probabilities and (simulated) pictures."),
     ] = False,
     reward_config: Annotated[
-        Path | None, typer.Option(help="What-if: TOML with a \\[reward] table; returns under it, side by side.")
+        Path | None,
+        typer.Option(help="What-if: TOML with a \\[reward] table; returns under it, side by side."),
     ] = None,
     drone: Annotated[str | None, typer.Option(help="Only this drone.")] = None,
     start: Annotated[
