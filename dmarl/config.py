@@ -394,16 +394,20 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def load_toml(path: Path) -> MissionConfig:
-    """Load a mission TOML file (keys as in ``to_dict``; ``preset`` picks the base)."""
+def read_toml(path: Path, what: str = "config file") -> dict[str, Any]:
+    """The tables of a TOML file; ConfigError naming the file when it is missing or bad."""
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError(f"config file {path} not found") from None
+        raise ConfigError(f"{what} {path} not found") from None
     except OSError as e:
-        raise ConfigError(f"cannot read config file {path}: {e.strerror}") from None
+        raise ConfigError(f"cannot read {what} {path}: {e.strerror}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path} is not valid TOML: {e}") from None
-    return from_dict(data)
+
+
+def load_toml(path: Path) -> MissionConfig:
+    """Load a mission TOML file (keys as in ``to_dict``; ``preset`` picks the base)."""
+    return from_dict(read_toml(path))

@@ -13,12 +13,11 @@ dmarl.errors, dmarl.replay.fold.
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dmarl.config import MissionConfig, RewardConfig, from_dict, to_dict
+from dmarl.config import MissionConfig, RewardConfig, from_dict, read_toml, to_dict
 from dmarl.errors import ConfigError
 from dmarl.replay.fold import EpisodeTotals
 
@@ -49,16 +48,7 @@ def parse_reward_config(
 
 def load_reward_config(path: Path, cfg: MissionConfig) -> RewardConfig:
     """Read a what-if reward config file (see module doc)."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"reward config {path} not found") from None
-    except OSError as e:
-        raise ConfigError(f"cannot read reward config {path}: {e.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path} is not valid TOML: {e}") from None
+    data = read_toml(path, "reward config")
     return parse_reward_config(data, cfg, str(path))
 
 
