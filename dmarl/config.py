@@ -162,9 +162,11 @@ IllegalRule = Literal["stay", "terminate"]
 class RewardConfig:
     max_visit: int = 10
     """A cell visited more than this many times before the move gives reward -1 (paper)."""
-    hamming_threshold: int = 64
+    hamming_threshold: int = 40
     """A descriptor is new when its Hamming distance to every stored one exceeds this
-    (bits of 256); chosen from measured ORB match distances, see docs/features.md."""
+    (bits of 256). 40 separates revisits from fresh pictures best at 10k-100k stored ORB
+    descriptors (measured: tools/measure_threshold.py, docs/features.md); at 64 most
+    never-seen descriptors already have an unrelated stored one within the threshold."""
     existing: ExistingReading = "picture"
     """What |E| in the reward min(1, |N|/|E|) counts: 'picture' = the picture's own
     descriptors (reward = share of the picture that is new; default), 'database' = the

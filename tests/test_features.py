@@ -124,8 +124,10 @@ def test_extract_rejects_bad_images() -> None:
 
 def test_feature_methods() -> None:
     img = photo("astronaut")
-    assert "orb" in cv.available_methods()
+    assert {"orb", "orb-upright"} <= set(cv.available_methods())
     np.testing.assert_array_equal(cv.extract_features(img, 100, "orb")[1], cv.extract_orb(img, 100)[1])
+    up = cv.extract_features(img, 100, "orb-upright")[1]
+    np.testing.assert_array_equal(up, cv.extract_orb(img, 100, upright=True)[1])
     if "brief" in cv.available_methods():  # pragma: no cover - only with opencv-contrib
         _, desc = cv.extract_features(img, 100, "brief")
         assert desc.shape[1] == 32 and len(desc) <= 100

@@ -5,7 +5,8 @@ so). Everything here takes and returns numpy arrays; images are RGB ``uint8`` (H
 everywhere in dmarl, and the RGB <-> BGR swap OpenCV needs happens only inside this module.
 
 - :func:`extract_orb`: ORB = oriented FAST keypoints + rotated BRIEF descriptors, 256 bits
-  (32 bytes) each, the BRIEF family the paper's novelty reward uses.
+  (32 bytes) each, the BRIEF family the paper's novelty reward uses; ``upright=True`` keeps
+  every descriptor at angle 0 (method ``orb-upright``).
 - :func:`extract_brief`: plain (unrotated) BRIEF-32 on the same keypoints; needs
   ``opencv-contrib-python-headless`` (``cv2.xfeatures2d``), which is optional: see
   :func:`available_methods` and :func:`extract_features`.
@@ -32,7 +33,7 @@ U8 = npt.NDArray[np.uint8]
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
 
-FeatureMethod = Literal["orb", "brief"]
+FeatureMethod = Literal["orb", "orb-upright", "brief"]
 
 DESCRIPTOR_BYTES = 32
 """Bytes per descriptor: 256-bit ORB / BRIEF-32."""
@@ -51,17 +52,19 @@ _PNG_IEND = b"IEND\xaeB`\x82"
 
 
 def available_methods() -> tuple[FeatureMethod, ...]:
-    """Feature methods this OpenCV build offers: always ``orb``; ``brief`` with contrib."""
+    """Feature methods this OpenCV build offers: ``orb``, ``orb-upright``; ``brief`` with contrib."""
     xf = getattr(cv2, "xfeatures2d", None)
     if xf is not None and hasattr(xf, "BriefDescriptorExtractor_create"):
-        return ("orb", "brief")
-    return ("orb",)
+        return ("orb", "orb-upright", "brief")
+    return ("orb", "orb-upright")
 
 
 def extract_features(image_rgb: U8, n_features: int, method: FeatureMethod = "orb") -> tuple[F32, U8]:
     """Keypoints and 256-bit descriptors of a picture by the named method (see module doc)."""
     if method == "orb":
         return extract_orb(image_rgb, n_features)
+    if method == "orb-upright":
+        return extract_orb(image_rgb, n_features, upright=True)
     if method == "brief":
         return extract_brief(image_rgb, n_features)
     raise ConfigError(f"unknown feature method {method!r}: expected one of {', '.join(available_methods())}")
@@ -75,7 +78,12 @@ def extract_orb(image_rgb: U8, n_features: int, *, upright: bool = False) -> tup
     0..360, OpenCV's convention); descriptors uint8 (N, 32), one 256-bit ORB descriptor per
     row. ``N <= n_features``, strongest keypoints first (by FAST/Harris response, ties kept in
     OpenCV's order). A featureless picture gives N = 0 with the same shapes. The result is a
-    deterministic function of the pixels and ``n_features``.
+    deterministic function of the pixels, ``n_features`` and ``upright``.
+
+    ``upright=True`` skips ORB's orientation step: the same keypoints, each described at angle
+    0 (ORB's learned BRIEF pattern, unrotated). For cameras that keep their heading, as the
+    drones do, that removes orientation noise: a revisit's true correspondences move from a
+    median of 40 to 24 bits (docs/features.md).
     """
     gray = _to_gray(image_rgb)
     orb = cv2.ORB.create(nfeatures=_check_n_features(n_features))

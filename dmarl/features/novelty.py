@@ -23,8 +23,8 @@ without approximation. Speed comes from four things that cannot change the answe
 A query is only called "seen" with a concrete stored descriptor within the threshold, and
 only called "new" after it was compared with every stored descriptor, so the answer does not
 depend on the block order, the probe, the thread schedule or the backend. Without faiss a
-pure numpy kernel (``np.bitwise_count`` on uint64 words) gives the same answers, 20-60x
-slower (see docs/features.md for measured speeds).
+pure numpy kernel (``np.bitwise_count`` on uint64 words) gives the same answers about 7-10x
+slower (docs/features.md has the measured speeds).
 
 Imports: numpy, faiss (optional), dmarl.errors.
 """
@@ -133,6 +133,8 @@ _POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 _POOLS_LOCK = threading.Lock()
+if hasattr(os, "register_at_fork"):  # a forked child has none of the parent's threads: start afresh
+    os.register_at_fork(after_in_child=_POOLS.clear)
 
 
 def _pool(workers: int) -> ThreadPoolExecutor:
@@ -155,6 +157,9 @@ class DescriptorDatabase:
     strictly greater than this (bits, 0..255). ``backend``: ``"faiss"``, ``"numpy"`` or
     ``"auto"`` (faiss when available); every backend gives the same answers. ``threads``:
     worker threads for large scans (default: the CPUs this process may use, at most 8).
+
+    One owner at a time: the methods are not safe to call concurrently on one database (the
+    mission controller holds it; use :meth:`copy` to hand a snapshot elsewhere).
     """
 
     def __init__(self, threshold: int, *, backend: Backend = "auto", threads: int | None = None) -> None:
