@@ -152,3 +152,12 @@ def test_view_without_a_display_says_what_to_do_instead_of_hanging(monkeypatch: 
     golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
     proc = dmarl("view", str(golden), check=False)
     assert proc.returncode == 1 and "--save" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_real_drones_fly_one_episode_per_mission(tmp_path: Path) -> None:
+    (tmp_path / "real.toml").write_text(
+        'preset = "tiny"\n[[drones]]\nname = "drone_0"\nface = "+x"\nlink = "bebop"\n'
+    )
+    proc = dmarl("fly", "--config", "real.toml", "--episodes", "2", cwd=tmp_path, check=False)
+    assert proc.returncode == 1 and "one episode per mission" in proc.stderr
+    assert not (tmp_path / "recordings").exists()  # refused before anything connected or was written

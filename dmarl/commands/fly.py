@@ -72,6 +72,12 @@ def fly(
     from dmarl.mission import Mission, recording_metadata, summary_dict
 
     cfg = load_config(preset, config, seed)
+    real = [d.name for d in cfg.drones if d.link != "sim"]
+    if real and episodes > 1:
+        raise ConfigError(
+            f"real drones ({', '.join(real)}) fly one episode per mission: run dmarl fly again "
+            "after putting each drone back below its start cell"
+        )
     pol = load_policy(policy, cfg, seed=cfg.seed)
     console = Console(stderr=True)
     if policy == "default" and isinstance(pol, SweepPolicy):
