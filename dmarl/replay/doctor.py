@@ -37,18 +37,11 @@ from typing import Any
 
 from dmarl.errors import DmarlError
 from dmarl.log import events as ev
+from dmarl.log.mcap_io import METADATA_KEYS
 
-REQUIRED_METADATA = (
-    "schema_version",
-    "dmarl_version",
-    "preset",
-    "seed",
-    "config_json",
-    "policy",
-    "policy_sha256",
-    "created_utc",
-)
-"""Metadata keys a recording must have (policy_sha256 may be empty: no checkpoint)."""
+REQUIRED_METADATA = METADATA_KEYS
+"""Metadata keys a recording must have: those the writer records (policy_sha256 may be
+empty: no checkpoint)."""
 POLICY_ATTACHMENT = "policy.safetensors"
 CHECKS = ("file", "metadata", "schemas", "time", "steps", "pictures", "visits", "episodes")
 
