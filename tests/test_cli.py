@@ -161,3 +161,12 @@ def test_real_drones_fly_one_episode_per_mission(tmp_path: Path) -> None:
     proc = dmarl("fly", "--config", "real.toml", "--episodes", "2", cwd=tmp_path, check=False)
     assert proc.returncode == 1 and "one episode per mission" in proc.stderr
     assert not (tmp_path / "recordings").exists()  # refused before anything connected or was written
+
+
+def test_verify_of_a_recording_cut_before_any_step_is_not_reported_ok(tmp_path: Path) -> None:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(golden.read_bytes()[:20_000])  # metadata and attachments, no whole step
+    proc = dmarl("replay", str(cut), "--verify", check=False)
+    assert proc.returncode == 1 and "nothing to verify" in proc.stderr and "incomplete" in proc.stderr
+    assert "Traceback" not in proc.stderr

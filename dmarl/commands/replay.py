@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from dmarl.errors import ConfigError
+from dmarl.errors import ConfigError, RecordingError
 
 if TYPE_CHECKING:
     from dmarl.replay.replayer import ReplayResult
@@ -136,8 +136,16 @@ def replay(
         typer.echo(json.dumps(_result_dict(recording, res, not sel.everything), indent=2))
     else:
         _print(recording, res, not sel.everything)
+    if not rec.complete:
+        typer.echo(
+            f"note: {recording} is incomplete (the mission crashed): only what it holds was replayed; "
+            "`dmarl recover` writes a complete copy",
+            err=True,
+        )
     if res.verify is not None and not res.verify.ok:
         raise typer.Exit(code=1)
+    if res.verify is not None and res.verify.checked["steps"] == 0 and res.verify.checked["pictures"] == 0:
+        raise RecordingError(f"{recording} holds no steps or pictures: there is nothing to verify")
 
 
 def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
