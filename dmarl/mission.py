@@ -22,8 +22,8 @@ import numpy.typing as npt
 from dmarl import __version__
 from dmarl.config import MissionConfig, to_dict
 from dmarl.core import grid
+from dmarl.core.policy import Policy
 from dmarl.env import CaptureInfo, MissionEnv
-from dmarl.learning.policies import Policy
 from dmarl.log import events as ev
 
 STEP_NS = 2_000_000_000

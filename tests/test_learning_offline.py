@@ -15,7 +15,7 @@ import torch
 import typer
 from typer.testing import CliRunner
 
-from dmarl.commands import learn
+from dmarl.commands import evaluate, pretrain, train
 from dmarl.config import preset
 from dmarl.errors import RecordingError
 from dmarl.learning import checkpoint as ck
@@ -57,7 +57,8 @@ def recordings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 def app() -> typer.Typer:
     a = typer.Typer()
-    learn.register(a)
+    for module in (pretrain, train, evaluate):
+        module.register(a)
     return a
 
 

@@ -13,7 +13,8 @@ import torch
 import typer
 from typer.testing import CliRunner
 
-from dmarl.commands import learn
+from dmarl.commands import evaluate as evaluate_cmds
+from dmarl.commands import pretrain, train
 from dmarl.config import MissionConfig, preset
 from dmarl.env import MissionEnv
 from dmarl.learning import checkpoint as ck
@@ -33,7 +34,8 @@ def tiny_env() -> tuple[MissionConfig, MissionEnv]:
 
 def app() -> typer.Typer:
     a = typer.Typer()
-    learn.register(a)
+    for module in (pretrain, train, evaluate_cmds):
+        module.register(a)
     return a
 
 

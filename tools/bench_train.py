@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch
 
-from dmarl.commands.learn import default_max_steps, parse_grid
+from dmarl.commands.common import default_max_steps, parse_grid
 from dmarl.learning.gridworld import GridWorldConfig
 from dmarl.learning.pretrain import PretrainConfig, evaluate_gridworld, pretrain, pretrain_naive
 from dmarl.learning.reinforce import ReinforceConfig

@@ -19,8 +19,8 @@ import numpy as np
 import numpy.typing as npt
 
 from dmarl.config import MissionConfig
+from dmarl.core.policy import Policy
 from dmarl.errors import ConfigError
-from dmarl.learning.policies import Policy
 from dmarl.mission import Mission
 
 Z95 = 1.959963984540054

@@ -10,46 +10,20 @@ Imports: numpy; torch lazily (network policies only).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 from dmarl.config import MissionConfig
 from dmarl.core import grid
+from dmarl.core.policy import ActionChoice, Obs, Policy
 from dmarl.errors import CheckpointError
 
 if TYPE_CHECKING:
     from dmarl.learning.checkpoint import Checkpoint
-
-Obs = npt.NDArray[np.float32]
-
-
-@dataclass(frozen=True)
-class ActionChoice:
-    action: int
-    probs: tuple[float, float, float, float]
-    logp: float
-
-
-class Policy(Protocol):
-    name: str
-    """Name recorded in the recording's metadata (random, sweep, greedy, a checkpoint path)."""
-
-    def reset(self, starts: dict[str, grid.Cell]) -> None:
-        """Called at each episode start with every agent's start cell."""
-
-    def act(self, agent: str, obs: Obs, legal: tuple[bool, ...], rng: np.random.Generator) -> ActionChoice:
-        """Pick the agent's next action."""
-        ...
-
-    @property
-    def checkpoint(self) -> bytes | None:
-        """The checkpoint file's bytes (attached to recordings), or None."""
-        ...
 
 
 def _deterministic(action: int) -> ActionChoice:

@@ -35,7 +35,7 @@ from dmarl.log import events as ev
 from dmarl.replay.fold import Divergence, short
 
 if TYPE_CHECKING:
-    from dmarl.learning.policies import Policy
+    from dmarl.core.policy import Policy
     from dmarl.world.render import ViewCache
 
 POLICY_ATTACHMENT = "policy.safetensors"
