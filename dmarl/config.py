@@ -111,6 +111,10 @@ class SceneConfig:
     """Standard deviation of the per-visit attitude error, degrees."""
     jitter_variants: int = 4
     """Number of distinct jittered renders cached per viewpoint (revisits pick one)."""
+    seed: int | None = None
+    """Seed of the scene itself (textures, the jitter of each variant); None = the
+    mission's ``seed``. Training rollouts keep one scene while every update's missions get
+    their own mission seed, so each such recording still names the scene it was flown in."""
 
     def validate(self) -> None:
         _check(len(self.boxes) >= 1, "scene.boxes", "at least one box")
@@ -125,6 +129,7 @@ class SceneConfig:
         _check(self.texture_px_per_m > 0, "scene.texture_px_per_m", "a positive number")
         _check(self.pose_jitter_m >= 0 and self.pose_jitter_deg >= 0, "scene.pose_jitter_*", ">= 0")
         _check(self.jitter_variants >= 1, "scene.jitter_variants", "an integer >= 1")
+        _check(self.seed is None or self.seed >= 0, "scene.seed", "an integer >= 0 (or absent)")
 
 
 @dataclass(frozen=True)
@@ -240,6 +245,11 @@ class MissionConfig:
     def agents(self) -> tuple[str, ...]:
         return tuple(d.name for d in self.drones)
 
+    @property
+    def scene_seed(self) -> int:
+        """The seed the scene is built from: ``scene.seed``, else the mission's ``seed``."""
+        return self.seed if self.scene.seed is None else self.scene.seed
+
     def replace(self, **changes: Any) -> MissionConfig:
         return dataclasses.replace(self, **changes).validate()
 
@@ -338,7 +348,10 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             raise ConfigError(f"bad value for {key}: expected a list of {len(args)} values")
         return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
     if origin in (typing.Union, types.UnionType):
-        raise ConfigError(f"unsupported config type at {key}")  # pragma: no cover
+        inner = [a for a in get_args(tp) if a is not type(None)]
+        if len(inner) != 1 or len(get_args(tp)) != 2:
+            raise ConfigError(f"unsupported config type at {key}")  # pragma: no cover
+        return None if value is None else _coerce(value, inner[0], key)
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"bad value for {key}: {value!r}; expected true or false")

@@ -56,6 +56,8 @@ class CaptureInfo:
     new_mask: npt.NDArray[np.bool_]
     """(N,) which descriptors were new to the mission database."""
     database_size_before: int
+    jpeg: bytes | None = None
+    """The picture's recorded bytes when the link gave them (else the recorder encodes)."""
 
 
 def _features(image: U8, n_features: int) -> tuple[F32, U8]:
@@ -187,16 +189,20 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
     def _capture(self, agent: str) -> CaptureInfo:
         link = self.links[agent]
         pic = link.capture(self.rng)
-        key = (link.kind, link.face, self.cells[agent], pic.variant)
-        feats = self._feature_cache.get(key) if link.kind == "sim" else None
-        if feats is None:
-            feats = _features(pic.image, self.cfg.episode.n_features)
+        if pic.descriptors is not None and pic.keypoints is not None:
+            feats = (pic.keypoints, pic.descriptors)
+        else:
+            key = (link.kind, link.face, self.cells[agent], pic.variant)
+            cached = self._feature_cache.get(key) if link.kind == "sim" else None
+            feats = cached if cached is not None else _features(pic.image, self.cfg.episode.n_features)
             if link.kind == "sim":
                 self._feature_cache[key] = feats
         kps, desc = feats
         before = len(self.database)
         mask = self.database.check_and_add(desc)
-        return CaptureInfo(pic.image, pic.pose, pic.variant, self.cells[agent], kps, desc, mask, before)
+        return CaptureInfo(
+            pic.image, pic.pose, pic.variant, self.cells[agent], kps, desc, mask, before, jpeg=pic.jpeg
+        )
 
 
 def sim_links(cfg: MissionConfig) -> list[DroneLink]:

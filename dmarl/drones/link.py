@@ -27,6 +27,15 @@ class Picture:
     the commanded viewpoint for a real drone)."""
     variant: int = 0
     """Simulated jitter variant (0 = exact pose; always 0 for real drones)."""
+    keypoints: npt.NDArray[np.float32] | None = None
+    """(N, 4) keypoints already extracted from ``image`` (x, y, size, angle_deg), or None:
+    links that serve known views (a view store, a recording) hand their features over so
+    the controller does not extract them again; real drones leave this None."""
+    descriptors: npt.NDArray[np.uint8] | None = None
+    """(N, 32) descriptors matching ``keypoints``; given together with them."""
+    jpeg: bytes | None = None
+    """The picture as recorded JPEG bytes, when the link already has them (a recording
+    served back keeps its bytes exactly); None = the recorder encodes ``image``."""
 
 
 @dataclass(frozen=True)

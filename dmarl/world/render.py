@@ -324,7 +324,7 @@ class ViewCache:
 
     Variant 0 is the exact viewpoint pose; variants 1 .. ``scene.jitter_variants - 1`` are
     jittered with ``scene.pose_jitter_m`` / ``pose_jitter_deg`` from a generator derived
-    from (seed, face, row, col, variant), so a revisit can show a slightly different picture
+    from (scene seed, face, row, col, variant), so a revisit can show a slightly different picture
     while the mission stays a function of its seed. With no jitter every variant is
     variant 0. Cached pictures are read-only. ``max_items`` bounds memory (least recently
     used renders are dropped and re-rendered identically when asked again); None = no bound.
@@ -366,7 +366,7 @@ class ViewCache:
         exact = viewpoint_pose(self.cfg, self.scene, face, (row, col))
         if variant == 0:
             return exact
-        rng = jitter_rng(self.cfg.seed, face, (row, col), variant)
+        rng = jitter_rng(self.cfg.scene_seed, face, (row, col), variant)
         return jittered_pose(exact, rng, self.cfg.scene.pose_jitter_m, self.cfg.scene.pose_jitter_deg)
 
     def get(self, face: str, cell: tuple[int, int], variant: int = 0) -> tuple[U8, Pose]:

@@ -255,7 +255,7 @@ def _exposed_rects(
 
 
 def build_scene(cfg: MissionConfig) -> Scene:
-    """The scene of a mission; textures depend on ``cfg.scene`` and ``cfg.seed`` only."""
+    """The scene of a mission; textures depend on ``cfg.scene`` and ``cfg.scene_seed`` only."""
     cfg.validate()
     sc = cfg.scene
     centers = np.array([b.center for b in sc.boxes], dtype=np.float64)
@@ -263,4 +263,5 @@ def build_scene(cfg: MissionConfig) -> Scene:
     lo, hi = centers - sizes / 2, centers + sizes / 2
     lo[:, 2] = np.maximum(lo[:, 2], 0.0)  # validate() allows -1e-9 rounding below z = 0
     rlo, rhi, raxis, rlab = _exposed_rects(lo, hi, sc.ground_size_m / 2)
-    return Scene(sc, cfg.seed, lo, hi, build_textures(sc, cfg.seed), rlo, rhi, raxis, rlab)
+    seed = cfg.scene_seed
+    return Scene(sc, seed, lo, hi, build_textures(sc, seed), rlo, rhi, raxis, rlab)
