@@ -12,7 +12,7 @@ import sys
 import typer
 
 from dmarl import __version__
-from dmarl.commands import evaluate, fly, pretrain, recon, replay, train
+from dmarl.commands import cache, evaluate, fly, pretrain, recon, replay, train
 from dmarl.errors import DmarlError
 
 app = typer.Typer(
@@ -39,7 +39,7 @@ def _root(
     """Record, replay and learn from multi-drone scanning missions."""
 
 
-for _module in (fly, pretrain, train, evaluate, replay, recon):
+for _module in (fly, pretrain, train, evaluate, replay, recon, cache):
     _module.register(app)
 
 

@@ -36,6 +36,7 @@ from dmarl.core.geometry import Pose
 from dmarl.core.grid import Cell
 from dmarl.drones.link import DroneLink
 from dmarl.features.novelty import DescriptorDatabase
+from dmarl.features.views import ViewIndex
 
 U8 = npt.NDArray[np.uint8]
 F32 = npt.NDArray[np.float32]
@@ -86,7 +87,8 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
         self._act_space = spaces.Discrete(grid.N_ACTIONS)
         self._feature_cache: dict[tuple[str, str, Cell, int], tuple[F32, U8]] = {}
         self.rng = np.random.default_rng(cfg.seed)
-        self.database = DescriptorDatabase(cfg.reward.hamming_threshold)
+        self.views, self._indexed = _view_index(self.links, cfg.reward.hamming_threshold)
+        self.database = DescriptorDatabase(cfg.reward.hamming_threshold, views=self.views)
         self.visits: dict[str, npt.NDArray[np.int64]] = {}
         self.cells: dict[str, Cell] = {}
         self.steps: dict[str, int] = {}
@@ -107,7 +109,7 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self.agents = list(self.possible_agents)
-        self.database = DescriptorDatabase(self.cfg.reward.hamming_threshold)
+        self.database = DescriptorDatabase(self.cfg.reward.hamming_threshold, views=self.views)
         infos: dict[str, dict[str, Any]] = {}
         for agent in self.agents:
             link = self.links[agent]
@@ -198,38 +200,58 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
             if link.kind == "sim":
                 self._feature_cache[key] = feats
         kps, desc = feats
+        view = None
+        if self.views is not None and pic.view is not None and agent in self._indexed:
+            view = self.views.register(pic.view, desc)
         before = len(self.database)
-        mask = self.database.check_and_add(desc)
+        mask = self.database.check_and_add(desc, view)
         return CaptureInfo(
             pic.image, pic.pose, pic.variant, self.cells[agent], kps, desc, mask, before, jpeg=pic.jpeg
         )
 
 
-def sim_links(cfg: MissionConfig) -> list[DroneLink]:
-    """One link per configured drone: simulated ones share one scene and render cache;
-    ``link = "bebop"`` drones get a Bebop 2 link behind the safety layer (geofence,
-    watchdog, battery and altitude limits; see docs/hardware.md)."""
-    from dmarl.world.render import ViewCache
-    from dmarl.world.scene import build_scene
-    from dmarl.world.viewpoints import viewpoint_pose
+def _view_index(links: dict[str, DroneLink], threshold: int) -> tuple[ViewIndex | None, set[str]]:
+    """The match tables of the links' known views, and the agents whose pictures they cover
+    (links that serve known views share one index; any other picture is scanned)."""
+    index: ViewIndex | None = None
+    agents: set[str] = set()
+    for agent, link in links.items():
+        get = getattr(link, "novelty_index", None)
+        mine = get(threshold) if callable(get) else None
+        if mine is None:
+            continue
+        index = index if index is not None else mine
+        if mine is index:
+            agents.add(agent)
+    return index, agents
 
-    scene = build_scene(cfg)
-    views: ViewCache | None = None
+
+def sim_links(cfg: MissionConfig) -> list[DroneLink]:
+    """One link per configured drone: simulated ones share one view cache (and its view
+    store); ``link = "bebop"`` drones get a Bebop 2 link behind the safety layer (geofence,
+    watchdog, battery and altitude limits; see docs/hardware.md)."""
+    from dmarl.world.viewcache import ViewCache
+
+    views = ViewCache(cfg) if any(d.link != "bebop" for d in cfg.drones) else None
     links: list[DroneLink] = []
     for d in cfg.drones:
         if d.link == "bebop":
             from dmarl.drones.bebop import BebopLink
             from dmarl.drones.safety import SafeLink, SafetyLimits
+            from dmarl.world.scene import build_scene
+            from dmarl.world.viewpoints import viewpoint_pose
 
-            def poses(cell: Cell, _face: str = d.face) -> Pose:
-                return viewpoint_pose(cfg, scene, _face, cell)
+            scene = views.scene if views is not None else build_scene(cfg)
+
+            def poses(cell: Cell, _face: str = d.face, _scene: Any = scene) -> Pose:
+                return viewpoint_pose(cfg, _scene, _face, cell)
 
             bebop = BebopLink(d.name, d.face, cfg.grid, cfg.camera, poses=poses, ip_address=d.ip_address)
             links.append(SafeLink(bebop, cfg.grid, SafetyLimits()))
         else:
             from dmarl.drones.sim import SimLink
 
-            views = views if views is not None else ViewCache(cfg, scene)
+            assert views is not None
             links.append(SimLink(d.name, d.face, cfg.grid, cfg.scene, views))
     return links
 

@@ -34,3 +34,7 @@ class SafetyViolation(LinkError):
 
 class ReconstructionError(DmarlError):
     """A reconstruction could not be built from a recording."""
+
+
+class CacheError(DmarlError):
+    """The view store's folder cannot be used, or a DMARL_CACHE* setting is bad."""

@@ -137,10 +137,10 @@ class Mission:
             self.sink.write(event)
 
     def _jpeg(self, agent: str, cap: CaptureInfo) -> bytes:
-        from dmarl.features import cv
-
         if cap.jpeg is not None:
             return cap.jpeg
+        from dmarl.features import cv
+
         key = (self._faces[agent], cap.cell, cap.variant)
         kind = self.env.links[agent].kind
         data = self._jpeg_cache.get(key) if kind == "sim" else None

@@ -36,6 +36,10 @@ class Picture:
     jpeg: bytes | None = None
     """The picture as recorded JPEG bytes, when the link already has them (a recording
     served back keeps its bytes exactly); None = the recorder encodes ``image``."""
+    view: str | None = None
+    """Identity of a known view (the simulator's view store key): the same identity always
+    comes with the same descriptors, which lets the novelty check use the match tables of
+    known views (``dmarl.features.views``); None for pictures of no known view (real drones)."""
 
 
 @dataclass(frozen=True)

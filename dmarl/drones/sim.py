@@ -1,8 +1,12 @@
-"""The simulated drone link: moves on the grid of one face, pictures from the renderer.
+"""The simulated drone link: moves on the grid of one face, pictures from the view cache.
 
 A revisit picks one of the scene's jitter variants at random (first visits use the exact
 pose, variant 0), so a revisit gives a slightly different picture, as on a real drone.
-Imports: numpy, dmarl.world.
+Every picture comes with what the view cache already holds for its view: features, JPEG
+bytes and its identity as a known view (``Picture.view``), so the controller extracts and
+encodes nothing and the novelty check can use the views' match tables
+(``novelty_index``). Landing writes the match tables computed meanwhile to the view store.
+Imports: numpy, dmarl.world, dmarl.features.views.
 """
 
 from __future__ import annotations
@@ -14,7 +18,8 @@ from dmarl.core import grid
 from dmarl.core.grid import Cell
 from dmarl.drones.link import LinkStatus, Picture
 from dmarl.errors import LinkError
-from dmarl.world.render import ViewCache
+from dmarl.features.views import ViewIndex
+from dmarl.world.viewcache import ViewCache
 
 
 class SimLink:
@@ -54,14 +59,29 @@ class SimLink:
         seen = self.visits.get(self.cell, 0)
         self.visits[self.cell] = seen + 1
         variant = 0 if seen == 0 or self.variants == 1 else int(rng.integers(1, self.variants))
-        image, pose = self.views.get(self.face, self.cell, variant)
-        return Picture(image=image, pose=pose, variant=variant)
+        image, _ = self.views.get(self.face, self.cell, variant)
+        shot = self.views.shot(self.face, self.cell, variant)
+        return Picture(
+            image=image,
+            pose=shot.pose,
+            variant=variant,
+            keypoints=shot.keypoints,
+            descriptors=shot.descriptors,
+            jpeg=shot.jpeg,
+            view=shot.key,
+        )
+
+    def novelty_index(self, threshold: int) -> ViewIndex:
+        """The match tables of this link's views (shared by every link of one view cache)."""
+        return self.views.novelty_index(threshold)
 
     def land(self) -> None:
         self.flying = False
+        self.views.flush()
 
     def status(self) -> LinkStatus:
         return LinkStatus(connected=True, flying=self.flying, battery_pct=100.0, cell=self.cell)
 
     def close(self) -> None:
         self.flying = False
+        self.views.flush()

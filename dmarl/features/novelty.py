@@ -36,18 +36,19 @@ import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from dmarl.errors import ConfigError
 
-_faiss: Any
-try:  # faiss-cpu is a declared dependency, but the numpy kernel keeps dmarl usable without it
-    _faiss = importlib.import_module("faiss")
-except ImportError:  # pragma: no cover - exercised only where faiss is missing
-    _faiss = None
+if TYPE_CHECKING:
+    from dmarl.features.views import ViewIndex
+
+_faiss: Any = None
+"""The faiss module once imported (lazily: importing it costs 0.2 s, and pictures of known
+views never need it)."""
 
 U8 = npt.NDArray[np.uint8]
 BoolArray = npt.NDArray[np.bool_]
@@ -72,6 +73,8 @@ _PROBE = 32
 _PROBE_MIN_BLOCKS = 4
 """Below this many blocks the probe cannot save enough to pay for itself."""
 _MIN_CAPACITY = 1024
+_PAIRS_CELLS = 1 << 20
+"""Distance-matrix cells per block of ``hamming_pairs`` (4 MB of int32: about an L2 cache)."""
 
 
 def faiss_available() -> bool:
@@ -83,7 +86,12 @@ _FAISS_CHECKED: list[bool] = []
 
 
 def _faiss_ok() -> bool:
+    global _faiss
     if not _FAISS_CHECKED:
+        try:  # faiss-cpu is a declared dependency, but the numpy kernel keeps dmarl usable without it
+            _faiss = importlib.import_module("faiss")
+        except ImportError:  # pragma: no cover - exercised only where faiss is missing
+            _faiss = None
         _FAISS_CHECKED.append(_faiss is not None and _faiss_self_check())
     return _FAISS_CHECKED[0]
 
@@ -100,21 +108,28 @@ def _faiss_self_check() -> bool:
     return bool(np.array_equal(got, _numpy_min_distances(a, b)))
 
 
-def _faiss_min_distances(q: U8, block: U8, scratch: I32) -> I32:
+def _faiss_distances(q: U8, block: U8, scratch: I32) -> I32:
+    """The (queries x block) Hamming distance matrix (a view into ``scratch``)."""
     nq, nb = q.shape[0], block.shape[0]
     dis = scratch[: nq * nb].reshape(nq, nb)
     sp = _faiss.swig_ptr
     _faiss.hammings(sp(q), sp(block), nq, nb, DESCRIPTOR_BYTES, sp(dis))
-    out: I32 = dis.min(axis=1)
+    return dis
+
+
+def _faiss_min_distances(q: U8, block: U8, scratch: I32) -> I32:
+    out: I32 = _faiss_distances(q, block, scratch).min(axis=1)
     return out
 
 
-def _numpy_min_distances(q: U8, block: U8) -> I32:
+def _numpy_distances(q: U8, block: U8) -> npt.NDArray[np.uint16]:
+    """The (queries x block) Hamming distance matrix, numpy only."""
     nq, nb = q.shape[0], block.shape[0]
     if not hasattr(np, "bitwise_count"):  # pragma: no cover - numpy < 2.0: a byte lookup table
-        d = _POPCOUNT8[q[:, None, :] ^ block[None, :, :]].sum(axis=2, dtype=np.int32)
-        out_lut: I32 = d.min(axis=1)
-        return out_lut
+        lut: npt.NDArray[np.uint16] = _POPCOUNT8[q[:, None, :] ^ block[None, :, :]].sum(
+            axis=2, dtype=np.uint16
+        )
+        return lut
     # word by word into preallocated (queries x block) arrays: a reduction over a trailing
     # axis of 4 words is several times slower in numpy than four elementwise passes
     q64, b64 = q.view(np.uint64), block.view(np.uint64)
@@ -125,8 +140,34 @@ def _numpy_min_distances(q: U8, block: U8) -> I32:
         np.bitwise_xor(q64[:, w : w + 1], b64[None, :, w], out=xor)
         np.bitwise_count(xor, out=bits)
         np.add(acc, bits, out=acc)
-    out: I32 = acc.min(axis=1).astype(np.int32)
+    return acc
+
+
+def _numpy_min_distances(q: U8, block: U8) -> I32:
+    out: I32 = _numpy_distances(q, block).min(axis=1).astype(np.int32)
     return out
+
+
+def hamming_pairs(q: U8, db: U8, threshold: int, backend: Backend = "auto") -> tuple[I32, I32]:
+    """Every pair ``(i, j)`` with ``d(q[i], db[j]) <= threshold``: (query rows, db rows),
+    int32, ordered by j block then row-major; exact (the full distance matrix, blockwise)."""
+    q, db = _check(q), _check(db)
+    rows: list[I32] = []
+    cols: list[I32] = []
+    use_faiss = backend != "numpy" and _faiss_ok()
+    nq = q.shape[0]
+    if nq == 0 or db.shape[0] == 0:
+        return np.zeros(0, np.int32), np.zeros(0, np.int32)
+    step = max(1, _PAIRS_CELLS // nq)
+    scratch = np.empty(nq * min(step, db.shape[0]), dtype=np.int32) if use_faiss else None
+    for lo in range(0, db.shape[0], step):
+        block = db[lo : lo + step]
+        dis = _faiss_distances(q, block, scratch) if scratch is not None else _numpy_distances(q, block)
+        flat = np.flatnonzero(dis.ravel() <= threshold)
+        r, c = np.divmod(flat, block.shape[0])
+        rows.append(r.astype(np.int32))
+        cols.append((c + lo).astype(np.int32))
+    return np.concatenate(rows), np.concatenate(cols)
 
 
 _POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
@@ -157,12 +198,22 @@ class DescriptorDatabase:
     strictly greater than this (bits, 0..255). ``backend``: ``"faiss"``, ``"numpy"`` or
     ``"auto"`` (faiss when available); every backend gives the same answers. ``threads``:
     worker threads for large scans (default: the CPUs this process may use, at most 8).
+    ``views``: a :class:`~dmarl.features.views.ViewIndex` of known views (same threshold);
+    a picture checked with ``view=`` its id there is judged by the index's match tables
+    instead of a scan (same answer, see the module doc of :mod:`dmarl.features.views`).
 
     One owner at a time: the methods are not safe to call concurrently on one database (the
     mission controller holds it; use :meth:`copy` to hand a snapshot elsewhere).
     """
 
-    def __init__(self, threshold: int, *, backend: Backend = "auto", threads: int | None = None) -> None:
+    def __init__(
+        self,
+        threshold: int,
+        *,
+        backend: Backend = "auto",
+        threads: int | None = None,
+        views: ViewIndex | None = None,
+    ) -> None:
         if isinstance(threshold, bool) or not isinstance(threshold, int | np.integer):
             raise ConfigError(f"bad value for reward.hamming_threshold: {threshold!r}; expected an integer")
         if not 0 <= int(threshold) < DESCRIPTOR_BITS:
@@ -175,12 +226,25 @@ class DescriptorDatabase:
             )
         if threads is not None and threads < 1:
             raise ConfigError(f"novelty threads must be >= 1, got {threads}")
+        if views is not None and views.threshold != int(threshold):
+            raise ConfigError(
+                f"the view index was built for threshold {views.threshold}, the database has {threshold}"
+            )
         self._threshold = int(threshold)
-        self._backend: Literal["faiss", "numpy"] = "faiss" if backend != "numpy" and _faiss_ok() else "numpy"
+        self._want: Backend = backend
         self._threads = int(threads) if threads is not None else _default_threads()
         self._buf: U8 = np.zeros((_MIN_CAPACITY, DESCRIPTOR_BYTES), dtype=np.uint8)
         self._n = 0
         self._exact: set[bytes] = set()
+        self._exact_n = 0
+        """``_exact`` holds the first ``_exact_n`` stored rows (brought up to date by a scan)."""
+        # known views: which of each view's descriptors are stored, and what came without a view
+        self._views = views
+        self._present: list[int] = []
+        self._present_set: set[int] = set()
+        self._inserted: BoolArray = np.zeros(0, dtype=bool)
+        self._foreign: U8 = np.zeros((0, DESCRIPTOR_BYTES), dtype=np.uint8)
+        self._foreign_n = 0
 
     # ------------------------------------------------------------------ properties
 
@@ -191,14 +255,19 @@ class DescriptorDatabase:
 
     @property
     def backend(self) -> Literal["faiss", "numpy"]:
-        """The kernel in use."""
-        return self._backend
+        """The kernel of scans (faiss is imported on first need)."""
+        return "faiss" if self._want != "numpy" and _faiss_ok() else "numpy"
+
+    @property
+    def views(self) -> ViewIndex | None:
+        """The index of known views, if any."""
+        return self._views
 
     def __len__(self) -> int:
         return self._n
 
     def __repr__(self) -> str:
-        return f"DescriptorDatabase(threshold={self._threshold}, n={self._n}, backend={self._backend!r})"
+        return f"DescriptorDatabase(threshold={self._threshold}, n={self._n}, backend={self._want!r})"
 
     def descriptors(self) -> U8:
         """The stored descriptors, uint8 (M, 32), in insertion order (a read-only view)."""
@@ -207,57 +276,115 @@ class DescriptorDatabase:
         return view
 
     def copy(self) -> DescriptorDatabase:
-        """An independent database with the same contents and settings."""
-        other = DescriptorDatabase(self._threshold, backend=self._backend, threads=self._threads)
+        """An independent database with the same contents and settings (the view index,
+        which only ever grows, is shared)."""
+        other = DescriptorDatabase(
+            self._threshold, backend=self._want, threads=self._threads, views=self._views
+        )
         other._buf = self._buf.copy()
         other._n = self._n
         other._exact = set(self._exact)
+        other._exact_n = self._exact_n
+        other._present = list(self._present)
+        other._present_set = set(self._present_set)
+        other._inserted = self._inserted.copy()
+        other._foreign = self._foreign.copy()
+        other._foreign_n = self._foreign_n
         return other
 
     # ------------------------------------------------------------------ operations
 
     def add(self, desc: U8) -> None:
-        """Insert descriptors (uint8 (N, 32)) unconditionally."""
+        """Insert descriptors (uint8 (N, 32)) unconditionally (as descriptors of no known view)."""
         d = _check(desc)
+        self._append(d)
+        if self._views is not None and d.shape[0]:
+            self._foreign = _grow(self._foreign, self._foreign_n, d)
+            self._foreign_n += d.shape[0]
+
+    def _append(self, d: U8) -> None:
         n_new = self._n + d.shape[0]
         if n_new > self._buf.shape[0]:
-            grown = np.zeros((max(n_new, 2 * self._buf.shape[0]), DESCRIPTOR_BYTES), dtype=np.uint8)
-            grown[: self._n] = self._buf[: self._n]
-            self._buf = grown
+            self._buf = _grow(self._buf, self._n, np.zeros((0, DESCRIPTOR_BYTES), np.uint8), n_new)
         self._buf[self._n : n_new] = d
         self._n = n_new
-        self._exact.update(row.tobytes() for row in d)
 
-    def is_new(self, desc: U8) -> BoolArray:
-        """Per descriptor (uint8 (N, 32)): True when every stored one is more than ``threshold`` away."""
+    def is_new(self, desc: U8, view: int | None = None) -> BoolArray:
+        """Per descriptor (uint8 (N, 32)): True when every stored one is more than ``threshold``
+        away. ``view``: the picture's id in the database's view index (a faster lookup)."""
         q = _check(desc)
+        view = self._known(q, view)
+        if view is not None:
+            return ~self._seen_known(q, view)
         new = np.ones(q.shape[0], dtype=bool)
         if q.shape[0] == 0 or self._n == 0:
             return new
+        if self._exact_n < self._n:
+            self._exact.update(row.tobytes() for row in self._buf[self._exact_n : self._n])
+            self._exact_n = self._n
         # exact duplicates are witnesses at distance 0, found without a scan
         seen = np.fromiter((row.tobytes() in self._exact for row in q), dtype=bool, count=q.shape[0])
-        self._scan(q, seen)
+        self._scan(q, seen, self._buf, self._n)
         new &= ~seen
         return new
 
-    def check_and_add(self, desc: U8) -> BoolArray:
+    def check_and_add(self, desc: U8, view: int | None = None) -> BoolArray:
         """Novelty of a picture's descriptors, then insert the new ones; returns the mask.
 
         Novelty is judged against the database as it was before this call: descriptors of the
         same picture are not compared with each other, and every new one is inserted.
+        ``view``: the picture's id in the view index, or None (a picture of no known view).
         """
         q = _check(desc)
-        new = self.is_new(q)
-        self.add(q[new])
+        view = self._known(q, view)
+        new = self.is_new(q, view)
+        if view is None:
+            self.add(q[new])
+            return new
+        assert self._views is not None
+        self._append(q[new])
+        if view not in self._present_set:
+            self._present_set.add(view)
+            self._present.append(view)
+        idx = self._views.offset(view) + np.flatnonzero(new)
+        if idx.size:
+            self._inserted[idx] = True
         return new
+
+    # ------------------------------------------------------------------ known views
+
+    def _known(self, q: U8, view: int | None) -> int | None:
+        """``view`` when the index knows it with exactly these descriptors, else None."""
+        if view is None or self._views is None or not self._views.holds(view, q):
+            return None
+        return view
+
+    def _seen_known(self, q: U8, view: int) -> BoolArray:
+        """Which of the picture's descriptors have a stored one within the threshold: the
+        stored descriptors of known views through the match tables, the rest by a scan."""
+        views = self._views
+        assert views is not None
+        if self._present:
+            views.ensure(view, self._present)
+        if self._inserted.shape[0] < views.total:
+            grown = np.zeros(views.total, dtype=bool)
+            grown[: self._inserted.shape[0]] = self._inserted
+            self._inserted = grown
+        rows, cols = views.relation(view)
+        seen = np.zeros(q.shape[0], dtype=bool)
+        if rows.size:
+            seen[rows[self._inserted[cols]]] = True
+        if self._foreign_n:
+            self._scan(q, seen, self._foreign, self._foreign_n)
+        return seen
 
     # ------------------------------------------------------------------ the scan
 
-    def _scan(self, q: U8, seen: BoolArray) -> None:
-        """Set ``seen[i]`` for every query with a stored descriptor within the threshold."""
-        step = _FAISS_BLOCK if self._backend == "faiss" else _NUMPY_BLOCK
+    def _scan(self, q: U8, seen: BoolArray, buf: U8, n: int) -> None:
+        """Set ``seen[i]`` for every query with a descriptor of ``buf[:n]`` within the threshold."""
+        step = _FAISS_BLOCK if self.backend == "faiss" else _NUMPY_BLOCK
         # blocks of the stored array, newest first: the pictures just before this one overlap it most
-        blocks = [(max(0, hi - step), hi) for hi in range(self._n, 0, -step)]
+        blocks = [(max(0, hi - step), hi) for hi in range(n, 0, -step)]
         todo = ~seen
         n_todo = int(todo.sum())
         if n_todo == 0:
@@ -271,18 +398,25 @@ class DescriptorDatabase:
             probe = np.zeros_like(todo)
             probe[idx[np.linspace(0, idx.size - 1, _PROBE).astype(np.int64)]] = True
             hits = np.zeros(len(blocks), dtype=np.int64)
-            self._run(q, seen, probe, blocks, hits)
+            self._run(q, seen, probe, buf, n, blocks, hits)
             order = np.argsort(-hits, kind="stable")  # most witnesses first, ties newest first
             blocks = [blocks[i] for i in order]
             todo &= ~probe
-        self._run(q, seen, todo, blocks, None)
+        self._run(q, seen, todo, buf, n, blocks, None)
 
     def _run(
-        self, q: U8, seen: BoolArray, todo: BoolArray, blocks: list[tuple[int, int]], hits: I64 | None
+        self,
+        q: U8,
+        seen: BoolArray,
+        todo: BoolArray,
+        buf: U8,
+        n: int,
+        blocks: list[tuple[int, int]],
+        hits: I64 | None,
     ) -> None:
         """Scan ``blocks`` for the queries in ``todo`` (early exit per query), on worker threads."""
         workers = self._threads
-        if int(todo.sum()) * self._n < _PARALLEL_MIN_PAIRS:
+        if int(todo.sum()) * n < _PARALLEL_MIN_PAIRS:
             workers = 1
         workers = max(1, min(workers, len(blocks)))
         # Each worker takes every workers-th block (so all of them walk the block order
@@ -291,9 +425,9 @@ class DescriptorDatabase:
         numbered = list(enumerate(blocks))
         parts = [numbered[w::workers] for w in range(workers)]
         if workers == 1:
-            self._scan_blocks(q, seen, todo, parts[0], hits)
+            self._scan_blocks(q, seen, todo, buf, parts[0], hits)
             return
-        futures = [_pool(workers).submit(self._scan_blocks, q, seen, todo, part, hits) for part in parts]
+        futures = [_pool(workers).submit(self._scan_blocks, q, seen, todo, buf, part, hits) for part in parts]
         for f in futures:
             f.result()
 
@@ -302,11 +436,12 @@ class DescriptorDatabase:
         q: U8,
         seen: BoolArray,
         todo: BoolArray,
+        buf: U8,
         blocks: list[tuple[int, tuple[int, int]]],
         hits: I64 | None,
     ) -> None:
         kernel: Callable[[U8, U8], I32]
-        if self._backend == "faiss":
+        if self.backend == "faiss":
             step = max(hi - lo for _, (lo, hi) in blocks)
             scratch = np.empty(int(todo.sum()) * step, dtype=np.int32)
 
@@ -314,7 +449,7 @@ class DescriptorDatabase:
                 return _faiss_min_distances(a, b, scratch)
         else:
             kernel = _numpy_min_distances
-        buf, th = self._buf, self._threshold
+        th = self._threshold
         for i, (lo, hi) in blocks:
             live = np.flatnonzero(todo & ~seen)
             if live.size == 0:
@@ -323,6 +458,17 @@ class DescriptorDatabase:
             seen[found] = True
             if hits is not None:
                 hits[i] += found.size
+
+
+def _grow(buf: U8, n: int, rows: U8, need: int = 0) -> U8:
+    """``buf`` with ``rows`` written after its first ``n`` rows (capacity doubles)."""
+    need = max(need, n + rows.shape[0])
+    if need > buf.shape[0]:
+        grown = np.zeros((max(need, 2 * buf.shape[0], _MIN_CAPACITY), DESCRIPTOR_BYTES), dtype=np.uint8)
+        grown[:n] = buf[:n]
+        buf = grown
+    buf[n : n + rows.shape[0]] = rows
+    return buf
 
 
 def _check(desc: Any) -> U8:

@@ -9,9 +9,9 @@ logged descriptors. This module adds the checks that need more than the events:
   policies (random, sweep, greedy) are rebuilt from their name. The log-probability of the
   logged action is recomputed from those probabilities; for a deterministic policy the
   logged action must be the one it picks.
-- :class:`RenderOracle`: for a simulated drone, the picture is rendered again from the
-  recorded face, cell and jitter variant, and its pose, JPEG bytes, ORB keypoints and
-  descriptors are compared exactly with the logged ones.
+- :class:`RenderOracle`: for a simulated drone, the picture is rendered again (or read back
+  from the view store) from the recorded face, cell and jitter variant, and its pose, JPEG
+  bytes, ORB keypoints and descriptors are compared exactly with the logged ones.
 
 Every check answers a list of :class:`~dmarl.replay.fold.Divergence`; none raises on a
 mismatch. Imports: numpy, dmarl (torch lazily through dmarl.learning for network policies,
@@ -36,7 +36,7 @@ from dmarl.replay.fold import Divergence, short
 
 if TYPE_CHECKING:
     from dmarl.core.policy import Policy
-    from dmarl.world.render import ViewCache
+    from dmarl.world.viewcache import ViewCache
 
 POLICY_ATTACHMENT = "policy.safetensors"
 """Name of the attachment that holds the policy checkpoint."""
@@ -128,29 +128,28 @@ class _Render:
 
 
 class RenderOracle:
-    """Re-renders simulated pictures and re-extracts their features."""
+    """Re-renders simulated pictures and re-extracts their features (through the view cache:
+    a view the view store already holds is read back, not rendered again; the store's keys
+    name the code that computed each entry, so a stored entry is what a render would give)."""
 
     def __init__(self, cfg: MissionConfig, views: ViewCache | None = None) -> None:
         if views is None:
-            from dmarl.world.render import ViewCache
-            from dmarl.world.scene import build_scene
+            from dmarl.world.viewcache import ViewCache
 
-            views = ViewCache(cfg, build_scene(cfg))
+            views = ViewCache(cfg)
         self.cfg = cfg
         self.views = views
         self.faces = {d.name: d.face for d in cfg.drones}
         self._cache: dict[tuple[str, int, int, int], _Render] = {}
         self.rendered = 0
+        """Distinct views reproduced (rendered, or read back from the view store)."""
 
     def _render(self, face: str, row: int, col: int, variant: int) -> _Render:
         key = (face, row, col, variant)
         found = self._cache.get(key)
         if found is None:
-            from dmarl.features import cv
-
-            img, pose = self.views.get(face, (row, col), variant)
-            kps, desc = cv.extract_orb(np.asarray(img), self.cfg.episode.n_features)
-            found = _Render(cv.encode_jpeg(np.asarray(img), self.cfg.camera.jpeg_quality), pose, kps, desc)
+            shot = self.views.shot(face, (row, col), variant)
+            found = _Render(shot.jpeg, shot.pose, shot.keypoints, shot.descriptors)
             self._cache[key] = found
             self.rendered += 1
         return found

@@ -1,8 +1,8 @@
-"""A pure-numpy pinhole ray caster of the scene, and a cache of rendered viewpoints.
+"""A pure-numpy pinhole ray caster of the scene.
 
 Role: ``Renderer(scene, camera).render(pose)`` gives the (H, W, 3) uint8 picture a pinhole
 camera with the config's exact intrinsics (fx, fy, cx, cy) takes from ``pose``;
-``ViewCache`` renders each (face, cell, jitter variant) once.
+``dmarl.world.viewcache.ViewCache`` renders each (face, cell, jitter variant) once.
 
 Conventions:
 - ``pose`` is camera-to-world with OpenCV camera axes (X right, Y down, Z forward).
@@ -26,19 +26,17 @@ Imports: numpy, dmarl.config, dmarl.core.geometry, dmarl.errors, dmarl.world.
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from dmarl.config import FACES, CameraConfig, MissionConfig
+from dmarl.config import CameraConfig
 from dmarl.core.geometry import Pose
 from dmarl.errors import ConfigError
-from dmarl.world.scene import Scene, build_scene, check_face, surface_axes
+from dmarl.world.scene import Scene, surface_axes
 from dmarl.world.textures import BOX_FACES, FLAT_GREY
-from dmarl.world.viewpoints import jittered_pose, viewpoint_pose
 
 F64 = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
@@ -51,9 +49,6 @@ SKY_HORIZON = np.array([205.0, 217.0, 230.0])
 SKY_ZENITH = np.array([105.0, 145.0, 205.0])
 HAZE = np.array([170.0, 174.0, 178.0])
 """Colour of rays that go below the horizon but miss the ground square."""
-
-_JITTER_TAG = 0x717E
-"""Domain tag of the per-viewpoint jitter streams."""
 
 
 def project_points(camera: CameraConfig, pose: Pose, points: npt.ArrayLike) -> tuple[F64, F64]:
@@ -310,81 +305,11 @@ class Renderer:
         return sky.astype(np.float32)
 
 
-# ----------------------------------------------------------------------------- cache
+def __getattr__(name: str) -> Any:
+    """``ViewCache`` and ``jitter_rng`` moved to :mod:`dmarl.world.viewcache`; importing them
+    from here keeps working."""
+    if name in ("ViewCache", "jitter_rng"):
+        from dmarl.world import viewcache
 
-
-def jitter_rng(seed: int, face: str, cell: tuple[int, int], variant: int) -> np.random.Generator:
-    """The deterministic generator of one (face, cell, variant)'s pose error."""
-    ss = np.random.SeedSequence([seed % 2**64, _JITTER_TAG, FACES.index(face), cell[0], cell[1], variant])
-    return np.random.default_rng(ss)
-
-
-class ViewCache:
-    """Renders of every (face, row, col, variant), each made once.
-
-    Variant 0 is the exact viewpoint pose; variants 1 .. ``scene.jitter_variants - 1`` are
-    jittered with ``scene.pose_jitter_m`` / ``pose_jitter_deg`` from a generator derived
-    from (scene seed, face, row, col, variant), so a revisit can show a slightly different picture
-    while the mission stays a function of its seed. With no jitter every variant is
-    variant 0. Cached pictures are read-only. ``max_items`` bounds memory (least recently
-    used renders are dropped and re-rendered identically when asked again); None = no bound.
-    """
-
-    def __init__(
-        self,
-        cfg: MissionConfig,
-        scene: Scene | None = None,
-        renderer: Renderer | None = None,
-        *,
-        max_items: int | None = 512,
-    ):
-        if max_items is not None and max_items < 1:
-            raise ConfigError(f"bad max_items {max_items}: expected None or an integer >= 1")
-        self.cfg = cfg
-        self.scene = scene if scene is not None else build_scene(cfg)
-        self.renderer = renderer if renderer is not None else Renderer(self.scene, cfg.camera)
-        self.max_items = max_items
-        self._images: OrderedDict[tuple[str, int, int, int], tuple[U8, Pose]] = OrderedDict()
-        self.hits = 0
-        """Number of ``get`` calls answered from the cache."""
-        self.misses = 0
-        """Number of ``get`` calls that rendered."""
-
-    def _key(self, face: str, cell: tuple[int, int], variant: int) -> tuple[str, int, int, int]:
-        check_face(face)
-        n = self.cfg.scene.jitter_variants
-        if not 0 <= variant < n:
-            raise ConfigError(f"bad jitter variant {variant}: expected 0 <= variant < {n}")
-        sc = self.cfg.scene
-        if sc.pose_jitter_m == 0 and sc.pose_jitter_deg == 0:
-            variant = 0
-        return face, int(cell[0]), int(cell[1]), variant
-
-    def pose(self, face: str, cell: tuple[int, int], variant: int = 0) -> Pose:
-        """The pose of a variant (no rendering)."""
-        face, row, col, variant = self._key(face, cell, variant)
-        exact = viewpoint_pose(self.cfg, self.scene, face, (row, col))
-        if variant == 0:
-            return exact
-        rng = jitter_rng(self.cfg.scene_seed, face, (row, col), variant)
-        return jittered_pose(exact, rng, self.cfg.scene.pose_jitter_m, self.cfg.scene.pose_jitter_deg)
-
-    def get(self, face: str, cell: tuple[int, int], variant: int = 0) -> tuple[U8, Pose]:
-        """(picture, pose) of viewpoint ``cell`` of ``face``, jitter ``variant``."""
-        key = self._key(face, cell, variant)
-        found = self._images.get(key)
-        if found is not None:
-            self.hits += 1
-            self._images.move_to_end(key)
-            return found
-        self.misses += 1
-        pose = self.pose(face, cell, key[3])
-        img = self.renderer.render(pose)
-        img.setflags(write=False)
-        self._images[key] = (img, pose)
-        if self.max_items is not None and len(self._images) > self.max_items:
-            self._images.popitem(last=False)
-        return img, pose
-
-    def __len__(self) -> int:
-        return len(self._images)
+        return getattr(viewcache, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

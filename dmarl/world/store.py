@@ -1,0 +1,385 @@
+"""The view store: an on-disk cache of pure results (renders, features, match tables).
+
+Role: a rendered picture, its ORB features and JPEG bytes, and the match tables between
+views are pure functions of their inputs (scene config with its resolved seed, camera,
+grid, face, cell, jitter variant, feature settings). :class:`ViewStore` keeps each result
+in one file named by the SHA-256 of a canonical JSON of exactly those inputs plus a code
+fingerprint (:func:`code_fingerprint`: this format's version, the source of every module the
+results run through, and the versions of numpy, scikit-image and OpenCV), so any change of
+input or code addresses a different entry and nothing stale is ever read.
+
+Where and how much (docs/world.md, "View store"):
+- folder: ``$DMARL_CACHE_DIR``, else ``$XDG_CACHE_HOME/dmarl``, else ``~/.cache/dmarl``;
+  entries live under ``<folder>/v1/<kind>/<digest>.bin``;
+- size bound ``$DMARL_CACHE_MAX_MB`` (default 2048): when the entries outgrow it, the
+  least recently used (oldest modification time; a read refreshes it) are deleted until
+  they take 80 % of the bound;
+- ``DMARL_CACHE=off`` switches the store off (everything is computed, nothing is kept).
+
+Entry format (no pickle): ``MAGIC`` (8 bytes), the header length (4 bytes, little
+endian), a JSON header (kind, digest, and per array its name, dtype, shape, offset, size),
+the arrays' raw bytes, and the SHA-256 of everything before it (32 bytes). An entry whose
+checksum, magic, header or sizes do not match is *corrupt*: it is never used, the caller
+recomputes it and the new result replaces it. Writes go to a temporary file in the same
+folder, then ``os.replace`` renames it into place, so concurrent processes only ever see
+whole entries (two processes computing one entry write the same bytes; the last rename
+wins). An unusable folder raises :class:`~dmarl.errors.CacheError` naming the fix.
+
+Imports: numpy, stdlib (hashlib, json, os, importlib.metadata), dmarl.errors.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import tempfile
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from dmarl.errors import CacheError
+
+FORMAT = 1
+"""Version of the entry format and of the key layout; part of every key."""
+MAGIC = b"DMARLVS1"
+DEFAULT_MAX_MB = 2048
+"""Default bound of the store's size (the house preset's 400 views take about 400 MB)."""
+EVICT_TO = 0.8
+"""Eviction deletes the oldest entries until the store takes this share of its bound."""
+STALE_TMP_S = 3600.0
+"""A temporary file older than this was left by a killed process and is deleted."""
+
+_ENV_DIR, _ENV_MAX, _ENV_SWITCH = "DMARL_CACHE_DIR", "DMARL_CACHE_MAX_MB", "DMARL_CACHE"
+_OFF = ("off", "0", "false", "no")
+_ON = ("on", "1", "true", "yes", "")
+_DTYPES = ("uint8", "int16", "int32", "int64", "float32", "float64", "bool")
+
+_FINGERPRINT_SOURCES = (
+    "config.py",
+    "core/geometry.py",
+    "features/cv.py",
+    "features/novelty.py",
+    "features/views.py",
+    "world/render.py",
+    "world/scene.py",
+    "world/store.py",
+    "world/textures.py",
+    "world/viewcache.py",
+    "world/viewpoints.py",
+)
+_DISTRIBUTIONS = (
+    ("numpy",),
+    ("scikit-image",),
+    ("opencv-python-headless", "opencv-contrib-python-headless", "opencv-python", "opencv-contrib-python"),
+)
+
+Arrays = dict[str, npt.NDArray[Any]]
+
+
+def digest(key: Mapping[str, Any]) -> str:
+    """SHA-256 (hex) of the canonical JSON of ``key`` (sorted keys, no spaces)."""
+    text = json.dumps(key, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+_FINGERPRINT: list[str] = []
+
+
+def code_fingerprint() -> str:
+    """Hash of this format's version, the source of the modules that compute the stored
+    results and the versions of the libraries they call (computed once per process)."""
+    if not _FINGERPRINT:
+        h = hashlib.sha256(f"format {FORMAT}\n".encode())
+        pkg = Path(__file__).resolve().parent.parent
+        for rel in _FINGERPRINT_SOURCES:
+            path = pkg / rel
+            h.update(rel.encode() + b"\n")
+            h.update(path.read_bytes() if path.is_file() else b"(missing)")
+        for names in _DISTRIBUTIONS:
+            h.update(f"\n{names[0]} {_version(names)}".encode())
+        _FINGERPRINT.append(h.hexdigest())
+    return _FINGERPRINT[0]
+
+
+def _version(names: tuple[str, ...]) -> str:
+    for name in names:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return "absent"
+
+
+def default_root() -> Path:
+    """The store's folder: $DMARL_CACHE_DIR, $XDG_CACHE_HOME/dmarl or ~/.cache/dmarl."""
+    explicit = os.environ.get(_ENV_DIR, "").strip()
+    if explicit:
+        return Path(explicit).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "dmarl"
+
+
+def enabled() -> bool:
+    """False when ``DMARL_CACHE`` says off; a value that is neither on nor off is refused."""
+    raw = os.environ.get(_ENV_SWITCH, "").strip().lower()
+    if raw in _OFF:
+        return False
+    if raw in _ON:
+        return True
+    raise CacheError(f"bad {_ENV_SWITCH}={raw!r}: expected on or off")
+
+
+def max_bytes_from_env() -> int:
+    raw = os.environ.get(_ENV_MAX, "").strip()
+    if not raw:
+        return DEFAULT_MAX_MB * 2**20
+    try:
+        mb = int(raw)
+    except ValueError:
+        mb = 0
+    if mb < 1:
+        raise CacheError(f"bad {_ENV_MAX}={raw!r}: expected the store's bound in MB, an integer >= 1")
+    return mb * 2**20
+
+
+@dataclass
+class StoreStats:
+    """What one store object did (for ``dmarl cache info``, tests and benchmarks)."""
+
+    hits: int = 0
+    misses: int = 0
+    corrupt: int = 0
+    """Entries found damaged (bad checksum, truncated, wrong header) and not used."""
+    writes: int = 0
+    evicted: int = 0
+
+
+@dataclass(frozen=True)
+class StoreInfo:
+    root: str
+    max_bytes: int
+    entries: dict[str, int] = field(default_factory=dict)
+    """Entries per kind."""
+    bytes: dict[str, int] = field(default_factory=dict)
+    """Bytes per kind."""
+    corrupt: int | None = None
+    """Entries that failed their checksum (only when verified)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "root": self.root,
+            "max_bytes": self.max_bytes,
+            "entries": dict(self.entries),
+            "bytes": dict(self.bytes),
+            "total_entries": sum(self.entries.values()),
+            "total_bytes": sum(self.bytes.values()),
+            "corrupt": self.corrupt,
+        }
+
+
+class ViewStore:
+    """Checksummed entries of named arrays in a folder, addressed by ``(kind, digest)``."""
+
+    def __init__(self, root: Path, max_bytes: int = DEFAULT_MAX_MB * 2**20) -> None:
+        if max_bytes < 1:
+            raise CacheError(f"bad store bound {max_bytes} bytes: expected >= 1")
+        self.root = Path(root)
+        self.base = self.root / f"v{FORMAT}"
+        self.max_bytes = int(max_bytes)
+        self.stats = StoreStats()
+        self._written_since_scan = 0
+        self._scanned = False
+        self._touched: set[Path] = set()
+        try:
+            self.base.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise CacheError(self._unusable(e.strerror or str(e))) from None
+        if not os.access(self.base, os.W_OK | os.X_OK):
+            raise CacheError(self._unusable("not writable"))
+
+    def _unusable(self, why: str) -> str:
+        return (
+            f"view store folder {self.root} is unusable ({why}): set {_ENV_DIR} to a writable "
+            f"folder, or {_ENV_SWITCH}=off to run without the store"
+        )
+
+    @staticmethod
+    def from_env() -> ViewStore | None:
+        """The store the environment asks for, or None when ``DMARL_CACHE=off``."""
+        if not enabled():
+            return None
+        return ViewStore(default_root(), max_bytes_from_env())
+
+    # ------------------------------------------------------------------ entries
+
+    def path(self, kind: str, key: str) -> Path:
+        if not kind.isidentifier() or len(key) != 64 or any(c not in "0123456789abcdef" for c in key):
+            raise ValueError(f"bad store address {kind!r}/{key!r}")
+        return self.base / kind / f"{key}.bin"
+
+    def get(self, kind: str, key: str) -> Arrays | None:
+        """The arrays stored under ``(kind, key)``, read-only; None when absent or corrupt."""
+        path = self.path(kind, key)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            self.stats.misses += 1
+            return None
+        except OSError as e:
+            raise CacheError(f"cannot read view store entry {path}: {e.strerror}") from None
+        arrays = decode(data, kind, key)
+        if arrays is None:
+            self.stats.corrupt += 1
+            self.stats.misses += 1
+            return None
+        self.stats.hits += 1
+        if path not in self._touched:  # least recently used = oldest mtime: a read refreshes it
+            self._touched.add(path)
+            with contextlib.suppress(OSError):  # evicted by another process meanwhile: harmless
+                os.utime(path)
+        return arrays
+
+    def put(self, kind: str, key: str, arrays: Mapping[str, npt.ArrayLike]) -> None:
+        """Store ``arrays`` under ``(kind, key)`` (temporary file + atomic rename)."""
+        path = self.path(kind, key)
+        data = encode(kind, key, arrays)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
+            try:
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data)
+                os.replace(tmp, path)
+            except BaseException:
+                Path(tmp).unlink(missing_ok=True)
+                raise
+        except OSError as e:
+            raise CacheError(self._unusable(f"writing {path.name}: {e.strerror or e}")) from None
+        self.stats.writes += 1
+        self._touched.add(path)
+        self._written_since_scan += len(data)
+        if not self._scanned or self._written_since_scan > self.max_bytes // 20:
+            self.evict()
+
+    # ------------------------------------------------------------------ housekeeping
+
+    def _files(self) -> Iterator[tuple[str, os.DirEntry[str]]]:
+        if not self.root.is_dir():
+            return
+        for version in os.scandir(self.root):
+            if not version.is_dir() or not version.name.startswith("v"):
+                continue
+            for kind in os.scandir(version.path):
+                if kind.is_dir():
+                    for entry in os.scandir(kind.path):
+                        if entry.is_file():
+                            yield kind.name, entry
+
+    def evict(self) -> int:
+        """Delete the least recently used entries while the store exceeds its bound (and
+        temporary files left by killed processes); returns how many entries went."""
+        self._scanned, self._written_since_scan = True, 0
+        now = time.time()
+        files: list[tuple[float, int, str]] = []
+        total = 0
+        for _, entry in self._files():
+            try:
+                st = entry.stat()
+            except OSError:
+                continue
+            if entry.name.startswith(".tmp-"):
+                if now - st.st_mtime > STALE_TMP_S:
+                    Path(entry.path).unlink(missing_ok=True)
+                continue
+            files.append((st.st_mtime, st.st_size, entry.path))
+            total += st.st_size
+        gone = 0
+        if total > self.max_bytes:
+            files.sort()
+            for _, size, p in files:
+                if total <= EVICT_TO * self.max_bytes:
+                    break
+                Path(p).unlink(missing_ok=True)
+                total -= size
+                gone += 1
+        self.stats.evicted += gone
+        return gone
+
+    def info(self, verify: bool = False) -> StoreInfo:
+        """Entries and bytes per kind; with ``verify`` every checksum is checked too."""
+        entries: dict[str, int] = {}
+        sizes: dict[str, int] = {}
+        corrupt = 0
+        for kind, entry in self._files():
+            if entry.name.startswith(".tmp-"):
+                continue
+            entries[kind] = entries.get(kind, 0) + 1
+            sizes[kind] = sizes.get(kind, 0) + entry.stat().st_size
+            if verify:
+                key = entry.name.removesuffix(".bin")
+                if decode(Path(entry.path).read_bytes(), kind, key) is None:
+                    corrupt += 1
+        return StoreInfo(str(self.root), self.max_bytes, entries, sizes, corrupt if verify else None)
+
+    def clear(self) -> int:
+        """Delete every entry (of every format version); returns how many."""
+        n = 0
+        for _, entry in list(self._files()):
+            Path(entry.path).unlink(missing_ok=True)
+            n += 0 if entry.name.startswith(".tmp-") else 1
+        return n
+
+
+# ----------------------------------------------------------------------------- format
+
+
+def encode(kind: str, key: str, arrays: Mapping[str, npt.ArrayLike]) -> bytes:
+    """One entry's bytes (see the module doc)."""
+    table = []
+    chunks = []
+    offset = 0
+    for name, value in arrays.items():
+        a = np.ascontiguousarray(value)
+        if a.dtype.name not in _DTYPES:
+            raise ValueError(f"store entries hold {', '.join(_DTYPES)} arrays, not {a.dtype}")
+        raw = a.tobytes()
+        table.append([name, a.dtype.name, list(a.shape), offset, len(raw)])
+        chunks.append(raw)
+        offset += len(raw)
+    header = json.dumps({"kind": kind, "key": key, "arrays": table}, separators=(",", ":")).encode()
+    body = b"".join([MAGIC, len(header).to_bytes(4, "little"), header, *chunks])
+    return body + hashlib.sha256(body).digest()
+
+
+def decode(data: bytes, kind: str, key: str) -> Arrays | None:
+    """The arrays of an entry, or None when it is not a whole, intact entry of (kind, key)."""
+    if len(data) < len(MAGIC) + 4 + 32 or not data.startswith(MAGIC):
+        return None
+    body = memoryview(data)[:-32]
+    if hashlib.sha256(body).digest() != data[-32:]:
+        return None
+    n = int.from_bytes(data[8:12], "little")
+    start = 12 + n
+    try:
+        header = json.loads(bytes(body[12:start]))
+        if header.get("kind") != kind or header.get("key") != key:
+            return None
+        out: Arrays = {}
+        for name, dtype, shape, offset, size in header["arrays"]:
+            if dtype not in _DTYPES or offset < 0 or start + offset + size > len(body):
+                return None
+            a = np.frombuffer(
+                data, dtype=np.dtype(dtype), count=size // np.dtype(dtype).itemsize, offset=start + offset
+            )
+            out[str(name)] = a.reshape(shape)
+    except (ValueError, TypeError, KeyError):
+        return None
+    return out

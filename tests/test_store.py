@@ -1,0 +1,238 @@
+"""The view store: entries are checksummed, damaged ones recomputed, writes atomic, the
+folder bounded; a second mission of a scene renders and extracts nothing, and recordings,
+goldens and verification come out byte for byte the same with the store on, warm, or off."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dmarl.config import preset
+from dmarl.errors import CacheError
+from dmarl.features import cv
+from dmarl.learning.policies import load_policy
+from dmarl.log.mcap_io import RecordingWriter, open_recording
+from dmarl.mission import Mission, recording_metadata
+from dmarl.replay import golden
+from dmarl.replay.replayer import replay
+from dmarl.world import render
+from dmarl.world.store import MAGIC, ViewStore, decode, digest, encode
+from dmarl.world.viewcache import ViewCache
+
+KEY = digest({"test": 1})
+
+
+def test_entries_round_trip_and_damage_is_never_trusted() -> None:
+    arrays = {"a": np.arange(12, dtype=np.float32).reshape(3, 4), "b": np.zeros((0, 32), np.uint8)}
+    data = encode("view", KEY, arrays)
+    assert data.startswith(MAGIC)
+    back = decode(data, "view", KEY)
+    assert back is not None and set(back) == {"a", "b"}
+    assert np.array_equal(back["a"], arrays["a"]) and back["a"].dtype == np.float32
+    assert back["b"].shape == (0, 32) and not back["a"].flags.writeable
+    assert decode(data[:-1], "view", KEY) is None  # truncated
+    assert decode(data[: len(data) // 2], "view", KEY) is None
+    flipped = bytearray(data)
+    flipped[len(MAGIC) + 40] ^= 1
+    assert decode(bytes(flipped), "view", KEY) is None  # one bit anywhere
+    assert decode(data, "shot", KEY) is None  # an entry renamed into another address
+    assert decode(data, "view", digest({"test": 2})) is None
+    assert decode(b"", "view", KEY) is None
+    with pytest.raises(ValueError, match="store entries hold"):
+        encode("view", KEY, {"x": np.array(["text"])})
+
+
+def test_a_corrupt_entry_is_recomputed_and_replaced(tmp_path: Path) -> None:
+    cfg = preset("tiny")
+    store = ViewStore(tmp_path)
+    first = ViewCache(cfg, store=store)
+    img, pose = first.get("+x", (0, 1), 2)
+    shot = first.shot("+x", (0, 1), 2)
+    entries = sorted(tmp_path.rglob("*.bin"))
+    assert {p.parent.name for p in entries} == {"view", "shot"}
+    for p in entries:  # damage every entry: cut one, flip a byte in the other
+        raw = bytearray(p.read_bytes())
+        if p.parent.name == "view":
+            p.write_bytes(bytes(raw[:-100]))
+        else:
+            raw[200] ^= 0xFF
+            p.write_bytes(bytes(raw))
+    again = ViewCache(cfg, store=ViewStore(tmp_path))
+    img2, pose2 = again.get("+x", (0, 1), 2)
+    shot2 = again.shot("+x", (0, 1), 2)
+    assert again.store is not None and again.store.stats.corrupt == 2
+    assert again.renders == 1 and again.extractions == 1
+    assert np.array_equal(img, img2) and pose == pose2
+    assert shot2.jpeg == shot.jpeg and np.array_equal(shot2.descriptors, shot.descriptors)
+    third = ViewCache(cfg, store=ViewStore(tmp_path))  # the replacements are whole entries
+    third.get("+x", (0, 1), 2)
+    third.shot("+x", (0, 1), 2)
+    assert third.renders == 0 and third.extractions == 0
+    assert third.store is not None and third.store.stats.corrupt == 0
+
+
+def test_a_second_cache_renders_and_extracts_nothing_and_gives_the_same_values(tmp_path: Path) -> None:
+    cfg = preset("tiny")
+    a = ViewCache(cfg, store=ViewStore(tmp_path))
+    b = ViewCache(cfg, store=ViewStore(tmp_path))
+    off = ViewCache(cfg, store=None)
+    for face, cell, variant in (("+x", (1, 2), 0), ("+y", (0, 0), 3)):
+        sa = a.shot(face, cell, variant)
+        sb, so = b.shot(face, cell, variant), off.shot(face, cell, variant)
+        img_b, _ = b.get(face, cell, variant)
+        img_o, _ = off.get(face, cell, variant)
+        assert np.array_equal(img_b, img_o)
+        kps, desc = cv.extract_orb(img_o, cfg.episode.n_features)
+        assert sa.key == sb.key == so.key
+        for s in (sa, sb, so):
+            assert np.array_equal(s.keypoints, kps) and np.array_equal(s.descriptors, desc)
+            assert s.jpeg == cv.encode_jpeg(img_o, cfg.camera.jpeg_quality) and s.pose == so.pose
+    assert b.renders == 0 and b.extractions == 0 and off.renders == 2
+    assert b._scene is None  # answered from the store: the scene was never even built
+
+
+def test_keys_follow_exactly_the_inputs(tmp_path: Path) -> None:
+    cfg = preset("tiny")
+    base = ViewCache(cfg, store=ViewStore(tmp_path))
+    k = base.shot("+x", (0, 0), 1).key
+
+    def key_of(c: object) -> str:
+        return ViewCache(c, store=ViewStore(tmp_path))._shot_digest(("+x", 0, 0, 1))  # type: ignore[arg-type]
+
+    assert key_of(cfg.replace(seed=cfg.seed + 7)) != k  # the scene seed follows the mission seed
+    pinned = cfg.replace(scene=cfg.scene.__class__(**{**cfg.scene.__dict__, "seed": cfg.seed}))
+    assert key_of(pinned) == k  # ... and an explicit scene.seed with the same value is the same scene
+    assert key_of(pinned.replace(seed=cfg.seed + 7)) == k  # a new mission seed, the same scene
+    assert key_of(cfg.replace(episode=cfg.episode.__class__(max_steps=3, n_features=100))) != k
+    assert key_of(cfg.replace(episode=cfg.episode.__class__(max_steps=3))) == key_of(
+        cfg.replace(episode=cfg.episode.__class__(max_steps=4))
+    )
+    other_q = cfg.replace(camera=cfg.camera.__class__(**{**cfg.camera.__dict__, "jpeg_quality": 50}))
+    assert key_of(other_q) != k
+    assert ViewCache(other_q, store=None)._view_digest(("+x", 0, 0, 1)) == base._view_digest(("+x", 0, 0, 1))
+
+
+def test_a_scene_or_renderer_not_built_from_the_config_turns_the_store_off(tmp_path: Path) -> None:
+    from dmarl.world.scene import build_scene
+
+    cfg = preset("tiny")
+    other = build_scene(cfg.replace(seed=99))
+    assert ViewCache(cfg, other, store=ViewStore(tmp_path)).store is None
+    fine = build_scene(cfg)
+    assert ViewCache(cfg, fine, store=ViewStore(tmp_path)).store is not None
+    big = render.Renderer(fine, cfg.camera, supersample=2)
+    cache = ViewCache(cfg, fine, big, store=ViewStore(tmp_path))
+    assert cache.store is not None and cache._view_digest(("+x", 0, 0, 0)) != ViewCache(
+        cfg, fine, store=None
+    )._view_digest(("+x", 0, 0, 0))
+
+
+def test_the_store_stays_within_its_bound_oldest_first(tmp_path: Path) -> None:
+    store = ViewStore(tmp_path, max_bytes=10_000)
+    keys = [digest({"n": i}) for i in range(12)]
+    for i, k in enumerate(keys):
+        store.put("view", k, {"x": np.full(1000, i, np.uint8)})
+        p = store.path("view", k)
+        os.utime(p, (time.time() - 1000 + i, time.time() - 1000 + i))
+    store.evict()
+    kept = [k for k in keys if store.path("view", k).exists()]
+    assert kept == keys[-len(kept) :] and 0 < len(kept) < len(keys)
+    assert sum(store.path("view", k).stat().st_size for k in kept) <= 8_000
+    info = store.info(verify=True)
+    assert info.entries == {"view": len(kept)} and info.corrupt == 0
+    assert store.clear() == len(kept) and store.info().entries == {}
+
+
+def test_stale_temporary_files_go_and_concurrent_writers_leave_whole_entries(tmp_path: Path) -> None:
+    store = ViewStore(tmp_path)
+    stale = tmp_path / "v1" / "view" / ".tmp-dead"
+    stale.parent.mkdir(parents=True, exist_ok=True)
+    stale.write_bytes(b"half an entry")
+    os.utime(stale, (time.time() - 7200, time.time() - 7200))
+    store.evict()
+    assert not stale.exists()
+    code = (
+        "import sys, numpy as np; from pathlib import Path; from dmarl.world.store import ViewStore, digest\n"
+        "s = ViewStore(Path(sys.argv[1]))\n"
+        "for r in range(30):\n"
+        "    for i in range(8):\n"
+        "        k = digest({'n': i}); s.put('view', k, {'x': np.full(20000 + i, i, np.uint8)})\n"
+        "        got = s.get('view', k); assert got is not None and got['x'].size == 20000 + i\n"
+        "assert s.stats.corrupt == 0\n"
+    )
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)]) for _ in range(2)]
+    assert [p.wait(timeout=120) for p in procs] == [0, 0]
+    assert store.info(verify=True).corrupt == 0
+    assert not list((tmp_path / "v1" / "view").glob(".tmp-*"))
+
+
+def test_bad_settings_and_unusable_folders_say_what_to_do(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    with pytest.raises(CacheError, match=r"unusable.*DMARL_CACHE=off"):
+        ViewStore(blocker / "store")
+    monkeypatch.setenv("DMARL_CACHE", "perhaps")
+    with pytest.raises(CacheError, match="expected on or off"):
+        ViewStore.from_env()
+    monkeypatch.setenv("DMARL_CACHE", "off")
+    assert ViewStore.from_env() is None and ViewCache(preset("tiny")).store is None
+    monkeypatch.setenv("DMARL_CACHE", "on")
+    monkeypatch.setenv("DMARL_CACHE_MAX_MB", "lots")
+    with pytest.raises(CacheError, match="DMARL_CACHE_MAX_MB"):
+        ViewStore.from_env()
+
+
+def _fly(path: Path, name: str, seed: int, episodes: int) -> None:
+    cfg = preset("tiny").replace(seed=seed)
+    policy = load_policy(name, cfg, seed=seed)
+    attachments = [] if policy.checkpoint is None else [("policy.safetensors", "x", policy.checkpoint)]
+    with RecordingWriter(path, recording_metadata(cfg, policy), attachments, fsync=False) as w:
+        Mission(cfg, policy, sink=w).run(episodes)
+
+
+def _bytes(path: Path) -> bytes:
+    """The file's bytes with its creation time (the one volatile metadata value) blanked."""
+    return re.sub(rb"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", b"YYYY-MM-DDTHH:MM:SSZ", path.read_bytes())
+
+
+def test_recordings_goldens_and_verification_are_the_same_with_the_store_cold_warm_and_off(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("DMARL_CACHE_DIR", str(tmp_path / "store"))
+    for spec in golden.GOLDENS:
+        paths = {}
+        for run in ("cold", "warm", "off"):
+            if run == "off":
+                monkeypatch.setenv("DMARL_CACHE", "off")
+            if run == "warm":  # nothing may be rendered or extracted on a second flight
+                monkeypatch.setattr(render.Renderer, "render", _forbidden)
+                monkeypatch.setattr(cv, "extract_orb", _forbidden)
+            paths[run] = tmp_path / f"{spec.name}_{run}.mcap"
+            _fly(paths[run], spec.policy, spec.seed, spec.episodes)
+            if run == "warm":
+                result = replay(open_recording(paths[run]), verify=True)
+                assert result.verify is not None and result.verify.ok, result.verify.first
+                assert result.verify.checked["renders"] > 0
+                monkeypatch.undo()
+                monkeypatch.setenv("DMARL_CACHE_DIR", str(tmp_path / "store"))
+            monkeypatch.delenv("DMARL_CACHE", raising=False)
+        assert _bytes(paths["cold"]) == _bytes(paths["warm"]) == _bytes(paths["off"]), spec.name
+        want = golden.load_dump(Path(__file__).parent.parent / "recordings" / "golden" / f"{spec.name}.json")
+        got = golden.dump(open_recording(paths["warm"]))
+        diff = golden.first_difference(
+            golden.without_versions(want["events"]), golden.without_versions(got["events"])
+        )
+        assert diff is None and len(want["events"]) == len(got["events"]), (spec.name, diff)
+
+
+def _forbidden(*args: object, **kwargs: object) -> None:
+    raise AssertionError("rendered or extracted although the view store holds the view")
