@@ -2,7 +2,8 @@
 
 A checkpoint is one .safetensors file; its metadata holds ``dmarl_checkpoint`` (format
 version), ``obs_dim``, ``hidden`` (JSON list), ``grid`` ("RxC") and ``train_config``
-(JSON). Nothing is ever unpickled. Imports: torch, safetensors.
+(JSON). Nothing is ever unpickled; :mod:`dmarl.learning.weights` reads the same files without
+torch. Imports: torch, safetensors, dmarl.learning.
 """
 
 from __future__ import annotations
@@ -19,8 +20,7 @@ from safetensors.torch import save as st_save
 
 from dmarl.errors import CheckpointError
 from dmarl.learning.network import PolicyNetwork
-
-FORMAT_VERSION = "1"
+from dmarl.learning.weights import FORMAT_VERSION, check_grid, parse_metadata
 
 
 @dataclass(frozen=True)
@@ -79,25 +79,14 @@ def from_bytes(data: bytes, source: str = "checkpoint") -> Checkpoint:
         raise CheckpointError(
             f"{source} is not a dmarl policy checkpoint (not a safetensors file: {e})"
         ) from None
-    meta = _metadata(data)
-    if meta.get("dmarl_checkpoint") != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{source} is a safetensors file but not a dmarl policy checkpoint (format {FORMAT_VERSION})"
-        )
-    try:
-        obs_dim = int(meta["obs_dim"])
-        hidden = [int(h) for h in json.loads(meta["hidden"])]
-        r, c = (int(x) for x in meta["grid"].split("x"))
-        train_config = json.loads(meta.get("train_config", "{}"))
-    except (KeyError, ValueError) as e:
-        raise CheckpointError(f"{source} has unreadable checkpoint metadata ({e})") from None
-    net = PolicyNetwork(obs_dim, hidden)
+    meta = parse_metadata(data, source)
+    net = PolicyNetwork(meta.obs_dim, meta.hidden)
     try:
         net.load_state_dict(tensors, strict=True)
     except RuntimeError:
         raise CheckpointError(f"{source}: weights do not match the network its metadata describes") from None
     net.eval()
-    return Checkpoint(net, (r, c), train_config, data)
+    return Checkpoint(net, meta.grid, meta.train_config, data)
 
 
 def load(path: Path) -> Checkpoint:
@@ -110,17 +99,5 @@ def load(path: Path) -> Checkpoint:
     return from_bytes(data, str(path))
 
 
-def _metadata(data: bytes) -> dict[str, str]:
-    # safetensors layout: 8-byte little-endian header length, then a JSON header.
-    n = int.from_bytes(data[:8], "little")
-    header = json.loads(data[8 : 8 + n])
-    meta = header.get("__metadata__", {})
-    return {str(k): str(v) for k, v in meta.items()}
-
-
 def check_fits(ckpt: Checkpoint, rows: int, cols: int, source: str) -> None:
-    if ckpt.grid != (rows, cols):
-        raise CheckpointError(
-            f"{source} was trained for a {ckpt.grid[0]}x{ckpt.grid[1]} grid but the mission's grid is "
-            f"{rows}x{cols}: train one for this grid (dmarl pretrain --grid {rows}x{cols})"
-        )
+    check_grid(ckpt.grid, rows, cols, source)

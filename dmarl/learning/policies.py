@@ -4,7 +4,7 @@ Every policy answers ``act(agent, obs, legal, rng)`` with the action, the behavi
 probabilities over the 4 actions and the log-probability of the action taken; these are
 recorded with every step so offline learning can re-weight logged episodes.
 ``load_policy(spec, cfg)`` resolves a CLI ``--policy`` value.
-Imports: numpy; torch lazily (network policies only).
+Imports: numpy, safetensors (numpy API); torch lazily (the untrained network and training).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from dmarl.config import MissionConfig
 from dmarl.core import grid
 from dmarl.core.policy import ActionChoice, Obs, Policy
 from dmarl.errors import CheckpointError
+from dmarl.learning.weights import Weights, check_grid, read_weights
 
 if TYPE_CHECKING:
     from dmarl.learning.checkpoint import Checkpoint
@@ -92,15 +93,24 @@ class GreedyPolicy:
 
 
 class NetworkPolicy:
-    """The shared policy network; actions sampled from its softmax (never argmax)."""
+    """The shared policy network; actions sampled from its softmax (never argmax).
 
-    def __init__(self, ckpt: Checkpoint, name: str) -> None:
-        import torch
+    Built from a torch :class:`~dmarl.learning.checkpoint.Checkpoint` it runs the network's
+    own float32 forward pass (training flies this way); built from
+    :class:`~dmarl.learning.weights.Weights` (``load_policy`` of a checkpoint file or the
+    shipped default) it runs the float64 numpy forward pass and never imports torch.
+    """
 
-        self._torch = torch
+    def __init__(self, ckpt: Checkpoint | Weights, name: str) -> None:
         self.ckpt = ckpt
-        self.net = ckpt.network
         self.name = name
+        self.engine = "numpy" if isinstance(ckpt, Weights) else "torch"
+        """Which forward pass computes the probabilities: 'torch' (float32) or 'numpy' (float64)."""
+        if not isinstance(ckpt, Weights):
+            import torch
+
+            self._torch = torch
+            self.net = ckpt.network
 
     @property
     def checkpoint(self) -> bytes | None:
@@ -110,6 +120,8 @@ class NetworkPolicy:
         pass
 
     def probabilities(self, obs: Obs) -> npt.NDArray[np.float64]:
+        if isinstance(self.ckpt, Weights):
+            return self.ckpt.probabilities(obs)
         torch = self._torch
         with torch.no_grad():
             p = self.net(torch.from_numpy(np.asarray(obs, dtype=np.float32))).double().numpy()
@@ -118,10 +130,19 @@ class NetworkPolicy:
     def act(self, agent: str, obs: Obs, legal: tuple[bool, ...], rng: np.random.Generator) -> ActionChoice:
         p = self.probabilities(obs)
         p = p / p.sum()
-        a = int(rng.choice(grid.N_ACTIONS, p=p))
+        a = sample(p, rng)
         return ActionChoice(
             a, (float(p[0]), float(p[1]), float(p[2]), float(p[3])), float(math.log(max(p[a], 1e-300)))
         )
+
+
+def sample(p: npt.NDArray[np.float64], rng: np.random.Generator) -> int:
+    """``int(rng.choice(len(p), p=p))`` for probabilities that sum to 1, without its checks:
+    the same draw (one ``rng.random()``) and the same arithmetic (normalised cumulative sum,
+    right-side search), so the same action from the same generator state."""
+    cdf = np.cumsum(p)
+    cdf /= cdf[-1]
+    return int(np.searchsorted(cdf, rng.random(), side="right"))
 
 
 def default_checkpoint_path(rows: int, cols: int) -> Path | None:
@@ -147,11 +168,10 @@ def load_policy(spec: str, cfg: MissionConfig, seed: int = 0) -> Policy:
         return SweepPolicy(rows, cols)
     if spec == "greedy":
         return GreedyPolicy(rows, cols)
-    from dmarl.learning import checkpoint as ck
-
     if spec == "untrained":
         import torch
 
+        from dmarl.learning import checkpoint as ck
         from dmarl.learning.network import PolicyNetwork
 
         net = PolicyNetwork(grid.observation_size(rows, cols), generator=torch.Generator().manual_seed(seed))
@@ -161,13 +181,20 @@ def load_policy(spec: str, cfg: MissionConfig, seed: int = 0) -> Policy:
         path = default_checkpoint_path(rows, cols)
         if path is None:
             return SweepPolicy(rows, cols)
-        ckpt = ck.load(path)
-        return NetworkPolicy(ckpt, f"default:{path.name}")
+        return NetworkPolicy(_read(path), f"default:{path.name}")
     path = Path(spec)
     if not path.exists():
         raise CheckpointError(
             f"unknown policy {spec!r}: expected one of {', '.join(POLICY_NAMES)} or a checkpoint file"
         )
-    ckpt = ck.load(path)
-    ck.check_fits(ckpt, rows, cols, str(path))
-    return NetworkPolicy(ckpt, str(path))
+    weights = _read(path)
+    check_grid(weights.meta.grid, rows, cols, str(path))
+    return NetworkPolicy(weights, str(path))
+
+
+def _read(path: Path) -> Weights:
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise CheckpointError(f"cannot read checkpoint {path}: {e.strerror}") from None
+    return read_weights(data, str(path))

@@ -5,7 +5,9 @@ logged descriptors. This module adds the checks that need more than the events:
 
 - :class:`PolicyOracle`: the behaviour policy's action probabilities, recomputed from each
   step's logged observation. A network policy is rebuilt from the checkpoint attached to the
-  recording (whose SHA-256 must match the metadata's ``policy_sha256``); the built-in
+  recording (whose SHA-256 must match the metadata's ``policy_sha256``), with both forward
+  passes a mission may have flown it with (float64 numpy, float32 torch: whichever
+  reproduces the logged probabilities; torch is imported only when needed); the built-in
   policies (random, sweep, greedy) are rebuilt from their name. The log-probability of the
   logged action is recomputed from those probabilities; for a deterministic policy the
   logged action must be the one it picks.
@@ -22,7 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -54,11 +56,18 @@ def _div(e: ev.Step | ev.Capture, name: str, logged: Any, got: Any) -> Divergenc
 class PolicyOracle:
     """Recomputes the behaviour policy's probabilities for logged steps."""
 
-    def __init__(self, policy: Policy, network: bool) -> None:
+    def __init__(
+        self, policy: Policy, network: bool, alternatives: Sequence[Callable[[], Policy]] = ()
+    ) -> None:
         self.policy = policy
         self.network = network
         self.tolerance = NETWORK_TOLERANCE if network else 0.0
         self._scratch = np.random.default_rng(0)  # only feeds act()'s sampling; its action is unused
+        self._alternatives = list(alternatives)
+        """Other implementations of the same policy, built on first need (a network's
+        float32 torch forward pass next to its float64 numpy one)."""
+        self._candidates: list[Policy] = [policy]
+        self._starts: dict[str, grid.Cell] = {}
 
     @staticmethod
     def from_recording(
@@ -74,18 +83,26 @@ class PolicyOracle:
             got = hashlib.sha256(data).hexdigest()
             if want != got:
                 problems.append(Divergence(-1, -1, "", "policy_sha256", want or "''", got, "metadata"))
-            from dmarl.learning import checkpoint as ck
             from dmarl.learning.policies import NetworkPolicy
+            from dmarl.learning.weights import check_grid, read_weights
 
+            source = f"attachment {POLICY_ATTACHMENT}"
             try:
-                ckpt = ck.from_bytes(data, f"attachment {POLICY_ATTACHMENT}")
-                ck.check_fits(ckpt, cfg.grid.rows, cfg.grid.cols, f"attachment {POLICY_ATTACHMENT}")
+                weights = read_weights(data, source)
+                check_grid(weights.meta.grid, cfg.grid.rows, cfg.grid.cols, source)
             except DmarlError as e:
                 problems.append(
                     Divergence(-1, -1, "", "policy checkpoint", POLICY_ATTACHMENT, str(e), "attachment")
                 )
                 return None, f"the attached checkpoint does not load: {e}", problems
-            return PolicyOracle(NetworkPolicy(ckpt, name), network=True), None, problems
+
+            def torch_policy() -> Policy:
+                from dmarl.learning import checkpoint as ck
+
+                return NetworkPolicy(ck.from_bytes(data, source), name)
+
+            oracle = PolicyOracle(NetworkPolicy(weights, name), network=True, alternatives=[torch_policy])
+            return oracle, None, problems
         if name in BUILTIN_POLICIES:
             from dmarl.learning.policies import load_policy
 
@@ -97,19 +114,39 @@ class PolicyOracle:
         )
 
     def reset(self, starts: dict[str, grid.Cell]) -> None:
-        self.policy.reset(starts)
+        self._starts = dict(starts)
+        for p in self._candidates:
+            p.reset(starts)
+
+    def _reproduces(self, s: ev.Step, probs: tuple[float, ...]) -> bool:
+        return len(s.action_probs) == len(probs) and all(
+            abs(a - b) <= self.tolerance for a, b in zip(s.action_probs, probs, strict=False)
+        )
 
     def check(self, s: ev.Step) -> list[Divergence]:
+        """Divergences of one logged step. The implementation that reproduced the last step
+        is tried first; another (built when first needed) only when it does not reproduce it."""
         obs = np.asarray(s.observation, dtype=np.float32)
         legal = tuple(s.legal_mask)
-        choice = self.policy.act(s.drone, obs, legal, self._scratch)
-        probs = choice.probs
+        first = None
+        choice = None
+        for k in range(len(self._candidates) + len(self._alternatives)):
+            if k == len(self._candidates):
+                alt = self._alternatives.pop(0)()
+                alt.reset(self._starts)
+                self._candidates.append(alt)
+            got = self._candidates[k].act(s.drone, obs, legal, self._scratch)
+            first = first if first is not None else got
+            if self._reproduces(s, got.probs):
+                choice = got
+                self._candidates.insert(0, self._candidates.pop(k))
+                break
         out: list[Divergence] = []
-        if len(s.action_probs) != len(probs) or any(
-            abs(a - b) > self.tolerance for a, b in zip(s.action_probs, probs, strict=False)
-        ):
-            out.append(_div(s, "action_probs", s.action_probs, probs))
+        if choice is None:
+            assert first is not None
+            out.append(_div(s, "action_probs", s.action_probs, first.probs))
             return out
+        probs = choice.probs
         if 0 <= s.action < len(probs):
             logp = math.log(max(probs[s.action], 1e-300))
             if abs(s.logp - logp) > self.tolerance:
