@@ -22,7 +22,7 @@ import numpy.typing as npt
 from dmarl import __version__
 from dmarl.config import MissionConfig, to_dict
 from dmarl.core import grid
-from dmarl.core.policy import Policy
+from dmarl.core.policy import ActionChoice, Policy
 from dmarl.env import CaptureInfo, MissionEnv
 from dmarl.log import events as ev
 
@@ -187,6 +187,45 @@ class Mission:
             counts=tuple(int(v) for v in visits.reshape(-1)),
         )
 
+    def _step_event(
+        self,
+        agent: str,
+        episode: int,
+        obs: npt.NDArray[np.float32],
+        choice: ActionChoice,
+        legal: tuple[bool, ...],
+        before: grid.Cell,
+        info: dict[str, Any],
+        reward: float,
+        terminated: bool,
+        truncated: bool,
+    ) -> ev.Step:
+        parts = info["reward_parts"]
+        cap = info["capture"]
+        return ev.Step(
+            t_ns=self.t_ns,
+            drone=agent,
+            episode=episode,
+            step=info["step"],
+            observation=tuple(float(x) for x in obs),
+            action=choice.action,
+            action_probs=choice.probs,
+            logp=choice.logp,
+            legal_mask=tuple(legal),
+            cell_before=before,
+            cell_after=info["cell"],
+            illegal=bool(info["illegal"]),
+            picture=cap is not None,
+            reward=reward,
+            reward_case=parts.case,
+            visits_before=parts.visits_before,
+            n_descriptors=0 if cap is None else len(cap.descriptors),
+            n_new=parts.n_new,
+            n_existing=parts.n_existing,
+            terminated=terminated,
+            truncated=truncated,
+        )
+
     def start(self) -> None:
         meta = recording_metadata(self.cfg, self.policy)
         self._emit(
@@ -225,6 +264,7 @@ class Mission:
         self.policy.reset(dict(env.starts))
         trajs = {a: Trajectory() for a in env.possible_agents}
         pictures = 0
+        recording = self.sink is not None  # events are built only for a recorder
         self._emit(
             ev.EpisodeStart(
                 t_ns=self.t_ns,
@@ -238,8 +278,9 @@ class Mission:
             pictures += 1
             trajs[agent].pictures += 1
             trajs[agent].new_features += int(cap.new_mask.sum())
-            self._emit(self._capture_event(agent, episode, 0, cap))
-            self._emit(self._visit_event(agent, episode, 0, infos[agent]["visits"]))
+            if recording:
+                self._emit(self._capture_event(agent, episode, 0, cap))
+                self._emit(self._visit_event(agent, episode, 0, infos[agent]["visits"]))
         if self.sink is not None:
             self.sink.flush_step()
         legal = {a: infos[a]["legal_mask"] for a in env.agents}
@@ -251,7 +292,6 @@ class Mission:
             next_obs, rewards, terms, truncs, infos = env.step({a: c.action for a, c in choices.items()})
             for agent in acting:
                 info, choice, traj = infos[agent], choices[agent], trajs[agent]
-                parts = info["reward_parts"]
                 cap = info["capture"]
                 traj.observations.append(obs[agent])
                 traj.actions.append(choice.action)
@@ -260,37 +300,29 @@ class Mission:
                 traj.rewards.append(rewards[agent])
                 traj.illegal += int(info["illegal"])
                 step = info["step"]
-                self._emit(
-                    ev.Step(
-                        t_ns=self.t_ns,
-                        drone=agent,
-                        episode=episode,
-                        step=step,
-                        observation=tuple(float(x) for x in obs[agent]),
-                        action=choice.action,
-                        action_probs=choice.probs,
-                        logp=choice.logp,
-                        legal_mask=tuple(legal[agent]),
-                        cell_before=before[agent],
-                        cell_after=info["cell"],
-                        illegal=bool(info["illegal"]),
-                        picture=cap is not None,
-                        reward=float(rewards[agent]),
-                        reward_case=parts.case,
-                        visits_before=parts.visits_before,
-                        n_descriptors=0 if cap is None else len(cap.descriptors),
-                        n_new=parts.n_new,
-                        n_existing=parts.n_existing,
-                        terminated=bool(terms[agent]),
-                        truncated=bool(truncs[agent]),
+                if recording:
+                    self._emit(
+                        self._step_event(
+                            agent,
+                            episode,
+                            obs[agent],
+                            choice,
+                            legal[agent],
+                            before[agent],
+                            info,
+                            float(rewards[agent]),
+                            bool(terms[agent]),
+                            bool(truncs[agent]),
+                        )
                     )
-                )
                 if cap is not None:
                     pictures += 1
                     traj.pictures += 1
                     traj.new_features += int(cap.new_mask.sum())
-                    self._emit(self._capture_event(agent, episode, step, cap))
-                self._emit(self._visit_event(agent, episode, step, info["visits"]))
+                    if recording:
+                        self._emit(self._capture_event(agent, episode, step, cap))
+                if recording:
+                    self._emit(self._visit_event(agent, episode, step, info["visits"]))
                 legal[agent] = info["legal_mask"]
             obs = next_obs
             if self.sink is not None:

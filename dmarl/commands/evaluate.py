@@ -38,15 +38,16 @@ def evaluate_cmd(
 
     Reports return, episode length, coverage, new features per picture and illegal moves.
     """
-    import torch
+    import sys
 
     from dmarl.learning.evaluate import evaluate
     from dmarl.learning.plots import plot_coverage_heatmaps
     from dmarl.learning.policies import load_policy
 
-    torch.set_num_threads(max(1, threads))
     cfg = mission_config(preset, config, seed)
     pol = load_policy(policy, cfg, seed=seed)
+    if "torch" in sys.modules:  # a checkpoint flies on numpy: torch is loaded only if the policy needs it
+        sys.modules["torch"].set_num_threads(max(1, threads))
     with progress_bar(f"evaluating {pol.name}", episodes) as advance:
         report = evaluate(cfg, pol, episodes, seed, on_episode=advance)
     if heatmap is None:

@@ -313,7 +313,9 @@ class DescriptorDatabase:
         """Per descriptor (uint8 (N, 32)): True when every stored one is more than ``threshold``
         away. ``view``: the picture's id in the database's view index (a faster lookup)."""
         q = _check(desc)
-        view = self._known(q, view)
+        return self._is_new(q, self._known(q, view))
+
+    def _is_new(self, q: U8, view: int | None) -> BoolArray:
         if view is not None:
             return ~self._seen_known(q, view)
         new = np.ones(q.shape[0], dtype=bool)
@@ -337,7 +339,7 @@ class DescriptorDatabase:
         """
         q = _check(desc)
         view = self._known(q, view)
-        new = self.is_new(q, view)
+        new = self._is_new(q, view)
         if view is None:
             self.add(q[new])
             return new
