@@ -46,14 +46,14 @@ def test_vectorised_world_equals_the_plain_python_world(world: GridWorldConfig) 
     rng = np.random.default_rng(0)
     actions = rng.integers(0, 4, size=(world.max_steps, n))
     env = VecGridWorld(world, n)
-    obs = env.reset(torch.Generator().manual_seed(0))
+    obs = env.reset(np.random.default_rng(0))
     plain = [GridWorld(world) for _ in range(n)]
     plain_obs = [
         p.reset((int(c) // world.cols, int(c) % world.cols)) for p, c in zip(plain, env.cell, strict=True)
     ]
-    assert torch.equal(obs, torch.from_numpy(np.stack(plain_obs)))
+    assert np.array_equal(obs, np.stack(plain_obs)) and obs.dtype == np.float32
     for t in range(world.max_steps):
-        out = env.step(torch.from_numpy(actions[t]))
+        out = env.step(actions[t])
         for i, p in enumerate(plain):
             if p.done:
                 assert float(out.reward[i]) == 0.0 and not bool(out.done[i])
@@ -61,7 +61,8 @@ def test_vectorised_world_equals_the_plain_python_world(world: GridWorldConfig) 
             o, r, done, illegal = p.step(int(actions[t, i]))
             assert float(out.reward[i]) == pytest.approx(r)
             assert bool(out.done[i]) == done and bool(out.illegal[i]) == illegal
-            assert torch.equal(out.obs[i], torch.from_numpy(o))
+            assert np.array_equal(out.obs[i], o)
+            assert np.array_equal(out.obs[i], grid.encode_observation(p.cell, p.visits, world.max_visit))
     assert not bool(env.active.any())
     cov = env.coverage()
     for i, p in enumerate(plain):
@@ -71,10 +72,10 @@ def test_vectorised_world_equals_the_plain_python_world(world: GridWorldConfig) 
 def test_observation_is_the_simulators_encoding() -> None:
     world = GridWorldConfig(rows=3, cols=4, start=(1, 2))
     env = VecGridWorld(world, 1)
-    obs = env.reset(torch.Generator())
+    obs = env.reset(np.random.default_rng())
     visits = np.zeros((3, 4), dtype=np.int64)
     visits[1, 2] = 1
-    assert np.array_equal(obs[0].numpy(), grid.encode_observation((1, 2), visits, world.max_visit))
+    assert np.array_equal(obs[0], grid.encode_observation((1, 2), visits, world.max_visit))
 
 
 def test_a_rollout_is_the_same_episodes_replayed_in_the_plain_world() -> None:
@@ -153,3 +154,36 @@ def test_bad_world_config_is_refused() -> None:
         GridWorldConfig(rows=2, cols=2, start=(5, 0)).validate()
     with pytest.raises(ConfigError, match="revisit"):
         GridWorldConfig(revisit=-3.0).validate()
+
+
+def test_adam_is_torch_adam_bit_for_bit() -> None:
+    from dmarl.learning.adam import Adam
+
+    a = PolicyNetwork(18, (32, 16), generator=torch.Generator().manual_seed(1))
+    b = PolicyNetwork(18, (32, 16), generator=torch.Generator().manual_seed(1))
+    ours, theirs = Adam(a.parameters(), 3e-3), torch.optim.Adam(b.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(2)
+    for i in range(60):
+        x = torch.randn(40, 18, generator=g)
+        w = torch.randn(40, generator=g)
+        for net, opt in ((a, ours), (b, theirs)):
+            opt.zero_grad(set_to_none=True)
+            (net.log_probs(x)[:, i % 4] * w).sum().backward()
+            if i % 5 == 0:  # a parameter without a gradient is left alone, its moments too
+                net.body[0].bias.grad = None
+            opt.step()
+        assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters(), strict=True)), i
+
+
+def test_pretraining_does_not_import_torch_dynamo() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from dmarl.learning.pretrain import PretrainConfig, pretrain\n"
+        "pretrain(PretrainConfig(episodes=200))\n"
+        "print('torch._dynamo' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

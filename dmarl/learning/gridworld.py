@@ -15,9 +15,9 @@ reward (``pretrain_reward``) teaches the three rules the paper lists for this st
   cell is covered (``end_when_covered``) or after ``max_steps`` moves.
 
 Two implementations of the same dynamics: ``GridWorld`` (one episode, plain Python on
-``dmarl.core.grid``: the reference and the naive baseline) and ``VecGridWorld`` (torch
-tensors, many episodes stepping at once). Tests hold them equal. Pure: no I/O; random
-start cells come from an explicit ``torch.Generator``. Imports: torch, numpy, dmarl.core.
+``dmarl.core.grid``: the reference and the naive baseline) and ``VecGridWorld`` (numpy
+arrays, many episodes stepping at once). Tests hold them equal. Pure: no I/O; random
+start cells come from an explicit ``numpy.random.Generator``. Imports: numpy, dmarl.core.
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
-import torch
 
 from dmarl.core import grid
 from dmarl.errors import ConfigError
@@ -155,29 +154,32 @@ class GridWorld:
 
 @dataclass
 class VecStep:
-    obs: torch.Tensor
+    obs: npt.NDArray[np.float32]
     """Observations after the move (n, D)."""
-    reward: torch.Tensor
+    reward: npt.NDArray[np.float32]
     """Rewards of the move (n,), 0 for episodes already over."""
-    done: torch.Tensor
+    done: npt.NDArray[np.bool_]
     """True where the episode ended with this move (n,)."""
-    illegal: torch.Tensor
+    illegal: npt.NDArray[np.bool_]
     """True where the move was illegal (n,)."""
 
 
 class VecGridWorld:
-    """``n`` episodes of the grid world stepping at once (torch tensors, CPU).
+    """``n`` episodes of the grid world stepping at once (numpy arrays).
 
     ``active`` marks the episodes still running; stepping an ended episode changes
-    nothing and earns 0.
+    nothing and earns 0. A step is a dozen table lookups on flat (n,) arrays: numpy does
+    each in about a microsecond where torch spends several, and this is the inner loop of
+    pretraining. The observation is kept up to date in place (a move changes two one-hot
+    entries and one count per episode) and handed out as a copy.
     """
 
     def __init__(self, cfg: GridWorldConfig, n: int) -> None:
         self.cfg = cfg.validate()
         self.n = n
         rows, cols, cells = cfg.rows, cfg.cols, cfg.cells
-        nxt = torch.empty(cells, grid.N_ACTIONS, dtype=torch.int64)
-        legal = torch.empty(cells, grid.N_ACTIONS, dtype=torch.bool)
+        nxt = np.empty((cells, grid.N_ACTIONS), dtype=np.int64)
+        legal = np.empty((cells, grid.N_ACTIONS), dtype=bool)
         for i in range(cells):
             cell = (i // cols, i % cols)
             for a in range(grid.N_ACTIONS):
@@ -185,65 +187,89 @@ class VecGridWorld:
                 ok = grid.inside(m, rows, cols)
                 legal[i, a] = ok
                 nxt[i, a] = m[0] * cols + m[1] if ok else i
-        self._next, self._legal = nxt, legal
-        self._eye = torch.eye(cells, dtype=torch.float32)
-        self._scale = float(cfg.max_visit + 1)
-        self._rows = torch.arange(n)
-        self.cell = torch.zeros(n, dtype=torch.int64)
-        self.visits = torch.zeros(n, cells, dtype=torch.int64)
+        self._next, self._legal = nxt.ravel(), legal.ravel()
+        # reward of a legal move by the target's visits before it (clipped at max_visit + 1)
+        self._reward = np.array(
+            [pretrain_reward(cfg, v, True) for v in range(cfg.max_visit + 2)], dtype=np.float32
+        )
+        scale = cfg.max_visit + 1
+        # the observation's count entries, exactly as grid.encode_observation computes them
+        self._count = (np.minimum(np.arange(scale + 1), scale) / scale).astype(np.float32)
+        self._offset = np.arange(n) * cells
+        self.cell = np.zeros(n, dtype=np.int64)
+        self.visits = np.zeros((n, cells), dtype=np.int64)
+        self._visited = np.zeros(n, dtype=np.int64)
+        self._obs = np.zeros((n, 2 * cells), dtype=np.float32)
         self.t = 0
-        self.active = torch.ones(n, dtype=torch.bool)
+        self.active = np.ones(n, dtype=bool)
 
-    def reset(self, generator: torch.Generator, starts: torch.Tensor | None = None) -> torch.Tensor:
+    def reset(self, rng: np.random.Generator, starts: npt.ArrayLike | None = None) -> npt.NDArray[np.float32]:
         """Start every episode (cells from ``starts``, the config, or drawn); the observations."""
         cfg = self.cfg
         fixed = cfg.start_cell()
         if starts is not None:
-            self.cell = starts.to(torch.int64).clone()
+            self.cell = np.array(starts, dtype=np.int64).reshape(self.n)
         elif fixed is not None:
-            self.cell = torch.full((self.n,), fixed[0] * cfg.cols + fixed[1], dtype=torch.int64)
+            self.cell = np.full(self.n, fixed[0] * cfg.cols + fixed[1], dtype=np.int64)
         else:
-            self.cell = torch.randint(cfg.cells, (self.n,), generator=generator)
-        self.visits = torch.zeros(self.n, cfg.cells, dtype=torch.int64)
-        self.visits[self._rows, self.cell] = 1
+            self.cell = rng.integers(cfg.cells, size=self.n)
+        self.visits = np.zeros((self.n, cfg.cells), dtype=np.int64)
+        self.visits.ravel()[self._offset + self.cell] = 1
+        self._visited = np.ones(self.n, dtype=np.int64)
+        self._obs = self._encode()
         self.t = 0
-        self.active = torch.ones(self.n, dtype=torch.bool)
-        return self.observation()
+        self.active = np.ones(self.n, dtype=bool)
+        return self._obs.copy()
 
-    def observation(self) -> torch.Tensor:
-        counts = self.visits.clamp(max=self.cfg.max_visit + 1).to(torch.float32) / self._scale
-        return torch.cat([self._eye[self.cell], counts], dim=1)
+    def _encode(self) -> npt.NDArray[np.float32]:
+        cells = self.cfg.cells
+        obs = np.zeros((self.n, 2 * cells), dtype=np.float32)
+        obs.ravel()[self._offset * 2 + self.cell] = 1.0
+        obs[:, cells:] = self._count[np.minimum(self.visits, self.cfg.max_visit + 1)]
+        return obs
 
-    def legal_mask(self) -> torch.Tensor:
+    def observation(self) -> npt.NDArray[np.float32]:
+        """``grid.encode_observation`` of every episode, (n, 2 * cells) float32."""
+        return self._obs.copy()
+
+    def legal_mask(self) -> npt.NDArray[np.bool_]:
         """Legal actions of each episode's current cell (n, 4)."""
-        return self._legal[self.cell]
+        return self._legal.reshape(-1, grid.N_ACTIONS)[self.cell]
 
-    def step(self, actions: torch.Tensor) -> VecStep:
+    def step(self, actions: npt.ArrayLike) -> VecStep:
         cfg = self.cfg
+        cells = cfg.cells
         act = self.active
-        legal = self._legal[self.cell, actions]
-        nxt = self._next[self.cell, actions]  # = current cell where illegal
-        before = self.visits[self._rows, nxt]
-        reward = torch.where(
-            before == 0,
-            cfg.new_cell,
-            torch.where(before <= cfg.max_visit, cfg.revisit, cfg.overvisit),
-        )
-        reward = torch.where(legal, reward, cfg.illegal)
-        reward = torch.where(act, reward, 0.0).to(torch.float32)
+        k = self.cell * grid.N_ACTIONS + np.asarray(actions, dtype=np.int64)
+        legal = self._legal[k]
+        nxt = self._next[k]  # = current cell where illegal
+        flat = self.visits.ravel()
+        at = self._offset + nxt
+        before = flat[at]
+        clipped = np.minimum(before, cfg.max_visit + 1)
+        reward = np.where(legal, self._reward[clipped], np.float32(cfg.illegal))
+        reward = np.where(act, reward, np.float32(0.0))
         moved = legal & act
-        self.visits[self._rows, nxt] += moved.to(torch.int64)
-        self.cell = torch.where(moved, nxt, self.cell)
+        flat[at] = before + moved
+        self._visited += moved & (before == 0)
+        target = np.where(moved, nxt, self.cell)
+        obs = self._obs.ravel()
+        row = self._offset * 2
+        obs[row + self.cell] = 0.0
+        obs[row + target] = 1.0
+        obs[row + cells + target] = self._count[np.minimum(flat[self._offset + target], cfg.max_visit + 1)]
+        self.cell = target
         self.t += 1
-        done = torch.zeros_like(act) if self.t < cfg.max_steps else torch.ones_like(act)
+        done = np.full(self.n, self.t >= cfg.max_steps)
         if cfg.end_when_covered:
-            done = done | (self.visits > 0).all(dim=1)
+            done |= self._visited == cells
         if cfg.illegal_rule == "terminate":
-            done = done | ~legal
-        done = done & act
+            done |= ~legal
+        done &= act
         self.active = act & ~done
-        return VecStep(self.observation(), reward, done, ~legal & act)
+        return VecStep(self._obs.copy(), reward.astype(np.float32, copy=False), done, ~legal & act)
 
-    def coverage(self) -> torch.Tensor:
+    def coverage(self) -> npt.NDArray[np.float64]:
         """Share of cells visited per episode (n,)."""
-        return (self.visits > 0).to(torch.float32).mean(dim=1)
+        out: npt.NDArray[np.float64] = (self.visits > 0).mean(axis=1)
+        return out

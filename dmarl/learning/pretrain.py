@@ -1,8 +1,11 @@
 """Pretraining: REINFORCE on the vectorised grid world (the paper's first stage).
 
 Each update is one batch of ``batch_episodes`` episodes stepping at once in a
-``VecGridWorld``; the network picks every episode's action in one forward pass, actions are
-sampled from its softmax with an explicit ``torch.Generator``. ``pretrain_naive`` is the
+``VecGridWorld``; the network picks every episode's action in one forward pass (float32
+numpy on the network's own parameters), actions are sampled from its softmax with an
+explicit ``numpy.random.Generator`` seeded from the run's seed, and the update is
+``dmarl.learning.reinforce.update`` with :class:`dmarl.learning.adam.Adam` (torch.optim.Adam's
+arithmetic, without its second of imports). ``pretrain_naive`` is the
 same algorithm as a plain per-step Python loop (one episode, one step, one forward pass at
 a time), kept as the reference and the benchmark baseline (tools/bench_train.py).
 Pure: no I/O and no clock; progress is reported through a callback. Imports: torch,
@@ -14,11 +17,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
+from dmarl.learning.adam import Adam
 from dmarl.learning.curves import Curves
 from dmarl.learning.gridworld import GridWorld, GridWorldConfig, VecGridWorld
 from dmarl.learning.network import PolicyNetwork
@@ -72,40 +77,76 @@ class PretrainResult:
 
 @dataclass(frozen=True)
 class RolloutStats:
-    coverage: torch.Tensor
+    coverage: npt.NDArray[np.float64]
     """Share of cells visited per episode (n,)."""
-    clean_full: torch.Tensor
+    clean_full: npt.NDArray[np.bool_]
     """True where the episode covered every cell with no illegal move (n,)."""
 
 
+_ROLLOUT_TAG = 0x5EED
+"""Domain tag of the numpy stream of a pretraining run's sampled actions and start cells."""
+
+
+def numpy_rng(generator: torch.Generator | np.random.Generator) -> np.random.Generator:
+    """A numpy generator for rollouts: the one given, or one seeded by a single draw of a
+    torch generator (so a seeded torch generator still fixes every rollout)."""
+    if isinstance(generator, np.random.Generator):
+        return generator
+    seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+    return np.random.default_rng(np.random.SeedSequence([seed, _ROLLOUT_TAG]))
+
+
+def _layers(net: PolicyNetwork) -> list[tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]]:
+    """The network's (weight, bias) per linear layer as numpy views of its parameters (they
+    follow the optimiser's in-place updates); tanh between them, as ``PolicyNetwork`` is."""
+    mods = list(net.body)
+    linear = [m for m in mods if isinstance(m, torch.nn.Linear)]
+    if len(mods) != 2 * len(linear) - 1 or not all(isinstance(m, torch.nn.Tanh) for m in mods[1::2]):
+        raise ValueError("rollout expects PolicyNetwork's layers: Linear, then (Tanh, Linear) repeated")
+    return [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in linear]
+
+
 def rollout(
-    net: PolicyNetwork, env: VecGridWorld, generator: torch.Generator
+    net: PolicyNetwork, env: VecGridWorld, generator: torch.Generator | np.random.Generator
 ) -> tuple[EpisodeBatch, RolloutStats]:
-    """Run ``env.n`` whole episodes at once with actions sampled from ``net``."""
-    obs = env.reset(generator)
+    """Run ``env.n`` whole episodes at once with actions sampled from ``net``'s softmax.
+
+    The network's forward pass runs in float32 numpy on its own parameters and each action
+    is drawn by inverting the cumulative probabilities with one uniform number: an exact
+    sample of the network's policy, without torch's per-call overhead in the inner loop
+    (the REINFORCE update recomputes every log-probability with torch)."""
+    rng = numpy_rng(generator)
+    layers = _layers(net)
+    obs = env.reset(rng)
     obs_l, act_l, rew_l, mask_l, ill_l = [], [], [], [], []
-    any_illegal = torch.zeros(env.n, dtype=torch.bool)
-    with torch.no_grad():
-        for _ in range(env.cfg.max_steps):
-            alive = env.active
-            probs = net(obs)
-            actions = torch.multinomial(probs, 1, generator=generator).squeeze(1)
-            out = env.step(actions)
-            obs_l.append(obs)
-            act_l.append(actions)
-            rew_l.append(out.reward)
-            mask_l.append(alive)
-            ill_l.append(out.illegal)
-            any_illegal |= out.illegal
-            obs = out.obs
-            if not bool(env.active.any()):
-                break
+    any_illegal = np.zeros(env.n, dtype=bool)
+    for _ in range(env.cfg.max_steps):
+        alive = env.active
+        x = obs
+        for k, (w, b) in enumerate(layers):
+            x = x @ w.T + b
+            if k < len(layers) - 1:
+                x = np.tanh(x)
+        e = np.exp(x - x.max(axis=1, keepdims=True))
+        cdf = np.cumsum(e, axis=1)
+        u = rng.random((env.n, 1)) * cdf[:, -1:]
+        actions = (cdf <= u).sum(axis=1)
+        out = env.step(actions)
+        obs_l.append(obs)
+        act_l.append(actions)
+        rew_l.append(out.reward)
+        mask_l.append(alive)
+        ill_l.append(out.illegal)
+        any_illegal |= out.illegal
+        obs = out.obs
+        if not env.active.any():
+            break
     batch = EpisodeBatch(
-        obs=torch.stack(obs_l, dim=1),
-        actions=torch.stack(act_l, dim=1),
-        rewards=torch.stack(rew_l, dim=1),
-        mask=torch.stack(mask_l, dim=1),
-        illegal=torch.stack(ill_l, dim=1),
+        obs=torch.from_numpy(np.stack(obs_l, axis=1)),
+        actions=torch.from_numpy(np.stack(act_l, axis=1).astype(np.int64)),
+        rewards=torch.from_numpy(np.stack(rew_l, axis=1)),
+        mask=torch.from_numpy(np.stack(mask_l, axis=1)),
+        illegal=torch.from_numpy(np.stack(ill_l, axis=1)),
     )
     cov = env.coverage()
     return batch, RolloutStats(coverage=cov, clean_full=(cov >= 1.0) & ~any_illegal)
@@ -125,13 +166,16 @@ def pretrain(
     gen = torch.Generator().manual_seed(cfg.seed)
     net = net if net is not None else new_network(cfg, gen)
     _check_fits(net, cfg)
-    opt = make_optimizer(net, cfg.reinforce)
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, _ROLLOUT_TAG]))
+    # torch.optim.Adam's arithmetic without torch.optim's import of torch._dynamo (dmarl.learning.adam)
+    opt = cast("torch.optim.Optimizer", Adam(net.parameters(), cfg.reinforce.lr))
     curves = Curves()
     done = 0
+    envs: dict[int, VecGridWorld] = {}
     while done < cfg.episodes:
         n = min(cfg.reinforce.batch_episodes, cfg.episodes - done)
-        env = VecGridWorld(cfg.world, n)
-        batch, rs = rollout(net, env, gen)
+        env = envs[n] if n in envs else envs.setdefault(n, VecGridWorld(cfg.world, n))
+        batch, rs = rollout(net, env, rng)
         st = update(net, opt, batch, cfg.reinforce)
         done += n
         curves.add(done, st.return_mean, st.length_mean, st.illegal_rate, float(rs.coverage.mean()))
@@ -234,7 +278,10 @@ class GridEvaluation:
 
 
 def evaluate_gridworld(
-    net: PolicyNetwork, world: GridWorldConfig, episodes: int, generator: torch.Generator
+    net: PolicyNetwork,
+    world: GridWorldConfig,
+    episodes: int,
+    generator: torch.Generator | np.random.Generator,
 ) -> GridEvaluation:
     """Run ``episodes`` sampled episodes at once and summarise them."""
     env = VecGridWorld(world, episodes)
@@ -243,7 +290,7 @@ def evaluate_gridworld(
     assert batch.illegal is not None
     return GridEvaluation(
         episodes=episodes,
-        clean_full_rate=float(rs.clean_full.to(torch.float32).mean()),
+        clean_full_rate=float(rs.clean_full.mean()),
         coverage_mean=float(rs.coverage.mean()),
         illegal_per_episode=float((batch.illegal & m).sum(-1).to(torch.float32).mean()),
         length_mean=float(m.sum(-1).to(torch.float32).mean()),
