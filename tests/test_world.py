@@ -482,7 +482,7 @@ def test_textures_appear_upright_and_unmirrored(tiny_cfg: MissionConfig) -> None
         img[:, : w // 2, 0] = 250  # red on the left half as the viewer sees it
         img[: h // 2, :, 1] = 250  # green on the top half
         faces[key] = Texture(img, "test pattern")
-    scene = dataclasses.replace(scene, textures=dataclasses.replace(scene.textures, faces=faces))
+    scene = scene.with_textures(dataclasses.replace(scene.textures, faces=faces))
     r = Renderer(scene, cfg.camera, shading=False)
     cx, cy = int(cfg.camera.cx), int(cfg.camera.cy)
     for face in FACES:

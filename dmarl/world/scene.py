@@ -1,8 +1,8 @@
 """The simulated object: axis-aligned textured boxes on a textured square ground.
 
 Role: ``build_scene(cfg)`` turns a mission config into a ``Scene`` holding the boxes, their
-textures (``dmarl.world.textures``), the object's four faces and the true surface used to
-score reconstructions. Pure geometry, no I/O.
+textures (``dmarl.world.textures``, built on first use), the object's four faces and the
+true surface used to score reconstructions. Pure geometry, no I/O.
 
 Frames (world: metres, Z up, ground z = 0):
 - The object's faces are the four vertical faces of the bounding box of all boxes, named by
@@ -22,8 +22,9 @@ Imports: numpy, dmarl.config, dmarl.errors, dmarl.world.textures.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -108,8 +109,6 @@ class Scene:
     """(B, 3) minimum corners of the boxes."""
     box_hi: F64
     """(B, 3) maximum corners of the boxes."""
-    textures: SceneTextures
-    """Box-face and ground textures."""
     rect_lo: F64
     """(R, 3) minimum corners of the exposed-surface rectangles (flat along one axis)."""
     rect_hi: F64
@@ -118,6 +117,22 @@ class Scene:
     """(R,) axis (0, 1, 2) each rectangle is flat along."""
     rect_label: npt.NDArray[np.str_]
     """(R,) object face of each rectangle: +x, -x, +y, -y, top, bottom or ground."""
+    _textures: SceneTextures | None = field(default=None, repr=False)
+    """The textures once built (``textures`` builds them on first use)."""
+
+    @property
+    def textures(self) -> SceneTextures:
+        """Box-face and ground textures, built on first use (about 2 s for a preset's
+        scene): geometry alone (poses, scoring, a view store that holds every render)
+        never needs them."""
+        if self._textures is None:
+            object.__setattr__(self, "_textures", build_textures(self.config, self.seed))
+        assert self._textures is not None
+        return self._textures
+
+    def with_textures(self, textures: SceneTextures) -> Scene:
+        """The same scene with other textures."""
+        return dataclasses.replace(self, _textures=textures)
 
     @property
     def bbox_lo(self) -> F64:
@@ -184,11 +199,32 @@ class Scene:
             raise ConfigError(f"bad points array of shape {p.shape}: expected (M, 3)")
         lo, hi, _, _ = self._rects(include_ground)
         out = np.empty(len(p))
-        step = max(1, 2_000_000 // max(1, len(lo)))
-        for a in range(0, len(p), step):
-            q = p[a : a + step, None, :]
-            d = np.maximum(np.maximum(lo[None] - q, q - hi[None]), 0.0)
-            out[a : a + step] = np.sqrt((d * d).sum(axis=2).min(axis=1))
+        if len(p) == 0:
+            return out
+        # Points are bucketed in cubes; a cube only needs the rectangles that may be nearest
+        # to some point of it: those whose distance to the cube is at most the smallest
+        # farthest-corner distance of the cube to any rectangle (distances to a convex set
+        # are convex, so the corners bound the whole cube). Exact; most cubes keep 1-3.
+        cell = _DISTANCE_CELL_M
+        while True:  # coarser cubes for widely spread points: a few thousand cubes at most
+            key = np.floor(p / cell).astype(np.int64)
+            order = np.lexsort((key[:, 2], key[:, 1], key[:, 0]))
+            ks = key[order]
+            starts = np.flatnonzero(np.r_[True, np.any(ks[1:] != ks[:-1], axis=1)])
+            if len(starts) <= _DISTANCE_MAX_CELLS:
+                break
+            cell *= 2
+        ends = np.r_[starts[1:], len(p)]
+        corner = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.float64)
+        for a, b in zip(starts, ends, strict=True):
+            c_lo = ks[a] * cell
+            corners = c_lo + corner * cell
+            far = np.sqrt(_box_gap2(corners[:, None, :], lo[None], hi[None])).max(axis=0)  # (R,)
+            near = np.sqrt(_box_gap2_boxes(c_lo, c_lo + cell, lo, hi))  # (R,)
+            cand = np.flatnonzero(near <= far.min())
+            q = p[order[a:b]]
+            d2 = _box_gap2(q[:, None, :], lo[cand][None], hi[cand][None]).min(axis=1)
+            out[order[a:b]] = np.sqrt(d2)
         return out
 
     def inside(self, points: npt.ArrayLike) -> npt.NDArray[np.bool_]:
@@ -198,6 +234,27 @@ class Scene:
             np.all((p >= self.box_lo[None]) & (p <= self.box_hi[None]), axis=2), axis=1
         )
         return out
+
+
+_DISTANCE_CELL_M = 0.2
+"""Smallest cube side of ``distance_to_surface``'s buckets (measured best for clouds of the
+presets' objects)."""
+_DISTANCE_MAX_CELLS = 4000
+"""More cubes than this: ``distance_to_surface`` doubles their side."""
+
+
+def _box_gap2(q: F64, lo: F64, hi: F64) -> F64:
+    """Squared distance of points to axis-aligned boxes (broadcast over the last axis)."""
+    d = np.maximum(np.maximum(lo - q, q - hi), 0.0)
+    out: F64 = (d * d).sum(axis=-1)
+    return out
+
+
+def _box_gap2_boxes(a_lo: F64, a_hi: F64, lo: F64, hi: F64) -> F64:
+    """Squared distance between one box and each of several boxes (R,)."""
+    d = np.maximum(np.maximum(lo - a_hi, a_lo - hi), 0.0)
+    out: F64 = (d * d).sum(axis=-1)
+    return out
 
 
 def _exposed_rects(
@@ -264,4 +321,4 @@ def build_scene(cfg: MissionConfig) -> Scene:
     lo[:, 2] = np.maximum(lo[:, 2], 0.0)  # validate() allows -1e-9 rounding below z = 0
     rlo, rhi, raxis, rlab = _exposed_rects(lo, hi, sc.ground_size_m / 2)
     seed = cfg.scene_seed
-    return Scene(sc, seed, lo, hi, build_textures(sc, seed), rlo, rhi, raxis, rlab)
+    return Scene(sc, seed, lo, hi, rlo, rhi, raxis, rlab)
