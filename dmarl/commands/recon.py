@@ -39,8 +39,12 @@ def reconstruct(
         typer.Option(help="known (triangulate with the recorded poses) or free (SfM). Default: picked."),
     ] = None,
     pairs: Annotated[
-        str | None, typer.Option(help="exhaustive, spatial or sequential pairing. Default: picked.")
+        str | None,
+        typer.Option(
+            help="exhaustive, spatial, sequential or overlap (known poses) pairing. Default: picked."
+        ),
     ] = None,
+    extractor: Annotated[str, typer.Option(help="SIFT implementation: opencv or colmap.")] = "opencv",
     mapper: Annotated[str, typer.Option(help="Free-pose mapper: incremental or global.")] = "incremental",
     tau: Annotated[float, typer.Option(help="F-score distance threshold, metres.")] = 0.02,
     all_: Annotated[bool, typer.Option("--all", help="Rebuild every recording in the folder PATH.")] = False,
@@ -62,7 +66,7 @@ def reconstruct(
     """Rebuild a COLMAP model (and PLY) from a recording; score it against the true scene
     for simulated recordings. Outputs go beside the recording: <stem>.colmap/, <stem>.ply,
     <stem>.recon.json."""
-    from dmarl.recon.data import DENSE_MODES, MAPPERS, PAIR_MODES, POSE_MODES, ReconOptions
+    from dmarl.recon.data import DENSE_MODES, EXTRACTORS, MAPPERS, PAIR_MODES, POSE_MODES, ReconOptions
 
     if poses is not None and poses not in POSE_MODES:
         raise ReconstructionError(f"bad --poses {poses!r}: expected one of {', '.join(POSE_MODES)}")
@@ -70,6 +74,8 @@ def reconstruct(
         raise ReconstructionError(f"bad --pairs {pairs!r}: expected one of {', '.join(PAIR_MODES)}")
     if mapper not in MAPPERS:
         raise ReconstructionError(f"bad --mapper {mapper!r}: expected one of {', '.join(MAPPERS)}")
+    if extractor not in EXTRACTORS:
+        raise ReconstructionError(f"bad --extractor {extractor!r}: expected one of {', '.join(EXTRACTORS)}")
     if dense not in DENSE_MODES:
         raise ReconstructionError(f"bad --dense {dense!r}: expected one of {', '.join(DENSE_MODES)}")
     if engine not in ("process", "ray"):
@@ -80,6 +86,7 @@ def reconstruct(
         poses=poses,
         pairs=pairs,
         mapper=mapper,
+        extractor=extractor,
         dense=dense,
         seed=seed,
         verbose=verbose,

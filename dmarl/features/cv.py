@@ -7,6 +7,8 @@ everywhere in dmarl, and the RGB <-> BGR swap OpenCV needs happens only inside t
 - :func:`extract_orb`: ORB = oriented FAST keypoints + rotated BRIEF descriptors, 256 bits
   (32 bytes) each, the BRIEF family the paper's novelty reward uses; ``upright=True`` keeps
   every descriptor at angle 0 (method ``orb-upright``).
+- :func:`extract_sift`: SIFT (float, 128-D), for rebuilds (:mod:`dmarl.recon`), where it is
+  several times cheaper than COLMAP's CPU extractor;
 - :func:`extract_brief`: plain (unrotated) BRIEF-32 on the same keypoints; needs
   ``opencv-contrib-python-headless`` (``cv2.xfeatures2d``), which is optional: see
   :func:`available_methods` and :func:`extract_features`.
@@ -116,6 +118,26 @@ def extract_brief(image_rgb: U8, n_features: int) -> tuple[F32, U8]:
     brief = cv2.xfeatures2d.BriefDescriptorExtractor_create(DESCRIPTOR_BYTES)  # type: ignore[attr-defined]
     kps, desc = brief.compute(gray, kps)
     return _pack(kps, desc, n_features)
+
+
+def extract_sift(image_rgb: U8, max_features: int = 0, contrast_threshold: float = 0.04) -> tuple[F32, F32]:
+    """SIFT keypoints and descriptors of an RGB picture (OpenCV's implementation).
+
+    Returns keypoints float32 (N, 4) as :func:`extract_orb` (x, y in OpenCV's pixel
+    convention, size, angle in degrees) and descriptors float32 (N, 128) as OpenCV gives
+    them (L2-normalised, clipped, scaled by 512). ``max_features`` 0 keeps every keypoint;
+    ``contrast_threshold`` is OpenCV's (lower finds more, weaker features). Deterministic.
+    Releases the GIL: pictures can be described on worker threads.
+    """
+    gray = _to_gray(image_rgb)
+    if max_features < 0 or not contrast_threshold > 0:
+        raise ValueError(f"bad SIFT settings: max_features {max_features}, contrast {contrast_threshold}")
+    sift = cv2.SIFT.create(nfeatures=int(max_features), contrastThreshold=float(contrast_threshold))
+    kps, desc = sift.detectAndCompute(gray, None)
+    if desc is None or len(kps) == 0:
+        return np.zeros((0, 4), np.float32), np.zeros((0, 128), np.float32)
+    keypoints = np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in kps], dtype=np.float32).reshape(-1, 4)
+    return keypoints, np.ascontiguousarray(desc, dtype=np.float32).reshape(-1, 128)
 
 
 def _check_n_features(n_features: int) -> int:

@@ -118,6 +118,46 @@ def extract_features(
     return out
 
 
+def write_features(
+    database: Path,
+    image_dir: Path,
+    names: Sequence[str],
+    intrinsics: Intrinsics,
+    features: Sequence[tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]],
+) -> dict[str, int]:
+    """Register the pictures (one shared PINHOLE camera) and store features computed
+    elsewhere: OpenCV keypoints (x, y, size, angle_deg; shifted by half a pixel to COLMAP's
+    convention) and SIFT descriptors (turned into COLMAP's L1-root uint8 form, the form its
+    own extractor stores). Keypoints per picture."""
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = intrinsics.colmap_params()
+    with _stage("picture import"):
+        pycolmap.Database.open(database).close()
+        pycolmap.import_images(database, image_dir, pycolmap.CameraMode.SINGLE, list(names), reader)
+    db = pycolmap.Database.open(database)
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        missing = sorted(set(names) - set(ids))
+        if missing:
+            raise ReconstructionError(f"COLMAP could not read {len(missing)} picture(s), e.g. {missing[0]}")
+        for name, (kps, desc) in zip(names, features, strict=True):
+            k = np.zeros((len(kps), 4), dtype=np.float32)
+            k[:, :2] = kps[:, :2] + 0.5
+            k[:, 2] = kps[:, 2] / 2
+            k[:, 3] = np.radians(kps[:, 3])
+            d = desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
+            u8 = np.minimum(np.round(np.sqrt(d) * 512.0), 255).astype(np.uint8)
+            db.write_keypoints(ids[name], k)
+            db.write_descriptors(
+                ids[name],
+                pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, np.ascontiguousarray(u8)),
+            )
+    finally:
+        db.close()
+    return {name: len(kps) for name, (kps, _) in zip(names, features, strict=True)}
+
+
 def match_pairs(
     database: Path,
     pairs: Sequence[tuple[str, str]],
@@ -143,6 +183,67 @@ def match_pairs(
             device=pycolmap.Device.cpu,
         )
     return verified_pairs(database)
+
+
+def match_unverified(
+    database: Path, pairs: Sequence[tuple[str, str]], pairs_file: Path, num_threads: int
+) -> dict[tuple[str, str], npt.NDArray[np.int64]]:
+    """Nearest-neighbour SIFT matches of the given pairs, without geometric verification
+    (known poses verify them instead); ``(name_a, name_b) -> (M, 2)`` keypoint indices."""
+    pairs_file.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    matching.skip_geometric_verification = True
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(pairs_file)
+    with _stage("feature matching"):
+        pycolmap.match_image_pairs(
+            database, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
+        )
+    db = pycolmap.Database.open(database)
+    try:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        ids, found = db.read_all_matches()
+    finally:
+        db.close()
+    out: dict[tuple[str, str], npt.NDArray[np.int64]] = {}
+    for pid, m in zip(ids, found, strict=True):
+        a, b = pycolmap.pair_id_to_image_pair(pid)
+        out[(names[a], names[b])] = np.asarray(m, dtype=np.int64).reshape(-1, 2)
+    return out
+
+
+def keypoint_positions(database: Path) -> dict[str, npt.NDArray[np.float64]]:
+    """Every picture's keypoint positions (N, 2), COLMAP pixel convention."""
+    db = pycolmap.Database.open(database)
+    try:
+        return {
+            im.name: np.asarray(db.read_keypoints(im.image_id), dtype=np.float64)[:, :2]
+            for im in db.read_all_images()
+        }
+    finally:
+        db.close()
+
+
+def write_verified(database: Path, verified: Mapping[tuple[str, str], npt.NDArray[np.int64]]) -> int:
+    """Store matches verified by the known poses as calibrated two-view geometries (the
+    correspondences the point triangulator follows); the number with >= MIN_INLIERS."""
+    db = pycolmap.Database.open(database)
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        db.clear_two_view_geometries()
+        n = 0
+        for (a, b), m in verified.items():
+            if len(m) < MIN_INLIERS:
+                continue
+            geom = pycolmap.TwoViewGeometry()
+            geom.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            geom.inlier_matches = np.ascontiguousarray(m, dtype=np.uint32)
+            db.write_two_view_geometry(ids[a], ids[b], geom)
+            n += 1
+    finally:
+        db.close()
+    return n
 
 
 def verified_pairs(database: Path) -> int:

@@ -21,17 +21,21 @@ from dmarl.core.geometry import Pose
 PoseMode = Literal["known", "free"]
 """``known``: triangulate with the recorded camera poses into one metric model (COLMAP's
 point triangulator); ``free``: structure from motion recovers the poses itself."""
-PairMode = Literal["exhaustive", "spatial", "sequential"]
-"""Which picture pairs are matched: every pair, nearest recorded positions, or neighbours
-in capture order (per drone)."""
+PairMode = Literal["exhaustive", "spatial", "sequential", "overlap"]
+"""Which picture pairs are matched: every pair, nearest recorded positions, neighbours in
+capture order (per drone), or the pairs whose recorded views overlap (known poses and
+viewing distances, :mod:`dmarl.recon.guided`)."""
 DenseMode = Literal["auto", "cuda", "cpu", "off"]
 """Dense stage: see ``ReconOptions.dense``."""
 Mapper = Literal["incremental", "global"]
+Extractor = Literal["opencv", "colmap"]
+"""SIFT implementation of a rebuild: OpenCV's (``dmarl.features.cv``) or COLMAP's."""
 """Free-pose mapper: COLMAP's incremental SfM or GLOMAP-style global SfM."""
 
 POSE_MODES: tuple[PoseMode, ...] = ("known", "free")
-PAIR_MODES: tuple[PairMode, ...] = ("exhaustive", "spatial", "sequential")
+PAIR_MODES: tuple[PairMode, ...] = ("exhaustive", "spatial", "sequential", "overlap")
 MAPPERS: tuple[Mapper, ...] = ("incremental", "global")
+EXTRACTORS: tuple[Extractor, ...] = ("opencv", "colmap")
 DENSE_MODES: tuple[DenseMode, ...] = ("auto", "cuda", "cpu", "off")
 
 
@@ -73,6 +77,9 @@ class ImageInput:
     """Agent id of the drone that took it (sequential pairing goes per drone)."""
     t_ns: int = 0
     """Capture time (sequential pairing orders by it)."""
+    depth_m: float | None = None
+    """Expected distance to the surface along the optical axis, metres, when known (a
+    mission's standoff and camera tilt give it); overlap pairing needs it."""
 
     def __post_init__(self) -> None:
         if (self.jpeg is None) == (self.rgb is None):
@@ -95,6 +102,24 @@ class ReconOptions:
     sequential_overlap: int = 8
     """Sequential pairing: each picture is matched with this many following pictures of
     the same drone."""
+    min_overlap: float = 0.3
+    """Overlap pairing: pair two pictures when at least this share of either's view (at
+    its expected viewing distance) lies in the other's, seen from directions at most
+    ``overlap_max_angle_deg`` apart; each picture keeps its ``overlap_neighbors`` best."""
+    overlap_neighbors: int = 8
+    """Overlap pairing: partners each picture keeps at most (pairs grow linearly)."""
+    overlap_max_angle_deg: float = 40.0
+    """Overlap pairing: surface seen from directions further apart than this does not count
+    (SIFT matches little across larger viewpoint changes)."""
+    epipolar_px: float = 4.0
+    """Known poses: a match is kept when both points lie within this many pixels of each
+    other's epipolar line (and the rays meet in front of both cameras); RANSAC is skipped."""
+    extractor: Extractor = "opencv"
+    """SIFT implementation: ``opencv`` (several times cheaper on a CPU, measured in
+    docs/reconstruct.md) or ``colmap`` (COLMAP's own extractor)."""
+    sift_contrast: float = 0.03
+    """OpenCV SIFT contrast threshold (lower finds more, weaker features; 0.03 measured in
+    docs/reconstruct.md: 0.04 loses F-score, 0.02 costs twice the matching)."""
     max_features: int = 8192
     """SIFT features per picture (at most)."""
     peak_threshold: float = 0.0067

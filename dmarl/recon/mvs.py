@@ -40,10 +40,11 @@ U8 = npt.NDArray[np.uint8]
 
 @dataclass(frozen=True)
 class DensifyOptions:
-    stride: int = 3
-    """Lattice step, pixels (3 = one pixel in 9)."""
+    stride: int = 4
+    """Lattice step, pixels (4 = one pixel in 16; measured against 3 in docs/reconstruct.md:
+    a higher F-score at 2 cm in half the time, the 20-pixel window matching more reliably)."""
     window: int = 5
-    """NCC window on the lattice (5 at stride 3 spans 15 pixels)."""
+    """NCC window on the lattice (5 at stride 4 spans 20 pixels)."""
     step_m: float = 0.005
     """Depth step of the search."""
     half_range: int = 4

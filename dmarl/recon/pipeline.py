@@ -3,8 +3,10 @@
 Stages, each timed (``ReconResult.seconds``) and announced through ``on_stage``:
 
 1. ``write``: pictures into ``<out>/images/`` (recorded JPEG bytes as they are);
-2. ``extract``: SIFT with the recorded intrinsics (one shared PINHOLE camera, fixed);
-3. ``match``: the selected pairs (:mod:`dmarl.recon.pairs`), matched and verified;
+2. ``extract``: SIFT (OpenCV's by default, :mod:`dmarl.recon.known`; or COLMAP's) with the
+   recorded intrinsics (one shared PINHOLE camera, fixed);
+3. ``match``: the pairs :mod:`dmarl.recon.plan` selects, matched; with known poses the
+   matches are verified by the poses (epipolar band, cheirality) instead of RANSAC;
 4. ``map``: known poses -> COLMAP's point triangulator (one metric model, poses fixed);
    free poses -> incremental (or global) SfM, each model then aligned to the recorded
    camera centres by a similarity when the pictures hold poses;
@@ -37,27 +39,21 @@ import numpy.typing as npt
 
 from dmarl.core.geometry import Pose, intrinsics_matrix
 from dmarl.errors import ReconstructionError
-from dmarl.recon import colmap, mvs
-from dmarl.recon import pairs as pairing
+from dmarl.recon import colmap, known, mvs
 from dmarl.recon.data import (
-    PAIR_MODES,
-    POSE_MODES,
     ImageInput,
     Intrinsics,
-    PairMode,
     PoseMode,
     ReconOptions,
     ReconResult,
     SparseModel,
 )
+from dmarl.recon.plan import choose_modes, select_pairs
 from dmarl.recon.ply import write_ply
 from dmarl.recon.scoring import Similarity, center_error
 
 STAGES: tuple[str, ...] = ("write", "extract", "match", "map", "export", "dense", "densify")
 
-EXHAUSTIVE_MAX = 40
-"""Automatic pairing matches every pair up to this many pictures (780 pairs), then
-switches to spatial (or sequential without poses): beyond it exhaustive cost dominates."""
 MIN_FEATURES = 32
 """A picture with fewer SIFT features than this cannot be matched reliably."""
 MIN_OBSERVATIONS = 10
@@ -65,72 +61,6 @@ MIN_OBSERVATIONS = 10
 the model (a known-pose picture that triangulates nothing adds nothing)."""
 
 StageCallback = Callable[[str], None]
-
-
-def choose_modes(images: Sequence[ImageInput], options: ReconOptions) -> tuple[PoseMode, PairMode, str]:
-    """The pose and pairing modes for these pictures, and why (see docs/reconstruct.md)."""
-    n = len(images)
-    with_pose = sum(1 for im in images if im.pose is not None)
-    reasons: list[str] = []
-    poses: PoseMode
-    if options.poses is not None:
-        if options.poses not in POSE_MODES:
-            raise ReconstructionError(f"unknown pose mode {options.poses!r}: expected known or free")
-        poses = options.poses
-        if poses == "known" and with_pose < n:
-            raise ReconstructionError(
-                f"--poses known needs every picture's pose, but {n - with_pose} of {n} have none: "
-                "use --poses free"
-            )
-        reasons.append(f"poses {poses} (asked)")
-    elif with_pose == n:
-        poses = "known"
-        reasons.append(
-            "poses known: the recording holds every picture's pose, so triangulating with them gives "
-            "one metric model in the world frame with every face joined, faster than SfM"
-        )
-    else:
-        poses = "free"
-        reasons.append(f"poses free: {n - with_pose} of {n} pictures have no recorded pose")
-    pairs: PairMode
-    if options.pairs is not None:
-        if options.pairs not in PAIR_MODES:
-            raise ReconstructionError(
-                f"unknown pairing {options.pairs!r}: expected one of {', '.join(PAIR_MODES)}"
-            )
-        pairs = options.pairs
-        if pairs == "spatial" and with_pose < n:
-            raise ReconstructionError(
-                f"--pairs spatial needs recorded positions, but {n - with_pose} of {n} pictures have none: "
-                "use --pairs sequential or exhaustive"
-            )
-        reasons.append(f"pairs {pairs} (asked)")
-    elif n <= EXHAUSTIVE_MAX:
-        pairs = "exhaustive"
-        reasons.append(f"pairs exhaustive: {n} pictures (<= {EXHAUSTIVE_MAX}), every pair is cheap")
-    elif with_pose == n:
-        pairs = "spatial"
-        reasons.append(f"pairs spatial: {n} pictures, nearest recorded positions keep matching linear")
-    else:
-        pairs = "sequential"
-        reasons.append(f"pairs sequential: {n} pictures without positions, neighbours in capture order")
-    return poses, pairs, "; ".join(reasons)
-
-
-def select_pairs(images: Sequence[ImageInput], mode: PairMode, options: ReconOptions) -> pairing.Pairs:
-    """Index pairs to match for ``mode``."""
-    if mode == "exhaustive":
-        return pairing.exhaustive_pairs(len(images))
-    if mode == "spatial":
-        poses = [im.pose for im in images]
-        if any(p is None for p in poses):
-            raise ReconstructionError("spatial pairing needs every picture's recorded position")
-        centers = np.array([p.translation for p in poses if p is not None])
-        axes = np.array([p.rotation[:, 2] for p in poses if p is not None])
-        return pairing.spatial_pairs(centers, axes, options.spatial_neighbors, options.spatial_max_angle_deg)
-    return pairing.sequential_pairs(
-        [im.drone for im in images], [im.t_ns for im in images], options.sequential_overlap
-    )
 
 
 def _check_inputs(images: Sequence[ImageInput], intrinsics: Intrinsics) -> None:
@@ -210,15 +140,20 @@ def reconstruct(
                     colmap.write_rgb(im.rgb, image_dir / im.name)
         with timer.stage("extract"):
             names = [im.name for im in images]
-            keypoints = colmap.extract_features(
-                database,
-                image_dir,
-                names,
-                intrinsics,
-                opts.max_features,
-                opts.num_threads,
-                opts.peak_threshold,
-            )
+            if opts.extractor == "opencv":
+                keypoints = colmap.write_features(
+                    database, image_dir, names, intrinsics, known.opencv_sift(images, opts)
+                )
+            else:
+                keypoints = colmap.extract_features(
+                    database,
+                    image_dir,
+                    names,
+                    intrinsics,
+                    opts.max_features,
+                    opts.num_threads,
+                    opts.peak_threshold,
+                )
         usable = [n for n in names if keypoints.get(n, 0) >= MIN_FEATURES]
         if len(usable) < 2:
             raise ReconstructionError(
@@ -229,16 +164,17 @@ def reconstruct(
         if len(usable) < len(names):
             notes.append(f"{len(names) - len(usable)} picture(s) with fewer than {MIN_FEATURES} features")
         with timer.stage("match"):
-            index_pairs = select_pairs(images, pair_mode, opts)
+            index_pairs = select_pairs(images, pair_mode, opts, intrinsics)
             ok = set(usable)
             name_pairs = [(names[i], names[j]) for i, j in index_pairs if names[i] in ok and names[j] in ok]
-            verified = colmap.match_pairs(
-                database,
-                name_pairs,
-                out_dir / "pairs.txt",
-                opts.num_threads,
-                opts.seed,
-            )
+            if poses == "known":
+                verified = known.match_known(
+                    images, intrinsics, database, name_pairs, out_dir / "pairs.txt", opts
+                )
+            else:
+                verified = colmap.match_pairs(
+                    database, name_pairs, out_dir / "pairs.txt", opts.num_threads, opts.seed
+                )
         if verified == 0:
             raise ReconstructionError(
                 f"no picture pair shares enough features: 0 of {len(name_pairs)} pairs verified "

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import time
 from collections.abc import Callable
@@ -84,6 +85,10 @@ def load_pictures(path: Path) -> RecordingPictures:
     rec = open_recording(path)
     config = _config_of(rec.metadata)
     images: list[ImageInput] = []
+    # the face plane lies standoff_m away horizontally; the camera looks tilt_deg below that
+    depth_m = (
+        None if config is None else config.camera.standoff_m / math.cos(math.radians(config.camera.tilt_deg))
+    )
     seen: set[bytes] = set()
     intrinsics: Intrinsics | None = None
     captures = 0
@@ -114,6 +119,7 @@ def load_pictures(path: Path) -> RecordingPictures:
                 cell=(event.row, event.col),
                 drone=event.drone,
                 t_ns=event.t_ns,
+                depth_m=depth_m,
             )
         )
     if intrinsics is None:

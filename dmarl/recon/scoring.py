@@ -13,7 +13,7 @@ the exact point-to-surface distances; this module only counts. Per-face scores a
 point to the face label of its nearest reference sample. Free-pose models are first brought
 into the world frame by a similarity (:func:`umeyama`) fitted to the true camera centres.
 
-Imports: numpy.
+Imports: numpy, scipy.spatial.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial import cKDTree
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -38,9 +39,8 @@ def nearest_within(query: npt.ArrayLike, ref: npt.ArrayLike, radius: float) -> t
     """Distance to, and index of, the nearest ``ref`` point of each ``query`` point.
 
     Only neighbours closer than ``radius`` are looked for: beyond it the distance is
-    ``inf`` and the index -1. Exact within the radius (a uniform grid of ``radius`` cells,
-    the 27 cells around each query); memory and time grow with the number of candidate
-    pairs, not with ``len(query) * len(ref)``.
+    ``inf`` and the index -1. Exact (a k-d tree, scipy's ``cKDTree``, queried on every core
+    with the radius as its bound).
     """
     q = np.asarray(query, dtype=np.float64).reshape(-1, 3)
     r = np.asarray(ref, dtype=np.float64).reshape(-1, 3)
@@ -50,37 +50,10 @@ def nearest_within(query: npt.ArrayLike, ref: npt.ArrayLike, radius: float) -> t
     best_idx = np.full(len(q), -1, dtype=np.int64)
     if len(q) == 0 or len(r) == 0:
         return best, best_idx
-    origin = np.minimum(q.min(0), r.min(0)) - radius
-    rc = np.floor((r - origin) / radius).astype(np.int64)
-    qc = np.floor((q - origin) / radius).astype(np.int64)
-    dims = np.maximum(rc.max(0), qc.max(0)) + 3
-    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
-        raise ValueError("point set too large for the neighbour grid at this radius")
-
-    def pack(c: I64) -> I64:
-        packed: I64 = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
-        return packed
-
-    rk = pack(rc + 1)
-    order = np.argsort(rk, kind="stable")
-    rk_sorted = rk[order]
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            for dz in (-1, 0, 1):
-                qk = pack(qc + 1 + np.array([dx, dy, dz]))
-                lo = np.searchsorted(rk_sorted, qk, side="left")
-                hi = np.searchsorted(rk_sorted, qk, side="right")
-                count = hi - lo
-                for j in range(int(count.max(initial=0))):
-                    m = np.nonzero(count > j)[0]
-                    idx = order[lo[m] + j]
-                    d = np.linalg.norm(q[m] - r[idx], axis=1)
-                    better = d < best[m]
-                    best[m[better]] = d[better]
-                    best_idx[m[better]] = idx[better]
-    outside = best >= radius
-    best[outside] = np.inf
-    best_idx[outside] = -1
+    d, idx = cKDTree(r).query(q, k=1, distance_upper_bound=radius, workers=-1)
+    inside = d < radius
+    best[inside] = d[inside]
+    best_idx[inside] = idx[inside]
     return best, best_idx
 
 

@@ -1,0 +1,61 @@
+"""Feature stages of a rebuild around COLMAP's database: OpenCV SIFT in, and with known
+poses, matches verified by the poses instead of RANSAC.
+
+``opencv_sift`` describes every picture with :func:`dmarl.features.cv.extract_sift` on
+worker threads (OpenCV releases the GIL; several times cheaper than COLMAP's CPU SIFT,
+docs/reconstruct.md); :func:`dmarl.recon.colmap.write_features` stores the result.
+``match_known`` runs COLMAP's nearest-neighbour matcher without geometric verification and
+keeps the matches :func:`dmarl.recon.guided.allowed_matches` allows for each pair's recorded
+poses. Imports: numpy, dmarl (features.cv, core.geometry, recon).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from dmarl.core.geometry import intrinsics_matrix
+from dmarl.recon import colmap, guided
+from dmarl.recon.data import ImageInput, Intrinsics, ReconOptions
+
+
+def opencv_sift(
+    images: Sequence[ImageInput], opts: ReconOptions
+) -> list[tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]]:
+    """OpenCV SIFT of every picture, on worker threads (OpenCV releases the GIL)."""
+    from dmarl.features import cv
+
+    def one(im: ImageInput) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        rgb = im.rgb if im.rgb is not None else cv.decode_jpeg(im.jpeg or b"")
+        return cv.extract_sift(rgb, opts.max_features, opts.sift_contrast)
+
+    threads = opts.num_threads if opts.num_threads > 0 else (os.cpu_count() or 1)
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        return list(pool.map(one, images))
+
+
+def match_known(
+    images: Sequence[ImageInput],
+    intrinsics: Intrinsics,
+    database: Path,
+    name_pairs: Sequence[tuple[str, str]],
+    pairs_file: Path,
+    opts: ReconOptions,
+) -> int:
+    """Nearest-neighbour matches verified by the recorded poses (no RANSAC: the geometry of
+    every pair is known); the number of pairs with enough of them."""
+    raw = colmap.match_unverified(database, name_pairs, pairs_file, opts.num_threads)
+    where = colmap.keypoint_positions(database)
+    pose = {im.name: im.pose for im in images}
+    k = intrinsics_matrix(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
+    kept = {}
+    for (a, b), m in raw.items():
+        pa, pb = pose[a], pose[b]
+        assert pa is not None and pb is not None
+        kept[(a, b)] = guided.allowed_matches(m, where[a], where[b], pa, pb, k, opts.epipolar_px)
+    return colmap.write_verified(database, kept)
