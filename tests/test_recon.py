@@ -215,6 +215,31 @@ def test_all_builds_in_parallel_worker_processes(
     assert (tmp_path / "a.ply").is_file() and (tmp_path / "b.colmap" / "sparse" / "0").is_dir()
 
 
+@pytest.mark.slow
+def test_all_runs_on_a_local_ray_instance(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rec, s = tiny_rec
+    for name in ("a.mcap", "b.mcap"):
+        (tmp_path / name).write_bytes(rec.read_bytes())
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    result = runner.invoke(
+        app,
+        ["reconstruct", str(tmp_path), "--all", "--engine", "ray", "--jobs", "2", "--tau", str(TINY_TAU_M)],
+    )
+    assert result.exit_code == 0, result.output
+    assert "a.mcap" in result.output and "b.mcap" in result.output and "failed" not in result.output
+    for name in ("a", "b"):
+        summary = json.loads((tmp_path / f"{name}.recon.json").read_text())
+        assert summary["registered"] == 12 and summary["points"] == s["points"]
+    from dmarl import cluster
+
+    assert cluster.available()
+    import ray  # the session was the command's own: it is shut down again
+
+    assert not ray.is_initialized()
+
+
 def test_featureless_scene_gives_a_clear_error(tmp_path: Path) -> None:
     cfg = preset("tiny")
     toml = tmp_path / "flat.toml"

@@ -5,7 +5,8 @@ modification time, or failing that the same SHA-256: a copied or touched file is
 rebuilt) and the same options, and its PLY and COLMAP project exist. Models run in worker
 processes (``concurrent.futures`` with the ``spawn`` start method; COLMAP's threads are split
 between them), or on a Ray cluster with ``engine="ray"`` when Ray is installed (the
-optional scale-out engine of DESIGN.md 9). Imports: dmarl.recon, dmarl.errors (ray lazily).
+optional scale-out engine of DESIGN.md 9, through :mod:`dmarl.cluster`: a local instance, or
+the cluster ``RAY_ADDRESS`` names). Imports: dmarl.recon, dmarl.errors, dmarl.cluster (lazily).
 """
 
 from __future__ import annotations
@@ -143,14 +144,12 @@ def rebuild_all(
 
 
 def _run_ray(todo: list[Path], out_dir: Path | None, options: ReconOptions, tau_m: float) -> list[BatchRow]:
-    try:
-        import ray  # optional scale-out engine
-    except ImportError:
-        raise ReconstructionError(
-            "--engine ray needs Ray, which is not installed: pip install 'ray>=2.9' (or use --engine process)"
-        ) from None
-    if not ray.is_initialized():
-        ray.init(ignore_reinit_error=True, log_to_driver=False)
-    remote = ray.remote(num_cpus=max(1, options.num_threads))(rebuild_one)
-    refs = [remote.remote(rec, out_dir, options, tau_m) for rec in todo]
-    return list(ray.get(refs))
+    """Every model a Ray task of ``options.num_threads`` CPUs (dmarl.cluster: a local
+    instance, or the cluster ``RAY_ADDRESS`` names)."""
+    from dmarl import cluster
+
+    if not todo:
+        return []
+    with cluster.ray_session(num_cpus=os.cpu_count() or 1):
+        calls = [(rec, out_dir, options, tau_m) for rec in todo]
+        return cluster.run_tasks(rebuild_one, calls, num_cpus=max(1, options.num_threads))
