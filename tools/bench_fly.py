@@ -1,18 +1,30 @@
-"""Benchmark of `dmarl fly`: drone-steps per second with and without recording, and the
-novelty check against cv2.BFMatcher on the same descriptors.
+"""Benchmark of the simulator: `dmarl fly`, training rollouts, evaluation and verification,
+each next to its baseline, and the novelty check against cv2.BFMatcher.
 
     .venv/bin/python tools/bench_fly.py [--preset paper-boxes] [--repeats 5] [--json]
 
-Each mission run builds a fresh environment (so renders and features are computed as in a
-real `dmarl fly`), flies with the sweep policy, and is timed without the scene set-up.
-Runs with and without recording alternate; the figures are medians.
+- mission: each run builds a fresh environment (pictures and features come from the view
+  store, as in a second `dmarl fly`), flies the sweep policy, timed without the set-up; runs
+  with and without recording alternate (medians), and the time spent inside the recorder
+  is summed.
+- ``warm_steps_per_s``: the simulator steps inside ``train_in_sim`` (time spent in its
+  rollouts, after a one-update warm-up), next to the same rollouts with every picture
+  scanned instead of looked up in the views' match tables; the rewards must be the same.
+- ``cold_fly_s``: `dmarl fly` as a new process, second run of the same mission (median of
+  --repeats), next to a run with the view store off (``DMARL_CACHE=off``: every picture
+  rendered and described, as before the store). The same for `dmarl evaluate --episodes 50`
+  and `dmarl replay --verify` of the flown recording.
+The load average is printed with the figures: the machine is shared.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -66,6 +78,75 @@ def fly_once(preset_name: str, record: bool, episodes: int, tmp: Path, i: int) -
     return dt, result.steps, 0.0
 
 
+def warm_training(preset_name: str, updates: int, lookup: bool) -> tuple[float, int, list[float]]:
+    """(seconds inside the rollouts, drone-steps, return curve) of ``updates`` updates after a
+    one-update warm-up; ``lookup`` False scans every picture instead of the match tables."""
+    import dmarl.learning.simtrain as st
+
+    cfg = preset(preset_name)
+    env = MissionEnv(cfg)
+    views = env.links[cfg.agents[0]].views  # type: ignore[attr-defined]
+    for d in cfg.drones:  # every view rendered and described: the store's state on a second run
+        for r in range(cfg.grid.rows):
+            for c in range(cfg.grid.cols):
+                for v in range(cfg.scene.jitter_variants):
+                    views.get(d.face, (r, c), v)
+                    views.shot(d.face, (r, c), v)
+    if not lookup:
+        env.views, env._indexed = None, set()
+    spent = [0.0, 0]
+    inner = st.fly_rollouts
+
+    def timed(*a, **k):  # type: ignore[no-untyped-def]
+        t = time.perf_counter()
+        eps = inner(*a, **k)
+        spent[0] += time.perf_counter() - t
+        spent[1] += sum(sum(e.lengths.values()) for e in eps)
+        return eps
+
+    st.fly_rollouts = timed  # type: ignore[assignment]
+    try:
+        st.train_in_sim(cfg, st.SimTrainConfig(updates=1), env=env)
+        spent[:] = [0.0, 0]
+        result = st.train_in_sim(cfg, st.SimTrainConfig(updates=updates), env=env)
+    finally:
+        st.fly_rollouts = inner  # type: ignore[assignment]
+    return float(spent[0]), int(spent[1]), list(result.curves.return_mean)
+
+
+def command_s(args: list[str], env: dict[str, str] | None = None) -> float:
+    """Wall seconds of one `dmarl` command as a new process."""
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "dmarl", *args], check=True, capture_output=True, env=env)
+    return time.perf_counter() - t
+
+
+def commands(preset_name: str, repeats: int, tmp: Path) -> dict[str, float]:
+    """Cold-process times of fly (second run), evaluate and replay --verify, and their
+    baselines with the view store off."""
+    off = {**os.environ, "DMARL_CACHE": "off"}
+    fly = ["fly", "--preset", preset_name, "--json"]
+    rec = tmp / "cold_0.mcap"
+    command_s([*fly, "--out", str(tmp / "first.mcap")])  # fills the view store
+    cold = [command_s([*fly, "--out", str(tmp / f"cold_{i}.mcap")]) for i in range(repeats)]
+    cold_off = command_s([*fly, "--out", str(tmp / "off.mcap")], off)
+    ev = ["evaluate", "--preset", preset_name, "--episodes", "50", "--json", "--heatmap", str(tmp / "h.png")]
+    command_s(ev)
+    evaluate = [command_s(ev) for _ in range(repeats)]
+    evaluate_off = command_s(ev, off)
+    verify = [command_s(["replay", str(rec), "--verify", "--json"]) for _ in range(repeats)]
+    verify_off = command_s(["replay", str(rec), "--verify", "--json"], off)
+    return {
+        "cold_fly_s": round(statistics.median(cold), 3),
+        "cold_fly_s_no_store": round(cold_off, 3),
+        "evaluate_50_s": round(statistics.median(evaluate), 3),
+        "evaluate_50_s_no_store": round(evaluate_off, 3),
+        "verify_s": round(statistics.median(verify), 3),
+        "verify_s_no_store": round(verify_off, 3),
+        "verify_vs_cold_fly_no_store": round(cold_off / statistics.median(verify), 1),
+    }
+
+
 def realistic_descriptors(n: int, rng: np.random.Generator) -> np.ndarray:
     """ORB descriptors of rendered pictures of the simulated scene, topped up with random
     ones (a real database mixes near-duplicates and unrelated descriptors)."""
@@ -107,9 +188,11 @@ def main() -> None:
     ap.add_argument("--preset", default="paper-boxes")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--episodes", type=int, default=1)
+    ap.add_argument("--updates", type=int, default=5, help="training updates timed")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
+    load = os.getloadavg()
     rec_t, norec_t, inside = [], [], []
     steps = 0
     with tempfile.TemporaryDirectory() as d:
@@ -119,6 +202,9 @@ def main() -> None:
             dt, steps, rec_s = fly_once(args.preset, True, args.episodes, Path(d), i)
             rec_t.append(dt)
             inside.append(rec_s / dt)
+        cmd = commands(args.preset, args.repeats, Path(d))
+    warm_s, warm_steps, warm_returns = warm_training(args.preset, args.updates, lookup=True)
+    scan_s, scan_steps, scan_returns = warm_training(args.preset, args.updates, lookup=False)
     sps = steps / statistics.median(rec_t)
     sps_no = steps / statistics.median(norec_t)
 
@@ -137,6 +223,12 @@ def main() -> None:
 
     out = {
         "preset": args.preset,
+        "load_average": [round(x, 2) for x in load],
+        "warm_steps_per_s": round(warm_steps / warm_s, 1),
+        "warm_steps_per_s_scan": round(scan_steps / scan_s, 1),
+        "warm_drone_steps": warm_steps,
+        "warm_same_rewards": warm_returns == scan_returns and warm_steps == scan_steps,
+        **cmd,
         "drone_steps": steps,
         "steps_per_s": round(sps, 2),
         "steps_per_s_no_record": round(sps_no, 2),
@@ -152,17 +244,36 @@ def main() -> None:
     if args.json:
         print(json.dumps(out, indent=2))
         return
+    print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (this machine is shared)")
+    print(
+        f"training rollouts {args.preset}: {out['warm_steps_per_s']:.0f} drone-steps/s "
+        f"(every picture scanned instead: {out['warm_steps_per_s_scan']:.0f}/s; {warm_steps} drone-steps, "
+        f"same rewards: {out['warm_same_rewards']}; target >= 2000)"
+    )
+    print(
+        f"dmarl fly, new process, second run: {out['cold_fly_s']:.2f} s "
+        f"(view store off: {out['cold_fly_s_no_store']:.2f} s; target <= 1.5 s)"
+    )
+    print(
+        f"dmarl evaluate --episodes 50: {out['evaluate_50_s']:.2f} s "
+        f"(view store off: {out['evaluate_50_s_no_store']:.2f} s; target <= 2 s)"
+    )
+    print(
+        f"dmarl replay --verify: {out['verify_s']:.2f} s (view store off: {out['verify_s_no_store']:.2f} s); "
+        f"{out['verify_vs_cold_fly_no_store']}x faster than flying it cold (target >= 10x)"
+    )
     print(f"mission {args.preset}: {steps} drone-steps per run, median of {args.repeats} runs each")
     print(f"  with recording    {out['steps_per_s']:8.2f} drone-steps/s")
     print(f"  without recording {out['steps_per_s_no_record']:8.2f} drone-steps/s")
     print(f"  recording overhead {out['recording_overhead_pct']:+.2f} % (wall-clock difference, noisy)")
-    print(f"  time inside the recorder {out['recording_share_pct']:.2f} % of the mission (target <= 5 %)")
+    print(f"  time inside the recorder {out['recording_share_pct']:.2f} % of the mission (target <= 3 %)")
     print(
         f"novelty check, 500 descriptors per picture (threshold {threshold}), exact: {out['novelty_exact']}"
     )
     print(f"  db 10k : dmarl {n10:7.2f} ms   cv2.BFMatcher {b10:7.2f} ms   ({b10 / n10:.1f}x)")
     print(
-        f"  db 100k: dmarl {n100:7.2f} ms   cv2.BFMatcher {b100:7.2f} ms   ({b100 / n100:.1f}x, target >= 5x)"
+        f"  db 100k: dmarl {n100:7.2f} ms   cv2.BFMatcher {b100:7.2f} ms   ({b100 / n100:.1f}x,"
+        " target >= 20x; the known-view lookup of missions: tools/bench_novelty.py)"
     )
 
 

@@ -12,6 +12,10 @@ and numpy backends, 1 and 2 threads, with and without the probe) on
   descriptors as an early picture (a re-render), and a face never flown (its textures reuse
   the same photographs, so part of it is already "seen").
 
+First, the known-view lookup inside simulated missions (``--presets``; the match tables of
+dmarl.features.views): one episode's pictures checked by the lookup, by the general scan and
+by cv2.BFMatcher against the same stored set, twice (tables computed, tables ready).
+
 Every DescriptorDatabase answer is checked against bf_min_distances first. Timings: best of
 --reps runs per picture, averaged over the pictures of a set; before each timing the script
 waits until other processes leave the CPUs idle (this machine is shared). Run:
@@ -21,10 +25,13 @@ waits until other processes leave the CPUs idle (this machine is shared). Run:
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import faiss
@@ -169,13 +176,85 @@ def methods(db: np.ndarray, threshold: int) -> dict[str, Callable[[np.ndarray], 
     return out
 
 
+def known_views(preset_name: str, seed: int) -> dict[str, Any]:
+    """A simulated mission's pictures checked three ways, each against the same stored set:
+    the known-view lookup (DescriptorDatabase with the env's view index), the general scan
+    (no views) and cv2.BFMatcher. Two passes over one episode's pictures: the first
+    computes the match tables it needs (or reads them from the view store), the second finds
+    them ready. Every mask is checked against BFMatcher."""
+    from dmarl.config import preset
+    from dmarl.env import MissionEnv
+    from dmarl.learning.policies import load_policy
+    from dmarl.mission import Mission
+
+    cfg = preset(preset_name).replace(seed=seed)
+    env = MissionEnv(cfg)
+    pictures: list[tuple[str, np.ndarray]] = []
+    original = env._capture
+
+    def capture(agent: str):  # type: ignore[no-untyped-def]
+        cap = original(agent)
+        pic_view = env.links[agent].views.shot(env.links[agent].face, cap.cell, cap.variant).key  # type: ignore[attr-defined]
+        pictures.append((pic_view, cap.descriptors))
+        return cap
+
+    env._capture = capture  # type: ignore[method-assign]
+    Mission(cfg, load_policy("random", cfg), env=env).run(1)
+    t = cfg.reward.hamming_threshold
+    index = env.views
+    assert index is not None
+    out: dict[str, Any] = {"preset": preset_name, "pictures": len(pictures), "views": len(index)}
+    for name in ("first pass", "tables ready"):
+        known = DescriptorDatabase(t, views=index)
+        plain = DescriptorDatabase(t, threads=2)
+        tk, tg, tb = [], [], []
+        for key, d in pictures:
+            vid = index.register(key, d)
+            stored = plain.descriptors().copy()
+            s = time.perf_counter()
+            mk = known.check_and_add(d, vid)
+            tk.append(time.perf_counter() - s)
+            s = time.perf_counter()
+            mg = plain.check_and_add(d)
+            tg.append(time.perf_counter() - s)
+            s = time.perf_counter()
+            ref = bf_min_distances(d, stored) > t
+            tb.append(time.perf_counter() - s)
+            assert np.array_equal(mk, ref) and np.array_equal(mg, ref)
+        out[name] = {
+            "stored_at_end": len(known),
+            "known_view_ms_median": round(1e3 * float(np.median(tk)), 3),
+            "known_view_ms_mean": round(1e3 * float(np.mean(tk)), 3),
+            "general_ms_median": round(1e3 * float(np.median(tg)), 3),
+            "bfmatcher_ms_median": round(1e3 * float(np.median(tb)), 3),
+            "speedup_vs_bf_median": round(float(np.median(tb)) / max(float(np.median(tk)), 1e-9), 1),
+        }
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="*", default=[10_000, 100_000])
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--presets", nargs="*", default=["paper-boxes", "house"], help="known-view missions")
+    ap.add_argument("--json", action="store_true", help="print every figure as JSON at the end")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
+    results: dict[str, Any] = {"load_average": os.getloadavg(), "tables": [], "known_views": []}
+    for name in args.presets:
+        kv = known_views(name, args.seed)
+        results["known_views"].append(kv)
+        print(f"\nknown views, {name}: {kv['pictures']} pictures of {kv['views']} views, exact")
+        for phase in ("first pass", "tables ready"):
+            r = kv[phase]
+            print(
+                f"  {phase:13s} stored {r['stored_at_end']:6d}"
+                f"  known-view {r['known_view_ms_median']:7.3f} ms"
+                f"  general {r['general_ms_median']:7.2f} ms  BFMatcher {r['bfmatcher_ms_median']:7.2f} ms"
+                f"  ({r['speedup_vs_bf_median']}x vs BFMatcher, medians per picture)",
+                flush=True,
+            )
     for m in args.sizes:
         sets: dict[str, tuple[int, np.ndarray, dict[str, list[np.ndarray]]]] = {}
         rand_q = [rng.integers(0, 256, (500, 32), dtype=np.uint8) for _ in range(2)]
@@ -195,10 +274,20 @@ def main() -> None:
             for qname, qs in qsets.items():
                 new = np.mean([np.mean(bf_min_distances(q, db) > t) for q in qs])
                 print(f"\nM={m} {name}, queries: {qname} ({len(qs)} pictures, new share {new:.2f})")
+                row: dict[str, Any] = {
+                    "M": m,
+                    "database": name,
+                    "queries": qname,
+                    "new": round(float(new), 3),
+                }
                 for k, f in ms.items():
                     reps = 2 if "numpy" in k else args.reps
                     ms_per = np.mean([best_ms(lambda f=f, q=q: f(q), reps) for q in qs])
+                    row[k] = round(float(ms_per), 3)
                     print(f"  {k:50s} {ms_per:8.2f} ms", flush=True)
+                results["tables"].append(row)
+    if args.json:
+        print(json.dumps(results, indent=1))
 
 
 if __name__ == "__main__":

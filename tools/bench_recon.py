@@ -15,6 +15,11 @@ On one simulated scene (same config and seed for every run):
 4. **pairing** (``--pairs-preset``, default house): the sweep recording of that preset
    rebuilt with exhaustive and with spatial pairing: matching time, pairs, F-score.
 
+0. **known poses** (``known``): the default known-pose rebuild of the sweep recording, read,
+   rebuilt and scored, next to the baseline (the pipeline as it was: COLMAP's SIFT, every
+   pair, RANSAC verification, densifier stride 3), medians of ``--repeats``; and
+   (``choices``) the default with one option changed at a time (docs/reconstruct.md).
+
 Recordings go through the real writer and reader. Run:
 ``.venv/bin/python tools/bench_recon.py [--preset paper-boxes] [--out bench.json]``.
 Timings are wall-clock on whatever the machine is doing; user CPU seconds are printed too.
@@ -24,7 +29,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import statistics
 import sys
 import tempfile
 import time
@@ -118,6 +125,68 @@ def bench_poses(sweep: Path, tmp: Path, tau: float) -> dict[str, Any]:
     return out
 
 
+BASELINE = ReconOptions(
+    poses="known", pairs="exhaustive", extractor="colmap", verify="ransac", densify_stride=3
+)
+"""The known-pose rebuild as it was: COLMAP's SIFT, every pair, RANSAC, densifier stride 3."""
+
+CHOICES: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("default (opencv SIFT 0.03, overlap pairs, verified by poses, stride 4)", {}),
+    ("sift_contrast 0.02", {"sift_contrast": 0.02}),
+    ("sift_contrast 0.04", {"sift_contrast": 0.04}),
+    ("max_features 2500", {"max_features": 2500}),
+    ("overlap_neighbors 6", {"overlap_neighbors": 6}),
+    ("pairs exhaustive", {"pairs": "exhaustive"}),
+    ("verify ransac", {"verify": "ransac"}),
+    ("densify_stride 3", {"densify_stride": 3}),
+    ("extractor colmap", {"extractor": "colmap"}),
+)
+"""One change at a time from the default (docs/reconstruct.md's table)."""
+
+
+def timed_rebuild(path: Path, out: Path, opts: ReconOptions, tau: float) -> dict[str, Any]:
+    c0, t0 = cpu_s(), time.perf_counter()
+    s = rebuild_recording(path, out, opts, tau)
+    return {**row(s), "wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(cpu_s() - c0, 2)}
+
+
+def bench_known(sweep: Path, tmp: Path, tau: float, repeats: int) -> dict[str, Any]:
+    """The known-pose rebuild (read, rebuild and score: the whole `dmarl reconstruct`
+    but the process start) next to the baseline, medians of ``repeats``."""
+    ours = [
+        timed_rebuild(sweep, tmp / "known-ours", ReconOptions(poses="known"), tau) for _ in range(repeats)
+    ]
+    base = [timed_rebuild(sweep, tmp / "known-base", BASELINE, tau) for _ in range(repeats)]
+
+    def med(rows: list[dict[str, Any]], key: str) -> float:
+        return round(statistics.median(float(r[key]) for r in rows), 2)
+
+    out = {
+        "pictures": ours[0]["pictures"],
+        "known_pose_s": med(ours, "wall_s"),
+        "known_pose_cpu_s": med(ours, "cpu_s"),
+        "known_pose_fscore": ours[0]["fscore"],
+        "baseline_s": med(base, "wall_s"),
+        "baseline_cpu_s": med(base, "cpu_s"),
+        "baseline_fscore": base[0]["fscore"],
+        "speedup": round(med(base, "wall_s") / med(ours, "wall_s"), 2),
+        "ours": ours[0],
+        "baseline": base[0],
+    }
+    log(f"known poses: {json.dumps({k: v for k, v in out.items() if k not in ('ours', 'baseline')})}")
+    return out
+
+
+def bench_choices(sweep: Path, tmp: Path, tau: float) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for label, change in CHOICES:
+        r = timed_rebuild(sweep, tmp / "choice", ReconOptions(poses="known", **change), tau)
+        out[label] = {k: r[k] for k in ("fscore", "completeness", "precision", "points", "pairs_matched")}
+        out[label].update(wall_s=r["wall_s"], cpu_s=r["cpu_s"], cpu_seconds=r["cpu_seconds"])
+        log(f"choice {label}: {json.dumps(out[label])}")
+    return out
+
+
 def bench_transitions(cfg: MissionConfig, sweep: Path, tmp: Path, tau: float, n: int) -> dict[str, Any]:
     pics = load_pictures(sweep)
     scene = build_scene(cfg)
@@ -185,12 +254,19 @@ def main() -> None:
     ap.add_argument("--keep", type=Path, default=None, help="keep recordings and models in this folder")
     ap.add_argument(
         "--sections",
-        default="policies,poses,transitions,pairing",
+        default="known,choices,policies,poses,transitions,pairing",
         help="comma-separated sections to run",
     )
+    ap.add_argument("--repeats", type=int, default=3, help="known: rebuilds of each (medians)")
+    ap.add_argument("--json", action="store_true", help="print only the JSON")
     args = ap.parse_args()
     cfg = preset(args.preset).replace(seed=args.seed)
-    results: dict[str, Any] = {"preset": args.preset, "seed": args.seed, "tau_m": args.tau}
+    results: dict[str, Any] = {
+        "preset": args.preset,
+        "seed": args.seed,
+        "tau_m": args.tau,
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+    }
     sections = set(args.sections.split(","))
     with tempfile.TemporaryDirectory() as td:
         tmp = args.keep if args.keep is not None else Path(td)
@@ -198,9 +274,13 @@ def main() -> None:
         sweep = tmp / "sweep.mcap"
         if "policies" in sections:
             results["policies"], sweep = bench_policies(cfg, tmp, args.tau)
-        elif sections & {"poses", "transitions"}:
+        elif sections & {"poses", "transitions", "known", "choices"}:
             sweep.unlink(missing_ok=True)
             fly(cfg, "sweep", sweep)
+        if "known" in sections:
+            results["known"] = bench_known(sweep, tmp, args.tau, args.repeats)
+        if "choices" in sections:
+            results["choices"] = bench_choices(sweep, tmp, args.tau)
         if "poses" in sections:
             results["poses"] = bench_poses(sweep, tmp, args.tau)
         if "transitions" in sections:
@@ -215,7 +295,18 @@ def main() -> None:
     )
     if args.out is not None:
         args.out.write_text(text + "\n")
-    print(text)
+    if args.json or "known" not in results:
+        print(text)
+        return
+    k = results["known"]
+    print(f"load average {' '.join(str(x) for x in results['load_average'])} (this machine is shared)")
+    print(
+        f"reconstruct --poses known, {k['pictures']} pictures: {k['known_pose_s']:.2f} s "
+        f"(CPU {k['known_pose_cpu_s']:.2f} s), F-score at {args.tau * 100:.0f} cm "
+        f"{k['known_pose_fscore']:.4f}; "
+        f"baseline {k['baseline_s']:.2f} s (CPU {k['baseline_cpu_s']:.2f} s), F {k['baseline_fscore']:.4f}: "
+        f"{k['speedup']}x (target <= 5 s, F >= 0.83)"
+    )
 
 
 if __name__ == "__main__":

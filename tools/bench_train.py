@@ -1,10 +1,11 @@
 """Benchmark pretraining: the vectorised grid world against a plain per-step Python loop.
 
 Both run the same algorithm (``dmarl.learning.pretrain.pretrain`` and ``pretrain_naive``:
-same network, reward, batch size, optimiser and update) for the same number of episodes,
-side by side; each is then checked with the same sampled evaluation, so the speed-up is
-not bought with worse learning. Times exclude the one-time imports (torch.optim pulls in
-torch._dynamo, ~1 s, on first use): a one-update warm-up runs first.
+same network, reward, batch size, optimiser arithmetic and update) for the same number of
+episodes, side by side; each is then checked with the same sampled evaluation, so the
+speed-up is not bought with worse learning. Their times exclude one-time costs (a
+one-update warm-up runs first); ``pretrain_fresh_process_s`` is ``pretrain`` in a new
+process, as `dmarl pretrain` reports it ("in X s"), first-use costs included.
 
     python tools/bench_train.py                 # 10,000 episodes on 3x3
     python tools/bench_train.py --grid 5x5 --episodes 30000 --naive-episodes 3000 --json
@@ -17,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,6 +32,32 @@ from dmarl.commands.common import default_max_steps, parse_grid
 from dmarl.learning.gridworld import GridWorldConfig
 from dmarl.learning.pretrain import PretrainConfig, evaluate_gridworld, pretrain, pretrain_naive
 from dmarl.learning.reinforce import ReinforceConfig
+
+
+def fresh_process_s(grid: str, episodes: int, batch: int, lr: float, seed: int, threads: int) -> float:
+    """Seconds of ``pretrain`` in a new process, measured around the call as `dmarl pretrain`
+    reports them ("in X s"): first-use costs included, interpreter start and imports not."""
+    code = (
+        "import sys, time, torch\n"
+        "from dmarl.commands.common import default_max_steps, parse_grid\n"
+        "from dmarl.learning.gridworld import GridWorldConfig\n"
+        "from dmarl.learning.pretrain import PretrainConfig, pretrain\n"
+        "from dmarl.learning.reinforce import ReinforceConfig\n"
+        "g, n, b, lr, seed, th = sys.argv[1], *map(float, sys.argv[2:])\n"
+        "torch.set_num_threads(int(th))\n"
+        "r, c = parse_grid(g)\n"
+        "w = GridWorldConfig(rows=r, cols=c, max_steps=default_max_steps(r, c))\n"
+        "cfg = PretrainConfig(episodes=int(n), world=w, seed=int(seed),\n"
+        "    reinforce=ReinforceConfig(lr=lr, baseline='mean', batch_episodes=int(b)))\n"
+        "t = time.perf_counter(); pretrain(cfg); print(time.perf_counter() - t)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, grid, str(episodes), str(batch), str(lr), str(seed), str(threads)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return float(out.stdout.strip().splitlines()[-1])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     def config(episodes: int) -> PretrainConfig:
         return PretrainConfig(episodes=episodes, world=world, reinforce=rl, seed=args.seed)
 
+    fresh = fresh_process_s(args.grid, args.episodes, args.batch_episodes, args.lr, args.seed, args.threads)
     pretrain(config(args.batch_episodes))  # warm-up: imports and first-call allocations
     vec_times = []
     for _ in range(max(1, args.repeats)):
@@ -76,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
         "episodes": args.episodes,
         "batch_episodes": args.batch_episodes,
         "threads": args.threads,
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "pretrain_fresh_process_s": round(fresh, 3),
         "vectorised_s": round(vec_s, 3),
         "vectorised_s_all": [round(t, 3) for t in vec_times],
         "vectorised_episodes_per_s": round(args.episodes / vec_s),
@@ -106,6 +138,10 @@ def main(argv: list[str] | None = None) -> int:
         f"{naive_eval.clean_full_rate:31.1%}{scaled}"
     )
     print(f"  speed-up {report['speedup']}x (vectorised runs: {', '.join(f'{t:.2f}' for t in vec_times)} s)")
+    print(
+        f"  pretrain() in a fresh process, as `dmarl pretrain` reports it: {fresh:.2f} s (target <= 0.5 s); "
+        f"load average {report['load_average'][0]}"
+    )
     return 0
 
 

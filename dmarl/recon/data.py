@@ -29,6 +29,8 @@ DenseMode = Literal["auto", "cuda", "cpu", "off"]
 """Dense stage: see ``ReconOptions.dense``."""
 Mapper = Literal["incremental", "global"]
 Extractor = Literal["opencv", "colmap"]
+Verify = Literal["poses", "ransac"]
+"""How matches of known-pose pictures are verified: by the poses, or by RANSAC."""
 """SIFT implementation of a rebuild: OpenCV's (``dmarl.features.cv``) or COLMAP's."""
 """Free-pose mapper: COLMAP's incremental SfM or GLOMAP-style global SfM."""
 
@@ -36,6 +38,7 @@ POSE_MODES: tuple[PoseMode, ...] = ("known", "free")
 PAIR_MODES: tuple[PairMode, ...] = ("exhaustive", "spatial", "sequential", "overlap")
 MAPPERS: tuple[Mapper, ...] = ("incremental", "global")
 EXTRACTORS: tuple[Extractor, ...] = ("opencv", "colmap")
+VERIFIES: tuple[Verify, ...] = ("poses", "ransac")
 DENSE_MODES: tuple[DenseMode, ...] = ("auto", "cuda", "cpu", "off")
 
 
@@ -111,6 +114,9 @@ class ReconOptions:
     overlap_max_angle_deg: float = 40.0
     """Overlap pairing: surface seen from directions further apart than this does not count
     (SIFT matches little across larger viewpoint changes)."""
+    verify: Verify = "poses"
+    """Known poses: verify matches by the recorded poses (``poses``: the epipolar band and
+    cheirality, no model to fit) or by COLMAP's RANSAC (``ransac``, as free poses do)."""
     epipolar_px: float = 4.0
     """Known poses: a match is kept when both points lie within this many pixels of each
     other's epipolar line (and the rays meet in front of both cameras); RANSAC is skipped."""
@@ -129,6 +135,8 @@ class ReconOptions:
     keeping them raised completeness at 2 cm from 0.33 to 0.40 at the same precision)."""
     num_threads: int = -1
     """Threads for COLMAP (-1 = all cores)."""
+    densify_stride: int = 4
+    """CPU densifier: lattice step in pixels (``dmarl.recon.mvs.DensifyOptions.stride``)."""
     dense: DenseMode = "auto"
     """Dense stage: ``auto`` = patch-match stereo where pycolmap has CUDA, else the CPU
     densifier for a model in the world frame (known poses, or free poses aligned to the

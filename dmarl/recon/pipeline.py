@@ -167,7 +167,7 @@ def reconstruct(
             index_pairs = select_pairs(images, pair_mode, opts, intrinsics)
             ok = set(usable)
             name_pairs = [(names[i], names[j]) for i, j in index_pairs if names[i] in ok and names[j] in ok]
-            if poses == "known":
+            if poses == "known" and opts.verify == "poses":
                 verified = known.match_known(
                     images, intrinsics, database, name_pairs, out_dir / "pairs.txt", opts
                 )
@@ -311,7 +311,8 @@ def _dense(
         grays = [(rgb.astype(np.float32) @ _GREY).astype(np.float32) for rgb in rgbs]
         k = intrinsics_matrix(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
         threads = opts.num_threads if opts.num_threads > 0 else (os.cpu_count() or 1)
-        xyz, rgb = mvs.densify(grays, rgbs, pose_list, k, sparse_xyz, tracks, threads=threads)
+        dopts = mvs.DensifyOptions(stride=opts.densify_stride)
+        xyz, rgb = mvs.densify(grays, rgbs, pose_list, k, sparse_xyz, tracks, opts=dopts, threads=threads)
         (out_dir / "dense").mkdir(exist_ok=True)
         write_ply(out_dir / "dense" / "cpu_dense.ply", xyz, rgb)
     return "cpu", xyz, rgb
