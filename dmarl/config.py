@@ -144,27 +144,50 @@ class DroneConfig:
     """Drone link: 'sim' (simulator) or 'bebop' (Parrot Bebop 2 through pyparrot)."""
     ip_address: str = "192.168.42.1"
     """IP address of a real drone (link 'bebop' only)."""
+    no_fly: tuple[tuple[int, int], ...] = ()
+    """Cells (row, col) the drone may never enter (an obstacle, a tree, a cell a recording
+    served back never photographed); negative indices count from the end. A move into one
+    is refused like a move off the grid (reward case 'no_fly'); coverage counts the other
+    cells only."""
 
     def validate(self, grid: GridConfig) -> None:
         _check(self.face in FACES, f"drones[{self.name}].face", ", ".join(FACES))
         _check(self.link in ("sim", "bebop"), f"drones[{self.name}].link", "sim, bebop")
-        r, c = self.start
+        for key, cell in [("start", self.start)] + [(f"no_fly[{i}]", c) for i, c in enumerate(self.no_fly)]:
+            r, c = cell
+            _check(
+                -grid.rows <= r < grid.rows and -grid.cols <= c < grid.cols,
+                f"drones[{self.name}].{key}",
+                f"a cell inside the {grid.rows}x{grid.cols} grid",
+            )
+        blocked = self.no_fly_cells(grid)
         _check(
-            -grid.rows <= r < grid.rows and -grid.cols <= c < grid.cols,
-            f"drones[{self.name}].start",
-            f"a cell inside the {grid.rows}x{grid.cols} grid",
+            self.start_cell(grid) not in blocked, f"drones[{self.name}].no_fly", "cells other than the start"
         )
 
     def start_cell(self, grid: GridConfig) -> tuple[int, int]:
         return (self.start[0] % grid.rows, self.start[1] % grid.cols)
 
+    def no_fly_cells(self, grid: GridConfig) -> frozenset[tuple[int, int]]:
+        """The no-fly cells with negative indices resolved."""
+        return frozenset((r % grid.rows, c % grid.cols) for r, c in self.no_fly)
+
 
 ExistingReading = Literal["picture", "database"]
 IllegalRule = Literal["stay", "terminate"]
+Objective = Literal["features", "paper"]
 
 
 @dataclass(frozen=True)
 class RewardConfig:
+    objective: Objective = "features"
+    """Which reward a legal move earns. 'features' (default): a first visit earns the share
+    of a full picture's features that is new, |N| / episode.n_features; a revisit earns
+    nothing; every move costs ``step_cost``, so delaying coverage or re-photographing never
+    pays (measured: docs/learning.md). 'paper': the source paper's 1 for a first visit and
+    min(1, |N|/|E|) for a revisit, which pays for dithering before the last cell."""
+    step_cost: float = 0.1
+    """Cost of every legal move under the 'features' objective (0..1)."""
     max_visit: int = 10
     """A cell visited more than this many times before the move gives reward -1 (paper)."""
     hamming_threshold: int = 40
@@ -183,6 +206,8 @@ class RewardConfig:
     and end the drone's episode). A real drone link never executes an illegal move."""
 
     def validate(self) -> None:
+        _check(self.objective in get_args(Objective), "reward.objective", "features, paper")
+        _check(0.0 <= self.step_cost <= 1.0, "reward.step_cost", "0..1")
         _check(self.max_visit >= 1, "reward.max_visit", "an integer >= 1")
         _check(0 <= self.hamming_threshold < 256, "reward.hamming_threshold", "0..255 bits")
         _check(self.existing in get_args(ExistingReading), "reward.existing", "picture, database")
@@ -197,11 +222,16 @@ class EpisodeConfig:
     end_when_covered: bool = True
     """End a drone's episode once every cell of its face has been visited."""
     n_features: int = 500
-    """ORB features extracted per picture."""
+    """ORB features extracted per picture (also the full picture's worth of features that
+    the 'features' objective divides by)."""
+    max_pictures: int = 0
+    """Picture budget per drone per episode, the start picture included: the drone's
+    episode is truncated once it has taken this many (0 = no budget)."""
 
     def validate(self) -> None:
         _check(self.max_steps >= 1, "episode.max_steps", "an integer >= 1")
         _check(16 <= self.n_features <= 10000, "episode.n_features", "16..10000")
+        _check(self.max_pictures == 0 or self.max_pictures >= 2, "episode.max_pictures", "0 (none) or >= 2")
 
 
 @dataclass(frozen=True)
@@ -397,6 +427,27 @@ def from_dict(data: dict[str, Any], base: MissionConfig | None = None) -> Missio
     merged = _merge(to_dict(base), data)
     cfg: MissionConfig = _build(MissionConfig, merged, "")
     return cfg.validate()
+
+
+LEGACY_VALUES: dict[str, dict[str, Any]] = {"reward": {"objective": "paper"}}
+"""Values of keys added after recordings already existed, as those recordings were flown:
+a recorded config lacking ``reward.objective`` was flown under the paper's reward. (Keys
+whose default reproduces the old behaviour, such as ``episode.max_pictures`` = 0 or
+``scene.seed`` = None, need no entry.)"""
+
+
+def from_recorded_dict(data: dict[str, Any]) -> MissionConfig:
+    """The config a recording was flown with, from the full config written into it.
+
+    Keys the recording lacks were added to dmarl after it was written; they take the value
+    that reproduces how it was flown (``LEGACY_VALUES``), not today's default.
+    """
+    data = dict(data)
+    for table, values in LEGACY_VALUES.items():
+        sub = data.get(table)
+        if isinstance(sub, dict):
+            data[table] = {**values, **sub}
+    return from_dict(data)
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -4,9 +4,12 @@ Each agent is one drone flying the grid of one face. Observation: the paper's st
 (one-hot current cell + visit counts, ``dmarl.core.grid.encode_observation``); actions
 Left/Right/Up/Down. All drones share one descriptor database per episode; within a step,
 drones move in the order of ``possible_agents`` and each picture is checked against the
-database as the drones before it left it. An illegal move (leaving the grid) is never sent
-to the link: the drone stays in place, takes no picture and earns the illegal penalty
-(``reward.illegal_rule = "terminate"`` also ends its episode).
+database as the drones before it left it. An illegal move (leaving the grid, or entering one
+of the drone's ``no_fly`` cells) is never sent to the link: the drone stays in place, takes
+no picture and earns the illegal penalty (``reward.illegal_rule = "terminate"`` also ends
+its episode). A drone's episode ends once it has visited every cell it may enter
+(``episode.end_when_covered``), after ``episode.max_steps`` moves, or once it has taken
+``episode.max_pictures`` pictures.
 
 Per-agent ``infos`` carry what a recorder needs: the cell, the legal mask for the next
 move, the reward parts, and the ``Capture`` of the picture just taken (``None`` when none).
@@ -91,6 +94,8 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
         self.cells: dict[str, Cell] = {}
         self.steps: dict[str, int] = {}
         self.starts: dict[str, Cell] = {d.name: d.start_cell(cfg.grid) for d in cfg.drones}
+        self.blocked: dict[str, frozenset[Cell]] = {d.name: d.no_fly_cells(cfg.grid) for d in cfg.drones}
+        self.pictures: dict[str, int] = {}
         self._taken_off = False
 
     # -- PettingZoo API -------------------------------------------------------------
@@ -119,6 +124,7 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
             self.steps[agent] = 0
             cap = self._capture(agent)
             self.visits[agent][self.cells[agent]] += 1
+            self.pictures[agent] = 1
             infos[agent] = self._info(agent, cap, None, illegal=False)
         self._taken_off = True
         return {a: self._observe(a) for a in self.agents}, infos
@@ -135,26 +141,37 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
             action = int(actions[agent])
             cell = self.cells[agent]
             self.steps[agent] += 1
-            legal = grid.legal_mask(cell, self.rows, self.cols)
+            blocked = self.blocked[agent]
+            legal = grid.legal_mask(cell, self.rows, self.cols, blocked)
             visits = self.visits[agent]
             cap: CaptureInfo | None = None
             terminated = False
             if not legal[action]:
-                parts = rw.illegal(self.cfg.reward, int(visits[cell]))
+                case = "no_fly" if grid.move(cell, action) in blocked else "illegal"
+                parts = rw.illegal(self.cfg.reward, int(visits[cell]), case)
                 terminated = self.cfg.reward.illegal_rule == "terminate"
             else:
                 self.cells[agent] = self.links[agent].move(action)
                 target = self.cells[agent]
                 before = int(visits[target])
                 cap = self._capture(agent)
-                n_desc = len(cap.descriptors)
-                n_new = int(cap.new_mask.sum())
-                n_exist = rw.existing_count(self.cfg.reward, n_desc, cap.database_size_before)
-                parts = rw.reward(self.cfg.reward, before, n_new, n_exist)
+                parts = rw.move_reward(
+                    self.cfg.reward,
+                    before,
+                    int(cap.new_mask.sum()),
+                    len(cap.descriptors),
+                    cap.database_size_before,
+                    self.cfg.episode.n_features,
+                )
                 visits[target] += 1
-            if self.cfg.episode.end_when_covered and bool(np.all(visits > 0)):
+                self.pictures[agent] += 1
+            if self.cfg.episode.end_when_covered and grid.covered(visits, blocked):
                 terminated = True
-            truncated = not terminated and self.steps[agent] >= self.cfg.episode.max_steps
+            budget = self.cfg.episode.max_pictures
+            truncated = not terminated and (
+                self.steps[agent] >= self.cfg.episode.max_steps
+                or (budget > 0 and self.pictures[agent] >= budget)
+            )
             obs[agent] = self._observe(agent)
             rewards[agent] = parts.reward
             terms[agent] = terminated
@@ -170,14 +187,16 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
     # -- internals ------------------------------------------------------------------
 
     def _observe(self, agent: str) -> F32:
-        return grid.encode_observation(self.cells[agent], self.visits[agent], self.cfg.reward.max_visit)
+        return grid.encode_observation(
+            self.cells[agent], self.visits[agent], self.cfg.reward.max_visit, self.blocked[agent]
+        )
 
     def _info(
         self, agent: str, cap: CaptureInfo | None, parts: rw.RewardParts | None, illegal: bool
     ) -> dict[str, Any]:
         return {
             "cell": self.cells[agent],
-            "legal_mask": grid.legal_mask(self.cells[agent], self.rows, self.cols),
+            "legal_mask": grid.legal_mask(self.cells[agent], self.rows, self.cols, self.blocked[agent]),
             "reward_parts": parts,
             "capture": cap,
             "illegal": illegal,

@@ -297,7 +297,7 @@ class Mission:
                 self.sink.flush_step()
             if on_step is not None:
                 on_step()
-        coverage = {a: grid.coverage(env.visits[a]) for a in env.possible_agents}
+        coverage = {a: grid.coverage(env.visits[a], env.blocked[a]) for a in env.possible_agents}
         result = EpisodeResult(episode, trajs, coverage, len(env.database), pictures)
         self.t_ns += STEP_NS
         self._emit(

@@ -93,3 +93,32 @@ def test_toml_loading(tmp_path: Path) -> None:
     bad.write_text("grid = [")
     with pytest.raises(ConfigError, match="not valid TOML"):
         c.load_toml(bad)
+
+
+def test_a_recorded_config_without_the_objective_key_was_flown_under_the_papers_reward() -> None:
+    data = c.to_dict(c.preset("tiny"))
+    del data["reward"]["objective"], data["reward"]["step_cost"]
+    assert c.from_recorded_dict(data).reward.objective == "paper"
+    assert c.from_dict(data).reward.objective == "features"  # a hand-written file gets today's default
+    whole = c.to_dict(c.preset("tiny"))
+    assert c.from_recorded_dict(whole) == c.preset("tiny")
+
+
+def test_no_fly_cells_are_validated_and_resolved() -> None:
+    base = c.to_dict(c.preset("tiny"))
+    base["drones"][0]["no_fly"] = [[-1, -1]]
+    cfg = c.from_dict(base)
+    assert cfg.drones[0].no_fly_cells(cfg.grid) == frozenset({(1, 2)})
+    base["drones"][0]["no_fly"] = [[5, 0]]
+    with pytest.raises(ConfigError, match=r"drones\[drone_0\]\.no_fly\[0\]"):
+        c.from_dict(base)
+    base["drones"][0]["no_fly"] = [[-1, 0]]  # the start cell
+    with pytest.raises(ConfigError, match="cells other than the start"):
+        c.from_dict(base)
+
+
+def test_scene_seed_defaults_to_the_mission_seed() -> None:
+    cfg = c.preset("tiny").replace(seed=7)
+    assert cfg.scene_seed == 7
+    pinned = cfg.replace(scene=dataclasses.replace(cfg.scene, seed=3))
+    assert pinned.scene_seed == 3 and c.from_dict(c.to_dict(pinned)) == pinned

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
@@ -70,7 +72,7 @@ def test_episode_ends_when_the_face_is_covered_or_at_max_steps() -> None:
         _, rew, term, trunc, _ = env.step(acts)
         rewards.append(rew["drone_0"])
     assert term == {"drone_0": True, "drone_1": True} and env.agents == []
-    assert rewards == [1.0] * (cfg.grid.cells - 1)  # every move into a new cell
+    assert all(r > -cfg.reward.step_cost for r in rewards)  # every move into a new cell earns features
     assert start == (1, 0)
 
     env.reset(seed=0)
@@ -82,8 +84,53 @@ def test_episode_ends_when_the_face_is_covered_or_at_max_steps() -> None:
     assert steps == cfg.episode.max_steps and all(trunc.values()) and not any(term.values())
 
 
-def test_revisit_reward_is_the_share_of_new_descriptors() -> None:
-    env = make_env("tiny")
+def test_features_objective_pays_new_features_on_first_visits_and_nothing_for_revisits() -> None:
+    cfg = preset("tiny")
+    env = MissionEnv(cfg)
+    env.reset(seed=0)
+    _, rew, _, _, infos = env.step({"drone_0": grid.RIGHT, "drone_1": grid.RIGHT})
+    for a in env.possible_agents:
+        parts = infos[a]["reward_parts"]
+        assert parts.case == "first" and parts.n_existing == cfg.episode.n_features
+        assert parts.n_new == int(infos[a]["capture"].new_mask.sum()) > 0
+        assert rew[a] == pytest.approx(parts.n_new / cfg.episode.n_features - cfg.reward.step_cost)
+    _, rew, _, _, infos = env.step({"drone_0": grid.LEFT, "drone_1": grid.LEFT})
+    for a in env.possible_agents:
+        assert infos[a]["reward_parts"].case == "revisit" and infos[a]["reward_parts"].n_new > 0
+        assert rew[a] == -cfg.reward.step_cost  # re-photographing earns nothing, whatever it shows
+
+
+def test_no_fly_cells_are_refused_like_the_edge_and_left_out_of_coverage() -> None:
+    base = preset("tiny")
+    drones = tuple(dataclasses.replace(d, no_fly=((1, 1),)) for d in base.drones)
+    env = MissionEnv(base.replace(drones=drones))
+    obs, infos = env.reset(seed=0)
+    assert infos["drone_0"]["legal_mask"] == (False, False, True, False)  # (1,0): right is no-fly
+    assert obs["drone_0"][6 + 4] == 1.0  # the no-fly cell reads "used up"
+    _, rew, _, _, infos = env.step({"drone_0": grid.RIGHT, "drone_1": grid.UP})
+    assert infos["drone_0"]["reward_parts"].case == "no_fly" and infos["drone_0"]["illegal"]
+    assert rew["drone_0"] == base.reward.illegal_penalty and env.cells["drone_0"] == (1, 0)
+    path = [grid.UP, grid.RIGHT, grid.RIGHT, grid.DOWN]  # (1,0) -> (0,0) -> (0,1) -> (0,2) -> (1,2)
+    for a in path:
+        _, _, term, _, _ = env.step({x: a for x in env.agents})
+    assert term["drone_0"] and env.visits["drone_0"][1, 1] == 0  # covered without the no-fly cell
+
+
+def test_picture_budget_truncates_a_drone_episode() -> None:
+    cfg = preset("tiny")
+    cfg = cfg.replace(episode=dataclasses.replace(cfg.episode, max_pictures=3))
+    env = MissionEnv(cfg)
+    env.reset(seed=0)
+    _, _, _, trunc, _ = env.step({"drone_0": grid.LEFT, "drone_1": grid.RIGHT})  # drone_0 illegal
+    assert not any(trunc.values())
+    _, _, _, trunc, _ = env.step({"drone_0": grid.RIGHT, "drone_1": grid.RIGHT})
+    assert trunc == {"drone_0": False, "drone_1": True}  # drone_1 took its 3rd picture
+    assert env.agents == ["drone_0"]
+
+
+def test_revisit_reward_is_the_share_of_new_descriptors_under_the_paper_objective() -> None:
+    cfg = preset("tiny")
+    env = MissionEnv(cfg.replace(reward=dataclasses.replace(cfg.reward, objective="paper")))
     env.reset(seed=0)
     env.step({"drone_0": grid.RIGHT, "drone_1": grid.RIGHT})
     _, rew, _, _, infos = env.step({"drone_0": grid.LEFT, "drone_1": grid.LEFT})

@@ -97,6 +97,23 @@ def test_golden_verifies_and_passes_the_doctor(name: str) -> None:
     assert "no problems found" in doc.output
 
 
+LEGACY = GOLDEN_DIR / "legacy" / "tiny_random_s2_paper_reward.mcap"
+"""A recording written before ``reward.objective`` existed (flown under the paper's reward)."""
+
+
+def test_a_recording_from_before_the_objective_key_still_verifies_under_the_papers_reward() -> None:
+    rec = open_recording(LEGACY)
+    cfg = recording_config(rec)
+    assert cfg.reward.objective == "paper"
+    assert "objective" not in json.loads(rec.metadata["config_json"])["reward"]
+    res = runner.invoke(app, ["replay", str(LEGACY), "--verify", "--json"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output)["verify"]
+    assert report["ok"] and report["checked"]["rewards"] > 0 and report["checked"]["renders"] > 0
+    doc = runner.invoke(app, ["doctor", str(LEGACY)])
+    assert doc.exit_code == 0, doc.output
+
+
 def _verify_fails(path: Path) -> dict[str, object]:
     res = runner.invoke(app, ["replay", str(path), "--verify", "--json"])
     assert res.exit_code == 1, res.output

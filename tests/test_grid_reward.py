@@ -78,3 +78,53 @@ def test_reward_is_bounded(v: int, n_new: int, n_exist: int, max_visit: int) -> 
 def test_negative_counts_are_a_bug() -> None:
     with pytest.raises(ValueError):
         rw.reward(CFG, -1, 0, 0)
+
+
+@given(st.integers(1, 5), st.integers(1, 5), st.data())
+def test_legal_mask_with_no_fly_cells_refuses_exactly_the_moves_into_them(
+    rows: int, cols: int, data: st.DataObject
+) -> None:
+    cells = [(r, c) for r in range(rows) for c in range(cols)]
+    blocked = frozenset(data.draw(st.sets(st.sampled_from(cells))))
+    cell = data.draw(st.sampled_from(cells))
+    mask = grid.legal_mask(cell, rows, cols, blocked)
+    for a in range(grid.N_ACTIONS):
+        nxt = grid.move(cell, a)
+        assert mask[a] == (grid.inside(nxt, rows, cols) and nxt not in blocked)
+
+
+def test_coverage_counts_only_the_cells_a_drone_may_enter() -> None:
+    visits = np.array([[1, 0], [2, 0]])
+    assert grid.coverage(visits) == 0.5
+    assert grid.coverage(visits, frozenset({(0, 1)})) == pytest.approx(2 / 3)
+    assert not grid.covered(visits, frozenset({(0, 1)}))
+    assert grid.covered(visits, frozenset({(0, 1), (1, 1)}))
+
+
+def test_features_objective_cases() -> None:
+    cfg = RewardConfig(objective="features", step_cost=0.1, max_visit=3)
+    assert rw.features_reward(cfg, 0, 250, 500) == rw.RewardParts(0.4, "first", 0, 250, 500)
+    assert rw.features_reward(cfg, 0, 0, 500).reward == pytest.approx(-0.1)  # a featureless first visit
+    assert rw.features_reward(cfg, 2, 400, 500) == rw.RewardParts(-0.1, "revisit", 2, 400, 500)
+    assert rw.features_reward(cfg, 4, 400, 500) == rw.RewardParts(-1.0, "overvisit", 4, 400, 500)
+    assert rw.features_reward(cfg, 0, 900, 500).reward == pytest.approx(0.9)  # share capped at 1
+
+
+def test_move_reward_follows_the_objective() -> None:
+    paper = RewardConfig(objective="paper", existing="database")
+    assert rw.move_reward(paper, 1, 100, 500, 400, 500) == rw.reward(paper, 1, 100, 400)
+    feats = RewardConfig()
+    assert rw.move_reward(feats, 0, 100, 300, 9999, 500) == rw.features_reward(feats, 0, 100, 500)
+    assert rw.illegal(feats, 2, "no_fly") == rw.RewardParts(-1.0, "no_fly", 2, 0, 0)
+    with pytest.raises(ValueError):
+        rw.illegal(feats, 2, "first")
+
+
+@given(st.integers(0, 50), st.integers(0, 5000), st.integers(1, 5000), st.floats(0, 1), st.integers(1, 20))
+def test_features_reward_is_bounded_and_revisits_never_pay(
+    v: int, n_new: int, n_ref: int, cost: float, max_visit: int
+) -> None:
+    parts = rw.features_reward(RewardConfig(step_cost=cost, max_visit=max_visit), v, n_new, n_ref)
+    assert -1.0 <= parts.reward <= 1.0 and parts.case in rw.CASES
+    if v > 0:
+        assert parts.reward <= 0.0

@@ -142,11 +142,11 @@ def test_what_if_refuses_a_rule_that_changes_the_flight_and_unknown_keys() -> No
 
 def test_replay_cli_what_if_side_by_side(tmp_path: Path) -> None:
     toml = tmp_path / "whatif.toml"
-    toml.write_text('[reward]\nexisting = "database"\n')
+    toml.write_text('[reward]\nobjective = "paper"\n')
     res = runner.invoke(app, ["replay", str(RANDOM), "--reward-config", str(toml), "--json"])
     assert res.exit_code == 0, res.output
     out = json.loads(res.output)
-    assert out["what_if"]["changes"] == {"existing": {"recorded": "picture", "what_if": "database"}}
+    assert out["what_if"]["changes"] == {"objective": {"recorded": "features", "what_if": "paper"}}
     rows = out["what_if"]["returns"]
     assert len(rows) == 4 and all({"return_logged", "return_what_if"} <= set(r) for r in rows)
     assert any(r["return_logged"] != r["return_what_if"] for r in rows)

@@ -27,23 +27,34 @@ def inside(cell: Cell, rows: int, cols: int) -> bool:
     return 0 <= cell[0] < rows and 0 <= cell[1] < cols
 
 
-def legal_mask(cell: Cell, rows: int, cols: int) -> tuple[bool, bool, bool, bool]:
-    """Which of Left, Right, Up, Down keep the drone inside the grid."""
+def legal_mask(
+    cell: Cell, rows: int, cols: int, blocked: frozenset[Cell] = frozenset()
+) -> tuple[bool, bool, bool, bool]:
+    """Which of Left, Right, Up, Down keep the drone inside the grid and out of ``blocked``
+    (no-fly) cells."""
     r, c = cell
-    return (c > 0, c < cols - 1, r > 0, r < rows - 1)
+    inside_ = (c > 0, c < cols - 1, r > 0, r < rows - 1)
+    if not blocked:
+        return inside_
+    ok = [inside_[a] and move(cell, a) not in blocked for a in range(N_ACTIONS)]
+    return (ok[0], ok[1], ok[2], ok[3])
 
 
-def encode_observation(cell: Cell, visits: npt.NDArray[np.int64], max_visit: int) -> npt.NDArray[np.float32]:
+def encode_observation(
+    cell: Cell, visits: npt.NDArray[np.int64], max_visit: int, blocked: frozenset[Cell] = frozenset()
+) -> npt.NDArray[np.float32]:
     """The policy input: one-hot current cell, then visit counts scaled to [0, 1].
 
     A count is divided by ``max_visit + 1`` and clipped at 1, so "visited more than
-    max_visit times" (the -1 reward case) is still distinguishable from max_visit.
-    Length ``2 * rows * cols``.
+    max_visit times" (the -1 reward case) is still distinguishable from max_visit. A no-fly
+    cell reads 1 (used up: nothing to gain there). Length ``2 * rows * cols``.
     """
     rows, cols = visits.shape
     obs = np.zeros(2 * rows * cols, dtype=np.float32)
     obs[cell[0] * cols + cell[1]] = 1.0
     obs[rows * cols :] = np.minimum(visits.reshape(-1), max_visit + 1) / (max_visit + 1)
+    for r, c in blocked:
+        obs[rows * cols + r * cols + c] = 1.0
     return obs
 
 
@@ -57,9 +68,19 @@ def decode_cell(obs: npt.NDArray[np.float32], rows: int, cols: int) -> Cell:
     return (i // cols, i % cols)
 
 
-def coverage(visits: npt.NDArray[np.int64]) -> float:
-    """Share of cells visited at least once."""
-    return float(np.count_nonzero(visits)) / visits.size
+def coverage(visits: npt.NDArray[np.int64], blocked: frozenset[Cell] = frozenset()) -> float:
+    """Share of the cells outside ``blocked`` visited at least once."""
+    if not blocked:
+        return float(np.count_nonzero(visits)) / visits.size
+    seen = sum(1 for (r, c), v in np.ndenumerate(visits) if v > 0 and (r, c) not in blocked)
+    return seen / (visits.size - len(blocked))
+
+
+def covered(visits: npt.NDArray[np.int64], blocked: frozenset[Cell] = frozenset()) -> bool:
+    """Every cell outside ``blocked`` visited at least once."""
+    if not blocked:
+        return bool(np.all(visits > 0))
+    return all(v > 0 or (r, c) in blocked for (r, c), v in np.ndenumerate(visits))
 
 
 def sweep_action(cell: Cell, rows: int, cols: int, start: Cell) -> int:

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from dmarl import __version__
-from dmarl.config import MissionConfig, from_dict
+from dmarl.config import MissionConfig, from_recorded_dict
 from dmarl.errors import ConfigError, ReconstructionError
 from dmarl.recon.data import ImageInput, Intrinsics, ReconOptions, ReconResult
 
@@ -137,7 +137,7 @@ def _config_of(metadata: dict[str, str]) -> MissionConfig | None:
     if not raw:
         return None
     try:
-        return from_dict(json.loads(raw))
+        return from_recorded_dict(json.loads(raw))
     except (json.JSONDecodeError, ConfigError):
         return None
 

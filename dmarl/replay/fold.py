@@ -110,6 +110,8 @@ class DroneState:
     new_features: int = 0
     illegal: int = 0
     done: bool = False
+    blocked: frozenset[Cell] = frozenset()
+    """The drone's no-fly cells."""
 
 
 @dataclass(frozen=True)
@@ -265,7 +267,7 @@ class MissionFold:
     def observation(self, drone: str) -> npt.NDArray[np.float32]:
         """The observation the policy sees for ``drone`` now (the recording's max_visit)."""
         st = self.drones[drone]
-        return grid.encode_observation(st.cell, st.visits, self.cfg.reward.max_visit)
+        return grid.encode_observation(st.cell, st.visits, self.cfg.reward.max_visit, st.blocked)
 
     # -- internals ----------------------------------------------------------------------
 
@@ -306,8 +308,11 @@ class MissionFold:
             self._diverge(
                 e.episode, 0, "", "cells", tuple(cells), tuple(starts[a] for a in self.agents), "EpisodeStart"
             )
+        blocked = {d.name: d.no_fly_cells(self.cfg.grid) for d in self.cfg.drones}
         self.drones = {
-            a: DroneState(cell=starts[a], visits=np.zeros((self.rows, self.cols), dtype=np.int64))
+            a: DroneState(
+                cell=starts[a], visits=np.zeros((self.rows, self.cols), dtype=np.int64), blocked=blocked[a]
+            )
             for a in self.agents
         }
 
@@ -358,7 +363,7 @@ class MissionFold:
         self._compare(
             s, "observation", np.asarray(s.observation, dtype=np.float32), self.observation(s.drone)
         )
-        legal = grid.legal_mask(st.cell, self.rows, self.cols)
+        legal = grid.legal_mask(st.cell, self.rows, self.cols, st.blocked)
         self._compare(s, "legal_mask", s.legal_mask, legal)
         self._check_probs(s)
         ok = 0 <= s.action < grid.N_ACTIONS and legal[s.action]
@@ -387,7 +392,8 @@ class MissionFold:
         rcfg = self.reward_cfg
         mask: npt.NDArray[np.bool_] | None = None
         if s.illegal or not (0 <= s.action < grid.N_ACTIONS):
-            parts = rw.illegal(rcfg, int(st.visits[st.cell]))
+            blocked_move = 0 <= s.action < grid.N_ACTIONS and grid.move(st.cell, s.action) in st.blocked
+            parts = rw.illegal(rcfg, int(st.visits[st.cell]), "no_fly" if blocked_move else "illegal")
             after = st.cell
         else:
             after = grid.move(st.cell, s.action)
@@ -403,8 +409,7 @@ class MissionFold:
                 db_before = len(self.database)
                 mask = self._check_novelty(cap)
                 n_new = int(mask.sum())
-                n_exist = rw.existing_count(rcfg, cap.n, db_before)
-                parts = rw.reward(rcfg, before, n_new, n_exist)
+                parts = rw.move_reward(rcfg, before, n_new, cap.n, db_before, self.cfg.episode.n_features)
                 st.pictures += 1
                 st.new_features += n_new
                 self._compare(s, "n_descriptors", s.n_descriptors, cap.n)
@@ -421,9 +426,12 @@ class MissionFold:
         st.ret_logged += s.reward
         st.ret += parts.reward
         terminated = (s.illegal and self.cfg.reward.illegal_rule == "terminate") or (
-            self.cfg.episode.end_when_covered and bool(np.all(st.visits > 0))
+            self.cfg.episode.end_when_covered and grid.covered(st.visits, st.blocked)
         )
-        truncated = not terminated and s.step >= self.cfg.episode.max_steps
+        budget = self.cfg.episode.max_pictures
+        truncated = not terminated and (
+            s.step >= self.cfg.episode.max_steps or (budget > 0 and st.pictures >= budget)
+        )
         self._compare(s, "terminated", s.terminated, terminated)
         self._compare(s, "truncated", s.truncated, truncated)
         st.done = st.done or s.terminated or s.truncated
@@ -456,7 +464,7 @@ class MissionFold:
                 pictures=st.pictures,
                 new_features=st.new_features,
                 illegal=st.illegal,
-                coverage=grid.coverage(st.visits),
+                coverage=grid.coverage(st.visits, st.blocked),
             )
             for a, st in self.drones.items()
         }

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from dmarl.config import MissionConfig, RewardConfig, from_dict
+from dmarl.config import MissionConfig, RewardConfig, from_recorded_dict
 from dmarl.errors import ConfigError, DmarlError, RecordingError
 from dmarl.log import events as ev
 from dmarl.log.mcap_io import Recording
@@ -40,7 +40,7 @@ def recording_config(rec: Recording) -> MissionConfig:
     if not isinstance(data, dict):
         raise RecordingError(f"{rec.path}: config_json in its metadata is not a JSON object")
     try:
-        return from_dict(data)
+        return from_recorded_dict(data)
     except ConfigError as e:
         raise RecordingError(
             f"{rec.path}: the config in its metadata is not valid for this dmarl ({e})"
