@@ -26,6 +26,9 @@ from typing import Any, Literal, get_args, get_origin
 from dmarl.errors import ConfigError
 
 FACES: tuple[str, ...] = ("+x", "-x", "+y", "-y")
+LINKS: tuple[str, ...] = ("sim", "bebop", "replay")
+REAL_LINKS: tuple[str, ...] = ("bebop",)
+"""Links that fly hardware (one episode per mission; the safety layer in between)."""
 ACTIONS: tuple[str, ...] = ("left", "right", "up", "down")
 
 
@@ -141,7 +144,8 @@ class DroneConfig:
     start: tuple[int, int] = (-1, 0)
     """Start cell (row, col); negative indices count from the end, (-1, 0) = bottom-left."""
     link: str = "sim"
-    """Drone link: 'sim' (simulator) or 'bebop' (Parrot Bebop 2 through pyparrot)."""
+    """Drone link: 'sim' (simulator), 'bebop' (Parrot Bebop 2 through pyparrot) or 'replay'
+    (a recording served back: set by ``dmarl fly --link replay:FILE``, which names the file)."""
     ip_address: str = "192.168.42.1"
     """IP address of a real drone (link 'bebop' only)."""
     no_fly: tuple[tuple[int, int], ...] = ()
@@ -152,7 +156,7 @@ class DroneConfig:
 
     def validate(self, grid: GridConfig) -> None:
         _check(self.face in FACES, f"drones[{self.name}].face", ", ".join(FACES))
-        _check(self.link in ("sim", "bebop"), f"drones[{self.name}].link", "sim, bebop")
+        _check(self.link in LINKS, f"drones[{self.name}].link", ", ".join(LINKS))
         for key, cell in [("start", self.start)] + [(f"no_fly[{i}]", c) for i, c in enumerate(self.no_fly)]:
             r, c = cell
             _check(

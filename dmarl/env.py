@@ -38,6 +38,7 @@ from dmarl.core import reward as rw
 from dmarl.core.geometry import Pose
 from dmarl.core.grid import Cell
 from dmarl.drones.link import DroneLink
+from dmarl.errors import ConfigError
 from dmarl.features.novelty import DescriptorDatabase
 
 U8 = npt.NDArray[np.uint8]
@@ -236,6 +237,11 @@ def sim_links(cfg: MissionConfig) -> list[DroneLink]:
     views: ViewCache | None = None
     links: list[DroneLink] = []
     for d in cfg.drones:
+        if d.link == "replay":
+            raise ConfigError(
+                f"drone {d.name} has link 'replay': name the recording it flies in "
+                "(dmarl fly --link replay:FILE.mcap)"
+            )
         if d.link == "bebop":
             from dmarl.drones.bebop import BebopLink
             from dmarl.drones.safety import SafeLink, SafetyLimits

@@ -45,7 +45,11 @@ class Trajectory:
     probs: list[tuple[float, float, float, float]] = field(default_factory=list)
     logps: list[float] = field(default_factory=list)
     rewards: list[float] = field(default_factory=list)
+    illegal_steps: list[bool] = field(default_factory=list)
+    """Whether each move was refused (off the grid or into a no-fly cell)."""
     illegal: int = 0
+    no_fly: int = 0
+    """Illegal moves that were into a no-fly cell (the rest left the grid)."""
     pictures: int = 0
     new_features: int = 0
 
@@ -57,6 +61,13 @@ class EpisodeResult:
     coverage: dict[str, float]
     database_size: int
     pictures: int
+    visits: dict[str, npt.NDArray[np.int64]] = field(default_factory=dict)
+    """Each drone's visit counts at the end of the episode."""
+
+    @property
+    def new_features(self) -> int:
+        """Distinct new descriptors the episode found (every drone's, one database)."""
+        return sum(t.new_features for t in self.trajectories.values())
 
     @property
     def returns(self) -> dict[str, float]:
@@ -258,7 +269,9 @@ class Mission:
                 traj.probs.append(choice.probs)
                 traj.logps.append(choice.logp)
                 traj.rewards.append(rewards[agent])
+                traj.illegal_steps.append(bool(info["illegal"]))
                 traj.illegal += int(info["illegal"])
+                traj.no_fly += int(parts.case == "no_fly")
                 step = info["step"]
                 self._emit(
                     ev.Step(
@@ -298,7 +311,8 @@ class Mission:
             if on_step is not None:
                 on_step()
         coverage = {a: grid.coverage(env.visits[a], env.blocked[a]) for a in env.possible_agents}
-        result = EpisodeResult(episode, trajs, coverage, len(env.database), pictures)
+        visits = {a: env.visits[a].copy() for a in env.possible_agents}
+        result = EpisodeResult(episode, trajs, coverage, len(env.database), pictures, visits)
         self.t_ns += STEP_NS
         self._emit(
             ev.EpisodeEnd(

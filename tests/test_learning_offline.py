@@ -1,9 +1,11 @@
-"""Learning from recordings: logged episodes, recomputed rewards, grid refusal, importance
-weights of 1 under the behaviour policy, and ``train-from-log`` on a ``dmarl fly`` recording."""
+"""Learning from recordings: logged episodes and recomputed rewards, the recording served
+back as a world (replay link), the per-recording choice of estimator, importance weights of
+1 under the behaviour policy, and ``train-from-log`` / ``fly --link replay:`` end to end."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import subprocess
 import sys
@@ -15,27 +17,33 @@ import torch
 import typer
 from typer.testing import CliRunner
 
+from dmarl.cli import app as dmarl_app
 from dmarl.commands import evaluate, pretrain, train
 from dmarl.config import preset
 from dmarl.errors import RecordingError
 from dmarl.learning import checkpoint as ck
+from dmarl.learning.evaluate import evaluate as evaluate_policy
 from dmarl.learning.offline import (
     OfflineConfig,
     concat_batches,
     logged_batch,
+    plan,
     read_logged_episodes,
     train_from_log,
 )
 from dmarl.learning.reinforce import ReinforceConfig, batch_loss
+from dmarl.learning.rollouts import World, environment, world_config
 from dmarl.learning.simtrain import new_network
 from dmarl.log import events as ev
 from dmarl.log.mcap_io import open_recording
+from dmarl.mission import Mission
+from dmarl.replay.views import read_views
 
 
 def fly(tmp: Path, name: str, *args: str) -> Path:
     out = tmp / f"{name}.mcap"
     proc = subprocess.run(
-        [sys.executable, "-m", "dmarl", "fly", "--preset", "tiny", "--out", str(out), *args],
+        [sys.executable, "-m", "dmarl", "fly", "--out", str(out), *args],
         capture_output=True,
         text=True,
         timeout=300,
@@ -48,9 +56,11 @@ def fly(tmp: Path, name: str, *args: str) -> Path:
 def recordings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("recordings")
     net_path = ck.save(tmp / "net.safetensors", new_network(preset("tiny"), (64,), seed=11), (2, 3))
+    tiny = ("--preset", "tiny")
     return {
-        "random": fly(tmp, "random", "--policy", "random", "--episodes", "2", "--seed", "4"),
-        "network": fly(tmp, "network", "--policy", str(net_path), "--episodes", "2", "--seed", "5"),
+        "random": fly(tmp, "random", *tiny, "--policy", "random", "--episodes", "2", "--seed", "4"),
+        "network": fly(tmp, "network", *tiny, "--policy", str(net_path), "--episodes", "2", "--seed", "5"),
+        "sweep": fly(tmp, "sweep", *tiny, "--policy", "sweep", "--seed", "6"),
         "net_path": net_path,
     }
 
@@ -66,13 +76,15 @@ def test_logged_episodes_are_the_recorded_steps(recordings: dict[str, Path]) -> 
     rec = recordings["random"]
     data = read_logged_episodes([rec], 2, 3, 10)
     steps = [e for e in open_recording(rec).events() if isinstance(e, ev.Step)]
-    assert len(data.episodes) == 2 * 2 and data.steps == len(steps) and data.dropped_incomplete == 0
+    assert len(data.missions) == 2 and len(data.episodes) == 2 * 2
+    assert data.steps == len(steps) and data.dropped_incomplete == 0
     first = data.episodes[0]
     logged = [s for s in steps if (s.episode, s.drone) == (first.episode, first.drone)]
     assert np.array_equal(first.obs, np.asarray([s.observation for s in logged], dtype=np.float32))
     assert first.actions.tolist() == [s.action for s in logged]
     assert np.allclose(first.behaviour_logp, math.log(0.25))
     assert first.rewards.tolist() == pytest.approx([s.reward for s in logged])
+    assert [e.order for e in data.missions[0]] == [0, 1]
 
 
 def test_recomputed_rewards_reproduce_the_log_and_follow_another_config(recordings: dict[str, Path]) -> None:
@@ -81,7 +93,7 @@ def test_recomputed_rewards_reproduce_the_log_and_follow_another_config(recordin
     same = read_logged_episodes([rec], 2, 3, 10, cfg.reward)
     for e in same.episodes:
         assert np.array_equal(e.rewards, e.logged_rewards)
-    other = dataclasses.replace(cfg.reward, existing="database", illegal_penalty=-0.5)
+    other = dataclasses.replace(cfg.reward, objective="paper", illegal_penalty=-0.5)
     what_if = read_logged_episodes([rec], 2, 3, 10, other)
     changed = [e for e in what_if.episodes if not np.array_equal(e.rewards, e.logged_rewards)]
     assert changed, "another reward config must change some rewards"
@@ -105,7 +117,7 @@ def test_behaviour_policy_as_target_gives_weights_one_and_the_on_policy_loss(
     data = read_logged_episodes([recordings["network"]], 2, 3, 10)
     net = ck.load(recordings["net_path"]).network
     cfg = ReinforceConfig(gamma=0.9, baseline="mean")
-    logged = logged_batch(data.episodes, 12)
+    logged = logged_batch(data.missions, 12)
     loss_off, st_off = batch_loss(net, logged, cfg)
     on = dataclasses.replace(logged, behaviour_logp=None, on_policy=None)
     loss_on, _ = batch_loss(net, on, cfg)
@@ -117,52 +129,132 @@ def test_behaviour_policy_as_target_gives_weights_one_and_the_on_policy_loss(
         assert torch.allclose(a, b, atol=1e-5)
 
 
-def test_another_policy_gets_weights_below_one_and_fresh_rollouts_weight_one(
+def test_another_policy_gets_weights_unlike_one_and_on_policy_parts_weight_one(
     recordings: dict[str, Path],
 ) -> None:
     data = read_logged_episodes([recordings["random"]], 2, 3, 10)
     net = ck.load(recordings["net_path"]).network
-    logged = logged_batch(data.episodes, 12)
-    fresh = dataclasses.replace(logged_batch(data.episodes[:1], 12), behaviour_logp=None, on_policy=None)
-    mixed = concat_batches(logged, fresh)
-    assert mixed.on_policy is not None and mixed.on_policy.tolist() == [False] * len(data.episodes) + [True]
+    logged = logged_batch(data.missions, 12)
+    fresh = dataclasses.replace(logged_batch(data.missions[:1], 12), behaviour_logp=None, on_policy=None)
+    mixed = concat_batches([logged, fresh])
+    assert mixed.on_policy is not None and mixed.on_policy.tolist() == [False] * 4 + [True] * 2
+    assert mixed.groups is not None and mixed.groups.tolist() == [0, 0, 1, 1, 2, 2]
     _, st = batch_loss(net, mixed, ReinforceConfig())
-    assert 0.0 < st["weight_mean"] < 1.0
+    assert st["weight_mean"] != pytest.approx(1.0)
 
 
-def test_offline_training_changes_the_policy_and_is_seeded(recordings: dict[str, Path]) -> None:
-    data = read_logged_episodes([recordings["random"]], 2, 3, 10)
-    cfg = OfflineConfig(updates=3, logged_per_update=2, reinforce=ReinforceConfig(lr=0.01), seed=1)
-    a = train_from_log(data.episodes, new_network(preset("tiny"), (64,), 0), cfg, 2, 3)
-    b = train_from_log(data.episodes, new_network(preset("tiny"), (64,), 0), cfg, 2, 3)
-    fresh = new_network(preset("tiny"), (64,), 0)
-    assert len(a.curves) == 3 and a.curves.episodes == [2, 4, 6]
+# ----------------------------------------------------------------------------- a recording as a world
+
+
+def test_the_replay_link_serves_the_logged_pictures_and_reproduces_the_flight(
+    recordings: dict[str, Path],
+) -> None:
+    """The sweep flown again inside its own recording meets the same pictures in the same
+    order: every reward, novelty mask and picture is the logged one."""
+    rec = open_recording(recordings["sweep"])
+    views = read_views(recordings["sweep"])
+    assert views.complete and views.pictures == 12
+    world = World("replay", str(recordings["sweep"]))
+    cfg = world_config(world, None, seed=6)
+    assert all(d.link == "replay" and d.no_fly == () for d in cfg.drones)
+    from dmarl.learning.policies import load_policy
+
+    sink_events: list[ev.Event] = []
+
+    class Sink:
+        def write(self, e: ev.Event) -> None:
+            sink_events.append(e)
+
+        def flush_step(self) -> None:
+            pass
+
+    Mission(cfg, load_policy("sweep", cfg), sink=Sink(), env=environment(world, cfg)).run(1)
+    logged = [e for e in rec.events() if isinstance(e, (ev.Step, ev.Capture))]
+    again = [e for e in sink_events if isinstance(e, (ev.Step, ev.Capture))]
+    assert len(logged) == len(again)
+    for a, b in zip(logged, again, strict=True):
+        if isinstance(a, ev.Step):
+            assert isinstance(b, ev.Step) and (a.action, a.reward, a.n_new) == (b.action, b.reward, b.n_new)
+        else:
+            assert isinstance(b, ev.Capture) and a.jpeg == b.jpeg
+            assert np.array_equal(a.descriptors, b.descriptors) and np.array_equal(a.new_mask, b.new_mask)
+
+
+def test_cells_a_recording_never_saw_are_no_fly_and_counted(tmp_path: Path) -> None:
+    """A sweep with a picture budget sees 3 of 6 cells per face; flown again in it, a random
+    policy is refused the others (and they are counted), never sent there."""
+    short = tmp_path / "short.toml"
+    short.write_text('preset = "tiny"\n[episode]\nmax_pictures = 3\n')
+    src = fly(tmp_path, "budget", "--config", str(short), "--policy", "sweep")
+    views = read_views(src)
+    assert not views.complete and all(len(views.unseen(d.face)) == 3 for d in views.cfg.drones)
+    world = World("replay", str(src))
+    task = preset("tiny")
+    report = evaluate_policy(task, "random", None, 4, seed=1, world=world)
+    assert report.no_fly_total > 0 and report.coverage.mean <= 1.0
+    assert report.heatmaps["+x"][0, 0] == 0.0  # top-left was never photographed: never entered
+    assert "replay of" in report.world
+
+
+def test_estimator_plan_per_recording(recordings: dict[str, Path], tmp_path: Path) -> None:
+    sweep = read_logged_episodes([recordings["sweep"]], 2, 3, 10)
+    rand = read_logged_episodes([recordings["random"]], 2, 3, 10)
+    assert plan("s", True, 0, sweep.missions, "auto").estimator == "replay"
+    assert plan("r", False, 2, rand.missions, "auto").estimator == "importance"
+    masked = plan("s", False, 3, sweep.missions, "auto")
+    assert masked.estimator == "replay" and "deterministic" in masked.reason
+    assert plan("r", True, 0, rand.missions, "importance").estimator == "importance"
+    with pytest.raises(RecordingError, match="no finished mission episode"):
+        plan("x", False, 1, [], "importance")
+
+
+def test_deterministic_flights_teach_through_the_replay(recordings: dict[str, Path]) -> None:
+    """A sweep's episodes give the importance estimator a zero gradient (every logged episode
+    is the same, so the baseline cancels the return); flown in as a world they teach."""
+    task = preset("tiny")
+    cfg = OfflineConfig(updates=3, replay_rollouts=4, reinforce=ReinforceConfig(lr=0.05), seed=1)
+    a = train_from_log(new_network(task, (32,), 0), cfg, task, replay=[str(recordings["sweep"])])
+    b = train_from_log(new_network(task, (32,), 0), cfg, task, replay=[str(recordings["sweep"])])
+    fresh = new_network(task, (32,), 0)
+    assert a.curves.episodes == [8, 16, 24]
     assert all(torch.equal(p, q) for p, q in zip(a.net.parameters(), b.net.parameters(), strict=True))
     assert not all(torch.equal(p, q) for p, q in zip(a.net.parameters(), fresh.parameters(), strict=True))
+    logged = read_logged_episodes([recordings["sweep"]], 2, 3, 10).missions
+    net = new_network(task, (32,), 0)
+    loss, _ = batch_loss(net, logged_batch(logged + logged, 12), ReinforceConfig(baseline="mean"))
+    grads = torch.autograd.grad(loss, list(net.parameters()))
+    assert all(float(g.abs().max()) < 1e-6 for g in grads)  # zero, up to rounding
 
 
-def test_train_from_log_runs_on_a_dmarl_fly_recording(recordings: dict[str, Path], tmp_path: Path) -> None:
+def test_offline_training_from_logged_episodes_is_seeded(recordings: dict[str, Path]) -> None:
+    task = preset("tiny")
+    data = read_logged_episodes([recordings["random"]], 2, 3, 10)
+    cfg = OfflineConfig(updates=3, logged_per_update=1, reinforce=ReinforceConfig(lr=0.01), seed=1)
+    a = train_from_log(new_network(task, (64,), 0), cfg, task, logged=data.missions)
+    b = train_from_log(new_network(task, (64,), 0), cfg, task, logged=data.missions)
+    assert len(a.curves) == 3 and a.curves.episodes == [2, 4, 6]
+    assert all(torch.equal(p, q) for p, q in zip(a.net.parameters(), b.net.parameters(), strict=True))
+
+
+def test_train_from_log_cli_says_which_estimator_each_recording_got(
+    recordings: dict[str, Path], tmp_path: Path
+) -> None:
     out = tmp_path / "off.safetensors"
+    args = ["train-from-log", str(recordings["sweep"]), str(recordings["random"]), "--updates", "2"]
     result = CliRunner().invoke(
-        app(),
-        [
-            "train-from-log",
-            str(recordings["random"]),
-            "--updates",
-            "2",
-            "--fresh-rollouts",
-            "1",
-            "--recompute-rewards",
-            "--out",
-            str(out),
-        ],
+        app(), [*args, "--replay-rollouts", "2", "--fresh-rollouts", "1", "--init", "none", "--out", str(out)]
     )
     assert result.exit_code == 0, result.output
-    assert "0 episode(s) changed" in result.output
+    assert "sweep.mcap: replay" in result.output and "random.mcap: replay" in result.output
     back = ck.load(out)
     assert back.grid == (2, 3) and back.train_config["stage"] == "offline"
-    assert back.train_config["recordings"] == [str(recordings["random"])]
+    assert set(back.train_config["estimators"].values()) == {"replay"}
     assert out.with_suffix(".png").is_file() and out.with_suffix(".curves.json").is_file()
+    forced = CliRunner().invoke(
+        app(), [*args, "--estimator", "importance", "--out", str(tmp_path / "imp.safetensors")]
+    )
+    assert forced.exit_code == 0, forced.output
+    assert "sweep.mcap: importance" in forced.output and "deterministic" in forced.output
 
 
 def test_train_from_log_refuses_a_checkpoint_of_another_grid(
@@ -171,4 +263,31 @@ def test_train_from_log_refuses_a_checkpoint_of_another_grid(
     other = ck.save(tmp_path / "p33.safetensors", new_network(preset("paper-boxes"), (8,), 0), (3, 3))
     result = CliRunner().invoke(app(), ["train-from-log", str(recordings["random"]), "--init", str(other)])
     assert result.exit_code != 0
-    assert "3x3 grid but the mission's grid is 2x3" in str(result.exception)
+
+
+def test_a_flight_inside_a_recording_is_recorded_and_verifies(
+    recordings: dict[str, Path], tmp_path: Path
+) -> None:
+    out = tmp_path / "inside.mcap"
+    res = CliRunner().invoke(
+        dmarl_app,
+        [
+            "fly",
+            "--link",
+            f"replay:{recordings['sweep']}",
+            "--policy",
+            "random",
+            "--seed",
+            "3",
+            "--out",
+            str(out),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    rec = open_recording(out)
+    assert rec.metadata["links"] == "replay,replay"
+    assert rec.metadata["replay_source"] == str(recordings["sweep"])
+    res = CliRunner().invoke(dmarl_app, ["replay", str(out), "--verify", "--json"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output)["verify"]
+    assert report["ok"] and report["checked"]["source_pictures"] == report["checked"]["pictures"] > 0

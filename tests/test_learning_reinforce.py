@@ -14,10 +14,9 @@ from dmarl.learning.network import PolicyNetwork
 from dmarl.learning.reinforce import (
     EpisodeBatch,
     ReinforceConfig,
-    apply_baseline,
+    advantages,
     batch_loss,
     discounted_returns,
-    importance_weights,
     make_optimizer,
     update,
 )
@@ -55,25 +54,106 @@ def test_discounted_returns_equal_a_backward_loop(gamma: float) -> None:
         assert torch.all(got[i, k:] == 0)
 
 
-def test_mean_baseline_is_the_per_step_mean_over_running_episodes() -> None:
-    b = random_batch(2)
-    g = discounted_returns(b.rewards, b.mask, 0.9)
-    adv = apply_baseline(g, b.mask, "mean")
-    for t in range(b.mask.shape[1]):
-        alive = [i for i in range(b.n_episodes) if b.mask[i, t]]
-        mean = sum(float(g[i, t]) for i in alive) / len(alive)
-        for i in range(b.n_episodes):
-            want = float(g[i, t]) - mean if b.mask[i, t] else 0.0
-            assert float(adv[i, t]) == pytest.approx(want, abs=1e-5)
+def naive_advantages(
+    rewards: torch.Tensor,
+    mask: torch.Tensor,
+    gamma: float,
+    baseline: str,
+    log_ratio: torch.Tensor | None,
+    groups: list[int],
+    order: list[int],
+    clip: float,
+) -> list[list[float]]:
+    """The estimator's advantages with plain loops (the definition in the module docstring)."""
+    n, t_len = mask.shape
+    gids = sorted(set(groups))
+    rows_of = {g: [i for i in range(n) if groups[i] == g] for g in gids}
+
+    def alive(i: int, t: int) -> bool:
+        return bool(mask[i, t])
+
+    weights: dict[int, list[float]] = {}
+    team: dict[int, list[float]] = {}
+    for g in gids:
+        w, acc = [], 0.0
+        for t in range(t_len):
+            for i in rows_of[g]:
+                if alive(i, t) and log_ratio is not None:
+                    acc += float(log_ratio[i, t])
+            w.append(min(math.exp(acc), clip) if clip > 0 else math.exp(acc))
+        weights[g] = w
+        team[g] = [sum(float(rewards[i, t]) for i in rows_of[g] if alive(i, t)) for t in range(t_len)]
+
+    def rtg(g: int, t: int) -> float:  # sum_{k>=t} gamma^(k-t) W_k R_k
+        return sum(gamma ** (k - t) * weights[g][k] * team[g][k] for k in range(t, t_len))
+
+    def credit(i: int, t: int) -> float:  # all later rewards, minus same-step rewards of earlier drones
+        g = groups[i]
+        earlier = sum(float(rewards[j, t]) for j in rows_of[g] if alive(j, t) and order[j] < order[i])
+        return rtg(g, t) - weights[g][t] * earlier
+
+    out = [[0.0] * t_len for _ in range(n)]
+    for i in range(n):
+        g = groups[i]
+        for t in range(t_len):
+            if not alive(i, t):
+                continue
+            a = credit(i, t)
+            if baseline != "none":
+                others = [
+                    credit(j, t) / weights[groups[j]][t]
+                    for j in range(n)
+                    if groups[j] != g and order[j] == order[i] and alive(j, t)
+                ]
+                a -= weights[g][t] * (sum(others) / len(others) if others else 0.0)
+            out[i][t] = a
+    if baseline == "whiten":
+        vals = [out[i][t] for i in range(n) for t in range(t_len) if alive(i, t)]
+        mean = sum(vals) / len(vals)
+        std = math.sqrt(sum((v - mean) ** 2 for v in vals) / len(vals))
+        out = [[v / (std + 1e-8) for v in row] for row in out]
+    return out
 
 
-def test_whitened_advantages_have_zero_mean_and_unit_std_over_steps() -> None:
+@pytest.mark.parametrize("baseline", ["none", "mean", "whiten"])
+@pytest.mark.parametrize("off_policy", [False, True])
+@pytest.mark.parametrize("clip", [0.0, 1.5])
+def test_vectorised_advantages_equal_the_naive_loops(baseline: str, off_policy: bool, clip: float) -> None:
+    b = random_batch(2, n=9, t=6)
+    g = torch.Generator().manual_seed(4)
+    groups = [0, 0, 1, 1, 1, 2, 3, 3, 4]
+    order = [0, 1, 0, 1, 2, 0, 1, 0, 0]
+    log_ratio = (torch.rand(b.mask.shape, generator=g, dtype=torch.float64) - 0.5) if off_policy else None
+    got, w = advantages(
+        b.rewards,
+        b.mask,
+        0.9,
+        baseline,  # type: ignore[arg-type]
+        log_ratio=log_ratio,
+        groups=torch.tensor(groups),
+        order=torch.tensor(order),
+        is_clip=clip,
+    )
+    want = naive_advantages(b.rewards, b.mask, 0.9, baseline, log_ratio, groups, order, clip)
+    assert torch.allclose(got, torch.tensor(want, dtype=torch.float64), atol=1e-9)
+    assert torch.all(w[~b.mask] == 1.0)
+    if clip:
+        assert float(w.max()) <= clip + 1e-12
+
+
+def test_whitened_advantages_have_unit_std_over_steps() -> None:
     b = random_batch(3)
-    adv = apply_baseline(discounted_returns(b.rewards, b.mask, 0.9), b.mask, "whiten")
+    adv, _ = advantages(b.rewards, b.mask, 0.9, "whiten")
     vals = adv[b.mask]
-    assert float(vals.mean()) == pytest.approx(0.0, abs=1e-5)
     assert float(vals.std(unbiased=False)) == pytest.approx(1.0, abs=1e-3)
     assert torch.all(adv[~b.mask] == 0)
+
+
+def test_drones_before_this_one_in_a_step_are_not_credited_to_its_action() -> None:
+    rewards = torch.tensor([[1.0, 0.0], [10.0, 0.0]])
+    mask = torch.tensor([[True, False], [True, False]])
+    adv, _ = advantages(rewards, mask, 1.0, "none", groups=torch.tensor([0, 0]), order=torch.tensor([0, 1]))
+    assert adv[:, 0].tolist() == [11.0, 10.0]  # drone 0's move can change drone 1's novelty, not back
 
 
 def naive_loss(net: PolicyNetwork, b: EpisodeBatch, gamma: float, entropy_coef: float) -> torch.Tensor:
@@ -105,39 +185,21 @@ def test_batched_loss_and_gradient_equal_the_naive_loop(entropy_coef: float) -> 
         assert torch.allclose(g, w, atol=1e-5)
 
 
-def test_importance_weights_per_decision_and_per_step_match_a_loop() -> None:
-    b = random_batch(5)
-    g = torch.Generator().manual_seed(9)
-    target = torch.log(torch.rand(b.mask.shape, generator=g) * 0.9 + 0.05)
-    behaviour = torch.log(torch.rand(b.mask.shape, generator=g) * 0.9 + 0.05)
-    pd = importance_weights(target, behaviour, b.mask, 2.0, "per-decision")
-    ps = importance_weights(target, behaviour, b.mask, 2.0, "per-step")
-    for i in range(b.n_episodes):
-        prod = 1.0
-        for t in range(b.mask.shape[1]):
-            if not b.mask[i, t]:
-                assert float(pd[i, t]) == 1.0 and float(ps[i, t]) == 1.0
-                continue
-            ratio = math.exp(float(target[i, t]) - float(behaviour[i, t]))
-            prod *= ratio
-            assert float(pd[i, t]) == pytest.approx(min(2.0, prod), rel=1e-4)
-            assert float(ps[i, t]) == pytest.approx(min(2.0, ratio), rel=1e-4)
-
-
-@pytest.mark.parametrize("estimator", ["per-decision", "per-step"])
-def test_behaviour_equal_to_target_gives_weights_one_and_the_on_policy_update(estimator: str) -> None:
+def test_behaviour_equal_to_target_gives_weights_one_and_the_on_policy_update() -> None:
     b = random_batch(6)
+    b.groups = torch.tensor([0, 0, 1, 2, 2, 3, 4])
+    b.order = torch.tensor([0, 1, 0, 0, 1, 0, 0])
     net = PolicyNetwork(12, (16,), generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
         logp = net.log_probs(b.obs).gather(-1, b.actions.unsqueeze(-1)).squeeze(-1)
-    w = importance_weights(logp, logp, b.mask, 1.0, estimator)  # type: ignore[arg-type]
-    assert torch.all(w == 1.0)
-    cfg = ReinforceConfig(lr=0.05, gamma=0.9, baseline="mean", estimator=estimator)  # type: ignore[arg-type]
+    cfg = ReinforceConfig(lr=0.05, gamma=0.9, baseline="mean")
     on, off = net, copy.deepcopy(net)
     st_on = update(on, make_optimizer(on, cfg), b, cfg)
-    logged = EpisodeBatch(b.obs, b.actions, b.rewards, b.mask, behaviour_logp=logp)
+    logged = EpisodeBatch(
+        b.obs, b.actions, b.rewards, b.mask, behaviour_logp=logp, groups=b.groups, order=b.order
+    )
     st_off = update(off, make_optimizer(off, cfg), logged, cfg)
-    assert st_off.weight_mean == 1.0 and st_on.loss == pytest.approx(st_off.loss, abs=1e-6)
+    assert st_off.weight_mean == pytest.approx(1.0) and st_on.loss == pytest.approx(st_off.loss, abs=1e-6)
     for p, q in zip(on.parameters(), off.parameters(), strict=True):
         assert torch.allclose(p, q, atol=1e-7)
     fresh = PolicyNetwork(12, (16,), generator=torch.Generator().manual_seed(1))
@@ -146,10 +208,11 @@ def test_behaviour_equal_to_target_gives_weights_one_and_the_on_policy_update(es
 
 def test_truncation_bounds_the_weights_of_a_much_likelier_target() -> None:
     b = random_batch(7)
-    behaviour = torch.full(b.mask.shape, math.log(0.01))
-    target = torch.full(b.mask.shape, math.log(0.9))
-    w = importance_weights(target, behaviour, b.mask, 1.5, "per-decision")
+    log_ratio = torch.full(b.mask.shape, math.log(0.9 / 0.01), dtype=torch.float64)
+    _, w = advantages(b.rewards, b.mask, 0.9, "none", log_ratio=log_ratio, is_clip=1.5)
     assert float(w.max()) == pytest.approx(1.5)
+    _, w = advantages(b.rewards, b.mask, 0.9, "none", log_ratio=log_ratio)
+    assert float(w.max()) > 1e10  # no truncation by default
 
 
 def test_gradient_is_clipped_to_the_configured_norm() -> None:
@@ -184,7 +247,8 @@ def test_entropy_bonus_alone_raises_entropy() -> None:
         ({"lr": 0.0}, "lr"),
         ({"gamma": 1.5}, "gamma"),
         ({"baseline": "critic"}, "baseline"),
-        ({"is_clip": 0}, "is_clip"),
+        ({"is_clip": -1.0}, "is_clip"),
+        ({"credit": "shared"}, "credit"),
     ],
 )
 def test_bad_hyper_parameters_are_refused_naming_the_key(change: dict[str, object], key: str) -> None:

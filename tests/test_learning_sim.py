@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -15,21 +16,14 @@ from typer.testing import CliRunner
 
 from dmarl.commands import evaluate as evaluate_cmds
 from dmarl.commands import pretrain, train
-from dmarl.config import MissionConfig, preset
-from dmarl.env import MissionEnv
+from dmarl.config import preset
 from dmarl.learning import checkpoint as ck
 from dmarl.learning.evaluate import evaluate
 from dmarl.learning.policies import load_policy
 from dmarl.learning.reinforce import ReinforceConfig
-from dmarl.learning.simtrain import LivePolicy, SimTrainConfig, new_network, train_in_sim, update_seed
-from dmarl.log import events as ev
+from dmarl.learning.rollouts import episode_seed
+from dmarl.learning.simtrain import SimTrainConfig, new_network, train_in_sim
 from dmarl.log.mcap_io import open_recording
-
-
-@pytest.fixture(scope="module")
-def tiny_env() -> tuple[MissionConfig, MissionEnv]:
-    cfg = preset("tiny")
-    return cfg, MissionEnv(cfg)
 
 
 def app() -> typer.Typer:
@@ -39,73 +33,85 @@ def app() -> typer.Typer:
     return a
 
 
-def test_sim_training_makes_one_update_per_batch_and_is_seeded(
-    tiny_env: tuple[MissionConfig, MissionEnv],
-) -> None:
-    cfg, env = tiny_env
+def test_sim_training_makes_one_update_per_batch_and_is_seeded() -> None:
+    cfg = preset("tiny")
     tc = SimTrainConfig(updates=2, reinforce=ReinforceConfig(lr=0.01, batch_episodes=4), seed=3)
-    a = train_in_sim(cfg, tc, env=env)
-    b = train_in_sim(cfg, tc, env=env)
+    a = train_in_sim(cfg, tc)
+    b = train_in_sim(cfg, tc)
     assert a.curves.episodes == [4, 8]  # 2 mission episodes x 2 drones per update
     assert all(torch.equal(p, q) for p, q in zip(a.net.parameters(), b.net.parameters(), strict=True))
     assert a.curves.return_mean == b.curves.return_mean
     assert all(0.0 <= c <= 1.0 for c in a.curves.coverage_mean)
-    assert all(n > 0 for n in a.curves.new_per_picture)
+    assert all(n > 0 for n in a.curves.new_per_picture) and all(n > 0 for n in a.curves.new_features)
 
 
-def test_recorded_training_rollouts_carry_the_policy_that_flew_them(
-    tiny_env: tuple[MissionConfig, MissionEnv], tmp_path: Path
-) -> None:
-    from contextlib import contextmanager
+def test_training_rollouts_are_the_same_in_worker_processes() -> None:
+    cfg = preset("tiny")
+    tc = SimTrainConfig(updates=2, reinforce=ReinforceConfig(lr=0.05, batch_episodes=6), seed=2)
+    one = train_in_sim(cfg, tc)
+    two = train_in_sim(cfg, tc, workers=2)
+    assert one.curves.to_dict() == two.curves.to_dict()
+    assert all(torch.equal(p, q) for p, q in zip(one.net.parameters(), two.net.parameters(), strict=True))
 
-    from dmarl.log.mcap_io import RecordingWriter
-    from dmarl.mission import recording_metadata
 
-    cfg, env = tiny_env
-    paths: list[Path] = []
+def test_recorded_training_rollouts_carry_their_policy_and_verify(tmp_path: Path) -> None:
+    """Every rollout's recording names its own mission seed, the scene it was flown in and
+    the exact checkpoint that flew it, so `dmarl replay --verify` reproduces it."""
+    from dmarl.cli import app as dmarl_app
 
-    @contextmanager
-    def sink(u: int, cfg_u: MissionConfig, policy: LivePolicy):  # type: ignore[no-untyped-def]
-        path = tmp_path / f"u{u}.mcap"
-        paths.append(path)
-        data = policy.checkpoint
-        assert data is not None
-        with RecordingWriter(
-            path, recording_metadata(cfg_u, policy), [("policy.safetensors", "x", data)]
-        ) as w:
-            yield w
-
+    cfg = preset("tiny")
     tc = SimTrainConfig(updates=2, reinforce=ReinforceConfig(lr=0.05, batch_episodes=2), seed=1)
-    train_in_sim(cfg, tc, env=env, sink_factory=sink)
+    train_in_sim(cfg, tc, record=lambda u, i: str(tmp_path / f"u{u}_{i}.mcap"))
+    paths = sorted(tmp_path.glob("*.mcap"))
+    assert [p.name for p in paths] == ["u0_0.mcap", "u1_0.mcap"]
     hashes = []
     for u, path in enumerate(paths):
         rec = open_recording(path)
-        assert rec.metadata["seed"] == str(update_seed(1, u))
+        assert rec.metadata["seed"] == str(episode_seed(1, u, 0))
+        assert json.loads(rec.metadata["config_json"])["scene"]["seed"] == cfg.seed
         ((_, _, data),) = rec.attachments
         ckpt = ck.from_bytes(data)
         hashes.append(ckpt.sha256)
         assert rec.metadata["policy_sha256"] == ckpt.sha256
-        step = next(e for e in rec.events() if isinstance(e, ev.Step))
-        with torch.no_grad():
-            p = ckpt.network(torch.tensor(step.observation, dtype=torch.float32)).double().numpy()
-        assert np.allclose(p, step.action_probs, atol=1e-6)
+        res = CliRunner().invoke(dmarl_app, ["replay", str(path), "--verify", "--json"])
+        assert res.exit_code == 0, res.output
+        report = json.loads(res.output)["verify"]
+        assert report["ok"] and report["checked"]["renders"] > 0 and report["checked"]["probabilities"] > 0
     assert hashes[0] != hashes[1]  # the update between them changed the weights
 
 
-def test_evaluate_reports_baselines_honestly(tiny_env: tuple[MissionConfig, MissionEnv]) -> None:
-    cfg, env = tiny_env
-    sweep = evaluate(cfg, load_policy("sweep", cfg), 3, seed=0, env=env)
-    rand = evaluate(cfg, load_policy("random", cfg), 3, seed=0, env=env)
+def test_evaluate_reports_baselines_honestly() -> None:
+    cfg = preset("tiny")
+    sweep = evaluate(cfg, "sweep", None, 3, seed=0)
+    rand = evaluate(cfg, "random", None, 3, seed=0)
     assert sweep.samples == 6 and sweep.coverage.mean == 1.0 and sweep.full_coverage_rate == 1.0
     assert sweep.length.mean == 5.0 and sweep.illegal_total == 0 and sweep.returns.ci95 >= 0
+    assert sweep.pictures.mean == 12.0 and sweep.new_features.mean > 0
     assert rand.illegal.mean > 0 and rand.coverage.mean < 1.0
     for face, h in sweep.heatmaps.items():
         assert face in ("+x", "+y") and h.shape == (2, 3) and np.all(h == 1.0)
     d = sweep.to_dict()
-    for key in ("return_mean", "length_mean", "coverage_mean", "illegal_moves", "new_per_picture_mean"):
+    for key in ("return_mean", "length_mean", "coverage_mean", "illegal_moves", "new_features_mean"):
         assert key in d
-    again = evaluate(cfg, load_policy("random", cfg), 3, seed=0, env=env)
+    again = evaluate(cfg, "random", None, 3, seed=0, workers=2)
     assert again.to_dict() == rand.to_dict()
+
+
+def test_new_features_mean_is_the_distinct_descriptors_of_each_mission_episode() -> None:
+    from dmarl.mission import Mission
+
+    cfg = preset("tiny")
+    report = evaluate(cfg, "random", None, 2, seed=5)
+    scene = dataclasses.replace(
+        cfg.scene, seed=5
+    )  # --seed 5 picks the scene; episodes get seeds of their own
+    sizes = []
+    for i in range(2):
+        one = cfg.replace(seed=episode_seed(5, 0, i), scene=scene)
+        res = Mission(one, load_policy("random", cfg)).run(1).episodes[0]
+        assert res.new_features == res.database_size
+        sizes.append(res.database_size)
+    assert report.new_features.mean == pytest.approx(sum(sizes) / 2)
 
 
 def test_evaluate_cli_prints_json_and_draws_heatmaps(tmp_path: Path) -> None:
@@ -160,7 +166,7 @@ def test_train_cli_from_a_pretrained_checkpoint_and_records(tmp_path: Path) -> N
     assert r.exit_code == 0, r.output
     trained = ck.load(out)
     assert trained.grid == (2, 3) and trained.train_config["init"] == str(pre)
-    assert sorted(p.name for p in rec.glob("*.mcap")) == ["train_0000.mcap", "train_0001.mcap"]
+    assert sorted(p.name for p in rec.glob("*.mcap")) == ["train_0000_0000.mcap", "train_0001_0000.mcap"]
     assert out.with_suffix(".curves.json").is_file()
 
 

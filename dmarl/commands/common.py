@@ -135,33 +135,46 @@ def initial_network(
     return ckpt.network, str(path)
 
 
-def sink_factory(record: Path | None, prefix: str) -> Any:
-    """--record DIR: every update's rollouts become one recording in DIR."""
+def record_paths(record: Path | None, prefix: str) -> Any:
+    """--record DIR: every rollout becomes one recording ``DIR/PREFIX_UUUU_EEEE.mcap``."""
     if record is None:
         return None
-    from contextlib import contextmanager
-
-    from dmarl.log.mcap_io import RecordingWriter
-    from dmarl.mission import recording_metadata
-
     record.mkdir(parents=True, exist_ok=True)
 
-    @contextmanager
-    def factory(update_index: int, cfg: Any, policy: Any) -> Iterator[Any]:
-        path = record / f"{prefix}_{update_index:04d}.mcap"
-        meta = recording_metadata(cfg, policy)
-        with RecordingWriter(
-            path, meta, [("policy.safetensors", "application/octet-stream", policy.checkpoint)]
-        ) as w:
-            yield w
+    def path(update_index: int, rollout: int) -> str:
+        return str(record / f"{prefix}_{update_index:04d}_{rollout:04d}.mcap")
 
-    return factory
+    return path
 
 
-Preset = Annotated[str | None, typer.Option("--preset", help="Mission preset: paper-boxes, house, tiny.")]
+def parse_world(text: str) -> Any:
+    """``--link``: 'sim' or 'replay:FILE.mcap' (a recording served back as the drones)."""
+    from dmarl.learning.rollouts import SIM, World
+
+    if text == "sim":
+        return SIM
+    if text.startswith("replay:") and len(text) > len("replay:"):
+        path = Path(text[len("replay:") :])
+        if not path.is_file():
+            raise ConfigError(f"--link {text}: recording {path} not found")
+        return World("replay", str(path))
+    raise ConfigError(f"bad --link {text!r}: expected sim or replay:FILE.mcap")
+
+
+Preset = Annotated[
+    str | None, typer.Option("--preset", help="Mission preset: paper-boxes, patchy, house, tiny.")
+]
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Mission TOML file (instead of --preset).")]
 Record = Annotated[
-    Path | None, typer.Option("--record", help="Record every update's rollouts as missions in this folder.")
+    Path | None, typer.Option("--record", help="Record every rollout as a mission in this folder.")
+]
+EngineOpt = Annotated[
+    str, typer.Option("--engine", help="Where rollouts fly: process (local processes) or ray.")
+]
+Workers = Annotated[int, typer.Option("--workers", help="Parallel rollout workers (1 = this process).")]
+LinkOpt = Annotated[
+    str,
+    typer.Option("--link", help="sim (the simulator) or replay:FILE.mcap (fly inside a recording)."),
 ]
 
 

@@ -1,4 +1,5 @@
-"""``dmarl evaluate``: seeded simulated episodes of a policy, with 95% intervals and heatmaps."""
+"""``dmarl evaluate``: seeded episodes of a policy (in the simulator or inside a recording), with
+95% intervals and coverage heatmaps."""
 
 from __future__ import annotations
 
@@ -9,11 +10,15 @@ import typer
 
 from dmarl.commands.common import (
     ConfigOpt,
+    EngineOpt,
+    LinkOpt,
     Preset,
     Seed,
     Threads,
+    Workers,
     json_dump,
     mission_config,
+    parse_world,
     print_table,
     progress_bar,
 )
@@ -21,12 +26,15 @@ from dmarl.commands.common import (
 
 def evaluate_cmd(
     policy: Annotated[
-        str, typer.Option("--policy", help="A checkpoint file, default, random, sweep or greedy.")
+        str, typer.Option("--policy", help="A checkpoint file, default, random, sweep, greedy or untrained.")
     ] = ("default"),
     preset: Preset = None,
     config: ConfigOpt = None,
+    link: LinkOpt = "sim",
     episodes: Annotated[int, typer.Option("--episodes", help="Mission episodes to fly.")] = 20,
     seed: Seed = 0,
+    engine: EngineOpt = "process",
+    workers: Workers = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
     heatmap: Annotated[
         Path | None,
@@ -34,51 +42,59 @@ def evaluate_cmd(
     ] = None,
     threads: Threads = 1,
 ) -> None:
-    """Evaluate a policy on seeded simulated episodes, with 95% intervals and heatmaps.
+    """Evaluate a policy on seeded episodes, with 95% intervals and coverage heatmaps.
 
-    Reports return, episode length, coverage, new features per picture and illegal moves.
+    Reports return, episode length, coverage, new features (per picture and per mission
+    episode), pictures and illegal moves. --link replay:FILE flies inside a recording.
     """
+    from dmarl.parallel import check_engine
+
+    eng = check_engine(engine, workers)
+    world = parse_world(link)
     import torch
 
     from dmarl.learning.evaluate import evaluate
     from dmarl.learning.plots import plot_coverage_heatmaps
-    from dmarl.learning.policies import load_policy
+    from dmarl.learning.policies import policy_spec
+    from dmarl.learning.rollouts import world_config
 
     torch.set_num_threads(max(1, threads))
-    cfg = mission_config(preset, config, seed)
-    pol = load_policy(policy, cfg, seed=seed)
-    with progress_bar(f"evaluating {pol.name}", episodes) as advance:
-        report = evaluate(cfg, pol, episodes, seed, on_episode=advance)
+    task = mission_config(preset, config, seed) if world.kind == "sim" or preset or config else None
+    cfg = world_config(world, task, seed)
+    name, data = policy_spec(policy, cfg, seed)
+    with progress_bar(f"evaluating {name}", episodes) as advance:
+        report = evaluate(
+            cfg, name, data, episodes, seed, world=world, engine=eng, workers=workers, on_episode=advance
+        )
     if heatmap is None:
         p = Path(policy)
         if p.suffix == ".safetensors" and p.exists():
             heatmap = p.with_name(f"{p.stem}.coverage_{cfg.preset}.png")
         else:
             heatmap = Path("runs") / f"evaluate_{policy}_{cfg.preset}.coverage.png"
-    plot_coverage_heatmaps(report.heatmaps, heatmap, f"{pol.name} on {cfg.preset}: {episodes} episodes")
-    data = report.to_dict()
-    data["heatmap"] = str(heatmap)
+    plot_coverage_heatmaps(report.heatmaps, heatmap, f"{name} on {cfg.preset}: {episodes} episodes")
+    out = report.to_dict()
+    out["heatmap"] = str(heatmap)
     if as_json:
-        typer.echo(json_dump(data))
+        typer.echo(json_dump(out))
         return
     r = report
-    print_table(
-        f"{pol.name} on {cfg.preset}: {episodes} episodes x {len(cfg.drones)} drones, seed {seed}",
-        [
-            ("return", f"{r.returns.mean:.3f} ± {r.returns.ci95:.3f}"),
-            ("episode length", f"{r.length.mean:.2f} ± {r.length.ci95:.2f} (limit {r.max_steps})"),
-            (
-                "coverage",
-                f"{r.coverage.mean:.3f} ± {r.coverage.ci95:.3f} (full in {r.full_coverage_rate:.0%})",
-            ),
-            ("new features per picture", f"{r.new_per_picture.mean:.1f} ± {r.new_per_picture.ci95:.1f}"),
-            (
-                "illegal moves per episode",
-                f"{r.illegal.mean:.3f} ± {r.illegal.ci95:.3f} ({r.illegal_total} in all)",
-            ),
-            ("coverage heatmap", str(heatmap)),
-        ],
-    )
+    rows = [
+        ("return", f"{r.returns.mean:.3f} ± {r.returns.ci95:.3f}"),
+        ("episode length", f"{r.length.mean:.2f} ± {r.length.ci95:.2f} (limit {r.max_steps})"),
+        ("coverage", f"{r.coverage.mean:.3f} ± {r.coverage.ci95:.3f} (full in {r.full_coverage_rate:.0%})"),
+        ("new features per mission episode", f"{r.new_features.mean:.0f} ± {r.new_features.ci95:.0f}"),
+        ("pictures per mission episode", f"{r.pictures.mean:.1f} ± {r.pictures.ci95:.1f}"),
+        ("new features per picture", f"{r.new_per_picture.mean:.1f} ± {r.new_per_picture.ci95:.1f}"),
+        (
+            "illegal moves per episode",
+            f"{r.illegal.mean:.3f} ± {r.illegal.ci95:.3f} ({r.illegal_total} in all)",
+        ),
+    ]
+    if world.kind != "sim":
+        rows.append(("into cells the recording never saw", f"{r.no_fly_total} move(s)"))
+    rows += [("flown in", r.world), ("coverage heatmap", str(heatmap))]
+    print_table(f"{name} on {cfg.preset}: {episodes} episodes x {len(cfg.drones)} drones, seed {seed}", rows)
 
 
 def register(app: typer.Typer) -> None:

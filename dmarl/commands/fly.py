@@ -61,18 +61,39 @@ def fly(
     episodes: Annotated[
         int, typer.Option(min=1, help="Episodes to fly (each a fresh scan of the object).")
     ] = 1,
+    link: Annotated[
+        str,
+        typer.Option(
+            "--link",
+            help="sim (the config's links: simulator, or bebop drones) or replay:FILE.mcap "
+            "(every drone flies inside a recording; --preset/--config then set only the task).",
+        ),
+    ] = "sim",
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Fly a mission (simulated by default) and record every step to an MCAP file."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from dmarl.commands.common import parse_world
+    from dmarl.config import REAL_LINKS
     from dmarl.learning.policies import SweepPolicy, load_policy
     from dmarl.log.mcap_io import RecordingWriter
     from dmarl.mission import Mission, recording_metadata, summary_dict
 
-    cfg = load_config(preset, config, seed)
-    real = [d.name for d in cfg.drones if d.link != "sim"]
+    world = parse_world(link)
+    env = None
+    extra_meta: dict[str, str] = {}
+    if world.kind == "replay":
+        from dmarl.learning.rollouts import environment, replay_metadata, world_config
+
+        task = load_config(preset, config, seed) if preset or config else None
+        cfg = world_config(world, task, seed)
+        env = environment(world, cfg)
+        extra_meta = replay_metadata(world)
+    else:
+        cfg = load_config(preset, config, seed)
+    real = [d.name for d in cfg.drones if d.link in REAL_LINKS]
     if real and episodes > 1:
         raise ConfigError(
             f"real drones ({', '.join(real)}) fly one episode per mission: run dmarl fly again "
@@ -86,7 +107,7 @@ def fly(
     if path.exists():
         raise ConfigError(f"{path} already exists: choose another --out (recordings are never overwritten)")
     path.parent.mkdir(parents=True, exist_ok=True)
-    meta = recording_metadata(cfg, pol)
+    meta = {**recording_metadata(cfg, pol), **extra_meta}
     attachments = (
         [] if pol.checkpoint is None else [("policy.safetensors", "application/octet-stream", pol.checkpoint)]
     )
@@ -104,7 +125,7 @@ def fly(
         ) as progress,
     ):
         task = progress.add_task("fly", total=total)
-        mission = Mission(cfg, pol, sink=writer)
+        mission = Mission(cfg, pol, sink=writer, env=env)
         try:
             result = mission.run(episodes, on_step=lambda: progress.advance(task))
         except KeyboardInterrupt:

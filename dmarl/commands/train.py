@@ -15,6 +15,7 @@ from dmarl.commands.common import (
     BaselineOpt,
     Clip,
     ConfigOpt,
+    EngineOpt,
     Entropy,
     Gamma,
     Lr,
@@ -22,27 +23,53 @@ from dmarl.commands.common import (
     Record,
     Seed,
     Threads,
+    Workers,
     initial_network,
     mission_config,
     parse_hidden,
     print_table,
     progress_bar,
-    sink_factory,
+    record_paths,
 )
 
 if TYPE_CHECKING:
-    from dmarl.learning.reinforce import Baseline, Estimator
+    from dmarl.learning.reinforce import Baseline, Credit
+
+Init = Annotated[
+    str | None,
+    typer.Option(
+        "--init", help="Start from this checkpoint ('default' = the shipped one; none = from scratch)."
+    ),
+]
+CreditOpt = Annotated[
+    str,
+    typer.Option(
+        "--credit",
+        help="team (every drone's later rewards, joint ratios; unbiased) or drone (its own only).",
+    ),
+]
+
+
+def _reinforce(
+    lr: float, gamma: float, baseline: str, credit: str, entropy_coef: float, grad_clip: float, **kw: Any
+) -> Any:
+    from dmarl.learning.reinforce import ReinforceConfig
+
+    return ReinforceConfig(
+        lr=lr,
+        gamma=gamma,
+        baseline=cast("Baseline", baseline),  # validated by ReinforceConfig.validate
+        credit=cast("Credit", credit),
+        entropy_coef=entropy_coef,
+        grad_clip=grad_clip,
+        **kw,
+    ).validate()
 
 
 def train_cmd(
     preset: Preset = None,
     config: ConfigOpt = None,
-    init: Annotated[
-        str | None,
-        typer.Option(
-            "--init", help="Start from this checkpoint ('default' = the shipped one; none = from scratch)."
-        ),
-    ] = None,
+    init: Init = None,
     updates: Annotated[int, typer.Option("--updates", help="REINFORCE updates.")] = 40,
     batch_episodes: Annotated[
         int, typer.Option("--batch-episodes", help="Drone episodes per update (mission episodes x drones).")
@@ -50,10 +77,13 @@ def train_cmd(
     lr: Lr = 1e-2,
     gamma: Gamma = 0.95,
     baseline: BaselineOpt = "mean",
+    credit: CreditOpt = "team",
     entropy_coef: Entropy = 0.0,
     grad_clip: Clip = 1.0,
     hidden: Annotated[str, typer.Option("--hidden", help="Hidden widths of a network from scratch.")] = "64",
     seed: Seed = 0,
+    engine: EngineOpt = "process",
+    workers: Workers = 1,
     record: Record = None,
     out: Annotated[
         Path | None, typer.Option("--out", help="Checkpoint (default runs/train_PRESET.safetensors).")
@@ -61,25 +91,20 @@ def train_cmd(
     threads: Threads = 1,
 ) -> None:
     """Train the policy in the simulator with pictures and the novelty reward."""
+    from dmarl.parallel import check_engine
+
+    eng = check_engine(engine, workers)
     import time
 
     import torch
 
     from dmarl.learning.artifacts import save_run
-    from dmarl.learning.reinforce import ReinforceConfig
     from dmarl.learning.simtrain import SimTrainConfig, train_in_sim
 
     torch.set_num_threads(max(1, threads))
     cfg = mission_config(preset, config, None)
     rows, cols = cfg.grid.rows, cfg.grid.cols
-    rl = ReinforceConfig(
-        lr=lr,
-        gamma=gamma,
-        batch_episodes=batch_episodes,
-        baseline=cast("Baseline", baseline),
-        entropy_coef=entropy_coef,
-        grad_clip=grad_clip,
-    )
+    rl = _reinforce(lr, gamma, baseline, credit, entropy_coef, grad_clip, batch_episodes=batch_episodes)
     tc = SimTrainConfig(updates=updates, reinforce=rl, hidden=parse_hidden(hidden), seed=seed).validate()
     net, source = initial_network(init, rows, cols, tc.hidden, seed)
     train_config: dict[str, Any] = {**tc.to_dict(), "preset": cfg.preset, "init": source}
@@ -90,7 +115,9 @@ def train_cmd(
             cfg,
             tc,
             net,
-            sink_factory=sink_factory(record, "train"),
+            engine=eng,
+            workers=workers,
+            record=record_paths(record, "train"),
             progress=advance,
             train_config=train_config,
         )
@@ -107,6 +134,7 @@ def train_cmd(
             ("return (first -> last update)", f"{c.return_mean[0]:.2f} -> {c.return_mean[-1]:.2f}"),
             ("episode length", f"{c.length_mean[0]:.1f} -> {c.length_mean[-1]:.1f}"),
             ("coverage", f"{c.coverage_mean[0]:.3f} -> {c.coverage_mean[-1]:.3f}"),
+            ("new features per mission episode", f"{c.new_features[0]:.0f} -> {c.new_features[-1]:.0f}"),
             ("checkpoint", str(files.checkpoint)),
             ("learning curves", str(files.plot)),
             *([("recordings", str(record))] if record is not None else []),
@@ -116,50 +144,61 @@ def train_cmd(
 
 def train_from_log_cmd(
     recordings: Annotated[list[Path], typer.Argument(help="Recordings (.mcap) or folders of them.")],
-    init: Annotated[
-        str | None,
-        typer.Option("--init", help="Start from this checkpoint ('default' = shipped; none = scratch)."),
-    ] = None,
+    init: Init = None,
     out: Annotated[
         Path | None, typer.Option("--out", help="Checkpoint (default runs/offline_RxC.safetensors).")
     ] = None,
-    updates: Annotated[int, typer.Option("--updates", help="REINFORCE updates.")] = 50,
+    updates: Annotated[int, typer.Option("--updates", help="REINFORCE updates.")] = 60,
+    estimator: Annotated[
+        str,
+        typer.Option(
+            "--estimator",
+            help="auto (per recording: replay where it allows, else importance), replay or importance.",
+        ),
+    ] = "auto",
+    replay_rollouts: Annotated[
+        int,
+        typer.Option("--replay-rollouts", help="Mission episodes flown inside the recordings per update."),
+    ] = 8,
     fresh_rollouts: Annotated[
         int,
-        typer.Option("--fresh-rollouts", help="Simulated mission episodes per update (0 = purely offline)."),
+        typer.Option("--fresh-rollouts", help="Simulated mission episodes per update (0 = none)."),
     ] = 0,
     logged_per_update: Annotated[
-        int, typer.Option("--logged-per-update", help="Logged drone episodes per update (0 = all).")
+        int,
+        typer.Option("--logged-per-update", help="Logged mission episodes per update, importance (0 = all)."),
     ] = 0,
-    recompute_rewards: Annotated[
-        bool,
-        typer.Option(
-            "--recompute-rewards",
-            help="Recompute rewards from the logged descriptors (current reward config).",
-        ),
-    ] = False,
     preset: Preset = None,
     config: ConfigOpt = None,
-    lr: Lr = 1e-3,
+    lr: Lr = 1e-2,
     gamma: Gamma = 0.95,
     baseline: BaselineOpt = "mean",
+    credit: CreditOpt = "team",
     entropy_coef: Entropy = 0.0,
     grad_clip: Clip = 1.0,
     is_clip: Annotated[
-        float, typer.Option("--is-clip", help="Truncate importance weights at this value.")
-    ] = 1.0,
-    estimator: Annotated[
-        str, typer.Option("--estimator", help="per-decision or per-step importance weights.")
-    ] = ("per-decision"),
+        float, typer.Option("--is-clip", help="Truncate importance weights at this value (0 = never).")
+    ] = 0.0,
     hidden: Annotated[str, typer.Option("--hidden", help="Hidden widths of a network from scratch.")] = "64",
     seed: Seed = 0,
+    engine: EngineOpt = "process",
+    workers: Workers = 1,
     record: Record = None,
     threads: Threads = 1,
 ) -> None:
-    """Learn from recorded flights (simulated or real) and fresh simulated rollouts.
+    """Learn from recorded flights (simulated or real), flown again inside them where they
+    allow it, re-weighted where not, with fresh simulated rollouts mixed in.
 
-    Rewards (--recompute-rewards) and fresh rollouts follow --preset/--config, else the first recording.
+    The task (reward, episode limits, picture budget) follows --preset/--config, else the first
+    recording; rewards of logged episodes are recomputed under it.
     """
+    from dmarl.errors import ConfigError
+    from dmarl.learning.offline import ESTIMATOR_CHOICES
+    from dmarl.parallel import check_engine
+
+    eng = check_engine(engine, workers)
+    if estimator not in ESTIMATOR_CHOICES:
+        raise ConfigError(f"bad --estimator {estimator!r}: expected one of {', '.join(ESTIMATOR_CHOICES)}")
     import time
 
     import torch
@@ -170,92 +209,93 @@ def train_from_log_cmd(
         OfflineConfig,
         check_compatible,
         expand_paths,
+        plan,
         read_logged_episodes,
         train_from_log,
     )
-    from dmarl.learning.reinforce import ReinforceConfig
-    from dmarl.log.mcap_io import open_recording
-    from dmarl.replay.replayer import recording_config
+    from dmarl.replay.views import read_views
 
     torch.set_num_threads(max(1, threads))
     files = expand_paths(recordings)
-    first_cfg = recording_config(open_recording(files[0]))
-    if preset is not None or config is not None:
-        cfg = mission_config(preset, config, seed)
-        check_compatible(first_cfg, str(files[0]), cfg.grid.rows, cfg.grid.cols, cfg.reward.max_visit)
-    else:
-        cfg = first_cfg.replace(seed=seed)
-    rows, cols = cfg.grid.rows, cfg.grid.cols
-    rl = ReinforceConfig(
-        lr=lr,
-        gamma=gamma,
-        baseline=cast("Baseline", baseline),
-        entropy_coef=entropy_coef,
-        grad_clip=grad_clip,
-        is_clip=is_clip,
-        estimator=cast("Estimator", estimator),
-    )
+    rl = _reinforce(lr, gamma, baseline, credit, entropy_coef, grad_clip, is_clip=is_clip)
     oc = OfflineConfig(
         updates=updates,
+        replay_rollouts=replay_rollouts,
         logged_per_update=logged_per_update,
         fresh_rollouts=fresh_rollouts,
         reinforce=rl,
         seed=seed,
     ).validate()
-    net, source = initial_network(init, rows, cols, parse_hidden(hidden), seed)
+    plans, replay, logged = [], [], []
+    task = None
     with progress_bar("reading recordings", len(files)) as advance:
-        data = read_logged_episodes(
-            files,
-            rows,
-            cols,
-            cfg.reward.max_visit,
-            cfg.reward if recompute_rewards else None,
-            on_recording=advance,
-        )
+        for i, path in enumerate(files):
+            views = read_views(path)
+            if task is None:
+                task = (
+                    mission_config(preset, config, seed) if preset or config else views.cfg.replace(seed=seed)
+                )
+            rows, cols = task.grid.rows, task.grid.cols
+            check_compatible(views.cfg, str(path), rows, cols, task.reward.max_visit)
+            data = read_logged_episodes([path], rows, cols, task.reward.max_visit, task.reward)
+            unseen = sum(len(views.unseen(d.face)) for d in views.cfg.drones)
+            p = plan(str(path), views.complete, unseen, data.missions, estimator)
+            plans.append((p, data))
+            if p.estimator == "replay":
+                replay.append(str(path))
+            else:
+                logged.extend(data.missions)
+            advance(i + 1, len(files))
+    assert task is not None
+    rows, cols = task.grid.rows, task.grid.cols
+    net, source = initial_network(init, rows, cols, parse_hidden(hidden), seed)
     train_config: dict[str, Any] = {
         **oc.to_dict(),
         "init": source,
-        "recordings": data.recordings,
-        "recompute_rewards": recompute_rewards,
-        "reward": to_dict(cfg.reward),
+        "recordings": [str(f) for f in files],
+        "estimators": {p.source: p.estimator for p, _ in plans},
+        "reward": to_dict(task.reward),
+        "episode": to_dict(task.episode),
     }
     out = out or Path("runs") / f"offline_{rows}x{cols}.safetensors"
     t0 = time.perf_counter()
     with progress_bar("learning from the recordings", updates) as advance:
         result = train_from_log(
-            data.episodes,
             net,
             oc,
-            rows,
-            cols,
-            mission_cfg=cfg,
-            sink_factory=sink_factory(record, "fresh"),
+            task,
+            replay=replay,
+            logged=logged,
+            engine=eng,
+            workers=workers,
+            record=record_paths(record, "offline"),
             progress=advance,
             train_config=train_config,
         )
     seconds = time.perf_counter() - t0
     c = result.curves
-    changed = sum(int((e.rewards != e.logged_rewards).any()) for e in data.episodes)
     files_out = save_run(
         out, result.net, (rows, cols), train_config, c.to_dict(), f"learning from {len(files)} recording(s)"
     )
-    print_table(
-        "trained from recordings",
-        [
-            ("recordings", f"{len(data.recordings)}"),
-            (
-                "logged drone episodes",
-                f"{len(data.episodes)} ({data.steps} steps; {data.dropped_incomplete} unfinished left out)",
-            ),
-            ("rewards", f"recomputed, {changed} episode(s) changed" if recompute_rewards else "as logged"),
-            ("start", source),
-            ("updates", f"{updates} in {seconds:.1f} s, {fresh_rollouts} fresh mission episode(s) each"),
-            ("mean importance weight (first -> last)", f"{c.weight_mean[0]:.3f} -> {c.weight_mean[-1]:.3f}"),
-            ("weighted return (first -> last)", f"{c.return_mean[0]:.2f} -> {c.return_mean[-1]:.2f}"),
-            ("checkpoint", str(files_out.checkpoint)),
-            ("learning curves", str(files_out.plot)),
-        ],
-    )
+    rows_out = [(f"{Path(p.source).name}: {p.estimator}", p.reason) for p, _ in plans]
+    dropped = sum(d.dropped_incomplete for _, d in plans)
+    rows_out += [
+        (
+            "logged mission episodes",
+            f"{sum(len(d.missions) for _, d in plans)} ({dropped} unfinished left out)",
+        ),
+        ("start", source),
+        (
+            "updates",
+            f"{updates} in {seconds:.1f} s; per update {replay_rollouts if replay else 0} in the recordings, "
+            f"{len(logged) if logged_per_update == 0 else logged_per_update} logged, {fresh_rollouts} fresh",
+        ),
+        ("mean importance weight (first -> last)", f"{c.weight_mean[0]:.3f} -> {c.weight_mean[-1]:.3f}"),
+        ("return (first -> last)", f"{c.return_mean[0]:.2f} -> {c.return_mean[-1]:.2f}"),
+        ("checkpoint", str(files_out.checkpoint)),
+        ("learning curves", str(files_out.plot)),
+    ]
+    print_table("trained from recordings", rows_out)
 
 
 def register(app: typer.Typer) -> None:

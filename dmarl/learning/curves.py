@@ -28,6 +28,9 @@ class Curves:
     """Mean new descriptors per picture (simulator batches only)."""
     weight_mean: list[float] = field(default_factory=list)
     """Mean importance weight of the batch (1 on-policy; offline training only)."""
+    new_features: list[float] = field(default_factory=list)
+    """Distinct new descriptors per mission episode of the batch's rollouts (NaN when the
+    batch flew none)."""
 
     def add(
         self,
@@ -38,6 +41,7 @@ class Curves:
         coverage: float,
         new_per_picture: float = math.nan,
         weight_mean: float = 1.0,
+        new_features: float = math.nan,
     ) -> None:
         self.episodes.append(episodes)
         self.return_mean.append(ret)
@@ -46,6 +50,7 @@ class Curves:
         self.coverage_mean.append(coverage)
         self.new_per_picture.append(new_per_picture)
         self.weight_mean.append(weight_mean)
+        self.new_features.append(new_features)
 
     def __len__(self) -> int:
         return len(self.episodes)

@@ -1,11 +1,14 @@
-"""Evaluation: seeded simulated missions of a policy, summarised with 95% intervals.
+"""Evaluation: seeded missions of a policy (simulated, or inside a recording), summarised
+with 95% intervals.
 
 Every drone's episode is one sample of: return (undiscounted), episode length (moves),
 coverage (cells visited / cells), new features per picture (the start picture included)
-and illegal moves. ``evaluate`` reports the mean and a 95% confidence interval of each
-(normal approximation, mean +- 1.96 s / sqrt(n)), the share of episodes that covered the
-whole face, and per face the share of episodes in which each cell was visited (the
-coverage heatmap). Imports: numpy, dmarl (the environment and the mission controller).
+and illegal moves; every mission episode one sample of the distinct new features it found
+(``new_features``: the size of its descriptor database at the end) and of its pictures.
+``evaluate`` reports the mean and a 95% confidence interval of each (normal
+approximation, mean +- 1.96 s / sqrt(n)), the share of episodes that covered the whole
+face, and per face the share of episodes in which each cell was visited (the coverage
+heatmap). Imports: numpy, dmarl (rollouts, on any engine).
 """
 
 from __future__ import annotations
@@ -19,9 +22,9 @@ import numpy as np
 import numpy.typing as npt
 
 from dmarl.config import MissionConfig
-from dmarl.core.policy import Policy
 from dmarl.errors import ConfigError
-from dmarl.mission import Mission
+from dmarl.learning.rollouts import SIM, World, episode_seed, fly_episodes, make_tasks, world_config
+from dmarl.parallel import Engine
 
 Z95 = 1.959963984540054
 """Two-sided 95% quantile of the standard normal distribution."""
@@ -55,14 +58,22 @@ class EvalReport:
     length: Stat
     coverage: Stat
     new_per_picture: Stat
+    new_features: Stat
+    """Distinct new descriptors found per mission episode (all drones, one database)."""
+    pictures: Stat
+    """Pictures taken per mission episode (all drones)."""
     illegal: Stat
     """Illegal moves per drone episode."""
     illegal_total: int
+    no_fly_total: int
+    """Illegal moves that were into a no-fly cell (in a replay: a cell the recording never saw)."""
     full_coverage_rate: float
     """Share of drone episodes that visited every cell."""
     max_steps: int
     heatmaps: dict[str, npt.NDArray[np.float64]]
     """Face -> (rows, cols) share of episodes that visited each cell."""
+    world: str = "simulator"
+    """Where the episodes were flown (the simulator, or a recording served back)."""
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -73,6 +84,8 @@ class EvalReport:
             "samples": self.samples,
             "max_steps": self.max_steps,
             "illegal_moves_total": self.illegal_total,
+            "no_fly_moves_total": self.no_fly_total,
+            "world": self.world,
             "full_coverage_rate": self.full_coverage_rate,
             "coverage_heatmaps": {f: h.round(4).tolist() for f, h in self.heatmaps.items()},
         }
@@ -81,6 +94,8 @@ class EvalReport:
             ("length", self.length),
             ("coverage", self.coverage),
             ("new_per_picture", self.new_per_picture),
+            ("new_features", self.new_features),
+            ("pictures", self.pictures),
         ):
             out[f"{key}_mean"] = st.mean
             out[f"{key}_ci95"] = st.ci95
@@ -91,46 +106,47 @@ class EvalReport:
 
 def evaluate(
     cfg: MissionConfig,
-    policy: Policy,
+    policy: str,
+    checkpoint: bytes | None,
     episodes: int,
     seed: int,
     *,
-    env: Any = None,
+    world: World = SIM,
+    engine: Engine = "process",
+    workers: int = 1,
     on_episode: Callable[[int, int], None] | None = None,
 ) -> EvalReport:
-    """Fly ``episodes`` seeded episodes of ``policy`` (no recording) and summarise them."""
-    from dmarl.env import MissionEnv
+    """Fly ``episodes`` seeded mission episodes of a policy (a built-in name, or a network's
+    name with its ``checkpoint`` bytes) in ``world`` (no recording) and summarise them.
 
+    Episode i is a mission of its own seeded with ``episode_seed(seed, 0, i)``, so the report
+    is the same on every engine and for any number of workers.
+    """
     if episodes < 1:
         raise ConfigError(f"bad value for episodes: {episodes}; expected an integer >= 1")
     cfg = cfg.replace(seed=seed)
-    env = env if env is not None else MissionEnv(cfg)
-    mission = Mission(cfg, policy, env=env)
-    rows, cols = cfg.grid.rows, cfg.grid.cols
-    faces = {d.name: d.face for d in cfg.drones}
-    visited = {d.face: np.zeros((rows, cols), dtype=np.float64) for d in cfg.drones}
-    rets, lens, covs, npp, ill = [], [], [], [], []
+    seeds = [episode_seed(seed, 0, i) for i in range(episodes)]
+    tasks = make_tasks(cfg, world, policy, checkpoint, seeds)
+    flown = world_config(world, tasks[0].cfg)
+    results = fly_episodes(tasks, engine, workers, on_episode)
+    rows, cols = flown.grid.rows, flown.grid.cols
+    faces = {d.name: d.face for d in flown.drones}
+    visited = {d.face: np.zeros((rows, cols), dtype=np.float64) for d in flown.drones}
+    rets, lens, covs, npp, ill, nofly = [], [], [], [], [], []
     full = 0
-    try:
-        for e in range(episodes):
-            res = mission.run_episode(e)
-            for agent, tr in res.trajectories.items():
-                visits = env.visits[agent]
-                visited[faces[agent]] += visits > 0
-                rets.append(float(sum(tr.rewards)))
-                lens.append(float(len(tr.actions)))
-                covs.append(res.coverage[agent])
-                full += int(res.coverage[agent] >= 1.0)
-                npp.append(tr.new_features / tr.pictures if tr.pictures else 0.0)
-                ill.append(float(tr.illegal))
-            if on_episode is not None:
-                on_episode(e + 1, episodes)
-    finally:
-        for link in env.links.values():
-            link.land()
+    for res in results:
+        for agent, tr in res.trajectories.items():
+            visited[faces[agent]] += res.visits[agent] > 0
+            rets.append(float(sum(tr.rewards)))
+            lens.append(float(len(tr.actions)))
+            covs.append(res.coverage[agent])
+            full += int(res.coverage[agent] >= 1.0)
+            npp.append(tr.new_features / tr.pictures if tr.pictures else 0.0)
+            ill.append(float(tr.illegal))
+            nofly.append(float(tr.no_fly))
     n = len(rets)
     return EvalReport(
-        policy=policy.name,
+        policy=policy,
         preset=cfg.preset,
         seed=seed,
         episodes=episodes,
@@ -139,9 +155,13 @@ def evaluate(
         length=Stat.of(lens),
         coverage=Stat.of(covs),
         new_per_picture=Stat.of(npp),
+        new_features=Stat.of([float(r.new_features) for r in results]),
+        pictures=Stat.of([float(r.pictures) for r in results]),
         illegal=Stat.of(ill),
         illegal_total=int(sum(ill)),
+        no_fly_total=int(sum(nofly)),
         full_coverage_rate=full / n if n else math.nan,
         max_steps=cfg.episode.max_steps,
         heatmaps={f: v / episodes for f, v in visited.items()},
+        world=world.label,
     )

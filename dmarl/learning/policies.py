@@ -124,11 +124,16 @@ class NetworkPolicy:
         )
 
 
-def default_checkpoint_path(rows: int, cols: int) -> Path | None:
-    """The trained checkpoint shipped in the package for this grid size, if any."""
-    ref = resources.files("dmarl") / "data" / f"policy_{rows}x{cols}.safetensors"
-    path = Path(str(ref))
-    return path if path.is_file() else None
+def default_checkpoint_path(rows: int, cols: int, preset: str | None = None) -> Path | None:
+    """The trained checkpoint shipped in the package for this preset (a policy learns the
+    object it was trained on), else for this grid size, if any."""
+    data = resources.files("dmarl") / "data"
+    names = ([f"policy_{preset}.safetensors"] if preset else []) + [f"policy_{rows}x{cols}.safetensors"]
+    for name in names:
+        path = Path(str(data / name))
+        if path.is_file():
+            return path
+    return None
 
 
 POLICY_NAMES = ("default", "random", "sweep", "greedy", "untrained")
@@ -158,16 +163,25 @@ def load_policy(spec: str, cfg: MissionConfig, seed: int = 0) -> Policy:
         data = ck.to_bytes(net, (rows, cols), {"untrained": True, "seed": seed})
         return NetworkPolicy(ck.from_bytes(data, "untrained network"), "untrained")
     if spec == "default":
-        path = default_checkpoint_path(rows, cols)
+        path = default_checkpoint_path(rows, cols, cfg.preset)
         if path is None:
             return SweepPolicy(rows, cols)
         ckpt = ck.load(path)
         return NetworkPolicy(ckpt, f"default:{path.name}")
     path = Path(spec)
     if not path.exists():
+        if path.suffix == ".safetensors" or "/" in spec or "\\" in spec:
+            raise CheckpointError(f"checkpoint {spec} not found")
         raise CheckpointError(
             f"unknown policy {spec!r}: expected one of {', '.join(POLICY_NAMES)} or a checkpoint file"
         )
     ckpt = ck.load(path)
     ck.check_fits(ckpt, rows, cols, str(path))
     return NetworkPolicy(ckpt, str(path))
+
+
+def policy_spec(spec: str, cfg: MissionConfig, seed: int = 0) -> tuple[str, bytes | None]:
+    """A ``--policy`` value as rollouts carry it: (name, checkpoint bytes) for a network,
+    (name, None) for a built-in policy (``default`` without a shipped checkpoint: sweep)."""
+    pol = load_policy(spec, cfg, seed)
+    return pol.name, pol.checkpoint

@@ -1,22 +1,45 @@
-"""REINFORCE as the paper describes it, as pure tensor functions plus one update step.
+"""REINFORCE as the paper describes it, made correct off-policy and for drones that share a
+database: pure tensor functions plus one update step.
 
 The paper's "modified Monte Carlo": sample actions from the softmax, collect whole
-episodes, and update only when a batch of ``batch_episodes`` episodes is full. A batch is
-padded to a rectangle: tensors of shape (B, T) with a boolean ``mask`` marking the steps
-that happened (an episode of length L has ``mask[b, :L] = True``). Every drone's
-trajectory is one episode of the shared policy.
+episodes, and update only when a batch of episodes is full. A batch is padded to a
+rectangle: tensors of shape (B, T), one row per drone episode, with a boolean ``mask``
+marking the steps that happened. Rows that flew together (the drones of one mission
+episode, which share one descriptor database) form a *group* (``EpisodeBatch.groups``);
+within a group, ``order`` is each drone's place in the order its pictures met the database.
 
-The gradient estimate (returns and weights are constants, no gradient flows through them)::
+**The estimator** (``advantages``). Let a group's per-step joint importance ratio be
+``rho_t = prod_{drones d active at t} pi(a_t^d|s_t^d) / mu(a_t^d|s_t^d)`` (1 on-policy),
+``W_t = prod_{j<=t} rho_j`` and ``R_k^{>=d}`` the rewards at step k of the drones at or after
+d in the order (all drones for k > t). Drone d's action at step t gets::
 
-    loss = -(1/B) * sum_b sum_t  mask * logpi(a_t | s_t) * (G_t - baseline_t)
-           - entropy_coef * mean_t H(pi(. | s_t))
-    G_t  = sum_{k >= t} gamma^(k - t) * w_k * r_k
+    A_t^d = sum_{k>=t} gamma^(k-t) W_k R_k^{(>=d if k == t)}  -  W_t b_t
 
-with ``w_k = 1`` on-policy. Off-policy (logged episodes of a behaviour policy mu),
-``w_k = min(c, prod_{j <= k} pi(a_j|s_j) / mu(a_j|s_j))``: the per-decision importance
-sampling estimator (each reward is weighted by the ratio of the actions that led to it),
-truncated at ``c`` (``is_clip``); see docs/learning.md. ``baseline='none'`` and
-``entropy_coef=0`` reproduce the paper (the default baseline is 'mean'). Imports: torch.
+and ``loss = -(1/G) sum_{rows, t} mask * log pi(a_t^d|s_t^d) * A_t^d`` over G groups.
+
+- ``credit='team'`` (default): a drone's action is credited with every drone's later
+  rewards and the ratios are joint over the group, because another drone's novelty depends
+  on what this one photographed. With ``gamma = 1`` and no truncation this is an unbiased
+  estimate of the gradient of the expected mission return, off-policy as on-policy;
+  ``credit='drone'`` makes every row its own group (its own rewards, its own ratios): the
+  paper's per-drone view, an approximation whose bias the tests measure by exact
+  enumeration (docs/learning.md).
+- ``baseline``: ``none`` (the paper), ``mean`` (leave-one-out: ``b_t^d`` is the mean, over
+  the *other* groups of the batch (``pools``) whose drone at d's place in the order is
+  running at t, of that drone's credit re-weighted from t on, ``A_t / W_t`` before the
+  baseline; so it is independent of the group it is subtracted from, and it is multiplied
+  by that group's own ``W_t``: both are what keeps it unbiased), ``whiten`` (``mean``,
+  then all advantages of the batch divided by their standard deviation: the same
+  direction, a data-dependent step size; not claimed unbiased).
+- ``is_clip`` truncates ``W`` at c (0 = no truncation): bounded variance, biased (measured).
+- ``gamma < 1`` discounts the reward-to-go as usual; without the ``gamma^t`` factor in
+  front that is the common surrogate, not the exact gradient of a discounted objective. The
+  claims above are made for ``gamma = 1``; for any gamma the off-policy estimate has the
+  same expectation as the on-policy one (tested).
+
+Weights and advantages are constants (no gradient through them), computed in log space.
+``baseline='none'``, ``credit='drone'``, ``entropy_coef=0`` on-policy is the paper's update.
+Imports: torch.
 """
 
 from __future__ import annotations
@@ -30,9 +53,11 @@ import torch
 from dmarl.learning.network import PolicyNetwork
 
 Baseline = Literal["none", "mean", "whiten"]
-Estimator = Literal["per-decision", "per-step"]
+Credit = Literal["team", "drone"]
 BASELINES: tuple[str, ...] = ("none", "mean", "whiten")
-ESTIMATORS: tuple[str, ...] = ("per-decision", "per-step")
+CREDITS: tuple[str, ...] = ("team", "drone")
+UNBIASED_BASELINES: tuple[str, ...] = ("none", "mean")
+"""Baselines for which the estimator is claimed unbiased (gamma = 1, no truncation, team credit)."""
 
 
 @dataclass(frozen=True)
@@ -46,18 +71,20 @@ class ReinforceConfig:
     batch_episodes: int = 100
     """Episodes (drone trajectories) collected before each update (modified Monte Carlo)."""
     baseline: Baseline = "mean"
-    """Return baseline: 'mean' (batch mean of G_t at the same step t; measured to learn
-    more reliably), 'none' (the paper), 'whiten' (subtract the batch mean of G and divide
-    by its standard deviation)."""
+    """Return baseline: 'mean' (leave-one-out mean over the other episodes of the batch,
+    importance-weighted like the return; unbiased), 'none' (the paper), 'whiten' ('mean',
+    then advantages divided by their batch standard deviation)."""
+    credit: Credit = "team"
+    """Whose rewards an action is credited with: 'team' (every drone's later rewards, joint
+    importance ratios over the drones that share the database; unbiased) or 'drone' (its
+    own only, per-drone ratios; the paper's view, biased when drones share features)."""
     entropy_coef: float = 0.0
     """Weight of the entropy bonus (0 = paper)."""
     grad_clip: float = 1.0
     """Clip the gradient's global L2 norm to this (0 = no clipping)."""
-    is_clip: float = 1.0
-    """Truncation c of importance weights of logged episodes (off-policy only)."""
-    estimator: Estimator = "per-decision"
-    """Off-policy weighting: 'per-decision' (reward k weighted by the truncated product
-    of ratios up to k) or 'per-step' (step t's term weighted by its own truncated ratio)."""
+    is_clip: float = 0.0
+    """Truncation c of the cumulative importance weights of logged episodes (0 = none:
+    unbiased; c > 0 bounds the variance at the price of a bias toward the behaviour policy)."""
 
     def validate(self) -> ReinforceConfig:
         from dmarl.errors import ConfigError
@@ -67,10 +94,10 @@ class ReinforceConfig:
             (0.0 <= self.gamma <= 1.0, "gamma", "0..1"),
             (self.batch_episodes >= 1, "batch_episodes", "an integer >= 1"),
             (self.baseline in BASELINES, "baseline", ", ".join(BASELINES)),
+            (self.credit in CREDITS, "credit", ", ".join(CREDITS)),
             (self.entropy_coef >= 0, "entropy_coef", ">= 0"),
             (self.grad_clip >= 0, "grad_clip", ">= 0 (0 = off)"),
-            (self.is_clip > 0, "is_clip", "> 0"),
-            (self.estimator in ESTIMATORS, "estimator", ", ".join(ESTIMATORS)),
+            (self.is_clip >= 0, "is_clip", ">= 0 (0 = no truncation)"),
         ]
         for ok, key, allowed in checks:
             if not ok:
@@ -83,7 +110,7 @@ class ReinforceConfig:
 
 @dataclass
 class EpisodeBatch:
-    """A padded batch of whole episodes, shape (B, T[, D])."""
+    """A padded batch of whole drone episodes, shape (B, T[, D])."""
 
     obs: torch.Tensor
     """Encoded observations before each move, float32 (B, T, D)."""
@@ -101,10 +128,22 @@ class EpisodeBatch:
     on_policy: torch.Tensor | None = None
     """True for the episodes the current policy sampled itself, bool (B,): their weights
     are 1 whatever ``behaviour_logp`` holds (None = as ``behaviour_logp is None``)."""
+    groups: torch.Tensor | None = None
+    """Mission episode of each row, int64 (B,) in 0..G-1: rows of one group flew together
+    and shared a database (None = every row is its own group)."""
+    order: torch.Tensor | None = None
+    """Each row's place within its group, int64 (B,): the order its pictures met the
+    database within a mission step (None = all 0)."""
 
     @property
     def n_episodes(self) -> int:
         return int(self.mask.shape[0])
+
+    @property
+    def n_groups(self) -> int:
+        return (
+            int(self.groups.max()) + 1 if self.groups is not None and self.groups.numel() else self.n_episodes
+        )
 
 
 def discounted_returns(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -121,56 +160,87 @@ def discounted_returns(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) 
     return out * mask
 
 
-def apply_baseline(returns: torch.Tensor, mask: torch.Tensor, kind: Baseline) -> torch.Tensor:
-    """Advantages: the returns minus the chosen baseline, 0 where masked."""
-    m = mask.to(returns.dtype)
-    if kind == "none":
-        return returns * m
-    if kind == "mean":
-        count = m.sum(dim=0).clamp(min=1.0)
-        per_t = (returns * m).sum(dim=0) / count
-        return (returns - per_t[None, :]) * m
-    if kind == "whiten":
-        n = m.sum().clamp(min=1.0)
-        mean = (returns * m).sum() / n
-        var = (((returns - mean) * m) ** 2).sum() / n
-        return (returns - mean) / torch.sqrt(var + 1e-8) * m
-    raise ValueError(f"unknown baseline {kind!r}")
+def _scatter_rows(values: torch.Tensor, groups: torch.Tensor, n_groups: int) -> torch.Tensor:
+    """Sum (B, T) row values into (G, T) group values."""
+    out = torch.zeros((n_groups, values.shape[1]), dtype=values.dtype)
+    return out.index_add_(0, groups, values)
 
 
-def importance_weights(
-    target_logp: torch.Tensor,
-    behaviour_logp: torch.Tensor,
+def advantages(
+    rewards: torch.Tensor,
     mask: torch.Tensor,
-    clip: float,
-    estimator: Estimator,
-) -> torch.Tensor:
-    """Truncated importance weights (B, T), 1 where masked out; computed in log space.
+    gamma: float,
+    baseline: Baseline,
+    *,
+    log_ratio: torch.Tensor | None = None,
+    groups: torch.Tensor | None = None,
+    order: torch.Tensor | None = None,
+    is_clip: float = 0.0,
+    pools: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The advantages A (B, T) of the module's estimator, and each row's weights W (B, T).
 
-    'per-decision': w_k = min(clip, prod_{j<=k} pi_j / mu_j); 'per-step': min(clip, pi_k / mu_k).
+    ``log_ratio``: log pi - log mu of every step (None = on-policy). ``groups``/``order``:
+    as in ``EpisodeBatch`` (None = every row alone). ``pools``: which groups share a
+    leave-one-out baseline, int64 (G,) (None = the whole batch; tests use pools to evaluate
+    many independent batches in one call). Float64 throughout; 0 where masked.
     """
-    log_ratio = (target_logp - behaviour_logp) * mask
-    if estimator == "per-decision":
-        log_ratio = torch.cumsum(log_ratio, dim=-1)
-    w = torch.exp(torch.clamp(log_ratio, max=math.log(clip)))
-    return torch.where(mask, w, torch.ones_like(w))
+    n_rows, t_len = mask.shape
+    m = mask.to(torch.float64)
+    grp = groups if groups is not None else torch.arange(n_rows)
+    n_groups = int(grp.max()) + 1 if n_rows else 0
+    r = rewards.to(torch.float64) * m
+    # joint per-decision weights of each group, in log space
+    if log_ratio is None:
+        log_w = torch.zeros((n_groups, t_len), dtype=torch.float64)
+    else:
+        log_w = torch.cumsum(_scatter_rows(log_ratio.to(torch.float64) * m, grp, n_groups), dim=1)
+    if is_clip > 0:
+        log_w = torch.clamp(log_w, max=math.log(is_clip))
+    w = torch.exp(log_w)  # (G, T)
+    team = _scatter_rows(r, grp, n_groups)  # R_t: every drone's reward at step t
+    full = discounted_returns(w * team, torch.ones_like(team, dtype=torch.bool), gamma).to(torch.float64)
+    # same-step rewards of the drones before this one in the order do not depend on its action
+    earlier = torch.zeros_like(r)
+    if order is not None and n_rows:
+        for o in torch.unique(order).tolist():
+            before = _scatter_rows(r * (order < o)[:, None], grp, n_groups)
+            rows = order == o
+            earlier[rows] = before[grp[rows]]
+    credit = full[grp] - w[grp] * earlier
+    if baseline != "none":
+        # v: each row's credit re-weighted from step t on (what the baseline estimates)
+        rw = w[grp]
+        v = torch.where(mask, credit / rw.clamp(min=1e-300), 0.0)
+        pool = pools[grp] if pools is not None else torch.zeros(n_rows, dtype=torch.int64)
+        rank = order if order is not None else torch.zeros(n_rows, dtype=torch.int64)
+        key = pool * (int(rank.max()) + 1 if n_rows else 1) + rank  # same pool, same place in the order
+        n_keys = int(key.max()) + 1 if n_rows else 0
+        key_sum = torch.zeros((n_keys, t_len), dtype=torch.float64).index_add_(0, key, v)
+        key_cnt = torch.zeros((n_keys, t_len), dtype=torch.float64).index_add_(0, key, m)
+        others = key_cnt[key] - m
+        b = torch.where(others > 0, (key_sum[key] - v) / others.clamp(min=1), 0.0)  # leave-one-out
+        credit = credit - rw * b
+    adv = credit * m
+    if baseline == "whiten":
+        vals = adv[mask]
+        std = vals.std(unbiased=False) if vals.numel() > 1 else torch.tensor(1.0, dtype=torch.float64)
+        adv = adv / (std + 1e-8)
+    return adv, w[grp] * m + (1 - m)
 
 
 def reinforce_loss(
     logp: torch.Tensor,
     entropy: torch.Tensor,
-    advantages: torch.Tensor,
+    advantages_: torch.Tensor,
     mask: torch.Tensor,
     entropy_coef: float,
-    step_weights: torch.Tensor | None = None,
+    n_groups: int,
 ) -> torch.Tensor:
-    """The REINFORCE loss of a batch (scalar); ``advantages`` and weights are constants."""
+    """The REINFORCE loss of a batch (scalar); ``advantages_`` are constants."""
     m = mask.to(logp.dtype)
-    adv = advantages.detach()
-    if step_weights is not None:
-        adv = adv * step_weights.detach()
-    n_episodes = max(1, mask.shape[0])
-    pg = -(logp * adv * m).sum() / n_episodes
+    adv = advantages_.detach().to(logp.dtype)
+    pg = -(logp * adv * m).sum() / max(1, n_groups)
     if entropy_coef:
         pg = pg - entropy_coef * (entropy * m).sum() / m.sum().clamp(min=1.0)
     return pg
@@ -181,7 +251,7 @@ class UpdateStats:
     """What one update saw and did (one point of the learning curves)."""
 
     return_mean: float
-    """Mean undiscounted episode return of the batch (logged rewards)."""
+    """Mean undiscounted drone-episode return of the batch (logged rewards)."""
     length_mean: float
     """Mean episode length (moves)."""
     loss: float
@@ -192,10 +262,20 @@ class UpdateStats:
     illegal_rate: float
     """Share of moves that were illegal (NaN when unknown)."""
     weight_mean: float
-    """Mean importance weight (1 on-policy)."""
+    """Mean importance weight W_t over the steps (1 on-policy)."""
     weighted_return_mean: float
-    """Mean of sum_k w_k r_k: the (truncated) importance-sampling estimate of the current
-    policy's undiscounted return (= return_mean on-policy)."""
+    """Mean of sum_k W_k r_k per drone episode: the importance-sampling estimate of the
+    current policy's undiscounted return (= return_mean on-policy)."""
+
+
+def batch_log_ratio(logp: torch.Tensor, batch: EpisodeBatch) -> torch.Tensor | None:
+    """log pi - log mu per step (None when the whole batch is on-policy)."""
+    if batch.behaviour_logp is None:
+        return None
+    ratio = logp.detach().to(torch.float64) - batch.behaviour_logp.to(torch.float64)
+    if batch.on_policy is not None:
+        ratio = torch.where(batch.on_policy[:, None], 0.0, ratio)
+    return ratio * batch.mask
 
 
 def batch_loss(
@@ -205,33 +285,30 @@ def batch_loss(
     logp_all = net.log_probs(batch.obs)
     logp = logp_all.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
     entropy = -(logp_all.exp() * logp_all).sum(-1)
-    rewards = batch.rewards
-    step_w: torch.Tensor | None = None
-    weight_mean = 1.0
-    if batch.behaviour_logp is not None:
-        behaviour = batch.behaviour_logp
-        if batch.on_policy is not None:
-            behaviour = torch.where(batch.on_policy[:, None], logp.detach(), behaviour)
-        w = importance_weights(logp.detach(), behaviour, batch.mask, cfg.is_clip, cfg.estimator)
-        weight_mean = float(w[batch.mask].mean()) if bool(batch.mask.any()) else 1.0
-        if cfg.estimator == "per-decision":
-            rewards = rewards * w
-        else:
-            step_w = w
-    returns = discounted_returns(rewards, batch.mask, cfg.gamma)
-    adv = apply_baseline(returns, batch.mask, cfg.baseline)
-    loss = reinforce_loss(logp, entropy, adv, batch.mask, cfg.entropy_coef, step_w)
+    team = cfg.credit == "team" and batch.groups is not None
+    groups = batch.groups if team else None
+    adv, w = advantages(
+        batch.rewards,
+        batch.mask,
+        cfg.gamma,
+        cfg.baseline,
+        log_ratio=batch_log_ratio(logp, batch),
+        groups=groups,
+        order=batch.order if team else None,
+        is_clip=cfg.is_clip,
+    )
+    n_groups = batch.n_groups if team else batch.n_episodes
+    loss = reinforce_loss(logp, entropy, adv, batch.mask, cfg.entropy_coef, n_groups)
     m = batch.mask
     n_steps = max(1, int(m.sum()))
+    rewards = batch.rewards.to(torch.float64) * m
     stats = {
-        "return_mean": float((batch.rewards * m).sum(-1).mean()),
+        "return_mean": float(rewards.sum(-1).mean()),
         "length_mean": float(m.sum(-1).to(torch.float32).mean()),
         "entropy": float((entropy.detach() * m).sum()) / n_steps,
         "illegal_rate": float((batch.illegal & m).sum()) / n_steps if batch.illegal is not None else math.nan,
-        "weight_mean": weight_mean,
-        "weighted_return_mean": float((rewards * m).sum(-1).mean())
-        if step_w is None
-        else float((batch.rewards * step_w * m).sum(-1).mean()),
+        "weight_mean": float(w[m].mean()) if bool(m.any()) else 1.0,
+        "weighted_return_mean": float((rewards * w).sum(-1).mean()),
     }
     return loss, stats
 

@@ -1,21 +1,23 @@
 """Training in the simulator: REINFORCE with pictures and the novelty reward.
 
 Each update flies ``ceil(batch_episodes / drones)`` mission episodes with the network being
-trained (``LivePolicy``: actions sampled from its softmax by the mission controller, as
-in any mission), turns every drone's trajectory into one episode of the batch, and makes
-one REINFORCE update (``dmarl.learning.reinforce``). The rollouts of update ``u`` are a
-mission of their own, seeded with ``update_seed(seed, u)``; a ``sink_factory`` (the CLI's
-``--record DIR``) gives each update's mission a recorder, so a training run leaves
-ordinary recordings, each with the exact checkpoint that flew it attached.
-Imports: numpy, torch, dmarl (the environment and the mission controller); no file I/O
-here: recorders come from the caller.
+trained (sampled from its softmax by the mission controller, as in any mission), each a
+rollout of its own seeded with ``episode_seed(seed, update, index)``
+(``dmarl.learning.rollouts``), on the chosen engine (this process, worker processes or
+Ray: the same results whichever). Every drone's trajectory becomes one row of the batch,
+the drones of one mission episode one group (they shared the descriptor database), and the
+update is the estimator of ``dmarl.learning.reinforce`` (team credit by default).
+
+``record`` (the CLI's ``--record DIR``) names a recording per rollout: ordinary one-episode
+missions, each with the exact checkpoint that flew it attached and the scene pinned by
+``scene.seed``, so every one verifies with ``dmarl replay --verify``.
+Imports: numpy, torch, dmarl (rollouts; recorders are opened by the rollout workers).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import AbstractContextManager, contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -28,73 +30,30 @@ from dmarl.errors import CheckpointError, ConfigError
 from dmarl.learning import checkpoint as ck
 from dmarl.learning.curves import Curves
 from dmarl.learning.network import PolicyNetwork
-from dmarl.learning.policies import NetworkPolicy
 from dmarl.learning.reinforce import EpisodeBatch, ReinforceConfig, UpdateStats, make_optimizer, update
-from dmarl.mission import EpisodeResult, EventSink, Mission, Trajectory
+from dmarl.learning.rollouts import SIM, World, episode_seed, fly_episodes, make_tasks
+from dmarl.mission import EpisodeResult
+from dmarl.parallel import Engine
 
-SinkFactory = Callable[[int, MissionConfig, "LivePolicy"], AbstractContextManager[EventSink | None]]
-"""(update index, the update's mission config, the policy) -> a context giving the recorder."""
 Progress = Callable[[int, int], None]
 """progress(updates_done, updates_total)."""
+RecordPath = Callable[[int, int], str]
+"""(update index, rollout index) -> path of the rollout's recording."""
 
 
-def update_seed(seed: int, update_index: int) -> int:
-    """The mission seed of one update's rollouts (independent streams per update)."""
-    return int(np.random.SeedSequence([seed, update_index]).generate_state(1)[0])
-
-
-class LivePolicy(NetworkPolicy):
-    """The network being trained, flown as a mission policy (sampled, never argmax).
-
-    ``checkpoint`` is the network's current weights as checkpoint bytes (made when asked
-    and kept until ``changed()`` says the weights moved), so a recording of training
-    rollouts carries the exact policy that flew it.
-    """
-
-    def __init__(
-        self, net: PolicyNetwork, grid_size: tuple[int, int], name: str, train_config: dict[str, Any]
-    ) -> None:
-        self._grid = grid_size
-        self._train_config = dict(train_config)
-        self._data: bytes | None = None
-        super().__init__(ck.Checkpoint(net, grid_size, self._train_config, b""), name)
-
-    def changed(self) -> None:
-        """The weights were updated: the next ``checkpoint`` is made afresh."""
-        self._data = None
-
-    @property
-    def checkpoint(self) -> bytes | None:
-        if self._data is None:
-            self._data = ck.to_bytes(self.net, self._grid, self._train_config)
-            self.ckpt = ck.Checkpoint(self.net, self._grid, self._train_config, self._data)
-        return self._data
-
-
-def _legal_flags(
-    observations: Sequence[np.ndarray], actions: Sequence[int], rows: int, cols: int
-) -> list[bool]:
-    out = []
-    for obs, a in zip(observations, actions, strict=True):
-        cell = grid.decode_cell(obs, rows, cols)
-        out.append(not grid.legal_mask(cell, rows, cols)[a])
-    return out
-
-
-def trajectories_batch(
-    trajs: Sequence[Trajectory], rows: int, cols: int, behaviour: bool = False
-) -> EpisodeBatch:
-    """A padded batch of drone trajectories (``behaviour``: keep their logged logp)."""
+def episodes_batch(episodes: Sequence[EpisodeResult], rows: int, cols: int) -> EpisodeBatch:
+    """A padded batch of mission episodes: one row per drone trajectory, one group per
+    mission episode (rows in agent order: the order pictures met the database)."""
+    trajs = [(g, d, tr) for g, e in enumerate(episodes) for d, tr in enumerate(e.trajectories.values())]
     n = len(trajs)
-    t = max(1, max(len(tr.actions) for tr in trajs))
-    d = grid.observation_size(rows, cols)
-    obs = torch.zeros(n, t, d)
+    t = max([1, *(len(tr.actions) for _, _, tr in trajs)])
+    dim = grid.observation_size(rows, cols)
+    obs = torch.zeros(n, t, dim)
     actions = torch.zeros(n, t, dtype=torch.int64)
     rewards = torch.zeros(n, t)
     mask = torch.zeros(n, t, dtype=torch.bool)
     illegal = torch.zeros(n, t, dtype=torch.bool)
-    logp = torch.zeros(n, t, dtype=torch.float32)
-    for i, tr in enumerate(trajs):
+    for i, (_, _, tr) in enumerate(trajs):
         k = len(tr.actions)
         if k == 0:
             continue
@@ -102,10 +61,15 @@ def trajectories_batch(
         actions[i, :k] = torch.tensor(tr.actions)
         rewards[i, :k] = torch.tensor(tr.rewards, dtype=torch.float32)
         mask[i, :k] = True
-        illegal[i, :k] = torch.tensor(_legal_flags(tr.observations, tr.actions, rows, cols))
-        logp[i, :k] = torch.tensor(tr.logps, dtype=torch.float32)
+        illegal[i, :k] = torch.tensor(tr.illegal_steps, dtype=torch.bool)
     return EpisodeBatch(
-        obs, actions, rewards, mask, behaviour_logp=logp if behaviour else None, illegal=illegal
+        obs,
+        actions,
+        rewards,
+        mask,
+        illegal=illegal,
+        groups=torch.tensor([g for g, _, _ in trajs], dtype=torch.int64),
+        order=torch.tensor([d for _, d, _ in trajs], dtype=torch.int64),
     )
 
 
@@ -150,7 +114,8 @@ class BatchSummary:
 
     coverage_mean: float
     new_per_picture: float
-    trajectories: list[Trajectory]
+    new_features_mean: float
+    """Distinct new descriptors per mission episode."""
 
 
 def summarise(episodes: Sequence[EpisodeResult]) -> BatchSummary:
@@ -161,30 +126,33 @@ def summarise(episodes: Sequence[EpisodeResult]) -> BatchSummary:
     return BatchSummary(
         coverage_mean=float(np.mean(cov)) if cov else math.nan,
         new_per_picture=new / pictures if pictures else math.nan,
-        trajectories=trajs,
+        new_features_mean=new / len(episodes) if episodes else math.nan,
     )
 
 
-@contextmanager
-def _no_sink(update_index: int, cfg: MissionConfig, policy: LivePolicy) -> Iterator[EventSink | None]:
-    yield None
+def checkpoint_bytes(net: PolicyNetwork, rows: int, cols: int, train_config: dict[str, Any]) -> bytes:
+    """The network's current weights as checkpoint bytes (what the rollouts fly)."""
+    return ck.to_bytes(net, (rows, cols), train_config)
 
 
-def fly_rollouts(
+def fly_update(
     mission_cfg: MissionConfig,
-    policy: LivePolicy,
-    episodes: int,
+    world: World,
+    data: bytes,
+    n_episodes: int,
     update_index: int,
     seed: int,
-    env: Any,
-    sink_factory: SinkFactory | None = None,
+    *,
+    engine: Engine = "process",
+    workers: int = 1,
+    record: RecordPath | None = None,
+    name: str = "training",
 ) -> list[EpisodeResult]:
-    """One update's rollouts: ``episodes`` mission episodes with the current network."""
-    cfg_u = mission_cfg.replace(seed=update_seed(seed, update_index))
-    factory = sink_factory or _no_sink
-    with factory(update_index, cfg_u, policy) as sink:
-        result = Mission(cfg_u, policy, sink=sink, env=env).run(episodes)
-    return result.episodes
+    """One update's rollouts with the network of checkpoint ``data``."""
+    seeds = [episode_seed(seed, update_index, i) for i in range(n_episodes)]
+    rec = (lambda i: record(update_index, i)) if record is not None else None
+    tasks = make_tasks(mission_cfg, world, name, data, seeds, rec)
+    return fly_episodes(tasks, engine, workers)
 
 
 def new_network(mission_cfg: MissionConfig, hidden: Sequence[int], seed: int) -> PolicyNetwork:
@@ -206,31 +174,31 @@ def train_in_sim(
     cfg: SimTrainConfig,
     net: PolicyNetwork | None = None,
     *,
-    env: Any = None,
-    sink_factory: SinkFactory | None = None,
+    engine: Engine = "process",
+    workers: int = 1,
+    record: RecordPath | None = None,
     progress: Progress | None = None,
     train_config: dict[str, Any] | None = None,
 ) -> SimTrainResult:
     """Train ``net`` (or a fresh network) in the simulated mission for ``cfg.updates``."""
-    from dmarl.env import MissionEnv
-
     cfg.validate()
     rows, cols = mission_cfg.grid.rows, mission_cfg.grid.cols
     net = net if net is not None else new_network(mission_cfg, cfg.hidden, cfg.seed)
     check_network_fits(net, mission_cfg, "the initial network")
     net.train()
-    env = env if env is not None else MissionEnv(mission_cfg)
-    policy = LivePolicy(net, (rows, cols), "training", train_config or cfg.to_dict())
     opt = make_optimizer(net, cfg.reinforce)
     curves = Curves()
     n_eps = cfg.mission_episodes(len(mission_cfg.drones))
+    tc = train_config or cfg.to_dict()
     seen = 0
     for u in range(cfg.updates):
-        episodes = fly_rollouts(mission_cfg, policy, n_eps, u, cfg.seed, env, sink_factory)
+        data = checkpoint_bytes(net, rows, cols, tc)
+        episodes = fly_update(
+            mission_cfg, SIM, data, n_eps, u, cfg.seed, engine=engine, workers=workers, record=record
+        )
         summary = summarise(episodes)
-        batch = trajectories_batch(summary.trajectories, rows, cols)
+        batch = episodes_batch(episodes, rows, cols)
         st: UpdateStats = update(net, opt, batch, cfg.reinforce)
-        policy.changed()
         seen += batch.n_episodes
         curves.add(
             seen,
@@ -239,6 +207,7 @@ def train_in_sim(
             st.illegal_rate,
             summary.coverage_mean,
             summary.new_per_picture,
+            new_features=summary.new_features_mean,
         )
         if progress is not None:
             progress(u + 1, cfg.updates)

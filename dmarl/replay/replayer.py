@@ -22,7 +22,7 @@ from dmarl.errors import ConfigError, DmarlError, RecordingError
 from dmarl.log import events as ev
 from dmarl.log.mcap_io import Recording
 from dmarl.replay.fold import Divergence, EpisodeTotals, MissionFold, StepOutcome
-from dmarl.replay.verify import PolicyOracle, RenderOracle
+from dmarl.replay.verify import PolicyOracle, RenderOracle, SourceOracle
 from dmarl.replay.whatif import WhatIfRow, reward_changes, what_if_rows
 
 
@@ -86,7 +86,14 @@ class VerifyReport:
 
     divergences: list[Divergence] = field(default_factory=list)
     checked: dict[str, int] = field(
-        default_factory=lambda: {"steps": 0, "rewards": 0, "pictures": 0, "probabilities": 0, "renders": 0}
+        default_factory=lambda: {
+            "steps": 0,
+            "rewards": 0,
+            "pictures": 0,
+            "probabilities": 0,
+            "renders": 0,
+            "source_pictures": 0,
+        }
     )
     skipped: list[str] = field(default_factory=list)
 
@@ -147,6 +154,7 @@ def replay(
     report = VerifyReport() if verify else None
     policy: PolicyOracle | None = None
     render: RenderOracle | None = None
+    source: SourceOracle | None = None
     links: tuple[str, ...] = ()
     if report is not None:
         policy, why, problems = PolicyOracle.from_recording(cfg, rec.metadata, rec.attachments)
@@ -168,13 +176,17 @@ def replay(
             if report is not None and rerender:
                 if links and all(k == "sim" for k in links):
                     render = RenderOracle(cfg)
+                elif links and all(k == "replay" for k in links):
+                    source, why_not = SourceOracle.from_metadata(rec.metadata)
+                    if why_not:
+                        report.skipped.append(why_not)
                 elif rerender:
                     report.skipped.append("not a simulated recording: pictures not re-rendered")
         outcomes = fold.apply(event)
         if alt is not None:
             alt.apply(event)
         if report is not None:
-            _oracles(event, report, sel, policy, render, starts)
+            _oracles(event, report, sel, policy, render, starts, source)
             report.divergences.extend(d for d in fold.divergences[seen:] if sel.covers(d.drone, d.step))
             seen = len(fold.divergences)
         for o in outcomes:
@@ -194,6 +206,8 @@ def replay(
         report.divergences.extend(d for d in fold.divergences[seen:] if sel.covers(d.drone, d.step))
         if render is not None:
             report.checked["renders"] = render.rendered
+        if source is not None:
+            report.checked["source_pictures"] = source.checked
     whatif = None
     if alt is not None:
         alt.finish()
@@ -219,6 +233,7 @@ def _oracles(
     policy: PolicyOracle | None,
     render: RenderOracle | None,
     starts: dict[str, tuple[int, int]],
+    source: SourceOracle | None = None,
 ) -> None:
     if isinstance(event, ev.EpisodeStart) and policy is not None:
         policy.reset(dict(starts))
@@ -234,6 +249,8 @@ def _oracles(
         report.checked["pictures"] += 1
         if render is not None:
             report.divergences.extend(render.check(event))
+        if source is not None:
+            report.divergences.extend(source.check(event))
 
 
 def event_total(rec: Recording) -> int:

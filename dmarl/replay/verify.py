@@ -193,3 +193,49 @@ class RenderOracle:
         if c.descriptors.shape != r.descriptors.shape or not np.array_equal(c.descriptors, r.descriptors):
             out.append(_div(c, "descriptors", f"{c.n} descriptors", f"{len(r.descriptors)}, not all equal"))
         return out
+
+
+class SourceOracle:
+    """For a flight against a recording served back (link 'replay'): every picture must be
+    the source recording's own take of that face, cell and take index, bit for bit."""
+
+    def __init__(self, views: Any) -> None:
+        self.views = views
+        self.checked = 0
+
+    @staticmethod
+    def from_metadata(metadata: Mapping[str, str]) -> tuple[SourceOracle | None, str | None]:
+        """(oracle, why there is none)."""
+        from pathlib import Path
+
+        from dmarl.replay.views import file_sha256, read_views
+
+        source = metadata.get("replay_source", "")
+        if not source:
+            return None, "flown against a recording that its metadata does not name: pictures not checked"
+        path = Path(source)
+        if not path.is_file():
+            return None, f"source recording {source} not found: pictures not checked against it"
+        if file_sha256(path) != metadata.get("replay_source_sha256", ""):
+            return None, f"source recording {source} has changed since the flight: pictures not checked"
+        return SourceOracle(read_views(path)), None
+
+    def check(self, c: ev.Capture) -> list[Divergence]:
+        takes = self.views.takes.get((c.face, (c.row, c.col)), [])
+        if not 0 <= c.variant < len(takes):
+            return [_div(c, "variant", c.variant, f"one of the source's {len(takes)} take(s) of this cell")]
+        t = takes[c.variant]
+        self.checked += 1
+        out: list[Divergence] = []
+        if c.jpeg != t.jpeg:
+            out.append(_div(c, "jpeg", f"{len(c.jpeg)} bytes", f"{len(t.jpeg)} bytes, different"))
+        if not (
+            np.array_equal(c.pose.rotation, t.pose.rotation)
+            and np.array_equal(c.pose.translation, t.pose.translation)
+        ):
+            out.append(_div(c, "pose", c.pose.translation, t.pose.translation))
+        if not np.array_equal(c.keypoints, t.keypoints):
+            out.append(_div(c, "keypoints", c.keypoints, t.keypoints))
+        if not np.array_equal(c.descriptors, t.descriptors):
+            out.append(_div(c, "descriptors", f"{c.n} descriptors", f"{len(t.descriptors)}, not all equal"))
+        return out

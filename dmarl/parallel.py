@@ -1,0 +1,126 @@
+"""Parallel engines: run one top-level function over a list of tasks, in order, in this
+process, in local worker processes, or on Ray (DESIGN.md 9).
+
+``run_tasks(fn, tasks, engine, workers)`` returns ``[fn(t) for t in tasks]`` whichever
+engine runs them, so a caller's results never depend on the engine or the worker count (as
+long as ``fn`` is a pure function of its task, which is how rollouts and rebuilds are
+written: every task carries its own seed). ``fn`` and the tasks must be picklable; ``fn``
+may keep per-process caches in module globals (a worker process, local or Ray's, runs many
+tasks).
+
+- ``process`` with ``workers == 1``: in this process (the default everywhere).
+- ``process`` with ``workers > 1``: a ``ProcessPoolExecutor`` with the ``spawn`` start
+  method (no fork of torch or faiss state).
+- ``ray``: Ray tasks. ``ray.init`` joins the cluster named by ``RAY_ADDRESS`` when it is
+  set (``RAY_ADDRESS=auto`` for the cluster this machine belongs to, or ``ray://HOST:10001``),
+  else starts a local instance with ``workers`` CPUs, without the dashboard. Ray is an
+  optional extra (``pip install 'dmarl[ray]'``); without it ``--engine ray`` is refused in one
+  line.
+
+Imports: stdlib, dmarl.errors; ray lazily (the only module that imports it).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Literal, TypeVar
+
+from dmarl.errors import ConfigError
+
+Engine = Literal["process", "ray"]
+ENGINES: tuple[str, ...] = ("process", "ray")
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def check_engine(engine: str, workers: int) -> Engine:
+    """Validate ``--engine`` / ``--workers``; the engine, typed."""
+    if engine not in ENGINES:
+        raise ConfigError(f"unknown engine {engine!r}: expected one of {', '.join(ENGINES)}")
+    if workers < 1:
+        raise ConfigError(f"bad value for workers: {workers}; expected an integer >= 1")
+    return engine  # type: ignore[return-value]  # checked just above
+
+
+def run_tasks(
+    fn: Callable[[T], R],
+    tasks: Sequence[T],
+    engine: Engine = "process",
+    workers: int = 1,
+    on_done: Callable[[int, int], None] | None = None,
+) -> list[R]:
+    """``[fn(t) for t in tasks]``, computed by ``engine`` with ``workers`` workers."""
+    check_engine(engine, workers)
+    n = len(tasks)
+    if engine == "ray":
+        return _run_ray(fn, tasks, workers, on_done)
+    if workers == 1 or n <= 1:
+        out = []
+        for i, t in enumerate(tasks):
+            out.append(fn(t))
+            if on_done is not None:
+                on_done(i + 1, n)
+        return out
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, n), mp_context=ctx) as pool:
+        futures = [pool.submit(fn, t) for t in tasks]
+        results = []
+        for i, f in enumerate(futures):
+            results.append(f.result())
+            if on_done is not None:
+                on_done(i + 1, n)
+    return results
+
+
+def ray_init(workers: int) -> None:
+    """Join the cluster of ``RAY_ADDRESS``, or start a local instance with ``workers`` CPUs."""
+    try:
+        import ray  # optional scale-out engine
+    except ImportError:
+        raise ConfigError(
+            "--engine ray needs Ray, which is not installed: pip install 'dmarl[ray]' "
+            "(or use --engine process)"
+        ) from None
+    if ray.is_initialized():
+        return
+    address = os.environ.get("RAY_ADDRESS")
+    if address:
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+    else:
+        ray.init(
+            num_cpus=workers,
+            include_dashboard=False,
+            ignore_reinit_error=True,
+            log_to_driver=False,
+            configure_logging=False,
+        )
+
+
+def ray_shutdown() -> None:
+    """Stop the local Ray instance this process started (no-op without Ray or a cluster)."""
+    try:
+        import ray
+    except ImportError:
+        return
+    if ray.is_initialized():
+        ray.shutdown()
+
+
+def _run_ray(
+    fn: Callable[[T], R], tasks: Sequence[T], workers: int, on_done: Callable[[int, int], None] | None
+) -> list[R]:
+    ray_init(workers)
+    import ray
+
+    remote = ray.remote(num_cpus=1)(fn)
+    refs = [remote.remote(t) for t in tasks]
+    results: list[R] = []
+    for i, ref in enumerate(refs):
+        results.append(ray.get(ref))
+        if on_done is not None:
+            on_done(i + 1, len(refs))
+    return results
