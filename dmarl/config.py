@@ -82,12 +82,19 @@ class CameraConfig:
         _check(1 <= self.jpeg_quality <= 100, "camera.jpeg_quality", "1..100")
 
 
+SurfaceTexture = Literal["photo", "plain", "bricks"]
+
+
 @dataclass(frozen=True)
 class BoxSpec:
     center: tuple[float, float, float] = (0.0, 0.0, 0.5)
     """Centre of the box, world metres (z up)."""
     size: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Edge lengths along x, y, z, metres."""
+    texture: SurfaceTexture = "photo"
+    """What covers the box's faces: 'photo' (a piece of a real photograph, its own on every
+    face), 'plain' (a smooth painted wall: next to no features) or 'bricks' (one brick laid
+    again and again: features that repeat, so only the first picture of it is new)."""
 
 
 @dataclass(frozen=True)
@@ -103,6 +110,8 @@ class SceneConfig:
     bounding box of all boxes."""
     ground_size_m: float = 16.0
     """Side of the square textured ground centred on the object, metres."""
+    ground_texture: Literal["photo", "plain"] = "photo"
+    """'photo': a mosaic of photographs (features everywhere); 'plain': smooth concrete."""
     texture_px_per_m: float = 400.0
     """Texture resolution on box faces, pixels per metre."""
     featureless: bool = False
@@ -123,6 +132,7 @@ class SceneConfig:
         _check(len(self.boxes) >= 1, "scene.boxes", "at least one box")
         for i, b in enumerate(self.boxes):
             _check(all(s > 0 for s in b.size), f"scene.boxes[{i}].size", "positive sizes")
+            _check(b.texture in get_args(SurfaceTexture), f"scene.boxes[{i}].texture", "photo, plain, bricks")
             _check(
                 b.center[2] - b.size[2] / 2 >= -1e-9,
                 f"scene.boxes[{i}]",
@@ -335,8 +345,31 @@ def _tiny() -> MissionConfig:
     )
 
 
+def _patchy() -> MissionConfig:
+    """A pile whose value is uneven: plain walls below, photo-textured crates above, a brick
+    pillar in front of one face, smooth concrete around, and a budget of 5 pictures per drone
+    for 9 cells: where a drone goes decides what it finds."""
+    return MissionConfig(
+        preset="patchy",
+        grid=GridConfig(rows=3, cols=3, cell_m=0.75),
+        camera=CameraConfig(fx=700.0, fy=700.0, tilt_deg=15.0, standoff_m=2.5),
+        scene=SceneConfig(
+            name="patchy",
+            boxes=(
+                BoxSpec(center=(0.0, 0.0, 0.6), size=(3.0, 3.0, 1.2), texture="plain"),
+                BoxSpec(center=(0.0, 0.0, 1.95), size=(3.0, 3.0, 1.5), texture="photo"),
+                BoxSpec(center=(0.9, 1.7, 1.35), size=(0.6, 0.4, 2.7), texture="bricks"),
+            ),
+            ground_texture="plain",
+            texture_px_per_m=300.0,
+        ),
+        episode=EpisodeConfig(max_steps=20, max_pictures=5),
+    )
+
+
 PRESETS: dict[str, typing.Callable[[], MissionConfig]] = {
     "paper-boxes": _paper_boxes,
+    "patchy": _patchy,
     "house": _house,
     "tiny": _tiny,
 }

@@ -73,7 +73,7 @@ def test_unknown_key_is_rejected_naming_the_key_and_allowed_ones() -> None:
         ({"grid": {"rows": "three"}}, "grid.rows.*integer"),
         ({"camera": {"tilt_deg": 95}}, "camera.tilt_deg"),
         ({"drones": [{"name": "a", "face": "top"}]}, r"drones\[a\]\.face.*\+x, -x, \+y, -y"),
-        ({"preset": "castle"}, "unknown preset 'castle'.*paper-boxes, house, tiny"),
+        ({"preset": "castle"}, "unknown preset 'castle'.*paper-boxes, patchy, house, tiny"),
     ],
 )
 def test_bad_values_are_rejected_with_the_allowed_values(data: dict[str, object], needle: str) -> None:

@@ -491,3 +491,57 @@ def test_textures_appear_upright_and_unmirrored(tiny_cfg: MissionConfig) -> None
         img = r.render(pose).astype(int)
         assert img[cy, cx - 10, 0] > 200 and img[cy, cx + 10, 0] < 100, face
         assert img[cy - 10, cx, 1] > 200 and img[cy + 10, cx, 1] < 100, face
+
+
+def _patchy_features() -> dict[tuple[str, int, int], np.ndarray]:
+    from dmarl.features import cv
+    from dmarl.world.render import ViewCache
+
+    cfg = preset("patchy")
+    views = ViewCache(cfg, build_scene(cfg))
+    return {
+        (d.face, r, c): cv.extract_orb(np.asarray(views.get(d.face, (r, c))[0]), cfg.episode.n_features)[1]
+        for d in cfg.drones
+        for r in range(3)
+        for c in range(3)
+    }
+
+
+def test_patchy_is_uneven_so_where_a_drone_goes_decides_what_it_finds() -> None:
+    """The preset's premise: a plain lower wall gives few features, photo crates many, bricks
+    repeat; within the 5-picture budget, climbing first finds more than the sweep on both faces."""
+    from dmarl.features.novelty import DescriptorDatabase
+
+    feats = _patchy_features()
+    cfg = preset("patchy")
+    assert cfg.episode.max_pictures == 5 < cfg.grid.cells
+    assert len(feats[("+x", 2, 1)]) < 100 < 400 < len(feats[("+x", 0, 1)])  # plain wall vs crates
+
+    def found(face: str, path: list[tuple[int, int]]) -> int:
+        db = DescriptorDatabase(cfg.reward.hamming_threshold)
+        return sum(int(db.check_and_add(feats[(face, r, c)]).sum()) for r, c in path)
+
+    sweep = [(2, 0), (2, 1), (2, 2), (1, 2), (1, 1)]
+    climb = [(2, 0), (1, 0), (0, 0), (0, 1), (0, 2)]
+    for face in ("+x", "+y"):
+        assert found(face, climb) > 1.2 * found(face, sweep)
+    db = DescriptorDatabase(cfg.reward.hamming_threshold)  # bricks: the second look is old news
+    first = int(db.check_and_add(feats[("+y", 2, 0)]).sum())
+    again = int(db.check_and_add(feats[("+y", 2, 1)]).sum())
+    assert first > 400 and again < first / 3
+
+
+def test_surface_kinds_do_not_change_the_photo_faces_of_a_scene() -> None:
+    from dmarl.world.textures import build_textures
+
+    sc = preset("paper-boxes").scene
+    plain = dataclasses.replace(
+        sc, boxes=(sc.boxes[0], sc.boxes[1], dataclasses.replace(sc.boxes[2], texture="plain"))
+    )
+    a, b = build_textures(sc, 0), build_textures(plain, 0)
+    for key, tex in a.faces.items():
+        if key[0] != 2:
+            assert np.array_equal(tex.image, b.faces[key].image)
+        else:
+            assert b.faces[key].origin == "plain painted wall"
+    assert np.array_equal(a.ground.image, b.ground.image)

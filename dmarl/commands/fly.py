@@ -46,7 +46,9 @@ def _human_size(n: int) -> str:
 
 
 def fly(
-    preset: Annotated[str | None, typer.Option(help="Mission preset: paper-boxes, house, tiny.")] = None,
+    preset: Annotated[
+        str | None, typer.Option(help="Mission preset: paper-boxes (default), patchy, house, tiny.")
+    ] = None,
     config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
     out: Annotated[
         Path | None, typer.Option(help="Recording to write (default recordings/<utc>_<preset>.mcap).")

@@ -14,6 +14,11 @@ Photos with repeated structure (brick, coins, text, chessboard), near-blank or s
 (cell, clock, retina, hubble_deep_field) and the right half of the motorcycle stereo pair
 (the same scene as the left) are left out on purpose.
 
+On purpose, and only where a scene asks for it (``BoxSpec.texture``, ``SceneConfig.
+ground_texture``), a box can be a plain painted wall, or brickwork that repeats one brick
+(features that repeat: only the first picture of it is new), and the ground smooth
+concrete: scenes whose value is uneven (the ``patchy`` preset).
+
 Imports: numpy, skimage.data (photos only), dmarl.config, dmarl.errors.
 """
 
@@ -479,6 +484,55 @@ def _ground_texture(
     return Texture(_to_u8(out), "mosaic of " + "; ".join(origins) + " x seeded grain")
 
 
+# ----------------------------------------------------------------------------- plain and bricks
+
+PLAIN_GREY = 172
+"""Grey level of a plain wall."""
+
+BRICK_M = (0.24, 0.09)
+"""A brick's visible (width, height), metres, with ``MORTAR_M`` of mortar around it."""
+
+MORTAR_M = 0.012
+
+
+def _smooth_shade(h: int, w: int) -> F32:
+    """A gentle vertical gradient (weathering), too smooth to hold a corner."""
+    return np.linspace(0.94, 1.04, h, dtype=np.float32)[:, None] * np.ones((1, w), np.float32)
+
+
+def _plain_texture(surf: TextureSurface, px_per_m: float) -> Texture:
+    h = int(np.clip(round(surf.height_m * px_per_m), 2, MAX_TEXTURE_SIDE))
+    w = int(np.clip(round(surf.width_m * px_per_m), 2, MAX_TEXTURE_SIDE))
+    img = (PLAIN_GREY * _smooth_shade(h, w))[:, :, None] * np.array([1.0, 0.98, 0.94], np.float32)
+    return Texture(_to_u8(img), "plain painted wall")
+
+
+def _brick_texture(surf: TextureSurface, px_per_m: float) -> Texture:
+    """Running-bond brickwork: every brick the same, so its features repeat across the wall."""
+    h = int(np.clip(round(surf.height_m * px_per_m), 2, MAX_TEXTURE_SIDE))
+    w = int(np.clip(round(surf.width_m * px_per_m), 2, MAX_TEXTURE_SIDE))
+    bw, bh = BRICK_M[0] + MORTAR_M, BRICK_M[1] + MORTAR_M
+    y = (np.arange(h, dtype=np.float32) + 0.5) / px_per_m
+    x = (np.arange(w, dtype=np.float32) + 0.5) / px_per_m
+    course = np.floor(y / bh)
+    shift = (course % 2) * (bw / 2)
+    u = np.mod(x[None, :] + shift[:, None], bw)
+    v = np.mod(y, bh)[:, None] * np.ones((1, w), np.float32)
+    mortar = (u < MORTAR_M) | (v < MORTAR_M)
+    brick = np.array([150.0, 72.0, 52.0], np.float32)
+    joint = np.array([205.0, 200.0, 190.0], np.float32)
+    img = np.where(mortar[:, :, None], joint, brick) * _smooth_shade(h, w)[:, :, None]
+    return Texture(_to_u8(img), "running-bond bricks (one brick repeated)")
+
+
+def _concrete(n: int, seed: int) -> Texture:
+    """Smooth concrete: low-frequency value noise only (no corners for a detector)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed % 2**64, _SEED_TAG, 1]))
+    shade = 1.0 + 0.04 * _value_noise(rng, n, n / 3.0)
+    img = (150.0 * shade)[:, :, None] * np.array([1.0, 1.0, 0.97], np.float32)
+    return Texture(_to_u8(img), "plain concrete")
+
+
 # ----------------------------------------------------------------------------- public
 
 
@@ -526,6 +580,16 @@ def build_textures(scene: SceneConfig, seed: int) -> SceneTextures:
         p, m = used[len(left) % len(used)]
         left.append((p, not m))
     ground = _ground_texture(scene, left, ground_px, rng)
+    # Plain and brick surfaces replace photo ones after every draw above, so the photo
+    # faces of a scene come out the same whatever its other boxes are covered with.
+    for surf in surfaces:
+        kind = scene.boxes[surf.key[0]].texture
+        if kind != "photo":
+            faces[surf.key] = (
+                _plain_texture(surf, face_px) if kind == "plain" else _brick_texture(surf, face_px)
+            )
+    if scene.ground_texture == "plain":
+        ground = _concrete(ground.image.shape[0], seed)
     for t in [*faces.values(), ground]:
         t.image.setflags(write=False)
     return SceneTextures(MappingProxyType(faces), ground, face_px, ground_px)
