@@ -1,27 +1,25 @@
-"""Make the trained policies that ship in the package: dmarl/data/policy_RxC.safetensors.
+"""Make the trained policies that ship in the package (dmarl/data/policy_*.safetensors).
 
 For each preset: pretrain on the grid world (the paper's first stage, seconds), then train
-in the simulator with pictures and the novelty reward (the second stage), then evaluate
+in the simulator with pictures and the default objective (the second stage), then evaluate
 the result next to the baselines (sweep, greedy, random) on seeded episodes and write the
-checkpoint into dmarl/data/ (``load_policy("default", cfg)`` and ``dmarl fly`` use it).
-Everything is seeded and single-threaded, so a rerun makes the same bytes (the report
-holds each checkpoint's SHA-256).
+checkpoint into dmarl/data/: ``policy_RxC`` for the generic coverage policy of a grid size
+(paper-boxes 3x3, tiny 2x3, house 5x5), ``policy_PRESET`` for a preset whose object the
+policy has learned (patchy). ``load_policy("default", cfg)`` looks for the preset's file,
+then the grid's. Everything is seeded and single-threaded, so a rerun makes the same bytes
+(the report holds each checkpoint's SHA-256).
 
-    python tools/make_default_policy.py                       # paper-boxes (3x3) and tiny (2x3)
-    python tools/make_default_policy.py --presets house       # 5x5 (slow: 400 renders first)
-    python tools/make_default_policy.py --presets paper-boxes --compare 80 --compare-seeds 3
+    python tools/make_default_policy.py                        # paper-boxes, patchy, tiny
+    python tools/make_default_policy.py --presets house        # 5x5 (slow: 400 renders first)
 
-``--compare N`` also trains, in the simulator with the same hyper-parameters, N updates from
-the pretrained network and N updates from scratch (per seed), draws both on the same axes
-(the paper's two figures: return and episode length per update) and states how many
-updates each needs to reach a return threshold. Outputs (report, curves, pictures) go to
-``--out-dir`` (default runs/default_policy/); only the checkpoints go to dmarl/data/.
+Outputs (report, curves, pictures) go to ``--out-dir`` (default runs/default_policy/); only
+the checkpoints go to dmarl/data/. The pretrained-versus-scratch comparison is
+tools/bench_pretraining.py.
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import json
 import sys
@@ -32,20 +30,17 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np
 import torch
 
 from dmarl.config import MissionConfig, preset
-from dmarl.env import MissionEnv
 from dmarl.learning import checkpoint as ck
 from dmarl.learning.artifacts import save_run
 from dmarl.learning.evaluate import evaluate
 from dmarl.learning.gridworld import GridWorldConfig
-from dmarl.learning.plots import plot_comparison, smooth, updates_to_reach
-from dmarl.learning.policies import NetworkPolicy, load_policy
+from dmarl.learning.policies import NetworkPolicy, load_policy, policy_spec
 from dmarl.learning.pretrain import PretrainConfig, evaluate_gridworld, pretrain
 from dmarl.learning.reinforce import ReinforceConfig
-from dmarl.learning.simtrain import SimTrainConfig, new_network, train_in_sim
+from dmarl.learning.simtrain import SimTrainConfig, train_in_sim
 
 DATA = Path(__file__).resolve().parents[1] / "dmarl" / "data"
 
@@ -56,19 +51,19 @@ class Recipe:
     """Grid-world episodes (measured: 10k suffice for 3x3 and 2x3, 5x5 needs ~30k)."""
     sim_updates: int
     """Simulator updates after pretraining."""
-    threshold: float
-    """Return threshold of the pretrained-versus-scratch comparison (per drone episode)."""
+    file: str
+    """Name of the shipped checkpoint."""
 
 
 RECIPES: dict[str, Recipe] = {
-    "paper-boxes": Recipe(pretrain_episodes=20_000, sim_updates=20, threshold=7.5),
-    "tiny": Recipe(pretrain_episodes=10_000, sim_updates=20, threshold=4.5),
-    "house": Recipe(pretrain_episodes=30_000, sim_updates=5, threshold=22.0),
+    "paper-boxes": Recipe(pretrain_episodes=20_000, sim_updates=20, file="policy_3x3.safetensors"),
+    "patchy": Recipe(pretrain_episodes=20_000, sim_updates=40, file="policy_patchy.safetensors"),
+    "tiny": Recipe(pretrain_episodes=10_000, sim_updates=20, file="policy_2x3.safetensors"),
+    "house": Recipe(pretrain_episodes=30_000, sim_updates=5, file="policy_5x5.safetensors"),
 }
 
 PRETRAIN_RL = ReinforceConfig(lr=1e-2, gamma=0.95, batch_episodes=100, baseline="mean")
-SIM_RL = ReinforceConfig(lr=1e-3, gamma=0.95, batch_episodes=16, baseline="mean")
-COMPARE_RL = ReinforceConfig(lr=1e-2, gamma=0.95, batch_episodes=16, baseline="mean")
+SIM_RL = ReinforceConfig(lr=1e-2, gamma=0.95, batch_episodes=16, baseline="mean")
 
 
 def log(msg: str) -> None:
@@ -103,91 +98,30 @@ def pretrained(cfg: MissionConfig, recipe: Recipe, seed: int) -> tuple[Any, dict
     return result.net, info
 
 
-def evaluate_all(
-    cfg: MissionConfig, env: MissionEnv, policies: dict[str, str], episodes: int, seed: int
-) -> dict[str, Any]:
+def evaluate_all(cfg: MissionConfig, policies: dict[str, str], episodes: int, seed: int) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for name, spec in policies.items():
-        pol = load_policy(spec, cfg)
-        rep = evaluate(cfg, pol, episodes, seed, env=env).to_dict()
+        pol_name, data = policy_spec(spec, cfg)
+        rep = evaluate(cfg, pol_name, data, episodes, seed).to_dict()
         rep.pop("coverage_heatmaps")
         out[name] = rep
         log(
             f"    {name:10s} return {rep['return_mean']:6.2f} ± {rep['return_ci95']:.2f}  length "
             f"{rep['length_mean']:5.2f}  coverage {rep['coverage_mean']:.3f} "
-            f"(full {rep['full_coverage_rate']:.0%})  "
-            f"new/picture {rep['new_per_picture_mean']:6.1f}  illegal {rep['illegal_moves']:.2f}"
+            f"(full {rep['full_coverage_rate']:.0%})  new features {rep['new_features_mean']:6.0f} "
+            f"± {rep['new_features_ci95']:.0f}  illegal {rep['illegal_moves']:.2f}"
         )
     return out
 
 
-def compare(
-    name: str,
-    cfg: MissionConfig,
-    env: MissionEnv,
-    start_net: Any,
-    recipe: Recipe,
-    updates: int,
-    seeds: int,
-    out_dir: Path,
-) -> dict[str, Any]:
-    """Pretrained versus from scratch in the simulator, same hyper-parameters and seeds."""
-    runs: dict[str, list[dict[str, list[float]]]] = {"pretrained": [], "from scratch": []}
-    tc_base = SimTrainConfig(updates=updates, reinforce=COMPARE_RL)
-    for s in range(seeds):
-        for label in runs:
-            net = copy.deepcopy(start_net) if label == "pretrained" else new_network(cfg, (64,), seed=100 + s)
-            t0 = time.perf_counter()
-            res = train_in_sim(cfg, dataclasses.replace(tc_base, seed=100 + s), net, env=env)
-            curves = res.curves.to_dict()
-            runs[label].append({k: [float(x) for x in v] for k, v in curves.items()})
-            reach = updates_to_reach(curves["return_mean"], recipe.threshold, window=5)  # type: ignore[arg-type]
-            log(
-                f"    seed {s} {label:12s}: {time.perf_counter() - t0:6.1f} s, "
-                f"reaches {recipe.threshold} at update {reach}"
-            )
-    mean_runs = {label: _mean_curves(rs) for label, rs in runs.items()}
-    png = plot_comparison(
-        mean_runs,
-        out_dir / f"compare_{name}.png",
-        f"{name}: pretrained vs from scratch ({seeds} seed(s), mean; lr {COMPARE_RL.lr}, "
-        f"{COMPARE_RL.batch_episodes} drone episodes per update)",
-        threshold=recipe.threshold,
-    )
-    summary: dict[str, Any] = {
-        "threshold": recipe.threshold,
-        "updates": updates,
-        "seeds": seeds,
-        "plot": str(png),
-    }
-    for label, rs in runs.items():
-        reach = [updates_to_reach(r["return_mean"], recipe.threshold, window=5) for r in rs]
-        summary[label] = {
-            "updates_to_threshold": reach,
-            "first_update_return": float(np.mean([r["return_mean"][0] for r in rs])),
-            "last10_return": float(np.mean([np.mean(r["return_mean"][-10:]) for r in rs])),
-            "last10_length": float(np.mean([np.mean(r["length_mean"][-10:]) for r in rs])),
-            "smoothed_mean_return": [round(float(x), 3) for x in smooth(mean_runs[label]["return_mean"], 5)],
-        }
-    (out_dir / f"compare_{name}.json").write_text(json.dumps({"runs": runs, "summary": summary}, indent=1))
-    return summary
-
-
-def _mean_curves(runs: list[dict[str, list[float]]]) -> dict[str, list[float]]:
-    keys = ("return_mean", "length_mean")
-    return {k: np.mean(np.array([r[k] for r in runs]), axis=0).tolist() for k in keys}
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--presets", nargs="+", default=["paper-boxes", "tiny"], choices=sorted(RECIPES))
+    ap.add_argument(
+        "--presets", nargs="+", default=["paper-boxes", "patchy", "tiny"], choices=sorted(RECIPES)
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--eval-episodes", type=int, default=30)
     ap.add_argument("--sim-updates", type=int, default=None, help="override the recipe's simulator updates")
-    ap.add_argument(
-        "--compare", type=int, default=0, metavar="UPDATES", help="pretrained-vs-scratch updates (0 = skip)"
-    )
-    ap.add_argument("--compare-seeds", type=int, default=1)
     ap.add_argument("--out-dir", type=Path, default=Path("runs/default_policy"))
     ap.add_argument("--no-install", action="store_true", help="do not write into dmarl/data/")
     args = ap.parse_args(argv)
@@ -201,16 +135,10 @@ def main(argv: list[str] | None = None) -> int:
         log(f"{name} ({rows}x{cols}, {len(cfg.drones)} drones, max_steps {cfg.episode.max_steps})")
         net, pre_info = pretrained(cfg, recipe, args.seed)
         pre_path = ck.save(
-            args.out_dir / f"pretrained_{rows}x{cols}.safetensors", net, (rows, cols), pre_info["config"]
+            args.out_dir / f"pretrained_{name}.safetensors", net, (rows, cols), pre_info["config"]
         )
-        env = MissionEnv(cfg)
         updates = recipe.sim_updates if args.sim_updates is None else args.sim_updates
         entry: dict[str, Any] = {"pretrain": pre_info}
-        if args.compare:
-            log(f"  comparing in the simulator ({args.compare} updates x {args.compare_seeds} seed(s))")
-            entry["compare"] = compare(
-                name, cfg, env, net, recipe, args.compare, args.compare_seeds, args.out_dir
-            )
         train_config: dict[str, Any] = {
             "preset": name,
             "pretrain": pre_info["config"],
@@ -221,12 +149,12 @@ def main(argv: list[str] | None = None) -> int:
             tc = SimTrainConfig(updates=updates, reinforce=SIM_RL, seed=args.seed)
             train_config["simulator"] = tc.to_dict()
             t0 = time.perf_counter()
-            res = train_in_sim(cfg, tc, net, env=env, train_config=train_config)
+            res = train_in_sim(cfg, tc, net, train_config=train_config)
             net = res.net
             curves = res.curves.to_dict()
             log(f"  trained {updates} updates in the simulator in {time.perf_counter() - t0:.1f} s")
         files = save_run(
-            args.out_dir / f"policy_{rows}x{cols}.safetensors",
+            args.out_dir / recipe.file,
             net,
             (rows, cols),
             train_config,
@@ -241,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
             "greedy": "greedy",
             "random": "random",
         }
-        entry["evaluation"] = evaluate_all(cfg, env, policies, args.eval_episodes, 1000)
+        entry["evaluation"] = evaluate_all(cfg, policies, args.eval_episodes, 1000)
         data = files.checkpoint.read_bytes()
         entry["sha256"] = ck.from_bytes(data).sha256
         entry["bytes"] = len(data)
