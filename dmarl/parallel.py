@@ -13,7 +13,10 @@ tasks).
   method (no fork of torch or faiss state).
 - ``ray``: Ray tasks. ``ray.init`` joins the cluster named by ``RAY_ADDRESS`` when it is
   set (``RAY_ADDRESS=auto`` for the cluster this machine belongs to, or ``ray://HOST:10001``),
-  else starts a local instance with ``workers`` CPUs, without the dashboard. Ray is an
+  else starts a local instance with ``workers`` CPUs, without the dashboard, that never
+  leaves loopback: every Ray process binds 127.0.0.1, usage statistics are off, and Ray's
+  cloud-metadata probe (which it makes even then) meets a closed loopback port (checked
+  with ``strace -f -e connect``: only 127.0.0.1 is ever connected to). Ray is an
   optional extra (``pip install 'dmarl[ray]'``); without it ``--engine ray`` is refused in one
   line.
 
@@ -22,15 +25,18 @@ Imports: stdlib, dmarl.errors; ray lazily (the only module that imports it).
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Literal, TypeVar
 
 from dmarl.errors import ConfigError
 
 Engine = Literal["process", "ray"]
+LOCAL_IP = "127.0.0.1"
+"""A local Ray instance listens on loopback only (it would otherwise bind the host's address)."""
 ENGINES: tuple[str, ...] = ("process", "ray")
 
 T = TypeVar("T")
@@ -78,6 +84,13 @@ def run_tasks(
 
 def ray_init(workers: int) -> None:
     """Join the cluster of ``RAY_ADDRESS``, or start a local instance with ``workers`` CPUs."""
+    if not os.environ.get("RAY_ADDRESS"):
+        # A local instance: Ray would otherwise look up the host's network address (a UDP
+        # "connection" to a public resolver) and bind its agents there; this keeps every
+        # socket on loopback. It must be set before ray is imported (its constants read it).
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    # No usage statistics: collecting them probes cloud metadata addresses (169.254.169.254).
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     try:
         import ray  # optional scale-out engine
     except ImportError:
@@ -90,14 +103,39 @@ def ray_init(workers: int) -> None:
     address = os.environ.get("RAY_ADDRESS")
     if address:
         ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
-    else:
+        return
+    with _loopback_only():
         ray.init(
             num_cpus=workers,
             include_dashboard=False,
             ignore_reinit_error=True,
             log_to_driver=False,
             configure_logging=False,
+            _node_ip_address=LOCAL_IP,
         )
+
+
+@contextlib.contextmanager
+def _loopback_only() -> Iterator[None]:
+    """While a local Ray instance starts (its processes copy this environment): its usage
+    reporter asks cloud metadata services (169.254.169.254, metadata.google.internal) over
+    HTTP whether usage statistics are on or off; pointing HTTP at a closed loopback port
+    (loopback itself exempt) keeps every connection on this machine."""
+    keys = ("HTTP_PROXY", "HTTPS_PROXY", "http_proxy", "https_proxy", "NO_PROXY", "no_proxy")
+    saved = {k: os.environ.get(k) for k in keys}
+    closed = f"http://{LOCAL_IP}:9"
+    os.environ.update(
+        {k: closed for k in keys[:4]}
+        | {"NO_PROXY": "localhost,127.0.0.1,::1", "no_proxy": "localhost,127.0.0.1,::1"}
+    )
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def ray_shutdown() -> None:
@@ -116,11 +154,16 @@ def _run_ray(
     ray_init(workers)
     import ray
 
-    remote = ray.remote(num_cpus=1)(fn)
-    refs = [remote.remote(t) for t in tasks]
+    remote = ray.remote(num_cpus=1)(_apply)
+    refs = [remote.remote(fn, t) for t in tasks]
     results: list[R] = []
     for i, ref in enumerate(refs):
         results.append(ray.get(ref))
         if on_done is not None:
             on_done(i + 1, len(refs))
     return results
+
+
+def _apply(fn: Callable[[T], R], task: T) -> R:
+    """What a Ray worker runs: ``fn`` travels by reference (any importable function)."""
+    return fn(task)

@@ -142,15 +142,11 @@ def rebuild_all(
     return [rows[p] for p in sorted(rows)]
 
 
+def _rebuild_task(task: tuple[Path, Path | None, ReconOptions, float]) -> BatchRow:
+    return rebuild_one(*task)
+
+
 def _run_ray(todo: list[Path], out_dir: Path | None, options: ReconOptions, tau_m: float) -> list[BatchRow]:
-    try:
-        import ray  # optional scale-out engine
-    except ImportError:
-        raise ReconstructionError(
-            "--engine ray needs Ray, which is not installed: pip install 'ray>=2.9' (or use --engine process)"
-        ) from None
-    if not ray.is_initialized():
-        ray.init(ignore_reinit_error=True, log_to_driver=False)
-    remote = ray.remote(num_cpus=max(1, options.num_threads))(rebuild_one)
-    refs = [remote.remote(rec, out_dir, options, tau_m) for rec in todo]
-    return list(ray.get(refs))
+    from dmarl.parallel import run_tasks
+
+    return run_tasks(_rebuild_task, [(rec, out_dir, options, tau_m) for rec in todo], "ray", len(todo) or 1)

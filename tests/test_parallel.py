@@ -1,0 +1,41 @@
+"""Engines: the same results in this process, in worker processes and on a local Ray instance."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import pytest
+
+from dmarl.config import preset
+from dmarl.errors import ConfigError
+from dmarl.learning.evaluate import evaluate
+from dmarl.parallel import check_engine, ray_shutdown, run_tasks
+
+
+@pytest.fixture(scope="module")
+def ray_instance() -> Iterator[None]:
+    yield
+    ray_shutdown()
+
+
+def test_run_tasks_keeps_the_order_on_every_engine(ray_instance: None) -> None:
+    want = [math.factorial(i) for i in range(7)]  # a function every worker can import
+    done: list[tuple[int, int]] = []
+    assert run_tasks(math.factorial, list(range(7)), "process", 1, lambda d, n: done.append((d, n))) == want
+    assert done[-1] == (7, 7)
+    assert run_tasks(math.factorial, list(range(7)), "process", 2) == want
+    assert run_tasks(math.factorial, list(range(7)), "ray", 2) == want
+
+
+def test_evaluation_is_the_same_on_ray_as_in_this_process(ray_instance: None) -> None:
+    cfg = preset("tiny")
+    here = evaluate(cfg, "random", None, 3, seed=4).to_dict()
+    on_ray = evaluate(cfg, "random", None, 3, seed=4, engine="ray", workers=2).to_dict()
+    assert here == on_ray
+
+
+@pytest.mark.parametrize(("engine", "workers"), [("spark", 1), ("process", 0)])
+def test_bad_engines_are_refused(engine: str, workers: int) -> None:
+    with pytest.raises(ConfigError):
+        check_engine(engine, workers)
