@@ -30,7 +30,7 @@ import multiprocessing
 import os
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from typing import Literal, TypeVar
+from typing import Any, Literal, TypeVar
 
 from dmarl.errors import ConfigError
 
@@ -154,7 +154,7 @@ def _run_ray(
     ray_init(workers)
     import ray
 
-    remote = ray.remote(num_cpus=1)(_apply)
+    remote: Any = ray.remote(num_cpus=1)(_apply)
     refs = [remote.remote(fn, t) for t in tasks]
     results: list[R] = []
     for i, ref in enumerate(refs):
