@@ -291,3 +291,25 @@ def test_a_flight_inside_a_recording_is_recorded_and_verifies(
     assert res.exit_code == 0, res.output
     report = json.loads(res.output)["verify"]
     assert report["ok"] and report["checked"]["source_pictures"] == report["checked"]["pictures"] > 0
+
+
+def test_every_recording_train_from_log_writes_verifies(recordings: dict[str, Path], tmp_path: Path) -> None:
+    """--record keeps the rollouts flown inside the recordings and in the simulator; every one
+    passes `dmarl replay --verify` (pictures checked against the source recording or re-rendered)."""
+    rec_dir = tmp_path / "rec"
+    args = ["train-from-log", str(recordings["sweep"]), "--updates", "1", "--replay-rollouts", "1"]
+    res = CliRunner().invoke(
+        app(),
+        [*args, "--fresh-rollouts", "1", "--record", str(rec_dir), "--out", str(tmp_path / "o.safetensors")],
+    )
+    assert res.exit_code == 0, res.output
+    paths = sorted(rec_dir.glob("*.mcap"))
+    assert len(paths) == 2
+    kinds = set()
+    for path in paths:
+        kinds.add(open_recording(path).metadata["links"])
+        out = CliRunner().invoke(dmarl_app, ["replay", str(path), "--verify", "--json"])
+        assert out.exit_code == 0, out.output
+        report = json.loads(out.output)["verify"]
+        assert report["ok"] and report["checked"]["renders"] + report["checked"]["source_pictures"] > 0
+    assert kinds == {"replay,replay", "sim,sim"}
