@@ -79,12 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(out, indent=1))
     else:
-        print(
-            f"{args.preset}, {args.episodes} episodes of {name}, {os.cpu_count()} CPUs; median of {args.repeats}"
-        )
-        print(
-            f"{'engine':8s} {'workers':>7s} {'seconds':>8s} {'episodes/s':>11s} {'speed-up':>9s}  same results"
-        )
+        cpus, n = os.cpu_count(), args.episodes
+        print(f"{args.preset}, {n} episodes of {name}, {cpus} CPUs; median of {args.repeats}")
+        head = ("engine", "workers", "seconds", "episodes/s", "speed-up")
+        print(f"{head[0]:8s} {head[1]:>7s} {head[2]:>8s} {head[3]:>11s} {head[4]:>9s}  same results")
         for r in rows:
             print(
                 f"{r['engine']:8s} {r['workers']:7d} {r['seconds']:8.2f} {r['episodes_per_s']:11.1f} "
