@@ -21,7 +21,7 @@ from dmarl.errors import CheckpointError
 from dmarl.learning import checkpoint as ck
 from dmarl.learning.policies import NetworkPolicy, default_checkpoint_path, load_policy
 from dmarl.learning.reinforce import ReinforceConfig
-from dmarl.learning.simtrain import LivePolicy, SimTrainConfig, train_in_sim
+from dmarl.learning.simtrain import SimTrainConfig, train_in_sim
 from dmarl.learning.weights import read_weights
 from dmarl.log import events as ev
 from dmarl.log.mcap_io import RecordingWriter, open_recording
@@ -131,24 +131,17 @@ def test_verify_reproduces_either_forward_pass_and_catches_a_changed_probability
 
 
 def test_training_recordings_flown_by_torch_verify(tmp_path: Path) -> None:
-    from contextlib import contextmanager
-
     cfg = preset("tiny")
     paths: list[Path] = []
 
-    @contextmanager
-    def sink(u: int, cfg_u, policy: LivePolicy):  # type: ignore[no-untyped-def]
-        paths.append(tmp_path / f"u{u}.mcap")
-        data = policy.checkpoint
-        assert data is not None
-        with RecordingWriter(
-            paths[-1], recording_metadata(cfg_u, policy), [("policy.safetensors", "x", data)]
-        ) as w:
-            yield w
+    def record(update: int, index: int) -> str:
+        paths.append(tmp_path / f"u{update}_{index}.mcap")
+        return str(paths[-1])
 
     tc = SimTrainConfig(updates=2, reinforce=ReinforceConfig(lr=0.05, batch_episodes=2), seed=3)
-    train_in_sim(cfg, tc, sink_factory=sink)
-    for p in paths:  # probabilities only: the rollouts' scene seed is not the recorded mission seed
-        res = replay(open_recording(p), verify=True, rerender=False)
+    train_in_sim(cfg, tc, record=record)
+    assert paths
+    for p in paths:
+        res = replay(open_recording(p), verify=True)
         assert res.verify is not None and res.verify.ok, res.verify.first
         assert res.verify.checked["probabilities"] > 0

@@ -232,12 +232,9 @@ def test_all_runs_on_a_local_ray_instance(
     for name in ("a", "b"):
         summary = json.loads((tmp_path / f"{name}.recon.json").read_text())
         assert summary["registered"] == 12 and summary["points"] == s["points"]
-    from dmarl import cluster
+    from dmarl.parallel import ray_shutdown
 
-    assert cluster.available()
-    import ray  # the session was the command's own: it is shut down again
-
-    assert not ray.is_initialized()
+    ray_shutdown()
 
 
 def test_featureless_scene_gives_a_clear_error(tmp_path: Path) -> None:

@@ -8,8 +8,8 @@ each next to its baseline, and the novelty check against cv2.BFMatcher.
   with and without recording alternate (medians), and the time spent inside the recorder
   is summed.
 - ``warm_steps_per_s``: the simulator steps inside ``train_in_sim`` (time spent in its
-  rollouts, after a one-update warm-up), next to the same rollouts with every picture
-  scanned instead of looked up in the views' match tables; the rewards must be the same.
+  rollouts, after the same run once), next to the same rollouts with every picture scanned
+  instead of looked up in the views' match tables; the rewards must be the same.
 - ``cold_fly_s``: `dmarl fly` as a new process, second run of the same mission (median of
   --repeats), next to a run with the view store off (``DMARL_CACHE=off``: every picture
   rendered and described, as before the store). The same for `dmarl evaluate --episodes 50`
@@ -79,13 +79,19 @@ def fly_once(preset_name: str, record: bool, episodes: int, tmp: Path, i: int) -
 
 
 def warm_training(preset_name: str, updates: int, lookup: bool) -> tuple[float, int, list[float]]:
-    """(seconds inside the rollouts, drone-steps, return curve) of ``updates`` updates after a
-    one-update warm-up; ``lookup`` False scans every picture instead of the match tables."""
+    """(seconds inside the rollouts, drone-steps, return curve) of ``updates`` updates, after
+    the same run once (every view and match table then in memory, as in a long training);
+    ``lookup`` False scans every picture instead of the match tables."""
+    import dataclasses
+
     import dmarl.learning.simtrain as st
+    from dmarl.learning import rollouts
 
     cfg = preset(preset_name)
-    env = MissionEnv(cfg)
-    views = env.links[cfg.agents[0]].views  # type: ignore[attr-defined]
+    pinned = cfg.replace(scene=dataclasses.replace(cfg.scene, seed=cfg.scene_seed))
+    rollouts._ENVS.clear()
+    env = rollouts.environment(rollouts.SIM, pinned)  # the environment the rollouts will use
+    views = env.links[cfg.agents[0]].views
     for d in cfg.drones:  # every view rendered and described: the store's state on a second run
         for r in range(cfg.grid.rows):
             for c in range(cfg.grid.cols):
@@ -95,7 +101,7 @@ def warm_training(preset_name: str, updates: int, lookup: bool) -> tuple[float, 
     if not lookup:
         env.views, env._indexed = None, set()
     spent = [0.0, 0]
-    inner = st.fly_rollouts
+    inner = st.fly_update
 
     def timed(*a, **k):  # type: ignore[no-untyped-def]
         t = time.perf_counter()
@@ -104,13 +110,14 @@ def warm_training(preset_name: str, updates: int, lookup: bool) -> tuple[float, 
         spent[1] += sum(sum(e.lengths.values()) for e in eps)
         return eps
 
-    st.fly_rollouts = timed  # type: ignore[assignment]
+    st.fly_update = timed  # type: ignore[assignment]
     try:
-        st.train_in_sim(cfg, st.SimTrainConfig(updates=1), env=env)
+        st.train_in_sim(cfg, st.SimTrainConfig(updates=updates))  # the same run once: tables ready
         spent[:] = [0.0, 0]
-        result = st.train_in_sim(cfg, st.SimTrainConfig(updates=updates), env=env)
+        result = st.train_in_sim(cfg, st.SimTrainConfig(updates=updates))
     finally:
-        st.fly_rollouts = inner  # type: ignore[assignment]
+        st.fly_update = inner  # type: ignore[assignment]
+        rollouts._ENVS.clear()
     return float(spent[0]), int(spent[1]), list(result.curves.return_mean)
 
 

@@ -5,8 +5,7 @@ modification time, or failing that the same SHA-256: a copied or touched file is
 rebuilt) and the same options, and its PLY and COLMAP project exist. Models run in worker
 processes (``concurrent.futures`` with the ``spawn`` start method; COLMAP's threads are split
 between them), or on a Ray cluster with ``engine="ray"`` when Ray is installed (the
-optional scale-out engine of DESIGN.md 9, through :mod:`dmarl.cluster`: a local instance, or
-the cluster ``RAY_ADDRESS`` names). Imports: dmarl.recon, dmarl.errors, dmarl.cluster (lazily).
+optional scale-out engine of DESIGN.md 9). Imports: dmarl.recon, dmarl.errors (ray lazily).
 """
 
 from __future__ import annotations
@@ -143,13 +142,11 @@ def rebuild_all(
     return [rows[p] for p in sorted(rows)]
 
 
-def _run_ray(todo: list[Path], out_dir: Path | None, options: ReconOptions, tau_m: float) -> list[BatchRow]:
-    """Every model a Ray task of ``options.num_threads`` CPUs (dmarl.cluster: a local
-    instance, or the cluster ``RAY_ADDRESS`` names)."""
-    from dmarl import cluster
+def _rebuild_task(task: tuple[Path, Path | None, ReconOptions, float]) -> BatchRow:
+    return rebuild_one(*task)
 
-    if not todo:
-        return []
-    with cluster.ray_session(num_cpus=os.cpu_count() or 1):
-        calls = [(rec, out_dir, options, tau_m) for rec in todo]
-        return cluster.run_tasks(rebuild_one, calls, num_cpus=max(1, options.num_threads))
+
+def _run_ray(todo: list[Path], out_dir: Path | None, options: ReconOptions, tau_m: float) -> list[BatchRow]:
+    from dmarl.parallel import run_tasks
+
+    return run_tasks(_rebuild_task, [(rec, out_dir, options, tau_m) for rec in todo], "ray", len(todo) or 1)

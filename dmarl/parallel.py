@@ -1,0 +1,169 @@
+"""Parallel engines: run one top-level function over a list of tasks, in order, in this
+process, in local worker processes, or on Ray (DESIGN.md 9).
+
+``run_tasks(fn, tasks, engine, workers)`` returns ``[fn(t) for t in tasks]`` whichever
+engine runs them, so a caller's results never depend on the engine or the worker count (as
+long as ``fn`` is a pure function of its task, which is how rollouts and rebuilds are
+written: every task carries its own seed). ``fn`` and the tasks must be picklable; ``fn``
+may keep per-process caches in module globals (a worker process, local or Ray's, runs many
+tasks).
+
+- ``process`` with ``workers == 1``: in this process (the default everywhere).
+- ``process`` with ``workers > 1``: a ``ProcessPoolExecutor`` with the ``spawn`` start
+  method (no fork of torch or faiss state).
+- ``ray``: Ray tasks. ``ray.init`` joins the cluster named by ``RAY_ADDRESS`` when it is
+  set (``RAY_ADDRESS=auto`` for the cluster this machine belongs to, or ``ray://HOST:10001``),
+  else starts a local instance with ``workers`` CPUs, without the dashboard, that never
+  leaves loopback: every Ray process binds 127.0.0.1, usage statistics are off, and Ray's
+  cloud-metadata probe (which it makes even then) meets a closed loopback port (checked
+  with ``strace -f -e connect``: only 127.0.0.1 is ever connected to). Ray is an
+  optional extra (``pip install 'dmarl[ray]'``); without it ``--engine ray`` is refused in one
+  line.
+
+Imports: stdlib, dmarl.errors; ray lazily (the only module that imports it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any, Literal, TypeVar
+
+from dmarl.errors import ConfigError
+
+Engine = Literal["process", "ray"]
+LOCAL_IP = "127.0.0.1"
+"""A local Ray instance listens on loopback only (it would otherwise bind the host's address)."""
+ENGINES: tuple[str, ...] = ("process", "ray")
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def check_engine(engine: str, workers: int) -> Engine:
+    """Validate ``--engine`` / ``--workers``; the engine, typed."""
+    if engine not in ENGINES:
+        raise ConfigError(f"unknown engine {engine!r}: expected one of {', '.join(ENGINES)}")
+    if workers < 1:
+        raise ConfigError(f"bad value for workers: {workers}; expected an integer >= 1")
+    return engine  # type: ignore[return-value]  # checked just above
+
+
+def run_tasks(
+    fn: Callable[[T], R],
+    tasks: Sequence[T],
+    engine: Engine = "process",
+    workers: int = 1,
+    on_done: Callable[[int, int], None] | None = None,
+) -> list[R]:
+    """``[fn(t) for t in tasks]``, computed by ``engine`` with ``workers`` workers."""
+    check_engine(engine, workers)
+    n = len(tasks)
+    if engine == "ray":
+        return _run_ray(fn, tasks, workers, on_done)
+    if workers == 1 or n <= 1:
+        out = []
+        for i, t in enumerate(tasks):
+            out.append(fn(t))
+            if on_done is not None:
+                on_done(i + 1, n)
+        return out
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, n), mp_context=ctx) as pool:
+        futures = [pool.submit(fn, t) for t in tasks]
+        results = []
+        for i, f in enumerate(futures):
+            results.append(f.result())
+            if on_done is not None:
+                on_done(i + 1, n)
+    return results
+
+
+def ray_init(workers: int) -> None:
+    """Join the cluster of ``RAY_ADDRESS``, or start a local instance with ``workers`` CPUs."""
+    if not os.environ.get("RAY_ADDRESS"):
+        # A local instance: Ray would otherwise look up the host's network address (a UDP
+        # "connection" to a public resolver) and bind its agents there; this keeps every
+        # socket on loopback. It must be set before ray is imported (its constants read it).
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    # No usage statistics: collecting them probes cloud metadata addresses (169.254.169.254).
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray  # optional scale-out engine
+    except ImportError:
+        raise ConfigError(
+            "--engine ray needs Ray, which is not installed: pip install 'dmarl[ray]' "
+            "(or use --engine process)"
+        ) from None
+    if ray.is_initialized():
+        return
+    address = os.environ.get("RAY_ADDRESS")
+    if address:
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+        return
+    with _loopback_only():
+        ray.init(
+            num_cpus=workers,
+            include_dashboard=False,
+            ignore_reinit_error=True,
+            log_to_driver=False,
+            configure_logging=False,
+            _node_ip_address=LOCAL_IP,
+        )
+
+
+@contextlib.contextmanager
+def _loopback_only() -> Iterator[None]:
+    """While a local Ray instance starts (its processes copy this environment): its usage
+    reporter asks cloud metadata services (169.254.169.254, metadata.google.internal) over
+    HTTP whether usage statistics are on or off; pointing HTTP at a closed loopback port
+    (loopback itself exempt) keeps every connection on this machine."""
+    keys = ("HTTP_PROXY", "HTTPS_PROXY", "http_proxy", "https_proxy", "NO_PROXY", "no_proxy")
+    saved = {k: os.environ.get(k) for k in keys}
+    closed = f"http://{LOCAL_IP}:9"
+    os.environ.update(
+        {k: closed for k in keys[:4]}
+        | {"NO_PROXY": "localhost,127.0.0.1,::1", "no_proxy": "localhost,127.0.0.1,::1"}
+    )
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def ray_shutdown() -> None:
+    """Stop the local Ray instance this process started (no-op without Ray or a cluster)."""
+    try:
+        import ray
+    except ImportError:
+        return
+    if ray.is_initialized():
+        ray.shutdown()
+
+
+def _run_ray(
+    fn: Callable[[T], R], tasks: Sequence[T], workers: int, on_done: Callable[[int, int], None] | None
+) -> list[R]:
+    ray_init(workers)
+    import ray
+
+    remote: Any = ray.remote(num_cpus=1)(_apply)
+    refs = [remote.remote(fn, t) for t in tasks]
+    results: list[R] = []
+    for i, ref in enumerate(refs):
+        results.append(ray.get(ref))
+        if on_done is not None:
+            on_done(i + 1, len(refs))
+    return results
+
+
+def _apply(fn: Callable[[T], R], task: T) -> R:
+    """What a Ray worker runs: ``fn`` travels by reference (any importable function)."""
+    return fn(task)
