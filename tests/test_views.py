@@ -222,25 +222,19 @@ def test_tables_survive_the_view_store_across_processes(tmp_path: Path) -> None:
     a = ViewCache(cfg, store=ViewStore(tmp_path)).novelty_index(t)
     run([s.descriptors for s in shots], order, t, {}, a)
     a.flush()
+
+    def fly_with_store_keys(index: ViewIndex) -> None:  # as a mission registers its views
+        db, ref = DescriptorDatabase(t, views=index), Reference(t)
+        for v in order:
+            assert v is not None
+            vid = index.register(shots[v].key, shots[v].descriptors)
+            got = db.check_and_add(shots[v].descriptors, vid)
+            assert np.array_equal(got, ref.check_and_add(shots[v].descriptors))
+
     b = ViewCache(cfg, store=ViewStore(tmp_path)).novelty_index(t)
-    # register under the store keys this time, as a mission does
-    db = DescriptorDatabase(t, views=b)
-    ref = Reference(t)
-    for v in order:
-        assert v is not None
-        vid = b.register(shots[v].key, shots[v].descriptors)
-        assert np.array_equal(
-            db.check_and_add(shots[v].descriptors, vid), ref.check_and_add(shots[v].descriptors)
-        )
+    fly_with_store_keys(b)
     assert b.computed > 0  # the first index used other keys
     b.flush()
     c = ViewCache(cfg, store=ViewStore(tmp_path)).novelty_index(t)
-    db = DescriptorDatabase(t, views=c)
-    ref = Reference(t)
-    for v in order:
-        assert v is not None
-        vid = c.register(shots[v].key, shots[v].descriptors)
-        assert np.array_equal(
-            db.check_and_add(shots[v].descriptors, vid), ref.check_and_add(shots[v].descriptors)
-        )
+    fly_with_store_keys(c)
     assert c.computed == 0

@@ -64,8 +64,11 @@ def wait_idle(limit: float = 0.15, max_wait_s: float = 30.0) -> None:
         time.sleep(1.0)
 
 
+MAX_WAIT_S = [30.0]
+
+
 def best_ms(f: Callable[[], object], reps: int) -> float:
-    wait_idle()
+    wait_idle(max_wait_s=MAX_WAIT_S[0])
     f()
     b = float("inf")
     for _ in range(reps):
@@ -239,7 +242,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--presets", nargs="*", default=["paper-boxes", "house"], help="known-view missions")
     ap.add_argument("--json", action="store_true", help="print every figure as JSON at the end")
+    ap.add_argument("--max-wait", type=float, default=30.0, help="seconds to wait for idle CPUs per timing")
     args = ap.parse_args()
+    MAX_WAIT_S[0] = args.max_wait
     rng = np.random.default_rng(args.seed)
     results: dict[str, Any] = {"load_average": os.getloadavg(), "tables": [], "known_views": []}
     for name in args.presets:

@@ -131,11 +131,11 @@ BASELINE = ReconOptions(
 """The known-pose rebuild as it was: COLMAP's SIFT, every pair, RANSAC, densifier stride 3."""
 
 CHOICES: tuple[tuple[str, dict[str, Any]], ...] = (
-    ("default (opencv SIFT 0.03, overlap pairs, verified by poses, stride 4)", {}),
+    ("default (opencv SIFT 0.03, overlap pairs of 6 partners, verified by poses, stride 4)", {}),
     ("sift_contrast 0.02", {"sift_contrast": 0.02}),
     ("sift_contrast 0.04", {"sift_contrast": 0.04}),
     ("max_features 2500", {"max_features": 2500}),
-    ("overlap_neighbors 6", {"overlap_neighbors": 6}),
+    ("overlap_neighbors 8", {"overlap_neighbors": 8}),
     ("pairs exhaustive", {"pairs": "exhaustive"}),
     ("verify ransac", {"verify": "ransac"}),
     ("densify_stride 3", {"densify_stride": 3}),

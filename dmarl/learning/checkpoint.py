@@ -14,13 +14,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from dmarl.errors import CheckpointError
 from dmarl.learning.network import PolicyNetwork
-from dmarl.learning.weights import FORMAT_VERSION, check_grid, parse_metadata
+from dmarl.learning.weights import FORMAT_VERSION, check_grid, load_checked
 
 
 @dataclass(frozen=True)
@@ -73,13 +72,7 @@ def save(
 
 
 def from_bytes(data: bytes, source: str = "checkpoint") -> Checkpoint:
-    try:
-        tensors = st_load(data)
-    except (SafetensorError, ValueError, RuntimeError) as e:
-        raise CheckpointError(
-            f"{source} is not a dmarl policy checkpoint (not a safetensors file: {e})"
-        ) from None
-    meta = parse_metadata(data, source)
+    tensors, meta = load_checked(st_load, data, source)
     net = PolicyNetwork(meta.obs_dim, meta.hidden)
     try:
         net.load_state_dict(tensors, strict=True)

@@ -8,7 +8,7 @@ float64 numpy. Flying a checkpoint this way needs no torch import (about 1 s of 
 any CPU, well inside the 1e-9 that ``replay --verify`` allows. The float32 torch forward
 pass of the same weights (training, ``--policy untrained``) differs from it in the last
 float32 bits; verify therefore recomputes a recording's probabilities with whichever of
-the two reproduces them (docs/learning.md).
+the two reproduces them.
 
 ``parse_metadata`` is the one reader of a checkpoint's metadata (the torch loader uses it
 too). Imports: numpy, safetensors.numpy, dmarl.core, dmarl.errors.
@@ -17,6 +17,7 @@ too). Imports: numpy, safetensors.numpy, dmarl.core, dmarl.errors.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -92,15 +93,23 @@ class Weights:
         return p
 
 
-def read_weights(data: bytes, source: str = "checkpoint") -> Weights:
-    """The weights of a dmarl checkpoint (CheckpointError when it is not one)."""
+def load_checked(
+    load: Callable[[bytes], dict[str, Any]], data: bytes, source: str
+) -> tuple[dict[str, Any], CheckpointMeta]:
+    """(tensors, metadata) of a checkpoint through a safetensors loader (numpy or torch);
+    CheckpointError when the bytes are not a dmarl checkpoint."""
     try:
-        tensors = st_load(data)
+        tensors = load(data)
     except (SafetensorError, ValueError, RuntimeError) as e:
         raise CheckpointError(
             f"{source} is not a dmarl policy checkpoint (not a safetensors file: {e})"
         ) from None
-    meta = parse_metadata(data, source)
+    return tensors, parse_metadata(data, source)
+
+
+def read_weights(data: bytes, source: str = "checkpoint") -> Weights:
+    """The weights of a dmarl checkpoint (CheckpointError when it is not one)."""
+    tensors, meta = load_checked(st_load, data, source)
     widths = [meta.obs_dim, *meta.hidden, -1]
     layers: list[tuple[F64, F64]] = []
     for k in range(len(meta.hidden) + 1):

@@ -22,8 +22,9 @@ Imports: numpy, pycolmap, dmarl.errors, dmarl.recon.data.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -200,16 +201,26 @@ def match_unverified(
         pycolmap.match_image_pairs(
             database, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
         )
+    return {
+        pair: np.asarray(m, dtype=np.int64).reshape(-1, 2)
+        for pair, m in _by_pair(database, lambda db: db.read_all_matches())
+    }
+
+
+def _by_pair(
+    database: Path, read: Callable[[Any], tuple[list[int], list[Any]]]
+) -> list[tuple[tuple[str, str], Any]]:
+    """What ``read`` gives per image pair of the database, keyed by the pictures' names."""
     db = pycolmap.Database.open(database)
     try:
         names = {im.image_id: im.name for im in db.read_all_images()}
-        ids, found = db.read_all_matches()
+        ids, values = read(db)
     finally:
         db.close()
-    out: dict[tuple[str, str], npt.NDArray[np.int64]] = {}
-    for pid, m in zip(ids, found, strict=True):
+    out = []
+    for pid, value in zip(ids, values, strict=True):
         a, b = pycolmap.pair_id_to_image_pair(pid)
-        out[(names[a], names[b])] = np.asarray(m, dtype=np.int64).reshape(-1, 2)
+        out.append(((names[a], names[b]), value))
     return out
 
 
@@ -258,18 +269,11 @@ def verified_pairs(database: Path) -> int:
 
 def matched_graph(database: Path) -> list[tuple[str, str, int]]:
     """Verified pairs as ``(name_a, name_b, inliers)``."""
-    db = pycolmap.Database.open(database)
-    try:
-        names = {im.image_id: im.name for im in db.read_all_images()}
-        ids, geoms = db.read_two_view_geometries()
-    finally:
-        db.close()
     out = []
-    for pid, g in zip(ids, geoms, strict=True):
+    for (a, b), g in _by_pair(database, lambda db: db.read_two_view_geometries()):
         n = len(g.inlier_matches)
         if n >= MIN_INLIERS:
-            a, b = pycolmap.pair_id_to_image_pair(pid)
-            out.append((names[a], names[b], n))
+            out.append((a, b, n))
     return out
 
 

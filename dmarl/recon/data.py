@@ -109,8 +109,9 @@ class ReconOptions:
     """Overlap pairing: pair two pictures when at least this share of either's view (at
     its expected viewing distance) lies in the other's, seen from directions at most
     ``overlap_max_angle_deg`` apart; each picture keeps its ``overlap_neighbors`` best."""
-    overlap_neighbors: int = 8
-    """Overlap pairing: partners each picture keeps at most (pairs grow linearly)."""
+    overlap_neighbors: int = 6
+    """Overlap pairing: partners each picture keeps at most (pairs grow linearly; 6 measured
+    against 8 on paper-boxes: the same F-score at 2 cm, 15 % less CPU)."""
     overlap_max_angle_deg: float = 40.0
     """Overlap pairing: surface seen from directions further apart than this does not count
     (SIFT matches little across larger viewpoint changes)."""
