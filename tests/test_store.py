@@ -4,6 +4,7 @@ goldens and verification come out byte for byte the same with the store on, warm
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -236,3 +237,39 @@ def test_recordings_goldens_and_verification_are_the_same_with_the_store_cold_wa
 
 def _forbidden(*args: object, **kwargs: object) -> None:
     raise AssertionError("rendered or extracted although the view store holds the view")
+
+
+def _dmarl(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "dmarl", *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **env},
+        timeout=300,
+    )
+
+
+def test_cache_commands_and_bad_settings_from_the_command_line(tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    env = {"DMARL_CACHE_DIR": str(store)}
+    fly = _dmarl(
+        env, "fly", "--preset", "tiny", "--policy", "sweep", "--out", str(tmp_path / "a.mcap"), "--json"
+    )
+    assert fly.returncode == 0, fly.stderr
+    info = json.loads(_dmarl(env, "cache", "info", "--verify", "--json").stdout)
+    assert info["root"] == str(store) and info["enabled"] and info["corrupt"] == 0
+    assert set(info["entries"]) == {"view", "shot", "blocks"} and info["total_bytes"] > 0
+    cleared = _dmarl(env, "cache", "clear")
+    assert cleared.returncode == 0 and f"removed {info['total_entries']} entries" in cleared.stdout
+    assert json.loads(_dmarl(env, "cache", "info", "--json").stdout)["total_entries"] == 0
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    for bad, says in (
+        ({"DMARL_CACHE_DIR": str(blocker / "store")}, "unusable"),
+        ({"DMARL_CACHE": "sometimes"}, "expected on or off"),
+        ({"DMARL_CACHE_MAX_MB": "-3"}, "DMARL_CACHE_MAX_MB"),
+    ):
+        r = _dmarl({**env, **bad}, "fly", "--preset", "tiny", "--out", str(tmp_path / "b.mcap"))
+        lines = [line for line in r.stderr.splitlines() if line.strip()]
+        assert r.returncode == 1 and len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+        assert says in lines[0]

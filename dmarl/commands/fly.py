@@ -108,6 +108,10 @@ def fly(
     path = out if out is not None else default_recording_path(cfg.preset)
     if path.exists():
         raise ConfigError(f"{path} already exists: choose another --out (recordings are never overwritten)")
+    if env is None:  # links and view store first: a refused setting leaves no empty recording
+        from dmarl.env import MissionEnv
+
+        env = MissionEnv(cfg)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {**recording_metadata(cfg, pol), **extra_meta}
     attachments = (
