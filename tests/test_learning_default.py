@@ -46,3 +46,21 @@ def test_updates_to_reach_is_one_based_and_none_when_never() -> None:
     assert updates_to_reach([0.0, 1.0], 7.5) is None
     assert updates_to_reach([0.0, 10.0, 10.0], 7.5, window=2) == 3
     assert not math.isnan(smooth([1.0], 5)[0])
+
+
+def test_the_patchy_policy_ships_and_finds_more_than_the_sweep() -> None:
+    """Where cells differ in value, the shipped learned policy spends its picture budget
+    better than the sweep (the full figures: tools/bench_learning.py, docs/learning.md)."""
+    from dmarl.learning.evaluate import evaluate
+    from dmarl.learning.policies import policy_spec
+
+    cfg = preset("patchy")
+    path = default_checkpoint_path(3, 3, "patchy")
+    assert path is not None and path.name == "policy_patchy.safetensors"
+    name, data = policy_spec("default", cfg)
+    assert name == "default:policy_patchy.safetensors" and data is not None
+    learned = evaluate(cfg, name, data, 3, seed=1000)
+    sweep = evaluate(cfg, "sweep", None, 3, seed=1000)
+    assert learned.pictures.mean == sweep.pictures.mean == 10.0  # the same budget
+    assert learned.new_features.mean > 1.15 * sweep.new_features.mean
+    assert load_policy("default", preset("paper-boxes")).name == "default:policy_3x3.safetensors"

@@ -53,17 +53,22 @@ class Recipe:
     """Simulator updates after pretraining."""
     file: str
     """Name of the shipped checkpoint."""
+    sim_lr: float
+    """Learning rate of the simulator stage. The grid-size policies keep 1e-3: they must
+    still cover from any start cell (a mission config may move the start), and 20 updates
+    at 1e-2 from the preset's one start cell took the paper-boxes policy's share of clean
+    full coverage from random starts from 99.9% to 26% (measured). The patchy policy learns
+    its object from its start cell at 1e-2."""
 
 
 RECIPES: dict[str, Recipe] = {
-    "paper-boxes": Recipe(pretrain_episodes=20_000, sim_updates=20, file="policy_3x3.safetensors"),
-    "patchy": Recipe(pretrain_episodes=20_000, sim_updates=40, file="policy_patchy.safetensors"),
-    "tiny": Recipe(pretrain_episodes=10_000, sim_updates=20, file="policy_2x3.safetensors"),
-    "house": Recipe(pretrain_episodes=30_000, sim_updates=5, file="policy_5x5.safetensors"),
+    "paper-boxes": Recipe(20_000, 20, "policy_3x3.safetensors", 1e-3),
+    "patchy": Recipe(20_000, 40, "policy_patchy.safetensors", 1e-2),
+    "tiny": Recipe(10_000, 20, "policy_2x3.safetensors", 1e-3),
+    "house": Recipe(30_000, 5, "policy_5x5.safetensors", 1e-3),
 }
 
 PRETRAIN_RL = ReinforceConfig(lr=1e-2, gamma=0.95, batch_episodes=100, baseline="mean")
-SIM_RL = ReinforceConfig(lr=1e-2, gamma=0.95, batch_episodes=16, baseline="mean")
 
 
 def log(msg: str) -> None:
@@ -146,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         }
         curves: dict[str, Any] = {}
         if updates > 0:
-            tc = SimTrainConfig(updates=updates, reinforce=SIM_RL, seed=args.seed)
+            rl = ReinforceConfig(lr=recipe.sim_lr, gamma=0.95, batch_episodes=16, baseline="mean")
+            tc = SimTrainConfig(updates=updates, reinforce=rl, seed=args.seed)
             train_config["simulator"] = tc.to_dict()
             t0 = time.perf_counter()
             res = train_in_sim(cfg, tc, net, train_config=train_config)
