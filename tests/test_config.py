@@ -122,3 +122,9 @@ def test_scene_seed_defaults_to_the_mission_seed() -> None:
     assert cfg.scene_seed == 7
     pinned = cfg.replace(scene=dataclasses.replace(cfg.scene, seed=3))
     assert pinned.scene_seed == 3 and c.from_dict(c.to_dict(pinned)) == pinned
+
+
+def test_the_survey_example_is_patchy_without_a_picture_budget() -> None:
+    cfg = c.load_toml(Path(__file__).resolve().parent.parent / "docs" / "examples" / "survey.toml")
+    assert cfg.preset == "patchy" and cfg.episode.max_pictures == 0
+    assert cfg.replace(episode=c.preset("patchy").episode) == c.preset("patchy")

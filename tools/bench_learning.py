@@ -136,9 +136,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--plot", type=Path, default=None)
+    ap.add_argument("--replot", type=Path, default=None, help="only draw --plot from a saved --json output")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     cfg = preset(args.preset)
+    if args.replot is not None and args.plot is not None:
+        plot(json.loads(args.replot.read_text()), cfg, args.plot)
+        return 0
     work = Path(tempfile.mkdtemp(prefix="bench_learning_"))
     t0 = time.perf_counter()
     rec = survey(cfg, work / "survey.mcap")
@@ -204,9 +208,19 @@ def plot(result: dict[str, Any], cfg: MissionConfig, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    styles = [("o", "-"), ("s", "-"), ("^", "-"), ("D", "--"), ("v", ":")]  # identical policies stay visible
     for i, (label, row) in enumerate(result["policies"].items()):
         pts = sorted((v["pictures"], v["completeness"]) for v in row["budgets"].values())
-        ax.plot([p for p, _ in pts], [c for _, c in pts], marker="o", color=f"C{i}", label=label)
+        marker, line = styles[i % len(styles)]
+        ax.plot(
+            [p for p, _ in pts],
+            [c for _, c in pts],
+            marker=marker,
+            linestyle=line,
+            color=f"C{i}",
+            label=label,
+            markerfacecolor="none" if line != "-" else None,
+        )
     ax.axvline(cfg.episode.max_pictures * len(cfg.drones), color="grey", linestyle="--", linewidth=1)
     ax.set_xlabel("pictures per mission episode")
     ax.set_ylabel(f"completeness at {result['tau_m'] * 100:.0f} cm (vs a full survey)")
