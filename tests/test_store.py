@@ -273,3 +273,28 @@ def test_cache_commands_and_bad_settings_from_the_command_line(tmp_path: Path) -
         lines = [line for line in r.stderr.splitlines() if line.strip()]
         assert r.returncode == 1 and len(lines) == 1 and lines[0].startswith("error: "), r.stderr
         assert says in lines[0]
+
+
+def test_training_and_evaluation_of_a_stored_scene_render_and_extract_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dmarl.learning import rollouts
+    from dmarl.learning.evaluate import evaluate
+    from dmarl.learning.reinforce import ReinforceConfig
+    from dmarl.learning.simtrain import SimTrainConfig, train_in_sim
+
+    monkeypatch.setenv("DMARL_CACHE_DIR", str(tmp_path / "store"))
+    cfg = preset("tiny")
+    tc = SimTrainConfig(updates=1, reinforce=ReinforceConfig(batch_episodes=4), seed=2)
+
+    def both() -> tuple[list[float], dict[str, object]]:
+        rollouts._ENVS.clear()  # a new process: nothing in memory
+        curves = train_in_sim(cfg, tc).curves.return_mean
+        rollouts._ENVS.clear()
+        return list(curves), evaluate(cfg, "sweep", None, 3, seed=5).to_dict()
+
+    first = both()
+    monkeypatch.setattr(render.Renderer, "render", _forbidden)
+    monkeypatch.setattr(cv, "extract_orb", _forbidden)
+    assert both() == first
+    rollouts._ENVS.clear()
