@@ -135,6 +135,14 @@ def initial_network(
     return ckpt.network, str(path)
 
 
+def set_torch_threads(threads: int) -> None:
+    """``--threads``: torch's intra-op threads, when torch is in use (never imports it)."""
+    import sys
+
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(max(1, threads))
+
+
 def record_paths(record: Path | None, prefix: str) -> Any:
     """--record DIR: every rollout becomes one recording ``DIR/PREFIX_UUUU_EEEE.mcap``."""
     if record is None:

@@ -21,6 +21,7 @@ from dmarl.commands.common import (
     parse_world,
     print_table,
     progress_bar,
+    set_torch_threads,
 )
 
 
@@ -51,14 +52,11 @@ def evaluate_cmd(
 
     eng = check_engine(engine, workers)
     world = parse_world(link)
-    import torch
-
     from dmarl.learning.evaluate import evaluate
-    from dmarl.learning.plots import plot_coverage_heatmaps
     from dmarl.learning.policies import policy_spec
     from dmarl.learning.rollouts import world_config
 
-    torch.set_num_threads(max(1, threads))
+    set_torch_threads(threads)  # only if something imported torch (evaluation flies numpy)
     task = mission_config(preset, config, seed) if world.kind == "sim" or preset or config else None
     cfg = world_config(world, task, seed)
     name, data = policy_spec(policy, cfg, seed)
@@ -66,6 +64,8 @@ def evaluate_cmd(
         report = evaluate(
             cfg, name, data, episodes, seed, world=world, engine=eng, workers=workers, on_episode=advance
         )
+    from dmarl.learning.plots import plot_coverage_heatmaps
+
     if heatmap is None:
         p = Path(policy)
         if p.suffix == ".safetensors" and p.exists():

@@ -126,7 +126,7 @@ def evaluate(
         raise ConfigError(f"bad value for episodes: {episodes}; expected an integer >= 1")
     cfg = cfg.replace(seed=seed)
     seeds = [episode_seed(seed, 0, i) for i in range(episodes)]
-    tasks = make_tasks(cfg, world, policy, checkpoint, seeds)
+    tasks = make_tasks(cfg, world, policy, checkpoint, seeds, forward="numpy")  # no training: no torch
     flown = world_config(world, tasks[0].cfg)
     results = fly_episodes(tasks, engine, workers, on_episode)
     rows, cols = flown.grid.rows, flown.grid.cols

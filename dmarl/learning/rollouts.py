@@ -35,6 +35,7 @@ from dmarl.mission import EpisodeResult, Mission
 from dmarl.parallel import Engine, run_tasks
 
 WorldKind = Literal["sim", "replay"]
+Forward = Literal["torch", "numpy"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,9 @@ class RolloutTask:
     """The network's checkpoint bytes (None for a built-in policy)."""
     record: str = ""
     """Path of a recording to write ('' = none)."""
+    forward: Forward = "torch"
+    """Which forward pass flies a network: 'torch' (float32, what training differentiates:
+    rollouts that train) or 'numpy' (float64, no torch import: evaluation)."""
 
 
 def episode_seed(seed: int, update: int, index: int) -> int:
@@ -135,13 +139,19 @@ def task_policy(task: RolloutTask) -> Policy:
 
     if task.checkpoint is None:
         return load_policy(task.policy, task.cfg)
-    key = hashlib.sha256(task.checkpoint).digest() + task.policy.encode()
+    key = hashlib.sha256(task.checkpoint).digest() + task.policy.encode() + task.forward.encode()
     pol = _POLICIES.get(key)
     if pol is None:
-        from dmarl.learning import checkpoint as ck
         from dmarl.learning.policies import NetworkPolicy
 
-        pol = NetworkPolicy(ck.from_bytes(task.checkpoint, task.policy), task.policy)
+        if task.forward == "numpy":
+            from dmarl.learning.weights import read_weights
+
+            pol = NetworkPolicy(read_weights(task.checkpoint, task.policy), task.policy)
+        else:
+            from dmarl.learning import checkpoint as ck
+
+            pol = NetworkPolicy(ck.from_bytes(task.checkpoint, task.policy), task.policy)
         if len(_POLICIES) >= 4:
             _POLICIES.pop(next(iter(_POLICIES)))
         _POLICIES[key] = pol
@@ -188,11 +198,14 @@ def make_tasks(
     checkpoint: bytes | None,
     seeds: Sequence[int],
     record: Callable[[int], str] | None = None,
+    forward: Forward = "torch",
 ) -> list[RolloutTask]:
     """One task per seed; the scene stays the one of ``cfg`` (``scene.seed`` pinned) while
     every episode gets its own mission seed, so each recording names the scene it was flown in."""
     pinned = cfg.replace(scene=dataclasses.replace(cfg.scene, seed=cfg.scene_seed))
     return [
-        RolloutTask(pinned.replace(seed=s), world, policy_name, checkpoint, record(i) if record else "")
+        RolloutTask(
+            pinned.replace(seed=s), world, policy_name, checkpoint, record(i) if record else "", forward
+        )
         for i, s in enumerate(seeds)
     ]
