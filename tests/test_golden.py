@@ -97,6 +97,29 @@ def test_golden_verifies_and_passes_the_doctor(name: str) -> None:
     assert "no problems found" in doc.output
 
 
+OLD_GOLDEN = GOLDEN_DIR / "v1" / "tiny_sweep_s1.mcap"
+"""tiny_sweep_s1 as written with event schema version 1 (no EpisodeEnd.reason, no data-section CRC)."""
+
+
+def test_a_schema_1_recording_still_opens_verifies_and_passes_the_doctor(tmp_path: Path) -> None:
+    rec = open_recording(OLD_GOLDEN)
+    assert rec.schema_version == 1 and rec.complete
+    ends = [e for e in rec.events() if isinstance(e, ev.EpisodeEnd)]
+    assert [e.reason for e in ends] == [""]  # read as an episode that ran to its end
+    today = [ev.event_to_dict(e) for e in open_recording(golden_path("tiny_sweep_s1")).events()]
+    old = [ev.event_to_dict(e) for e in rec.events()]
+    diff = golden.first_difference(golden.without_versions(today[:1]), golden.without_versions(old[:1]))
+    assert diff == "event 0 (MissionStart): schema_version expected 2, got 1"
+    assert golden.first_difference(today[1:], old[1:]) is None  # the events after it read the same
+    res = runner.invoke(app, ["replay", str(OLD_GOLDEN), "--verify"])
+    assert res.exit_code == 0, res.output
+    assert runner.invoke(app, ["doctor", str(OLD_GOLDEN)]).exit_code == 0
+    fixed = tmp_path / "upgraded.mcap"  # recover rewrites it in today's schema
+    assert runner.invoke(app, ["recover", str(OLD_GOLDEN), "--out", str(fixed)]).exit_code == 0
+    assert open_recording(fixed).schema_version == ev.SCHEMA_VERSION
+    assert runner.invoke(app, ["doctor", str(fixed)]).exit_code == 0
+
+
 def _verify_fails(path: Path) -> dict[str, object]:
     res = runner.invoke(app, ["replay", str(path), "--verify", "--json"])
     assert res.exit_code == 1, res.output

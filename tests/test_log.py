@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -41,6 +42,7 @@ from dmarl.log.events import (
 )
 from dmarl.log.mcap_io import (
     NotDmarlRecording,
+    NothingToRecover,
     NotMcapFile,
     RecordingNotFound,
     RecordingWriter,
@@ -219,10 +221,14 @@ def mission_groups(n_steps: int = 5, drones: tuple[str, ...] = ("drone_0", "dron
             g.append(_grid(t, d, 0, s))
         groups.append(g)
     t_end, k = (n_steps + 1) * 2_000_000_000, len(drones)
-    groups.append([
-        EpisodeEnd(t_end, 0, drones, (1.5,) * k, (n_steps,) * k, (0.5,) * k, 9, 99),
+    caps = [e for g in groups for e in g if isinstance(e, Capture)]
+    last = _grid(0, "", 0, n_steps).counts
+    coverage = sum(c > 0 for c in last) / len(last)
+    new = sum(int(c.new_mask.sum()) for c in caps)
+    groups.append([  # the totals the controller writes: returns, lengths, coverage, pictures, database
+        EpisodeEnd(t_end, 0, drones, (0.75 * n_steps,) * k, (n_steps,) * k, (coverage,) * k, len(caps), new),
         Fault(t_end, drones[0], "land", "simulated fault"),
-        MissionEnd(t_end, "completed", 1, n_steps * len(drones), 9),
+        MissionEnd(t_end, "completed", 1, n_steps * len(drones), len(caps)),
     ])  # fmt: skip
     return groups
 
@@ -470,21 +476,49 @@ def test_a_truncated_recording_yields_a_prefix_of_whole_steps(
     if not rec.complete:
         assert summarize(rec)["steps"] == sum(isinstance(e, Step) for e in expected)
     out = _fresh(scratch, "recovered.mcap")
+    if whole == 0:  # metadata and attachments only: no step, no picture
+        with pytest.raises(NothingToRecover, match="nothing to recover"):
+            recover(cut_path, out)
+        assert not out.exists()
+        return
     report = recover(cut_path, out)
     assert cut_path.read_bytes() == data[:cut]  # the source is never modified
     fixed = open_recording(out)
-    assert fixed.complete and fixed.metadata == rec.metadata and fixed.attachments == rec.attachments
+    assert fixed.complete and fixed.attachments == rec.attachments
+    assert {k: v for k, v in fixed.metadata.items()} == rec.metadata
     got = list(fixed.events())
     if whole == len(groups):
         assert got == expected and not report.mission_end_added
-    else:
-        n_steps = sum(isinstance(e, Step) for e in expected)
-        n_pics = sum(isinstance(e, Capture) for e in expected)
-        last_t = expected[-1].t_ns if expected else 0
-        assert got == [*expected, MissionEnd(last_t, "interrupted", 0, n_steps, n_pics)]
-        assert report.mission_end_added and (report.steps, report.captures) == (n_steps, n_pics)
+        return
+    n_steps = sum(isinstance(e, Step) for e in expected)
+    n_pics = sum(isinstance(e, Capture) for e in expected)
+    assert got[: len(expected)] == expected
+    added = got[len(expected) :]
+    assert added[-1] == MissionEnd(expected[-1].t_ns, "killed", 1, n_steps, n_pics)
+    assert report.mission_end_added and (report.steps, report.captures) == (n_steps, n_pics)
+    if whole < len(groups) - 1:  # the episode was open: closed with the totals of what was kept
+        closing = added[0]
+        assert isinstance(closing, EpisodeEnd) and closing.reason == "killed" and len(added) == 2
+        kept = whole - 1  # mission steps kept
+        assert closing.lengths == (kept, kept)
+        assert closing.pictures == n_pics
+        assert closing.database_size == sum(int(e.new_mask.sum()) for e in expected if isinstance(e, Capture))
+        assert closing.returns == (0.75 * kept,) * 2
     assert not report.dropped_partial  # with a chunk per flush there is never a partial step
     assert fixed.other_metadata["dmarl.recovery"]["source"] == "cut.mcap"
+
+
+def test_a_stopped_episode_is_closed_with_the_totals_the_controller_writes(
+    mission: tuple[Path, list[list[Event]], list[int]], tmp_path: Path
+) -> None:
+    path, groups, ends = mission
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: ends[-2]])  # every step, not the EpisodeEnd
+    recover(cut, tmp_path / "fixed.mcap")
+    closing = [e for e in open_recording(tmp_path / "fixed.mcap").events() if isinstance(e, EpisodeEnd)]
+    written = groups[-1][0]
+    assert isinstance(written, EpisodeEnd)
+    assert closing == [dataclasses.replace(written, t_ns=groups[-2][-1].t_ns, reason="killed")]
 
 
 @settings(max_examples=60, deadline=None)
@@ -507,10 +541,18 @@ def test_a_step_split_over_chunks_is_dropped_whole_after_a_crash(scratch: Path, 
     stepped = {(e.drone, e.episode, e.step) for e in got if isinstance(e, Step) and e.picture}
     assert stepped <= pictures  # every kept Step with picture=True has its Capture
     assert {p for p in pictures if p[2] > 0} <= stepped  # and no picture of a lost step
+    assert {(e.drone, e.step) for e in got if isinstance(e, Step | Capture)} <= {
+        (e.drone, e.step) for e in got if isinstance(e, VisitGrid)
+    }  # and every kept step has its visit grid
     out = _fresh(scratch, "split_fixed.mcap")
+    if not any(isinstance(e, Step | Capture) for e in got):
+        with pytest.raises(NothingToRecover):
+            recover(path, out)
+        return
     report = recover(path, out)
     fixed = list(open_recording(out).events())
-    assert fixed[: len(got)] == got and len(fixed) == len(got) + report.mission_end_added
+    added = int(report.episode_closed is not None) + report.mission_end_added
+    assert fixed[: len(got)] == got and len(fixed) == len(got) + added
     assert report.steps == sum(isinstance(e, Step) for e in got)
     assert report.dropped_partial == (report.dropped_events > 0)
 
@@ -534,6 +576,8 @@ def test_a_partial_step_at_any_chunk_boundary_is_dropped(tmp_path: Path, capture
         assert got == written[: len(got)]
         pictures = {(e.drone, e.step) for e in got if isinstance(e, Capture) and e.step > 0}
         assert pictures == {(e.drone, e.step) for e in got if isinstance(e, Step) and e.picture}
+        if not any(isinstance(e, Step | Capture) for e in got):
+            continue
         report = recover(cut, tmp_path / f"fixed{end}.mcap")
         dropped.append(report.dropped_events)
     assert any(dropped)  # some boundaries did fall inside a step
@@ -606,7 +650,7 @@ def _foreign_mcap(path: Path, metadata: dict[str, str] | None = None, topic: str
         w.finish()  # type: ignore[no-untyped-call]
 
 
-_V99 = "version 99; this dmarl reads version 1: upgrade dmarl"
+_V99 = "version 99; this dmarl reads version 1, 2: upgrade dmarl"
 
 
 @pytest.mark.parametrize(

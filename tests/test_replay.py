@@ -234,7 +234,7 @@ def test_doctor_reports_a_crashed_recording(tmp_path: Path) -> None:
     report = diagnose(src)
     checks = {p.check for p in report.problems}
     assert "file" in checks and "episodes" in checks
-    assert any("no summary" in p.message for p in report.problems)
+    assert any("without a summary" in p.message for p in report.problems)
     assert any("no MissionEnd" in p.message for p in report.problems)
 
 

@@ -1,9 +1,11 @@
 """dmarl.log: the mission events and their MCAP recordings.
 
 ``dmarl.log.events`` defines the events once (cheap to import: numpy only);
-``dmarl.log.schema`` derives their protobuf wire form; ``dmarl.log.mcap_io`` writes, reads
-and recovers recordings (the only mcap importer). The I/O names re-exported here are
-imported lazily, so ``from dmarl.log import Step`` does not load mcap or protobuf.
+``dmarl.log.schema`` derives their protobuf wire form; ``writer``, ``stream_reader``,
+``reader``, ``recover`` and ``summary`` write, check, read and recover recordings (the only
+mcap importers; ``dmarl.log.mcap_io`` names them all); ``closing`` derives the end of a
+stopped mission. The I/O names re-exported here are imported lazily, so
+``from dmarl.log import Step`` does not load mcap or protobuf.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ if TYPE_CHECKING:
     from dmarl.log.mcap_io import (
         CorruptRecording,
         NotDmarlRecording,
+        NothingToRecover,
         NotMcapFile,
         Recording,
         RecordingNotFound,
@@ -50,6 +53,7 @@ _LAZY = frozenset(
         "CorruptRecording",
         "NotDmarlRecording",
         "NotMcapFile",
+        "NothingToRecover",
         "Recording",
         "RecordingNotFound",
         "RecordingWriter",
@@ -86,6 +90,7 @@ __all__ = [
     "MissionStart",
     "NotDmarlRecording",
     "NotMcapFile",
+    "NothingToRecover",
     "Recording",
     "RecordingNotFound",
     "RecordingWriter",

@@ -32,13 +32,20 @@ import numpy.typing as npt
 from dmarl.core.geometry import Pose
 from dmarl.errors import RecordingError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Version of the event schema written by this dmarl; bump it on any change of the events
-(see docs/recording.md, "Schema versions")."""
-READABLE_SCHEMA_VERSIONS: tuple[int, ...] = (1,)
-"""Schema versions this dmarl can read."""
+(see docs/recording.md, "Schema versions"). 2: ``EpisodeEnd.reason``; the MissionEnd statuses
+terminated, killed and link_lost; a data-section CRC in every file."""
+READABLE_SCHEMA_VERSIONS: tuple[int, ...] = (1, 2)
+"""Schema versions this dmarl can read (version 1 files read as version 2: their EpisodeEnd
+events have ``reason`` '', which is what they meant)."""
 
-MISSION_STATUSES: tuple[str, ...] = ("completed", "interrupted", "failed")
+STOP_REASONS: tuple[str, ...] = ("interrupted", "terminated", "killed", "link_lost", "failed")
+"""Why a mission stopped before its end: Ctrl-C (SIGINT), SIGTERM, the writer died without
+closing the file (SIGKILL, power loss; set by ``recover``), a drone could not be reached or
+stopped answering, an error."""
+MISSION_STATUSES: tuple[str, ...] = ("completed", *STOP_REASONS)
+EPISODE_END_REASONS: tuple[str, ...] = ("", *STOP_REASONS)
 
 F32Array = npt.NDArray[np.float32]
 U8Array = npt.NDArray[np.uint8]
@@ -444,6 +451,10 @@ class EpisodeEnd(_EventBase):
     """Pictures taken in the episode (all drones)."""
     database_size: int
     """Descriptors in the mission database at the end of the episode."""
+    reason: str = field(default="", metadata={"choices": EPISODE_END_REASONS})
+    """'' when every drone's episode ended (terminated or truncated); otherwise why the
+    mission stopped during the episode (one of STOP_REASONS): the totals are then those of
+    the steps recorded."""
 
     def _check(self) -> None:
         n = len(self.drones)
@@ -474,9 +485,9 @@ class MissionEnd(_EventBase):
     t_ns: int
     """Log time, ns."""
     status: str = field(metadata={"choices": MISSION_STATUSES})
-    """How the mission ended: 'completed', 'interrupted' or 'failed'."""
+    """How the mission ended: 'completed' or one of STOP_REASONS."""
     episodes: int
-    """Episodes completed (EpisodeEnd events)."""
+    """Episodes closed (EpisodeEnd events, a stopped episode's included)."""
     steps: int
     """Step events written."""
     pictures: int
@@ -574,12 +585,13 @@ def event_from_dict(data: Mapping[str, Any]) -> Event:
     if cls is None:
         raise RecordingError(f"unknown event type {name!r}: expected one of {', '.join(EVENT_BY_NAME)}")
     specs = fields_of(cls)
+    optional = {f.name for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
     want = {s.name for s in specs}
     got = set(data) - {"type"}
-    if got != want:
-        missing, extra = sorted(want - got), sorted(got - want)
+    if not want - optional <= got <= want:
+        missing, extra = sorted(want - optional - got), sorted(got - want)
         raise RecordingError(f"{name} event: missing fields {missing}, unknown fields {extra}")
     try:
-        return cls(**{s.name: _from_json(s, data[s.name]) for s in specs})
+        return cls(**{s.name: _from_json(s, data[s.name]) for s in specs if s.name in data})
     except (TypeError, ValueError) as e:
         raise RecordingError(f"bad {name} event: {e}") from None

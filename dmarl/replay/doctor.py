@@ -2,8 +2,9 @@
 
 Checks, each reported under its name:
 
-- ``file``: the file opens as a dmarl recording and was closed properly (has its summary);
-  every record decodes.
+- ``file``: the file opens as a dmarl recording, was closed properly, and passes every check
+  of ``dmarl.log.stream_reader`` (each chunk's and attachment's CRC, the data-section CRC,
+  the summary CRC, record lengths, nothing after the end); every record decodes.
 - ``metadata``: the ``dmarl`` metadata record has every key a recording needs to explain
   itself, its config parses, and the MissionStart event agrees with it; a policy with a
   checkpoint hash has the checkpoint attached, with that hash.
@@ -18,10 +19,13 @@ Checks, each reported under its name:
 - ``visits``: every step (and start picture) has its visit grid, of the grid's shape.
 - ``episodes``: episodes are numbered 0, 1, ... and each is closed by its EpisodeEnd, whose
   drone list is the mission's; MissionStart comes first and MissionEnd last, with totals that
-  match the events.
+  match the events. An EpisodeEnd with no ``reason`` closes an episode every drone ended
+  (terminated or truncated); one with a reason closes a stopped episode, the last one.
 
-Unknown (non-dmarl) topics and faults are listed as notes, not problems. Whether the logged
-values reproduce is `dmarl replay --verify`'s job, not the doctor's.
+A stopped mission (MissionEnd status interrupted, terminated, killed, link_lost or failed)
+whose episodes are all closed and whose totals are true is a sound recording: the stop is a
+note, not a problem (exit 0). Unknown (non-dmarl) topics and faults are notes too. Whether
+the logged values reproduce is `dmarl replay --verify`'s job, not the doctor's.
 
 Imports: stdlib, dmarl (cv2 only through dmarl.features.cv to decode pictures).
 """
@@ -33,16 +37,25 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dmarl.errors import DmarlError
 from dmarl.log import events as ev
 from dmarl.log.mcap_io import METADATA_KEYS
 
+if TYPE_CHECKING:
+    from dmarl.log.mcap_io import Recording
+
 REQUIRED_METADATA = METADATA_KEYS
 """Metadata keys a recording must have: those the writer records (policy_sha256 may be
 empty: no checkpoint)."""
 POLICY_ATTACHMENT = "policy.safetensors"
+REPAIR = {
+    "complete": "",
+    "incomplete": "`dmarl recover` writes a complete, closed copy of everything before the cut",
+    "damaged": "`dmarl recover` writes a complete, closed copy of everything before the damage",
+}
+"""What to do about a file, by its state."""
 CHECKS = ("file", "metadata", "schemas", "time", "steps", "pictures", "visits", "episodes")
 
 
@@ -102,6 +115,7 @@ class _Checker:
         self.ended: ev.MissionEnd | None = None
         self.after_end = False
         self.episode: int | None = None
+        self.stopped: ev.EpisodeEnd | None = None
         self.episodes_started: list[int] = []
         self.episodes_closed: set[int] = set()
         self.step: dict[str, int] = {}
@@ -146,6 +160,12 @@ class _Checker:
             r.notes.append(f"fault at t_ns={e.t_ns} ({e.drone or 'mission'}): {e.kind}: {e.message}")
 
     def _episode_start(self, e: ev.EpisodeStart) -> None:
+        if self.stopped is not None:
+            self.r.add(
+                "episodes",
+                f"episode {e.episode} starts after episode {self.stopped.episode} was stopped "
+                f"({self.stopped.reason}): a stopped episode is the last one",
+            )
         want = len(self.episodes_started)
         if e.episode != want:
             self.r.add("episodes", f"episode {e.episode} starts where episode {want} was expected")
@@ -270,6 +290,20 @@ class _Checker:
                     "episodes",
                     f"EpisodeEnd of episode {e.episode}: {d} took {self.step[d]} steps, it says {n}",
                 )
+        if e.reason:
+            self.stopped = e
+            self.r.notes.append(
+                f"episode {e.episode} was stopped ({e.reason}) after {max(e.lengths, default=0)} steps: "
+                "its EpisodeEnd holds the totals of the steps recorded"
+            )
+            return
+        running = [d for d in self.agents if d in self.done and not self.done[d]]
+        if running and e.episode == self.episode:
+            self.r.add(
+                "episodes",
+                f"EpisodeEnd of episode {e.episode} closes it as ended, but the last step of "
+                f"{', '.join(running)} neither terminated nor truncated (a stopped episode names its reason)",
+            )
 
     def finish(self, complete_file: bool) -> None:
         r = self.r
@@ -291,6 +325,18 @@ class _Checker:
                 "no MissionEnd event: the mission did not finish" + ("" if complete_file else " (crashed)"),
             )
         else:
+            if self.ended.status != "completed":
+                end = self.ended
+                r.notes.append(
+                    f"the mission stopped ({end.status}) and was closed: "
+                    f"{end.episodes} episode(s), {end.steps} steps, {end.pictures} pictures"
+                )
+            elif self.stopped is not None:
+                r.add(
+                    "episodes",
+                    f"MissionEnd says completed, but episode {self.stopped.episode} was stopped "
+                    f"({self.stopped.reason})",
+                )
             for name, got, want in (
                 ("episodes", self.ended.episodes, len(self.episodes_closed)),
                 ("steps", self.ended.steps, self.total["Step"]),
@@ -356,23 +402,22 @@ def _check_schemas(report: DoctorReport, rec: Any) -> None:
             report.add("schemas", f"channel {topic} has schema {schema}, expected {want}")
 
 
-def diagnose(path: Path, decode_pictures: bool = True) -> DoctorReport:
-    """Validate the recording at ``path``; a report listing every problem found."""
+def diagnose(recording: Path | Recording, decode_pictures: bool = True) -> DoctorReport:
+    """Validate a recording (a path, or one already open); a report listing every problem found."""
     from dmarl.log.mcap_io import open_recording
 
-    report = DoctorReport(Path(path))
-    try:
-        rec = open_recording(path)
-    except DmarlError as exc:
-        report.add("file", str(exc))
-        return report
-    if not rec.complete:
-        report.add(
-            "file",
-            "the recording has no summary (it was not closed: a crash); "
-            f"{rec.size_bytes - rec.readable_bytes} bytes at its end are unreadable; "
-            "`dmarl recover` writes a complete copy",
-        )
+    if isinstance(recording, Path | str):
+        report = DoctorReport(Path(recording))
+        try:
+            rec = open_recording(recording)
+        except DmarlError as exc:
+            report.add("file", str(exc))
+            return report
+    else:
+        rec = recording
+        report = DoctorReport(rec.path)
+    for i, problem in enumerate(rec.problems):
+        report.add("file", problem + (f": {REPAIR[rec.state]}" if i == len(rec.problems) - 1 else ""))
     agents, rows, cols, _ = _check_metadata(report, rec)
     _check_schemas(report, rec)
     checker = _Checker(report, agents, rows, cols, decode_pictures)
