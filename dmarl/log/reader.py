@@ -156,6 +156,8 @@ class Recording:
     end_ns: int | None
     other_metadata: dict[str, dict[str, str]]
     """Metadata records other than ``dmarl`` (e.g. ``dmarl.recovery``)."""
+    damaged_attachments: tuple[str, ...] = ()
+    """Attachments left out of ``attachments`` because they fail their CRC."""
 
     @property
     def complete(self) -> bool:
@@ -258,6 +260,7 @@ def open_recording(path: Path | str) -> Recording:
         start_ns=scan.start_ns,
         end_ns=scan.end_ns,
         other_metadata={k: v for k, v in scan.metadata.items() if k != METADATA_NAME},
+        damaged_attachments=tuple(stream.damaged_attachments),
     )
 
 

@@ -4,7 +4,8 @@ It reads the source with the reader's rules (every whole chunk before the first 
 record, without a trailing partial step), and writes a new file with:
 
 - the source's metadata, the keys that MissionStart also carries taken from MissionStart
-  (its chunk has a CRC; a metadata record has none of its own), and its attachments;
+  (its chunk has a CRC; a metadata record has none of its own), and its attachments (one
+  that fails its CRC is left out and named in the recovery record);
 - every kept event, one chunk per source chunk, except MissionEnd;
 - the open episode closed with its true totals (``dmarl.log.closing``): reason ``killed`` when
   the source has no MissionEnd, else the source's status;
@@ -137,6 +138,7 @@ def recover(
                     "source_bytes": str(rec.size_bytes),
                     "source_schema_version": str(rec.schema_version),
                     "lost_bytes": str(lost),
+                    "dropped_attachments": ",".join(rec.damaged_attachments),
                     "dropped_events": str(stream.dropped),
                     "episode_closed": closing.reason if closing is not None else "",
                     "mission_end_added": str(source_end is None).lower(),

@@ -13,10 +13,13 @@ data section. After iterating, ``FileStream.verdict`` is one of
   it: everything before is intact;
 - ``damaged``: anything else (a CRC fails, a record does not parse, bytes after the end).
 
-``problems`` says why, one line each. A cut is told from damage by the record where reading
-stopped: a killed writer leaves a record whose claimed length runs past the end of the file
-*and* whose own fields cannot all be read from what is left; a record whose fields end inside
-the file while its length field says otherwise is damage.
+``problems`` says why, one line each. An attachment that fails its CRC is left out and
+reading goes on (its framing is whole); any other damaged record ends the reading there.
+
+A cut is told from damage by the record where reading stopped: a killed writer leaves a record
+whose claimed length runs past the end of the file *and* whose own fields cannot all be read
+from what is left; a record whose fields end inside the file while its length field says
+otherwise is damage.
 
 Imports: mcap (stream reader, records), the standard library.
 """
@@ -31,7 +34,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import IO, Any, BinaryIO, Literal, cast
 
-from mcap.data_stream import ReadDataStream
+from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -125,6 +128,8 @@ class FileStream:
     chunks: list[tuple[int, int]] = field(default_factory=list)
     """(offset, length) of every chunk record."""
     message_count: int = 0
+    damaged_attachments: list[str] = field(default_factory=list)
+    """Names of attachments that fail their CRC (left out; reading went on past them)."""
     _offsets: dict[str, list[int]] = field(default_factory=lambda: {"attachment": [], "metadata": []})
     _summary: list[tuple[int, McapRecord]] = field(default_factory=list)
     _summary_start: int = 0
@@ -153,8 +158,13 @@ class FileStream:
                     return
                 # every chunk and attachment passed its own CRC: the events are whole
                 self.problems.append(
-                    "the data section fails its CRC (a byte outside the chunks and attachments changed: "
-                    "the header, a metadata record or an index)"
+                    "the data section fails its CRC"
+                    + (
+                        " too"
+                        if self.damaged_attachments
+                        else " (a byte outside the chunks and attachments changed: the header, "
+                        "a metadata record or an index)"
+                    )
                 )
                 self._data_end(e.record)
                 start = self.good_bytes = self._summary_start = self._end_of(start)
@@ -172,8 +182,13 @@ class FileStream:
             if isinstance(rec, Chunk):
                 try:
                     inner = self._open_chunk(rec)
+                except CRCValidationError:
+                    self._stop(
+                        start, "the chunk " + ("fails its CRC" if rec.uncompressed_crc else "has no CRC")
+                    )
+                    return
                 except Exception as e:
-                    self._stop(start, f"the chunk {_describe(e)}")
+                    self._stop(start, f"the chunk does not decompress ({_describe(e)})")
                     return
                 chunk_no += 1
                 self.chunks.append((start, end - start))
@@ -183,7 +198,13 @@ class FileStream:
                     yield chunk_no, r
             else:
                 self.good_bytes = end
-                if isinstance(rec, DataEnd):
+                if isinstance(rec, Attachment | Metadata):
+                    self._offsets["attachment" if isinstance(rec, Attachment) else "metadata"].append(start)
+                bad = self._attachment_problem(start, end, rec) if isinstance(rec, Attachment) else None
+                if bad is not None and isinstance(rec, Attachment):  # its framing is whole: read on
+                    self.problems.append(bad + ": it is left out")
+                    self.damaged_attachments.append(rec.name)
+                elif isinstance(rec, DataEnd):
                     self._data_end(rec)
                     self._summary_start = end
                 elif isinstance(rec, Footer):
@@ -191,10 +212,6 @@ class FileStream:
                 elif self.data_whole:
                     self._summary.append((start, rec))
                 else:
-                    if isinstance(rec, Attachment | Metadata):
-                        self._offsets["attachment" if isinstance(rec, Attachment) else "metadata"].append(
-                            start
-                        )
                     self.message_count += isinstance(rec, Message)
                     yield 0, rec
             start = end
@@ -221,24 +238,31 @@ class FileStream:
         name = type(rec).__name__
         if opcode != _OPCODES[type(rec)]:
             return f"a record of unknown type {opcode:#04x}"
-        if start + 9 + length != end:
-            return f"the {name} record's length field says {length} bytes, its fields take {end - start - 9}"
+        builder = RecordBuilder()
+        rec.write(builder)  # type: ignore[no-untyped-call]
+        size = len(builder.end()) - 9  # type: ignore[no-untyped-call]
+        if start + 9 + length != end or size != length:
+            return f"the {name} record's length field says {length} bytes, its fields take {size}"
         if isinstance(rec, Header) != (start == len(MAGIC)):
             return "the file does not start with one Header record"
         if not self.data_whole and not isinstance(rec, (*_DATA_RECORDS, DataEnd)):
             return f"a {name} record inside the data section"
         if self.data_whole and not isinstance(rec, (*_SUMMARY_RECORDS, Footer)):
             return f"a {name} record after the data end"
-        if isinstance(rec, Attachment):
-            stored = struct.unpack("<I", self._pread(4, end - 4))[0]
-            if stored == 0 or zlib.crc32(self._pread(end - start - 13, start + 9)) != stored:
-                return f"the attachment {rec.name!r} " + ("has no CRC" if stored == 0 else "fails its CRC")
+        return None
+
+    def _attachment_problem(self, start: int, end: int, rec: Attachment) -> str | None:
+        stored = struct.unpack("<I", self._pread(4, end - 4))[0]
+        if stored == 0 or zlib.crc32(self._pread(end - start - 13, start + 9)) != stored:
+            return f"the attachment {rec.name!r} at byte {start} " + (
+                "has no CRC" if stored == 0 else "fails its CRC"
+            )
         return None
 
     @staticmethod
     def _open_chunk(chunk: Chunk) -> list[McapRecord]:
         if chunk.uncompressed_crc == 0:
-            raise ValueError("has no CRC")
+            raise CRCValidationError(0, 0, chunk)  # dmarl writes a CRC for every chunk
         return breakup_chunk(chunk, validate_crc=True)
 
     def _check_footer(self, start: int, footer: Footer) -> None:

@@ -375,11 +375,17 @@ def _check_metadata(
         report.add("metadata", str(e))
     want = meta.get("policy_sha256", "")
     blobs = {name: data for name, _, data in rec.attachments}
+    dropped = rec.other_metadata.get("dmarl.recovery", {}).get("dropped_attachments", "").split(",")
     if want:
         data = blobs.get(POLICY_ATTACHMENT)
-        if data is None:
+        if data is None and POLICY_ATTACHMENT in dropped:
+            report.notes.append(
+                f"the {POLICY_ATTACHMENT} of the source failed its CRC and was left out by recover: "
+                "the policy cannot be checked"
+            )
+        elif data is None and POLICY_ATTACHMENT not in rec.damaged_attachments:
             report.add("metadata", f"policy_sha256 is set but no {POLICY_ATTACHMENT} is attached")
-        elif hashlib.sha256(data).hexdigest() != want:
+        elif data is not None and hashlib.sha256(data).hexdigest() != want:
             report.add(
                 "metadata",
                 f"the attached {POLICY_ATTACHMENT} does not have the policy_sha256 of the metadata",

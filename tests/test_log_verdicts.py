@@ -1,0 +1,195 @@
+"""One verdict per file: every CRC of the MCAP format is checked, damage is told from a cut,
+and mcap's own validating reader agrees wherever it checks the same thing."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.stream_reader import CRCValidationError
+
+from dmarl.log.events import Capture, Step
+from dmarl.log.mcap_io import CorruptRecording, open_recording, recover
+from dmarl.replay.doctor import diagnose
+
+GOLDEN = Path(__file__).resolve().parent.parent / "recordings" / "golden" / "tiny_untrained_s3.mcap"
+DATA = GOLDEN.read_bytes()
+
+
+def _layout() -> dict[str, list[tuple[int, int]]]:
+    """(offset, length) of the chunks, the attachment, the metadata and the summary of the golden."""
+    with open(GOLDEN, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        f.seek(-(8 + 29), 2)
+        footer_start = len(DATA) - 8 - 29
+        summary_start = struct.unpack("<Q", DATA[footer_start + 9 : footer_start + 17])[0]
+    return {
+        "chunks": sorted((c.chunk_start_offset, c.chunk_length) for c in summary.chunk_indexes),
+        "attachment": [(a.offset, a.length) for a in summary.attachment_indexes],
+        "metadata": [(m.offset, m.length) for m in summary.metadata_indexes],
+        "summary": [(summary_start, footer_start - summary_start)],
+    }
+
+
+LAYOUT = _layout()
+
+
+def _mutant(tmp_path: Path, data: bytes, name: str = "m.mcap") -> Path:
+    path = tmp_path / name
+    path.write_bytes(data)
+    return path
+
+
+def _flip(at: int, data: bytes = DATA) -> bytes:
+    b = bytearray(data)
+    b[at] ^= 0x10
+    return bytes(b)
+
+
+def _mcap_validating_reader_accepts(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            for _ in NonSeekingReader(f, validate_crcs=True).iter_messages():
+                pass
+    except Exception:
+        return False
+    return True
+
+
+def test_the_golden_is_complete_for_both_readers() -> None:
+    rec = open_recording(GOLDEN)
+    assert rec.state == "complete" and rec.problems == ()
+    assert _mcap_validating_reader_accepts(GOLDEN)
+
+
+@pytest.mark.parametrize("where", ["the stored CRC", "the compressed data"])
+def test_a_chunk_that_fails_its_crc_is_damage(tmp_path: Path, where: str) -> None:
+    offset, length = LAYOUT["chunks"][3]
+    crc_at = offset + 9 + 8 + 8 + 8  # opcode, length, start and end times, uncompressed size
+    path = _mutant(tmp_path, _flip(crc_at if where == "the stored CRC" else offset + length - 10))
+    rec = open_recording(path)
+    assert rec.state == "damaged" and not rec.data_whole
+    want = "fails its CRC" if where == "the stored CRC" else "does not decompress"
+    assert rec.problems[0].startswith(f"damaged record at byte {offset}: the chunk {want}")
+    assert not _mcap_validating_reader_accepts(path)  # mcap's own reader refuses it too
+    kept = list(rec.events())  # the chunks before it
+    assert kept == list(open_recording(GOLDEN).events())[: len(kept)] and len(kept) > 0
+    assert not diagnose(path).ok
+    fixed = tmp_path / "fixed.mcap"
+    recover(path, fixed)
+    assert diagnose(fixed).ok
+
+
+def test_a_damaged_attachment_is_left_out_and_the_events_kept(tmp_path: Path) -> None:
+    offset, length = LAYOUT["attachment"][0]
+    path = _mutant(tmp_path, _flip(offset + length // 2))
+    rec = open_recording(path)
+    assert (
+        rec.state == "damaged"
+        and rec.attachments == []
+        and rec.damaged_attachments == ("policy.safetensors",)
+    )
+    assert rec.problems == (
+        f"the attachment 'policy.safetensors' at byte {offset} fails its CRC: it is left out",
+        "the data section fails its CRC too",
+    )
+    assert len(list(rec.events())) == len(list(open_recording(GOLDEN).events()))
+    assert [p.check for p in diagnose(path).problems] == ["file", "file"]
+    fixed = tmp_path / "fixed.mcap"
+    recover(path, fixed)  # every event is kept; the lost checkpoint is named in the recovery record
+    report = diagnose(fixed)
+    assert report.ok and any("policy.safetensors of the source failed its CRC" in n for n in report.notes)
+    assert (
+        open_recording(fixed).other_metadata["dmarl.recovery"]["dropped_attachments"] == "policy.safetensors"
+    )
+
+
+def test_a_changed_metadata_byte_fails_the_data_section_crc(tmp_path: Path) -> None:
+    offset, length = LAYOUT["metadata"][0]
+    at = DATA.index(b"created_utc", offset, offset + length) + 30  # inside its value
+    path = _mutant(tmp_path, _flip(at))
+    rec = open_recording(path)
+    assert rec.state == "damaged" and rec.data_whole  # every chunk passed its own CRC
+    assert rec.problems[0].startswith("the data section fails its CRC")
+    assert not _mcap_validating_reader_accepts(path)  # mcap checks the data-section CRC too
+    fixed = tmp_path / "fixed.mcap"
+    recover(path, fixed)
+    assert diagnose(fixed).ok
+
+
+def test_a_changed_chunk_index_fails_the_summary_crc(tmp_path: Path) -> None:
+    """The mcap Python reader does not check the summary CRC; a TypeScript reader does."""
+    offset, length = LAYOUT["summary"][0]
+    summary = DATA[offset : offset + length]
+    at = offset + summary.index(b"zstd") + 2  # the compression name inside a chunk index
+    path = _mutant(tmp_path, _flip(at))
+    rec = open_recording(path)
+    assert rec.state == "damaged" and rec.problems == ("the summary fails its CRC",)
+    assert [p.message for p in diagnose(path).problems][0].startswith("the summary fails its CRC")
+    assert len(list(rec.events())) == len(list(open_recording(GOLDEN).events()))
+
+
+@pytest.mark.parametrize(
+    ("name", "change", "needle"),
+    [
+        ("garbage after the end", lambda d: d + b"\x00junk", "5 bytes follow the closing magic"),
+        ("no chunk CRC", None, "has no CRC"),
+        ("a huge length field", None, "exceeds limit"),
+        ("a longer length field", None, "length field says"),
+        ("a duplicated range", lambda d: d[:5000] + d[4000:5000] + d[5000:], "damaged record at byte"),
+    ],
+)
+def test_damage_is_named_and_never_called_a_crash(
+    tmp_path: Path, name: str, change: object, needle: str
+) -> None:
+    offset, _ = LAYOUT["chunks"][2]
+    if name == "no chunk CRC":
+        crc_at = offset + 9 + 8 + 8 + 8  # opcode, length, start and end times, uncompressed size
+        data = DATA[:crc_at] + bytes(4) + DATA[crc_at + 4 :]
+    elif name in ("a huge length field", "a longer length field"):
+        (length,) = struct.unpack("<Q", DATA[offset + 1 : offset + 9])
+        new = 2**40 if name == "a huge length field" else length + 100
+        data = DATA[: offset + 1] + struct.pack("<Q", new) + DATA[offset + 9 :]
+    else:
+        data = change(DATA)  # type: ignore[operator]
+    rec = open_recording(_mutant(tmp_path, data))
+    assert rec.state == "damaged", rec.problems
+    assert any(needle in p for p in rec.problems), rec.problems
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.9, 0.999])
+def test_a_cut_file_is_incomplete_and_recovers_to_a_sound_one(tmp_path: Path, keep: float) -> None:
+    path = _mutant(tmp_path, DATA[: int(len(DATA) * keep)])
+    rec = open_recording(path)
+    assert rec.state == "incomplete" and len(rec.problems) == 1
+    assert "the file ends" in rec.problems[0]
+    fixed = tmp_path / "fixed.mcap"
+    report = recover(path, fixed)
+    assert diagnose(fixed).ok and open_recording(fixed).complete
+    events = list(open_recording(fixed).events())
+    assert report.steps == sum(isinstance(e, Step) for e in events)
+    assert report.captures == sum(isinstance(e, Capture) for e in events)
+    assert _mcap_validating_reader_accepts(fixed)
+
+
+@settings(max_examples=150, deadline=None)
+@given(at=st.integers(0, len(DATA) - 1), bit=st.integers(0, 7))
+def test_no_changed_byte_goes_unnoticed(tmp_path_factory: pytest.TempPathFactory, at: int, bit: int) -> None:
+    b = bytearray(DATA)
+    b[at] ^= 1 << bit
+    path = _mutant(tmp_path_factory.mktemp("flip"), bytes(b))
+    try:
+        rec = open_recording(path)
+    except CorruptRecording:
+        return  # damaged before any event
+    except Exception as e:  # any other refusal must still be one of ours
+        assert type(e).__module__.startswith("dmarl"), repr(e)
+        return
+    assert rec.state != "complete", f"byte {at} changed and nothing noticed"
+    assert not diagnose(rec).ok
