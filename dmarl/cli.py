@@ -2,7 +2,8 @@
 
 Each command module defines ``register(app)``. Heavy libraries (torch, cv2, mcap, rerun,
 pycolmap) are imported inside the commands so ``dmarl --help`` answers fast. Library code
-raises ``DmarlError``; ``main`` turns it into one line on stderr and exit code 1.
+raises ``DmarlError``; ``main`` turns it into one line on stderr and exit code 1 (Ctrl-C: 130,
+SIGTERM: 143).
 """
 
 from __future__ import annotations
@@ -44,16 +45,29 @@ for _module in (fly, pretrain, train, evaluate, replay, recon):
 
 
 def main() -> None:
-    """Console entry point: DmarlError -> one line, exit 1; Ctrl-C -> exit 130.
+    """Console entry point: DmarlError -> one line, exit 1; Ctrl-C -> exit 130; SIGTERM -> 143.
 
     Typer's standalone mode prints usage errors itself and turns ``typer.Exit(code)`` into
-    the process's exit code; a DmarlError passes through it to here.
+    the process's exit code; a DmarlError passes through it to here. SIGTERM raises
+    ``Terminated`` (a KeyboardInterrupt) so every command cleans up as on Ctrl-C; a command
+    that stops on one says so itself (``dmarl fly``), others get one line here.
     """
+    from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, sigterm_raises
+
     try:
-        app()
+        with sigterm_raises():
+            app()
     except DmarlError as e:
         typer.echo(f"error: {e}", err=True)
         sys.exit(1)
-    except KeyboardInterrupt:
-        typer.echo("interrupted", err=True)
-        sys.exit(130)
+    except SystemExit as e:  # typer turns an uncaught KeyboardInterrupt into exit 130
+        cause = getattr(e.__context__, "__cause__", None)
+        if isinstance(cause, KeyboardInterrupt):
+            terminated = isinstance(cause, Terminated)
+            typer.echo("terminated" if terminated else "interrupted", err=True)
+            sys.exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)
+        raise
+    except KeyboardInterrupt as e:
+        terminated = isinstance(e, Terminated)
+        typer.echo("terminated" if terminated else "interrupted", err=True)
+        sys.exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)

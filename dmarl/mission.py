@@ -4,6 +4,15 @@ policy and turns every step into events for the recorder.
 It holds the policy, the environment (which holds the drone links and the shared
 descriptor database) and, optionally, a recording writer. Simulated time is a
 deterministic clock, so a simulated mission is a function of (config, seed, policy).
+
+Stops. The events of a step are held until the step is done and then written and made
+durable together, with Ctrl-C and SIGTERM held meanwhile (``dmarl.stopping``), so the file
+never holds part of a step. However ``run`` ends (completed, Ctrl-C, SIGTERM, a drone that
+cannot be reached or stops answering, an error), it closes an open episode with the true
+totals of the steps recorded and the reason (``EpisodeEnd.reason``), lands every drone, and
+writes the MissionEnd with the true counts and the status; a stop caused by an error is
+also a Fault event. Then the exception goes on to the caller.
+
 Imports: numpy, dmarl (the writer is passed in; this module does no file I/O itself).
 """
 
@@ -24,7 +33,10 @@ from dmarl.config import MissionConfig, to_dict
 from dmarl.core import grid
 from dmarl.core.policy import Policy
 from dmarl.env import CaptureInfo, MissionEnv
+from dmarl.errors import LinkError, SafetyViolation
 from dmarl.log import events as ev
+from dmarl.log.closing import Tally
+from dmarl.stopping import signals_held, sigterm_raises, stop_reason
 
 STEP_NS = 2_000_000_000
 """Simulated duration of one mission step (every drone moves once), nanoseconds."""
@@ -34,6 +46,33 @@ class EventSink(Protocol):
     def write(self, event: ev.Event) -> None: ...
 
     def flush_step(self) -> None: ...
+
+
+class _StepSink:
+    """Holds a step's events until ``flush_step``, then writes them all to ``sink`` and makes
+    them durable with Ctrl-C and SIGTERM held; folds what it wrote into ``tally``."""
+
+    def __init__(self, sink: EventSink | None) -> None:
+        self.sink = sink
+        self.tally = Tally()
+        self._pending: list[ev.Event] = []
+
+    def write(self, event: ev.Event) -> None:
+        self._pending.append(event)
+
+    def flush_step(self) -> None:
+        with signals_held():
+            for event in self._pending:
+                if self.sink is not None:
+                    self.sink.write(event)
+                self.tally.feed(event)
+            self._pending.clear()
+            if self.sink is not None:
+                self.sink.flush_step()
+
+    def discard(self) -> None:
+        """Drop the step in flight (a stop loses at most that step, as a kill does)."""
+        self._pending.clear()
 
 
 @dataclass
@@ -121,7 +160,7 @@ class Mission:
     ) -> None:
         self.cfg = cfg
         self.policy = policy
-        self.sink = sink
+        self.sink: _StepSink = _StepSink(sink)
         self.env = env if env is not None else MissionEnv(cfg)
         seeds = np.random.SeedSequence(cfg.seed).spawn(2)
         self.env.rng = np.random.default_rng(seeds[0])
@@ -129,12 +168,20 @@ class Mission:
         self.t_ns = t0_ns
         self._jpeg_cache: dict[tuple[str, tuple[int, int], int], bytes] = {}
         self._faces = {d.name: d.face for d in cfg.drones}
+        self.result: MissionResult | None = None
+        """What ``run`` flew, set however it ended (also when it raises)."""
+        self.landing_failures: dict[str, str] = {}
+        """Drone -> why its landing failed, after ``run`` (each is a Fault event too)."""
+
+    @property
+    def recorded(self) -> Tally:
+        """What the events written so far add up to (episodes closed, steps, pictures)."""
+        return self.sink.tally
 
     # -- events ---------------------------------------------------------------------
 
     def _emit(self, event: ev.Event) -> None:
-        if self.sink is not None:
-            self.sink.write(event)
+        self.sink.write(event)
 
     def _jpeg(self, agent: str, cap: CaptureInfo) -> bytes:
         from dmarl.features import cv
@@ -204,17 +251,14 @@ class Mission:
             )
         )
 
-    def finish(self, status: str, episodes: list[EpisodeResult]) -> None:
-        self._emit(
-            ev.MissionEnd(
-                t_ns=self.t_ns,
-                status=status,
-                episodes=len(episodes),
-                steps=sum(sum(e.lengths.values()) for e in episodes),
-                pictures=sum(e.pictures for e in episodes),
-            )
-        )
-        if self.sink is not None:
+    def finish(self, status: str) -> None:
+        """Close an open episode (stopped for ``status``), then write the MissionEnd."""
+        with signals_held():
+            closing = self.sink.tally.close_episode("" if status == "completed" else status, self.t_ns)
+            if closing is not None:
+                self._emit(closing)
+                self.sink.flush_step()
+            self._emit(self.sink.tally.mission_end(status, self.t_ns))
             self.sink.flush_step()
 
     # -- flying ---------------------------------------------------------------------
@@ -316,27 +360,65 @@ class Mission:
             self.sink.flush_step()
         return result
 
-    def run(self, episodes: int, on_step: Callable[[], None] | None = None) -> MissionResult:
-        """Fly ``episodes`` episodes; every drone lands at the end, on error and on Ctrl-C."""
+    def run(self, episodes: int, progress: Callable[[int, int], None] | None = None) -> MissionResult:
+        """Fly ``episodes`` episodes; however it ends, every drone lands and the recording is
+        closed (see the module docstring). ``progress(done, total)`` counts mission steps, an
+        episode as ``max_steps`` of them (so it reaches its total when episodes end early)."""
         t = time.perf_counter()
         results: list[EpisodeResult] = []
-        self.start()
+        per, total = self.cfg.episode.max_steps, episodes * self.cfg.episode.max_steps
+        done = [0]
+
+        def on_step() -> None:
+            done[0] += 1
+            if progress is not None:
+                progress(done[0], total)
+
         status = "failed"
-        try:
-            for e in range(episodes):
-                results.append(self.run_episode(e, on_step))
-            status = "completed"
-        except KeyboardInterrupt:
-            status = "interrupted"
-            raise
-        finally:
-            for link in self.env.links.values():
-                try:
-                    link.land()
-                except Exception as exc:  # landing must be tried on every drone
-                    self._emit(ev.Fault(t_ns=self.t_ns, drone=link.name, kind="land", message=str(exc)))
-            self.finish(status, results)
-        return MissionResult(results, status, time.perf_counter() - t)
+        with sigterm_raises():
+            try:
+                self.start()
+                self.sink.flush_step()  # the MissionStart is durable before any drone is contacted
+                for e in range(episodes):
+                    results.append(self.run_episode(e, on_step))
+                    done[0] = (e + 1) * per  # an episode that ended early counts whole
+                    if progress is not None:
+                        progress(done[0], total)
+                status = "completed"
+            except BaseException as exc:
+                status = self._stopped_by(exc)
+                raise
+            finally:
+                self.sink.discard()
+                self._land_all()
+                self.finish(status)
+                self.result = MissionResult(results, status, time.perf_counter() - t)
+        return self.result
+
+    def _stopped_by(self, exc: BaseException) -> str:
+        """The MissionEnd status a stop by ``exc`` means; a Fault event for an error."""
+        if isinstance(exc, KeyboardInterrupt):  # Ctrl-C or SIGTERM: the operator's stop, no fault
+            return stop_reason(exc)
+        drone = next((a for a in self.cfg.agents if str(exc).startswith(f"{a}:")), "")
+        if isinstance(exc, LinkError) and not isinstance(exc, SafetyViolation):
+            kind, status = "link_lost", "link_lost"
+        else:
+            kind, status = ("safety" if isinstance(exc, SafetyViolation) else "error"), "failed"
+        message = str(exc) if isinstance(exc, LinkError) else f"{type(exc).__name__}: {exc}"
+        self.sink.discard()
+        with signals_held():
+            self._emit(ev.Fault(t_ns=self.t_ns, drone=drone, kind=kind, message=message))
+            self.sink.flush_step()
+        return status
+
+    def _land_all(self) -> None:
+        """Land every drone at once; a Fault event for each landing that failed."""
+        from dmarl.drones.safety import land_all
+
+        for name, failure in land_all(self.env.links).items():
+            if failure is not None:
+                self.landing_failures[name] = failure
+                self._emit(ev.Fault(t_ns=self.t_ns, drone=name, kind="land", message=failure))
 
 
 def summary_dict(cfg: MissionConfig, result: MissionResult) -> dict[str, Any]:

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from dmarl.log import events as ev
-from dmarl.log.mcap_io import open_recording
+from dmarl.log.mcap_io import RecordingWriter, open_recording
 
 
 def dmarl(*args: str, cwd: Path | None = None, check: bool = True) -> subprocess.CompletedProcess[str]:
@@ -114,26 +114,42 @@ def test_sigkill_loses_at_most_the_step_in_flight(tmp_path: Path) -> None:
     proc.wait()
     assert rec.stat().st_size >= 400_000, "the mission did not get far enough to test a crash"
 
-    info = json.loads(dmarl("inspect", str(rec), "--json").stdout)
-    assert not info["complete"]
+    inspected = dmarl("inspect", str(rec), "--json", check=False)
+    assert inspected.returncode == 1  # the same verdict as the doctor's
+    info = json.loads(inspected.stdout)
+    assert info["state"] == "incomplete" and not info["sound"]
     fixed = tmp_path / "fixed.mcap"
     assert "recovered" in dmarl("recover", str(rec), "--out", str(fixed)).stdout
+    assert dmarl("doctor", str(fixed)).returncode == 0  # what the README promises: a complete file
+    assert dmarl("replay", str(fixed), "--verify", "--no-render").returncode == 0
     kept = list(open_recording(fixed).events())
-    assert open_recording(fixed).complete
-    assert isinstance(kept[-1], ev.MissionEnd) and kept[-1].status == "interrupted"
+    assert isinstance(kept[-1], ev.MissionEnd) and kept[-1].status == "killed"
+    closing = kept[-2]
+    assert isinstance(closing, ev.EpisodeEnd) and closing.reason == "killed"
 
     # The same config and seed flown to completion: what survived is an exact prefix of it.
     full_rec = tmp_path / "full.mcap"
     n_eps = max(e.episode for e in kept if isinstance(e, ev.EpisodeStart)) + 1
     dmarl(*args[:-4], "--episodes", str(n_eps), "--out", str(full_rec))
     full = [ev.event_to_dict(e) for e in open_recording(full_rec).events()]
-    got = [ev.event_to_dict(e) for e in kept[:-1]]
+    got = [ev.event_to_dict(e) for e in kept[:-2]]
     assert got == full[: len(got)]
     # what was kept ends on a whole mission step: every drone's move of the last kept step
     steps_full = [(e["episode"], e["step"]) for e in full if e["type"] == "Step"]
     steps_kept = [(e["episode"], e["step"]) for e in got if e["type"] == "Step"]
     assert len(steps_kept) > 20
     assert steps_kept.count(steps_kept[-1]) == steps_full.count(steps_kept[-1])
+    assert closing.lengths == tuple(  # closed at the step each drone had reached
+        max(
+            (
+                e["step"]
+                for e in got
+                if e["type"] == "Step" and e["drone"] == d and e["episode"] == closing.episode
+            ),
+            default=0,
+        )
+        for d in closing.drones
+    )
 
 
 def test_usage_errors_and_failed_checks_exit_non_zero_without_a_traceback(tmp_path: Path) -> None:
@@ -168,5 +184,47 @@ def test_verify_of_a_recording_cut_before_any_step_is_not_reported_ok(tmp_path: 
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(golden.read_bytes()[:20_000])  # metadata and attachments, no whole step
     proc = dmarl("replay", str(cut), "--verify", check=False)
-    assert proc.returncode == 1 and "nothing to verify" in proc.stderr and "incomplete" in proc.stderr
-    assert "Traceback" not in proc.stderr
+    assert proc.returncode == 1 and proc.stderr.startswith(f"error: {cut} is incomplete")
+    assert "verify: OK" not in proc.stdout and len(proc.stderr.strip().splitlines()) == 1
+    # a sound recording of a mission that never flew a step: nothing to verify, never "OK"
+    rec = open_recording(golden)
+    start = next(iter(rec.events()))
+    empty = tmp_path / "empty.mcap"
+    with RecordingWriter(empty, rec.metadata, rec.attachments, fsync=False) as w:
+        w.write(start)
+        w.write(ev.MissionEnd(start.t_ns, "link_lost", 0, 0, 0))
+        w.flush_step()
+    assert dmarl("doctor", str(empty)).returncode == 0
+    proc = dmarl("replay", str(empty), "--verify", check=False)
+    assert proc.returncode == 1 and "nothing to verify" in proc.stderr and "verify: OK" not in proc.stdout
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.98])
+def test_every_command_gives_a_cut_recording_the_same_verdict(tmp_path: Path, keep: float) -> None:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_untrained_s3.mcap"
+    cut = tmp_path / "cut.mcap"
+    data = golden.read_bytes()
+    cut.write_bytes(data[: int(len(data) * keep)])
+    for args in (
+        ["inspect", str(cut)],
+        ["doctor", str(cut)],
+        ["replay", str(cut), "--verify"],
+        ["view", str(cut), "--save", str(tmp_path / "cut.rrd")],
+        ["reconstruct", str(cut)],
+        ["train-from-log", str(cut), "--updates", "1", "--out", str(tmp_path / "p.safetensors")],
+    ):
+        proc = dmarl(*args, check=False)
+        assert proc.returncode == 1, (args, proc.stdout, proc.stderr)
+        assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "cut.rrd").exists() and not (tmp_path / "p.safetensors").exists()
+
+
+def test_a_chunk_failing_its_crc_is_not_called_complete(tmp_path: Path) -> None:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap"
+    data = bytearray(golden.read_bytes())
+    data[len(data) // 2] ^= 0x04  # inside a chunk
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    proc = dmarl("inspect", str(bad), check=False)
+    assert proc.returncode == 1 and "DAMAGED" in proc.stdout and "not sound" in proc.stdout
+    assert dmarl("doctor", str(bad), check=False).returncode == 1

@@ -10,7 +10,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import NonSeekingReader, make_reader
-from mcap.stream_reader import CRCValidationError
 
 from dmarl.log.events import Capture, Step
 from dmarl.log.mcap_io import CorruptRecording, open_recording, recover
@@ -131,7 +130,7 @@ def test_a_changed_chunk_index_fails_the_summary_crc(tmp_path: Path) -> None:
     path = _mutant(tmp_path, _flip(at))
     rec = open_recording(path)
     assert rec.state == "damaged" and rec.problems == ("the summary fails its CRC",)
-    assert [p.message for p in diagnose(path).problems][0].startswith("the summary fails its CRC")
+    assert diagnose(path).problems[0].message.startswith("the summary fails its CRC")
     assert len(list(rec.events())) == len(list(open_recording(GOLDEN).events()))
 
 

@@ -23,6 +23,7 @@ from dmarl.cli import app
 from dmarl.config import preset
 from dmarl.core.geometry import Pose
 from dmarl.errors import ReconstructionError
+from dmarl.log.mcap_io import open_recording
 from dmarl.recon import pairs, scoring, truth
 from dmarl.recon.data import ImageInput, Intrinsics, ReconOptions
 from dmarl.recon.pipeline import choose_modes, reconstruct
@@ -232,13 +233,18 @@ def test_cli_prints_one_line_for_a_recording_without_pictures(
 ) -> None:
     from dmarl.cli import main
     from dmarl.learning.policies import load_policy
+    from dmarl.log import events as ev
     from dmarl.log.mcap_io import RecordingWriter
-    from dmarl.mission import recording_metadata
+    from dmarl.mission import Mission, recording_metadata
 
     cfg = preset("tiny")
     rec = tmp_path / "empty.mcap"
-    with RecordingWriter(rec, recording_metadata(cfg, load_policy("sweep", cfg))):
-        pass
+    policy = load_policy("sweep", cfg)
+    with RecordingWriter(rec, recording_metadata(cfg, policy)) as w:  # a mission that never flew
+        mission = Mission(cfg, policy, sink=w)
+        mission.start()
+        mission.finish("link_lost")
+    assert [type(e) for e in open_recording(rec).events()] == [ev.MissionStart, ev.MissionEnd]
     monkeypatch.setattr(sys, "argv", ["dmarl", "reconstruct", str(rec)])
     with pytest.raises(SystemExit) as exc:
         main()

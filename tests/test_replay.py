@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from dmarl.cli import app
 from dmarl.config import MissionConfig, preset
-from dmarl.errors import ConfigError
+from dmarl.errors import ConfigError, RecordingError
 from dmarl.log import events as ev
 from dmarl.log.mcap_io import RecordingWriter, open_recording
 from dmarl.replay import golden
@@ -258,8 +258,45 @@ def test_doctor_checks_the_attached_checkpoint(tmp_path: Path) -> None:
     assert [p.check for p in report.problems] == ["metadata"]
     assert "policy_sha256" in report.problems[0].message
     res = runner.invoke(app, ["replay", str(bad), "--verify", "--no-render", "--json"])
-    assert res.exit_code == 1
-    assert json.loads(res.output)["verify"]["first_divergence"]["field"] == "policy_sha256"
+    assert isinstance(res.exception, RecordingError) and "policy_sha256" in str(res.exception)
+    # the library checks the hash before it runs the network, and never uses a mismatched one
+    result = replay(open_recording(bad), verify=True, rerender=False)
+    assert result.verify is not None and not result.verify.ok
+    assert result.verify.first is not None and result.verify.first.field == "policy_sha256"
+    assert result.verify.checked["probabilities"] == 0
+    assert any("does not have the recorded hash: not used" in why for why in result.verify.skipped)
+
+
+def test_a_checkpoint_giving_no_probabilities_is_a_divergence_not_a_crash(tmp_path: Path) -> None:
+    import hashlib
+
+    import torch
+
+    from dmarl.learning import checkpoint as ck
+
+    src = GOLDEN_DIR / "tiny_untrained_s3.mcap"
+    rec = open_recording(src)
+    net = ck.from_bytes(rec.attachments[0][2]).network
+    with torch.no_grad():
+        for p in net.parameters():
+            p.fill_(float("nan"))
+    data = ck.to_bytes(net, (2, 3), {"untrained": True})
+    sha = hashlib.sha256(data).hexdigest()
+    nan = tmp_path / "nan.mcap"
+    with RecordingWriter(
+        nan,
+        {**rec.metadata, "policy_sha256": sha},
+        [("policy.safetensors", "application/octet-stream", data)],
+        fsync=False,
+    ) as w:
+        for e in rec.events():
+            w.write(dataclasses.replace(e, policy_sha256=sha) if isinstance(e, ev.MissionStart) else e)
+        w.flush_step()
+    assert diagnose(nan).ok  # the hash matches: the recording is sound, its policy is not
+    res = runner.invoke(app, ["replay", str(nan), "--verify", "--no-render", "--json"])
+    assert res.exit_code == 1, res.output
+    first = json.loads(res.stdout)["verify"]["first_divergence"]
+    assert first["field"] == "action_probs" and "no probabilities" in first["recomputed"]
 
 
 def test_fold_state_is_fresh_per_episode(flown: tuple[MissionConfig, list[ev.Event]]) -> None:

@@ -1,20 +1,43 @@
-"""Shared pieces of the CLI commands: option types, parsers, progress, tables, JSON.
+"""Shared pieces of the CLI commands: option types, parsers, progress, tables, JSON, and the
+one check every command that builds on a recording makes first.
 
-Every command module imports these instead of repeating them. Imports: typer, rich
-(lazily), dmarl; torch and the recorder only inside the helpers that need them.
+Every command module imports these instead of repeating them:
+
+- ``progress_bar`` / ``stage_reporter``: progress on stderr; a bar on a terminal, and a plain
+  line every ``PROGRESS_EVERY_S`` seconds while it runs when stderr is a log;
+- ``show_table`` / ``print_table``: rich tables that wrap inside their cells on a narrow
+  terminal and print at their natural width into a log, never cutting a word with "...";
+- ``json_dump``: the one style of every ``--json`` (2-space indent, sorted keys, nothing
+  before or after);
+- ``sound_recording``: open a recording and refuse it, in one line, when ``dmarl doctor``
+  finds any problem.
+
+Imports: typer, rich (lazily), dmarl; torch and the recorder only inside the helpers that need them.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import sys
+import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from dmarl.errors import ConfigError
+from dmarl.errors import ConfigError, RecordingError
+
+if TYPE_CHECKING:
+    from rich.table import Table
+
+    from dmarl.log.mcap_io import Recording
+
+PROGRESS_EVERY_S = 10.0
+"""Seconds between two plain progress lines when stderr is not a terminal."""
 
 
 def parse_grid(text: str) -> tuple[int, int]:
@@ -62,9 +85,72 @@ def default_max_steps(rows: int, cols: int) -> int:
     return 2 * rows * cols + 2
 
 
+def _stderr_is_terminal() -> bool:
+    return sys.stderr.isatty()
+
+
+def _stderr_is_a_file() -> bool:
+    """stderr is a file descriptor (a log file or a pipe), not an in-memory capture."""
+    try:
+        sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):
+        return False
+    return True
+
+
+def progress_interval_s() -> float:
+    """Seconds between two progress lines in a log (``DMARL_PROGRESS_EVERY_S``, default 10)."""
+    try:
+        return max(0.01, float(os.environ.get("DMARL_PROGRESS_EVERY_S", PROGRESS_EVERY_S)))
+    except ValueError:
+        return PROGRESS_EVERY_S
+
+
 @contextmanager
-def progress_bar(description: str, total: int) -> Iterator[Callable[[int, int], None]]:
-    """A rich progress bar; yields a progress(done, total) callback."""
+def _log_heartbeat(render: Callable[[], str]) -> Iterator[None]:
+    """When stderr is a log: ``render()`` and the seconds so far, every progress_interval_s,
+    from a daemon thread; and once more at the end if anything was printed (a short command
+    prints nothing)."""
+    t0, every, stop = time.monotonic(), progress_interval_s(), threading.Event()
+    printed = threading.Event()
+
+    def beat() -> None:
+        while not stop.wait(every):
+            printed.set()
+            typer.echo(f"{render()} ({time.monotonic() - t0:.0f} s)", err=True)
+
+    thread = threading.Thread(target=beat, name="dmarl progress", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+        if printed.is_set():
+            typer.echo(f"{render()} ({time.monotonic() - t0:.0f} s)", err=True)
+
+
+@contextmanager
+def progress_bar(description: str, total: int, quiet: bool = False) -> Iterator[Callable[[int, int], None]]:
+    """Progress on stderr; yields a progress(done, total) callback.
+
+    On a terminal: a rich bar that disappears when done. Otherwise (a log, a pipe): a line
+    ``description: done/total (N s)`` every progress_interval_s while it runs. ``quiet``
+    shows nothing.
+    """
+    if quiet or not (_stderr_is_terminal() or _stderr_is_a_file()):
+        yield lambda done, total_: None
+        return
+    if not _stderr_is_terminal():
+        state = [0, total]
+
+        def update(done: int, total_: int) -> None:
+            state[:] = [done, total_]
+
+        with _log_heartbeat(lambda: f"{description}: {state[0]}/{state[1]}"):
+            yield update
+        return
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(
@@ -72,6 +158,7 @@ def progress_bar(description: str, total: int) -> Iterator[Callable[[int, int], 
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
+        console=Console(stderr=True),
         transient=True,
     ) as bar:
         task = bar.add_task(description, total=total)
@@ -82,14 +169,60 @@ def progress_bar(description: str, total: int) -> Iterator[Callable[[int, int], 
         yield advance
 
 
-def print_table(title: str, rows: list[tuple[str, str]]) -> None:
+@contextmanager
+def stage_reporter(quiet: bool = False) -> Iterator[Callable[[str], None]]:
+    """Progress of work in named stages (no total): yields on_stage(text).
+
+    On a terminal: a spinner showing the current stage. Otherwise: the current stage every
+    progress_interval_s while it runs.
+    """
+    if quiet or not (_stderr_is_terminal() or _stderr_is_a_file()):
+        yield lambda text: None
+        return
+    if not _stderr_is_terminal():
+        current = ["starting"]
+
+        def on_stage(text: str) -> None:
+            current[0] = text
+
+        with _log_heartbeat(lambda: current[0]):
+            yield on_stage
+        return
     from rich.console import Console
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        SpinnerColumn(),
+        TextColumn("{task.description}"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    ) as progress:
+        task = progress.add_task("starting", total=None)
+        yield lambda text: progress.update(task, description=text)
+
+
+def show_table(table: Table) -> None:
+    """Print a rich table without cutting anything: cells wrap on a terminal too narrow for
+    it; into a log or pipe the table prints at its natural width."""
+    from rich.console import Console
+
+    console = Console()
+    for col in table.columns:
+        col.overflow = "fold"
+        col.min_width = max(col.min_width or 0, *(len(w) for w in str(col.header).split()), 1)
+    if not console.is_terminal:
+        console = Console(width=max(console.width, Console(width=10_000).measure(table).maximum))
+    console.print(table)
+
+
+def print_table(title: str, rows: list[tuple[str, str]]) -> None:
     from rich.table import Table
 
     table = Table(title=title, show_header=False)
     for k, v in rows:
         table.add_row(k, v)
-    Console().print(table)
+    show_table(table)
 
 
 Episodes = Annotated[int, typer.Option("--episodes", help="Episodes in total.")]
@@ -165,5 +298,31 @@ Record = Annotated[
 ]
 
 
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "tolist"):  # numpy scalars and arrays
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
 def json_dump(data: Any) -> str:
-    return json.dumps(data, indent=1, sort_keys=True, default=float)
+    """The one JSON style of every ``--json``: 2-space indent, sorted keys."""
+    return json.dumps(data, indent=2, sort_keys=True, default=_jsonable)
+
+
+def sound_recording(path: Path) -> Recording:
+    """The recording at ``path``, or a one-line RecordingError when ``dmarl doctor`` finds a
+    problem in it (checked without decoding pictures): what is wrong and what to do."""
+    from dmarl.log.mcap_io import open_recording
+    from dmarl.replay.doctor import diagnose
+
+    rec = open_recording(path)
+    report = diagnose(rec, decode_pictures=False)
+    if report.ok:
+        return rec
+    first = report.problems[0]
+    more = f" (and {len(report.problems) - 1} more)" if len(report.problems) > 1 else ""
+    fix = "" if "`dmarl recover`" in first.message else "; `dmarl recover` writes a sound copy when it can"
+    what = {"incomplete": "incomplete", "damaged": "damaged"}.get(rec.state, "not a sound recording")
+    raise RecordingError(f"{path} is {what}: {first}{more}{fix}; `dmarl doctor {path}` lists every problem")

@@ -1,14 +1,19 @@
-"""``dmarl fly`` (record a mission), ``dmarl inspect`` and ``dmarl recover``."""
+"""``dmarl fly`` (record a mission), ``dmarl inspect`` and ``dmarl recover``.
+
+Exit codes: 0 done (inspect: the recording is sound); 1 one line on stderr saying what is
+wrong and what to do (inspect: the recording has a problem, shown after its summary);
+2 a usage error; 130 / 143 a flight stopped by Ctrl-C / SIGTERM, its recording closed.
+"""
 
 from __future__ import annotations
 
 import datetime as dt
-import json
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
+from dmarl.commands.common import json_dump, progress_bar, show_table
 from dmarl.errors import ConfigError
 
 
@@ -45,8 +50,22 @@ def _human_size(n: int) -> str:
     return f"{n} B"  # pragma: no cover
 
 
+def resolve_policy(spec: str, cfg: Any) -> Any:
+    """``--policy``: a name, or a checkpoint file (one line naming a path that does not exist)."""
+    from dmarl.errors import CheckpointError
+    from dmarl.learning.policies import POLICY_NAMES, load_policy
+
+    if spec not in POLICY_NAMES and not Path(spec).exists() and (Path(spec).suffix or "/" in spec):
+        raise CheckpointError(
+            f"policy checkpoint {spec} not found: check the path, or give one of {', '.join(POLICY_NAMES)}"
+        )
+    return load_policy(spec, cfg, seed=cfg.seed)
+
+
 def fly(
-    preset: Annotated[str | None, typer.Option(help="Mission preset: paper-boxes, house, tiny.")] = None,
+    preset: Annotated[
+        str | None, typer.Option(help="Mission preset: paper-boxes (the default), house, tiny.")
+    ] = None,
     config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
     out: Annotated[
         Path | None, typer.Option(help="Recording to write (default recordings/<utc>_<preset>.mcap).")
@@ -63,13 +82,19 @@ def fly(
     ] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Fly a mission (simulated by default) and record every step to an MCAP file."""
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    """Fly a mission (simulated by default) and record every step to an MCAP file.
 
-    from dmarl.learning.policies import SweepPolicy, load_policy
+    Ctrl-C or SIGTERM stops it after landing every drone; the recording is then closed and
+    complete (the open episode closed with its true totals): exit 130 or 143.
+    """
+    from rich.console import Console
+
+    from dmarl.env import MissionEnv
+    from dmarl.errors import DmarlError
+    from dmarl.learning.policies import SweepPolicy
     from dmarl.log.mcap_io import RecordingWriter
     from dmarl.mission import Mission, recording_metadata, summary_dict
+    from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, stop_reason
 
     cfg = load_config(preset, config, seed)
     real = [d.name for d in cfg.drones if d.link != "sim"]
@@ -78,7 +103,7 @@ def fly(
             f"real drones ({', '.join(real)}) fly one episode per mission: run dmarl fly again "
             "after putting each drone back below its start cell"
         )
-    pol = load_policy(policy, cfg, seed=cfg.seed)
+    pol = resolve_policy(policy, cfg)
     console = Console(stderr=True)
     if policy == "default" and isinstance(pol, SweepPolicy):
         console.print(f"no trained policy ships for a {cfg.grid.rows}x{cfg.grid.cols} grid: flying 'sweep'")
@@ -90,36 +115,32 @@ def fly(
     attachments = (
         [] if pol.checkpoint is None else [("policy.safetensors", "application/octet-stream", pol.checkpoint)]
     )
-    total = episodes * cfg.episode.max_steps
-    with (
-        RecordingWriter(path, meta, attachments) as writer,
-        Progress(
-            TextColumn("flying"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=console,
-            transient=True,
-            disable=as_json,
-        ) as progress,
-    ):
-        task = progress.add_task("fly", total=total)
-        mission = Mission(cfg, pol, sink=writer)
-        try:
-            result = mission.run(episodes, on_step=lambda: progress.advance(task))
-        except KeyboardInterrupt:
-            console.print(f"interrupted: the recording so far is kept in {path}")
-            raise
-        finally:
-            mission.env.close()
+    env = MissionEnv(cfg)  # the scene is built before the file exists: a stop now leaves nothing behind
+    stopped: KeyboardInterrupt | None = None
+    try:
+        with RecordingWriter(path, meta, attachments) as writer:
+            mission = Mission(cfg, pol, sink=writer, env=env)
+            with progress_bar("flying", episodes * cfg.episode.max_steps, quiet=as_json) as advance:
+                try:
+                    result = mission.run(episodes, progress=advance)
+                except KeyboardInterrupt as e:
+                    stopped = e
+                except DmarlError as e:
+                    raise type(e)(f"{e}; {_after_a_stop(mission, path)}") from None
+    finally:
+        env.close()
+    if stopped is not None:
+        reason = stop_reason(stopped)
+        typer.echo(f"{reason}: {_after_a_stop(mission, path)}", err=True)
+        raise typer.Exit(EXIT_TERMINATED if isinstance(stopped, Terminated) else EXIT_INTERRUPTED)
     summary = summary_dict(cfg, result)
     summary["policy"] = pol.name
     summary["recording"] = str(path)
     summary["size_bytes"] = path.stat().st_size
     if as_json:
-        typer.echo(json.dumps(summary, indent=2))
+        typer.echo(json_dump(summary))
         return
-    out_console = Console()
+    out_console = Console(soft_wrap=True)
     cov = ", ".join(f"{face} {100 * c:.0f}%" for face, c in summary["coverage"].items())
     out_console.print(
         f"[bold]dmarl fly[/] {cfg.preset}: {len(cfg.drones)} drones ({', '.join(cfg.agents)}), "
@@ -131,47 +152,102 @@ def fly(
     )
 
 
+def _after_a_stop(mission: Any, path: Path) -> str:
+    """What a stopped flight left: the drones, and a recording that needs nothing."""
+    landed = (
+        "every drone landed"
+        if not mission.landing_failures
+        else "landing FAILED for " + ", ".join(mission.landing_failures) + " (see the Fault events)"
+    )
+    t = mission.recorded
+    stopped = (
+        f", episode {t.stopped_episode} closed at the step it had reached"
+        if t.stopped_episode is not None
+        else ""
+    )
+    return (
+        f"{landed}; {path} is closed and complete ({t.episodes_closed} episode(s), {t.steps} steps, "
+        f"{t.pictures} pictures{stopped}): nothing to recover"
+    )
+
+
 def inspect(
     recording: Annotated[Path, typer.Argument(help="An .mcap recording.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
 ) -> None:
-    """Summarise a recording: mission, drones, episodes, steps, pictures, channels, size."""
+    """Summarise a recording and give its verdict (exit 1 when `dmarl doctor` would find a problem)."""
     from rich.console import Console
     from rich.table import Table
 
     from dmarl.log.mcap_io import open_recording, summarize
+    from dmarl.replay.doctor import diagnose
 
     rec = open_recording(recording)
     info = summarize(rec)
+    report = diagnose(rec, decode_pictures=False)
+    info["sound"] = report.ok
+    info["verdict"] = {"problems": [str(p) for p in report.problems], "notes": list(report.notes)}
     if as_json:
-        typer.echo(json.dumps(info, indent=2, sort_keys=True))
-        return
-    console = Console()
-    state = "complete" if info["complete"] else "crashed (no summary): run `dmarl recover` to repair it"
-    console.print(
-        f"[bold]{recording}[/] ({_human_size(int(info['size_bytes']))}, {state})\n"
-        f"  preset {info['preset']}, drones {', '.join(info['drones'])}, episodes {info['episodes']}, "
-        f"steps {info['steps']}, pictures {info['pictures']}, duration {info['duration_s']:.1f} s (log time)"
-    )
-    table = Table("channel", "messages")
-    for topic, n in sorted(info["channels"].items()):
-        table.add_row(topic, str(n))
-    console.print(table)
+        typer.echo(json_dump(info))
+    else:
+        console = Console(soft_wrap=True)
+        state = {"complete": "complete", "incomplete": "INCOMPLETE", "damaged": "DAMAGED"}[rec.state]
+        if info["status"] not in (None, "completed"):
+            state += f", stopped ({info['status']})"
+        console.print(
+            f"[bold]{recording}[/] ({_human_size(int(info['size_bytes']))}, {state})\n"
+            f"  preset {info['preset']}, drones {', '.join(info['drones'])}, episodes {info['episodes']}, "
+            f"steps {info['steps']}, pictures {info['pictures']}, "
+            f"duration {info['duration_s']:.1f} s (log time)",
+            highlight=False,
+        )
+        table = Table("channel", "messages")
+        for topic, n in sorted(info["channels"].items()):
+            table.add_row(topic, str(n))
+        show_table(table)
+        if report.ok:
+            console.print("[green]sound[/]: `dmarl doctor` finds no problem")
+        else:
+            more = (
+                f" (+{len(report.problems) - 1} more: `dmarl doctor` lists them)"
+                if len(report.problems) > 1
+                else ""
+            )
+            console.print("[red]not sound[/]: ", end="")
+            console.print(f"{report.problems[0]}{more}", markup=False, highlight=False)
+    if not report.ok:
+        raise typer.Exit(code=1)
 
 
 def recover(
-    recording: Annotated[Path, typer.Argument(help="A crashed (or any) recording.")],
+    recording: Annotated[Path, typer.Argument(help="A crashed, stopped or damaged (or any) recording.")],
     out: Annotated[Path, typer.Option(help="Where to write the repaired recording.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
-    """Write a valid, complete recording from what a crashed one holds."""
+    """Write a complete, closed recording (one `dmarl doctor` accepts) from what another holds."""
+    from dataclasses import asdict
+
     from dmarl.log.mcap_io import recover as do_recover
+    from dmarl.replay.doctor import diagnose
 
     if out.exists():
         raise ConfigError(f"{out} already exists: choose another --out")
     if out.resolve() == recording.resolve():
         raise ConfigError("--out must differ from the input: the original is never modified")
-    report = do_recover(recording, out)
-    typer.echo(f"recovered {report.steps} steps and {report.captures} pictures into {out}")
+    report = do_recover(recording, out, check=lambda p: [str(x) for x in diagnose(p).problems])
+    if as_json:
+        typer.echo(json_dump(asdict(report)))
+        return
+    done = [f"recovered {report.steps} steps and {report.captures} pictures into {out}"]
+    if report.episode_closed is not None:
+        done.append(f"closed the open episode ({report.episode_closed})")
+    if report.mission_end_added:
+        done.append(f"added the MissionEnd ({report.status})")
+    if report.dropped_events:
+        done.append(f"dropped the partial step in flight ({report.dropped_events} events)")
+    if report.lost_bytes:
+        done.append(f"{report.lost_bytes} bytes at the end of {recording} could not be read")
+    typer.echo("; ".join(done) + ": `dmarl doctor` accepts it")
 
 
 def register(app: typer.Typer) -> None:

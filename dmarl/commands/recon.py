@@ -7,12 +7,12 @@ short rich summary (or JSON). pycolmap and numpy are imported inside the command
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
+from dmarl.commands.common import json_dump, progress_bar, show_table, sound_recording, stage_reporter
 from dmarl.errors import ReconstructionError
 
 _STAGE_TEXT = {
@@ -91,34 +91,25 @@ def reconstruct(
         raise ReconstructionError(
             f"{path} is a folder: give a recording, or add --all to rebuild every one in it"
         )
-    summary = _reconstruct_one(path, out, options, tau, as_json or verbose)
+    sound_recording(path)
+    summary = _reconstruct_one(path, out, options, tau, verbose)
     if as_json:
-        typer.echo(json.dumps(summary, indent=2))
+        typer.echo(json_dump(summary))
     else:
         _print_summary(summary)
 
 
 def _reconstruct_one(path: Path, out: Path | None, options: Any, tau: float, quiet: bool) -> dict[str, Any]:
-    from rich.console import Console
-    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
-
     from dmarl.recon.recording import rebuild_recording
 
-    console = Console(stderr=True)
-    with Progress(
-        SpinnerColumn(),
-        TextColumn("{task.description}"),
-        TimeElapsedColumn(),
-        console=console,
-        transient=True,
-        disable=quiet or not console.is_terminal,
-    ) as progress:
-        task = progress.add_task("starting", total=None)
-
-        def on_stage(stage: str) -> None:
-            progress.update(task, description=f"{path.name}: {_STAGE_TEXT.get(stage, stage)}")
-
-        return rebuild_recording(path, out, options, tau, on_stage=on_stage)
+    with stage_reporter(quiet) as report:
+        return rebuild_recording(
+            path,
+            out,
+            options,
+            tau,
+            on_stage=lambda stage: report(f"{path.name}: {_STAGE_TEXT.get(stage, stage)}"),
+        )
 
 
 def _fmt(x: Any, nd: int = 3) -> str:
@@ -129,7 +120,7 @@ def _print_summary(s: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    con = Console()
+    con = Console(soft_wrap=True)
     con.print(f"[bold]dmarl reconstruct[/] {s['recording']}")
     con.print(f"  choice: {s['choice']}")
     con.print(
@@ -169,7 +160,7 @@ def _print_summary(s: dict[str, Any]) -> None:
                 _fmt(f["completeness"]),
                 _fmt(f["fscore"]),
             )
-        con.print(t)
+        show_table(t)
     elif s.get("simulated") is False:
         con.print("  not a simulated recording: no ground truth to score against")
     for note in s.get("notes") or []:
@@ -192,7 +183,6 @@ def _reconstruct_all(
     from dataclasses import asdict
 
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
     from dmarl.recon import colmap
@@ -201,17 +191,13 @@ def _reconstruct_all(
     total = len(find_recordings(folder))
     if total == 0:
         raise ReconstructionError(f"{folder} holds no .mcap recordings: nothing to rebuild")
-    console = Console(stderr=True)
-    with Progress(
-        TextColumn("rebuilding"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        transient=True,
-        disable=as_json or not console.is_terminal,
-    ) as progress:
-        task = progress.add_task("all", total=total)
+    with progress_bar("rebuilding", total, quiet=as_json) as advance:
+        done = [0]
+
+        def on_done(_row: Any) -> None:
+            done[0] += 1
+            advance(done[0], total)
+
         rows = rebuild_all(
             folder,
             out,
@@ -220,10 +206,10 @@ def _reconstruct_all(
             jobs=jobs,
             force=force,
             engine=engine,  # type: ignore[arg-type]  # checked by the caller
-            on_done=lambda _row: progress.advance(task),
+            on_done=on_done,
         )
     if as_json:
-        typer.echo(json.dumps([asdict(r) for r in rows], indent=2))
+        typer.echo(json_dump([asdict(r) for r in rows]))
     else:
         t = Table(title=f"dmarl reconstruct --all {folder}", show_edge=False)
         for col in ("recording", "status", "pictures", "registered", "points", "F-score", "seconds"):
@@ -238,11 +224,11 @@ def _reconstruct_all(
                 _fmt(r.fscore),
                 _fmt(r.seconds, 1),
             )
-        con = Console()
-        con.print(t)
+        show_table(t)
+        con = Console(soft_wrap=True)
         for r in rows:
             if r.status == "failed":
-                con.print(f"  {Path(r.recording).name}: {r.message}")
+                con.print(f"  {Path(r.recording).name}: {r.message}", markup=False)
         if options.dense == "auto" and not colmap.has_cuda():
             con.print(
                 "pycolmap has no CUDA here: models in the world frame were densified on the CPU, "

@@ -2,38 +2,25 @@
 
 Thin commands: each opens the recording, calls one library function (dmarl.replay,
 dmarl.viz.rerun_view) and prints a short rich summary or JSON. Heavy imports happen inside
-the commands. A divergence (replay --verify) or a problem (doctor) exits with code 1.
+the commands. ``replay`` and ``view`` first check the recording as ``doctor`` does and refuse
+one with a problem in one line (exit 1; ``dmarl recover`` makes a sound copy). A divergence
+(replay --verify) or a problem (doctor) exits with code 1.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from dmarl.commands.common import json_dump, progress_bar, show_table, sound_recording
 from dmarl.errors import ConfigError, RecordingError
 
 if TYPE_CHECKING:
     from dmarl.replay.replayer import ReplayResult
 
 RecordingArg = Annotated[Path, typer.Argument(help="An .mcap recording.")]
-
-
-def _progress(total: int, label: str, disable: bool) -> Any:
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    return Progress(
-        TextColumn(label),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=Console(stderr=True),
-        transient=True,
-        disable=disable,
-    )
 
 
 def _result_dict(path: Path, res: ReplayResult, with_steps: bool) -> dict[str, Any]:
@@ -103,12 +90,11 @@ def replay(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Refold a recording step by step (visits, database, returns); --verify proves it reproduces."""
-    from dmarl.log.mcap_io import open_recording
     from dmarl.replay.replayer import Selection, event_total, recording_config
     from dmarl.replay.replayer import replay as run_replay
     from dmarl.replay.whatif import load_reward_config
 
-    rec = open_recording(recording)
+    rec = sound_recording(recording)
     cfg = recording_config(rec)
     sel = Selection(drone, start, end).check(cfg)
     reward_cfg = load_reward_config(reward_config, cfg) if reward_config is not None else None
@@ -119,8 +105,8 @@ def replay(
 
         viewer = rerun_view.LiveViewer(recording, rec, cfg, rate)
         observer = viewer.observe
-    with _progress(event_total(rec), "replaying", as_json or rate is not None) as progress:
-        task = progress.add_task("replay", total=event_total(rec))
+    total = event_total(rec)
+    with progress_bar("replaying", total, quiet=as_json or rate is not None) as advance:
         res = run_replay(
             rec,
             sel,
@@ -128,31 +114,25 @@ def replay(
             rerender=not no_render,
             reward_cfg=reward_cfg,
             observer=observer,
-            progress=lambda n: progress.update(task, completed=n),
+            progress=lambda n: advance(n, total),
         )
     if viewer is not None:
         viewer.close()
-    if as_json:
-        typer.echo(json.dumps(_result_dict(recording, res, not sel.everything), indent=2))
-    else:
-        _print(recording, res, not sel.everything)
-    if not rec.complete:
-        typer.echo(
-            f"note: {recording} is incomplete (the mission crashed): only what it holds was replayed; "
-            "`dmarl recover` writes a complete copy",
-            err=True,
-        )
-    if res.verify is not None and not res.verify.ok:
-        raise typer.Exit(code=1)
     if res.verify is not None and res.verify.checked["steps"] == 0 and res.verify.checked["pictures"] == 0:
         raise RecordingError(f"{recording} holds no steps or pictures: there is nothing to verify")
+    if as_json:
+        typer.echo(json_dump(_result_dict(recording, res, not sel.everything)))
+    else:
+        _print(recording, res, not sel.everything)
+    if res.verify is not None and not res.verify.ok:
+        raise typer.Exit(code=1)
 
 
 def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    con = Console()
+    con = Console(soft_wrap=True)
     con.print(
         f"[bold]dmarl replay[/] {path}: preset {res.cfg.preset}, drones {', '.join(res.cfg.agents)}, "
         f"{res.events} events refolded in {res.wall_s:.2f} s (flight: {res.log_s:.0f} s of log time)"
@@ -168,7 +148,7 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
                 f"{o.parts.reward:.3f}", o.parts.case, str(o.parts.n_new), f"{o.ret_logged:.3f}",
                 str(o.database_size),
             )  # fmt: skip
-        con.print(steps)
+        show_table(steps)
     what_if = {(r.episode, r.drone): r for r in res.what_if or []}
     cols = ["episode", "drone", "steps", "pictures", "new features", "coverage", "return"]
     if res.what_if is not None:
@@ -184,7 +164,7 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
                 w = what_if.get((e.episode, d))
                 row.append("" if w is None else f"{w.what_if:.3f}")
             table.add_row(*row)
-    con.print(table)
+    show_table(table)
     if res.what_if_changes:
         con.print(
             "what-if: " + ", ".join(f"reward.{k} {a} -> {b}" for k, (a, b) in res.what_if_changes.items())
@@ -215,21 +195,25 @@ def view(
     ] = None,
 ) -> None:
     """Review a recording in the Rerun viewer (or save an .rrd headless with --save)."""
-    from dmarl.log.mcap_io import open_recording
     from dmarl.replay.replayer import event_total
     from dmarl.viz import rerun_view
 
-    rec = open_recording(recording)
     if save is not None and save.suffix != ".rrd":
         raise ConfigError(f"--save {save}: expected a path ending in .rrd")
+    rec = sound_recording(recording)
     total = event_total(rec)
-    with _progress(total, "logging to rerun", False) as progress:
-        task = progress.add_task("view", total=total)
+    done = [0]
+    with progress_bar("logging to rerun", total) as advance:
+
+        def on_event(_event: Any) -> None:
+            done[0] += 1
+            advance(done[0], total)
+
         if save is not None:
             save.parent.mkdir(parents=True, exist_ok=True)
-            res = rerun_view.write_rrd(recording, save, on_event=lambda _e: progress.advance(task))
+            res = rerun_view.write_rrd(recording, save, on_event=on_event)
         else:
-            res = rerun_view.spawn_viewer(recording, on_event=lambda _e: progress.advance(task))
+            res = rerun_view.spawn_viewer(recording, on_event=on_event)
     cloud = f", reconstruction {res.cloud_points} points" if res.cloud_points else ""
     where = f"wrote {res.path}" if res.path is not None else "sent to the Rerun viewer"
     typer.echo(f"{where}: {res.events} events in {res.seconds:.2f} s{cloud}")
@@ -247,9 +231,9 @@ def doctor(
 
     report = diagnose(recording, decode_pictures=not no_decode)
     if as_json:
-        typer.echo(json.dumps(report.to_dict(), indent=2))
+        typer.echo(json_dump(report.to_dict()))
     else:
-        con = Console()
+        con = Console(soft_wrap=True)
         c = report.counts
         con.print(
             f"[bold]dmarl doctor[/] {recording}: {c.get('Step', 0)} steps, {c.get('Capture', 0)} pictures, "

@@ -28,6 +28,7 @@ from dmarl.commands.common import (
     print_table,
     progress_bar,
     sink_factory,
+    sound_recording,
 )
 
 if TYPE_CHECKING:
@@ -174,12 +175,12 @@ def train_from_log_cmd(
         train_from_log,
     )
     from dmarl.learning.reinforce import ReinforceConfig
-    from dmarl.log.mcap_io import open_recording
     from dmarl.replay.replayer import recording_config
 
     torch.set_num_threads(max(1, threads))
     files = expand_paths(recordings)
-    first_cfg = recording_config(open_recording(files[0]))
+    checked = [sound_recording(f) for f in files]  # refuses, in one line, any that is not sound
+    first_cfg = recording_config(checked[0])
     if preset is not None or config is not None:
         cfg = mission_config(preset, config, seed)
         check_compatible(first_cfg, str(files[0]), cfg.grid.rows, cfg.grid.cols, cfg.reward.max_visit)

@@ -292,10 +292,16 @@ class BebopLink:
         if self._connected:
             return
         p = self.params
-        ok = run_with_deadline(
-            lambda: self._bebop.connect(p.connect_retries), p.connect_timeout_s,
-            f"{self.name}: connect to the Bebop at {self.ip_address}", LinkError,
-        )  # fmt: skip
+        try:
+            ok = run_with_deadline(
+                lambda: self._bebop.connect(p.connect_retries), p.connect_timeout_s,
+                f"{self.name}: connect to the Bebop at {self.ip_address}", LinkError,
+            )  # fmt: skip
+        except OSError as e:  # pyparrot's TCP handshake raises the socket's error as it is
+            raise LinkError(
+                f"{self.name}: no Bebop 2 answered at {self.ip_address} ({e.strerror or e}): "
+                "is the drone on, and this machine on its Wi-Fi?"
+            ) from None
         if not ok:
             raise LinkError(
                 f"{self.name}: no Bebop 2 answered at {self.ip_address} "

@@ -40,6 +40,8 @@ class Tally:
     last_t_ns: int = 0
     ended: ev.MissionEnd | None = None
     """The MissionEnd fed, if any."""
+    stopped_episode: int | None = None
+    """The episode an EpisodeEnd with a reason closed (a stop), if any."""
     _open: _Open | None = field(default=None, repr=False)
 
     @property
@@ -71,6 +73,8 @@ class Tally:
         elif isinstance(e, ev.EpisodeEnd):
             self.episodes_closed += 1
             self._open = None
+            if e.reason:
+                self.stopped_episode = e.episode
         elif isinstance(e, ev.MissionEnd):
             self.ended = e
 

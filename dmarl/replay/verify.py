@@ -72,8 +72,13 @@ class PolicyOracle:
             data = blobs[0]
             want = metadata.get("policy_sha256", "")
             got = hashlib.sha256(data).hexdigest()
-            if want != got:
+            if want != got:  # checked before the checkpoint is used: never run a network we cannot trust
                 problems.append(Divergence(-1, -1, "", "policy_sha256", want or "''", got, "metadata"))
+                return (
+                    None,
+                    f"the attached {POLICY_ATTACHMENT} does not have the recorded hash: not used",
+                    problems,
+                )
             from dmarl.learning import checkpoint as ck
             from dmarl.learning.policies import NetworkPolicy
 
@@ -102,7 +107,10 @@ class PolicyOracle:
     def check(self, s: ev.Step) -> list[Divergence]:
         obs = np.asarray(s.observation, dtype=np.float32)
         legal = tuple(s.legal_mask)
-        choice = self.policy.act(s.drone, obs, legal, self._scratch)
+        try:
+            choice = self.policy.act(s.drone, obs, legal, self._scratch)
+        except (ValueError, RuntimeError) as e:  # e.g. a network whose probabilities are not finite
+            return [_div(s, "action_probs", s.action_probs, f"no probabilities: {type(e).__name__}: {e}")]
         probs = choice.probs
         out: list[Divergence] = []
         if len(s.action_probs) != len(probs) or any(
