@@ -20,6 +20,7 @@ Imports: numpy, gymnasium/pettingzoo (spaces, base class), dmarl.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -41,9 +42,13 @@ U8 = npt.NDArray[np.uint8]
 F32 = npt.NDArray[np.float32]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CaptureInfo:
-    """A picture taken during a step, with its features and their novelty."""
+    """A picture taken during a step, with its features and their novelty.
+
+    Compares with ``==`` field by field, arrays by value (PettingZoo's seed test compares
+    infos with ``==``); not hashable, as it holds arrays.
+    """
 
     image: U8
     pose: Pose
@@ -58,6 +63,27 @@ class CaptureInfo:
     database_size_before: int
     jpeg: bytes | None = None
     """The picture's recorded bytes when the link gave them (else the recorder encodes)."""
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, CaptureInfo):
+            return NotImplemented
+        return all(
+            _same(getattr(self, f.name), getattr(other, f.name)) for f in dataclasses.fields(CaptureInfo)
+        )
+
+    __hash__ = None  # type: ignore[assignment]  # holds arrays: not hashable
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (
+            isinstance(a, np.ndarray)
+            and isinstance(b, np.ndarray)
+            and a.dtype == b.dtype
+            and a.shape == b.shape
+            and bool(np.array_equal(a, b))
+        )
+    return bool(a == b)
 
 
 def _features(image: U8, n_features: int) -> tuple[F32, U8]:

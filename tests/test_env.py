@@ -2,16 +2,38 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test
+from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from dmarl import make_env
 from dmarl.config import RewardConfig, preset
 from dmarl.core import grid
+from dmarl.drones.sim import SimLink
 from dmarl.env import MissionEnv, sim_links
+from dmarl.world.render import ViewCache
+from dmarl.world.scene import build_scene
 
 
 def test_pettingzoo_parallel_api() -> None:
     parallel_api_test(make_env("tiny"), num_cycles=40)
+
+
+def test_pettingzoo_seed_test_on_tiny() -> None:
+    parallel_seed_test(lambda: make_env("tiny"))
+
+
+@pytest.mark.parametrize("name", ["paper-boxes", "house"])
+def test_pettingzoo_checks_pass_on_every_preset(name: str) -> None:
+    """The two environments of the seed test share one render cache: same pictures, rendered once."""
+    cfg = preset(name)
+    views = ViewCache(cfg, build_scene(cfg))
+
+    def env() -> MissionEnv:
+        return MissionEnv(
+            cfg, links=[SimLink(d.name, d.face, cfg.grid, cfg.scene, views) for d in cfg.drones]
+        )
+
+    parallel_api_test(env(), num_cycles=3)
+    parallel_seed_test(env, num_cycles=3)
 
 
 def test_reset_takes_a_picture_at_every_start_cell() -> None:
