@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -204,15 +205,29 @@ def test_all_skips_up_to_date_models(tiny_rec: tuple[Path, dict[str, Any]]) -> N
 def test_all_builds_in_parallel_worker_processes(
     tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path
 ) -> None:
-    from dmarl.recon.batch import rebuild_all
+    """Worker processes build exactly the model this process builds with the same options.
 
-    rec, s = tiny_rec
+    COLMAP is deterministic for a fixed seed only on one thread: with more, the order its
+    threads finish in changes a few points from run to run (measured here under CPU load: 1
+    build in 15 with all cores had 619 points instead of 618; 20 of 20 on one thread agreed).
+    So both sides build on one COLMAP thread.
+    """
+    from dmarl.recon.batch import rebuild_all
+    from dmarl.recon.recording import rebuild_recording
+
+    rec, _ = tiny_rec
+    one_thread = ReconOptions(num_threads=1)
+    (tmp_path / "ref").mkdir()
+    reference = rebuild_recording(
+        shutil.copy(rec, tmp_path / "ref" / "tiny.mcap"), options=one_thread, tau_m=TINY_TAU_M
+    )
     for name in ("a.mcap", "b.mcap"):
         (tmp_path / name).write_bytes(rec.read_bytes())
     (tmp_path / "notes.txt").write_text("not a recording")
-    rows = rebuild_all(tmp_path, options=ReconOptions(), tau_m=TINY_TAU_M, jobs=2)
+    rows = rebuild_all(tmp_path, options=one_thread, tau_m=TINY_TAU_M, jobs=2)
     assert [(Path(r.recording).name, r.status) for r in rows] == [("a.mcap", "built"), ("b.mcap", "built")]
-    assert all(r.registered == 12 and r.points == s["points"] for r in rows)
+    assert all(r.registered == 12 and r.points == reference["points"] for r in rows)
+    assert all(r.fscore == reference["fscore"] for r in rows)
     assert (tmp_path / "a.ply").is_file() and (tmp_path / "b.colmap" / "sparse" / "0").is_dir()
 
 

@@ -195,12 +195,12 @@ def view(
     ] = None,
 ) -> None:
     """Review a recording in the Rerun viewer (or save an .rrd headless with --save)."""
+    if save is not None and save.suffix != ".rrd":
+        raise ConfigError(f"--save {save}: expected a path ending in .rrd")
+    rec = sound_recording(recording)  # before importing rerun: a bad file is refused at once
     from dmarl.replay.replayer import event_total
     from dmarl.viz import rerun_view
 
-    if save is not None and save.suffix != ".rrd":
-        raise ConfigError(f"--save {save}: expected a path ending in .rrd")
-    rec = sound_recording(recording)
     total = event_total(rec)
     done = [0]
     with progress_bar("logging to rerun", total) as advance:
