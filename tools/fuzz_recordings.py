@@ -9,12 +9,13 @@ way, the ways taken in turn: ``truncate`` (cut anywhere), ``bitflip`` (1-8 bits)
 (random bytes appended), ``huge_length`` (a record's length field, or a chunk's inner
 length field, set to a huge or a slightly wrong value) and ``truncate_garbage``.
 
-On every mutant, as subprocesses of ``python -m dmarl`` with a time-out each: ``doctor``,
-``inspect``, ``replay --verify``, ``recover``, ``view --save``, ``reconstruct`` and
-``train-from-log``; on every ``recover`` output, ``doctor`` and ``replay --verify`` (once per
-distinct output: outputs holding the same events of the same source are one). Every command
-runs on every mutant. ``reconstruct`` and ``train-from-log`` refuse a mutant the doctor rejects
-within a second; on a mutant the doctor accepts they run fully, once per distinct file content.
+As subprocesses of ``python -m dmarl`` with a time-out each: on every mutant ``doctor``,
+``inspect``, ``replay --verify``, ``recover`` and ``view --save``; the two slow commands,
+``reconstruct`` and ``train-from-log`` (torch alone takes seconds to import), on a subset:
+every ``--slow-every``-th mutant (default 4) and every mutant the doctor accepts (those run
+fully, once per distinct file content). On every ``recover`` output, ``doctor`` and
+``replay --verify`` (with the re-rendering; once per distinct output: outputs holding the same
+events of the same source are one). The summary says how many mutants each command ran on.
 
 Findings (each listed with the mutant, the command and what happened):
 
@@ -193,8 +194,9 @@ class Fuzz:
                     Finding(name, "verdict", run.command, f"exit {run.code} on a file the doctor {doctor}")
                 )
 
-    def mutant(self, name: str, path: Path) -> str:
-        """Run every command on one mutant; its doctor verdict."""
+    def mutant(self, name: str, path: Path, slow: bool) -> str:
+        """Run the commands on one mutant (the slow ones when ``slow`` or the doctor accepts it);
+        its doctor verdict."""
         d, m = path.parent, str(path)
         doctor = self.dmarl("doctor", ["doctor", m, "--json", "--no-decode"], cwd=d)
         self.check(name, doctor, None)
@@ -210,16 +212,16 @@ class Fuzz:
             runs += [cached["reconstruct"], cached["train-from-log"]]
             for run in runs[-2:]:
                 self.count(run)
-        else:
-            slow = [
+        elif slow or accepted:
+            slow_runs = [
                 self.dmarl("reconstruct", ["reconstruct", m, "--out", str(d / "model")], cwd=d,
                            timeout_s=4 * self.timeout_s),
                 self.dmarl("train-from-log", ["train-from-log", m, "--updates", "1", "--out",
                                               str(d / "p.safetensors")], cwd=d),
             ]  # fmt: skip
-            runs += slow
+            runs += slow_runs
             if accepted:
-                self._accepted[digest] = {r.command: r for r in slow}
+                self._accepted[digest] = {r.command: r for r in slow_runs}
         for run in runs:
             self.check(name, run, accepted)
         self.recover(name, path)
@@ -265,8 +267,15 @@ def _tail(text: str, lines: int = 3) -> str:
 
 
 def fuzz(
-    corpus: list[Path], count: int, seed: int, jobs: int, timeout_s: float, keep: Path | None
+    corpus: list[Path],
+    count: int,
+    seed: int,
+    jobs: int = 1,
+    timeout_s: float = 120.0,
+    keep: Path | None = None,
+    slow_every: int = 4,
 ) -> dict[str, Any]:
+    """Make ``count`` mutants of the corpus and run the commands on them; the summary."""
     rng = random.Random(seed)
     sources = {p: p.read_bytes() for p in corpus}
     plan = []
@@ -274,20 +283,20 @@ def fuzz(
         src = rng.choice(corpus)
         kind = MUTATIONS[i % len(MUTATIONS)]
         data, what = mutate(sources[src], kind, random.Random(rng.getrandbits(64)))
-        plan.append((f"{i:05d}_{kind}_{src.stem}", kind, what, data))
+        plan.append((f"{i:05d}_{kind}_{src.stem}", kind, what, data, i % max(1, slow_every) == 0))
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="dmarl_fuzz_") as tmp:
         f = Fuzz(timeout_s, Path(tmp))
         verdicts: Counter[str] = Counter()
 
-        def one(item: tuple[str, str, str, bytes]) -> str:
-            name, _, _, data = item
+        def one(item: tuple[str, str, str, bytes, bool]) -> str:
+            name, _, _, data, slow = item
             d = Path(tmp) / name
             d.mkdir()
             path = d / f"{name}.mcap"
             path.write_bytes(data)
             before = len(f.findings)
-            verdict = f.mutant(name, path)
+            verdict = f.mutant(name, path, slow)
             if keep is not None and len(f.findings) > before:
                 keep.mkdir(parents=True, exist_ok=True)
                 shutil.copy(path, keep / path.name)
@@ -297,7 +306,7 @@ def fuzz(
         with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
             for verdict in pool.map(one, plan):
                 verdicts[verdict] += 1
-    described = {name: what for name, _, what, _ in plan}
+    described = {name: what for name, _, what, _, _ in plan}
     by_command: dict[str, dict[str, int]] = {}
     for (command, code), n in sorted(f.runs.items()):
         by_command.setdefault(command, {})[code] = n
@@ -305,7 +314,9 @@ def fuzz(
         "seed": seed,
         "mutants": count,
         "corpus": [str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(p) for p in corpus],
-        "mutations": dict(Counter(kind for _, kind, _, _ in plan)),
+        "mutations": dict(Counter(kind for _, kind, _, _, _ in plan)),
+        "slow_every": slow_every,
+        "mutants_per_command": {c: sum(n for (cmd, _), n in f.runs.items() if cmd == c) for c in COMMANDS},
         "doctor_verdicts": dict(verdicts),
         "commands": by_command,
         "runs": sum(f.runs.values()),
@@ -325,12 +336,16 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=120.0, help="seconds per command (reconstruct: 4x)")
     ap.add_argument("--corpus", type=Path, nargs="+", help="recordings to mutate (default: the goldens)")
     ap.add_argument("--keep", type=Path, help="copy the mutants that gave findings here")
+    ap.add_argument(
+        "--slow-every", type=int, default=4,
+        help="run reconstruct and train-from-log on every K-th mutant (and every one the doctor accepts)",
+    )  # fmt: skip
     args = ap.parse_args()
     corpus = args.corpus or sorted(GOLDEN_DIR.glob("*.mcap"))
     if not corpus or args.count < 1:
         print("nothing to fuzz: give --count >= 1 and at least one recording", file=sys.stderr)
         return 2
-    summary = fuzz(corpus, args.count, args.seed, args.jobs, args.timeout, args.keep)
+    summary = fuzz(corpus, args.count, args.seed, args.jobs, args.timeout, args.keep, args.slow_every)
     if args.json:
         print(json.dumps(summary, indent=2, sort_keys=True))
     else:
@@ -342,6 +357,11 @@ def main() -> int:
         )
         for command, codes in summary["commands"].items():
             print(f"  {command}: " + ", ".join(f"exit {c}: {n}" for c, n in codes.items()))
+        per = summary["mutants_per_command"]
+        print(
+            f"  reconstruct and train-from-log ran on {per['reconstruct']} of {summary['mutants']} mutants "
+            f"(every {summary['slow_every']}th, and every one the doctor accepts); the others on all"
+        )
         print(f"findings: {summary['findings']}")
         for x in summary["finding_list"]:
             print(f"  {x['kind']}: {x['mutant']} ({x['damage']}): {x['command']}: {x['detail']}")
