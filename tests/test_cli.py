@@ -63,6 +63,11 @@ def test_fly_writes_under_recordings_by_default(tmp_path: Path) -> None:
         (["fly", "--preset", "castle"], "unknown preset 'castle'"),
         (["fly", "--config", "nope.toml"], "nope.toml not found"),
         (["fly", "--preset", "tiny", "--policy", "nonsense"], "unknown policy 'nonsense'"),
+        (
+            ["fly", "--preset", "tiny", "--policy", "/missing/file"],
+            "policy checkpoint /missing/file not found",
+        ),
+        (["fly", "--preset", "tiny", "--policy", "gone.safetensors"], "gone.safetensors not found"),
         (["inspect", "missing.mcap"], "not found"),
     ],
 )
@@ -228,3 +233,74 @@ def test_a_chunk_failing_its_crc_is_not_called_complete(tmp_path: Path) -> None:
     proc = dmarl("inspect", str(bad), check=False)
     assert proc.returncode == 1 and "DAMAGED" in proc.stdout and "not sound" in proc.stdout
     assert dmarl("doctor", str(bad), check=False).returncode == 1
+
+
+def test_fly_help_names_the_default_preset() -> None:
+    text = " ".join(dmarl("fly", "--help").stdout.replace("│", " ").split())
+    assert "Mission preset: paper-boxes (the default), house, tiny." in text
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["train", "--preset", "tiny", "--updates", "1", "--batch-episodes", "2"],
+        ["train-from-log", str(Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"),
+         "--updates", "1"],
+    ],
+)  # fmt: skip
+def test_init_none_trains_from_scratch(tmp_path: Path, args: list[str]) -> None:
+    proc = dmarl(*args, "--init", "none", "--out", str(tmp_path / "p.safetensors"), cwd=tmp_path)
+    assert "scratch" in " ".join(proc.stdout.replace("│", " ").split())
+    assert (tmp_path / "p.safetensors").is_file()
+
+
+def _json_outputs(tmp_path: Path) -> dict[str, str]:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+    return {
+        "inspect": dmarl("inspect", str(golden), "--json").stdout,
+        "doctor": dmarl("doctor", str(golden), "--json").stdout,
+        "replay": dmarl("replay", str(golden), "--json").stdout,
+        "recover": dmarl("recover", str(golden), "--out", str(tmp_path / "r.mcap"), "--json").stdout,
+        "fly": dmarl("fly", "--preset", "tiny", "--policy", "sweep", "--json", cwd=tmp_path).stdout,
+        "evaluate": dmarl(
+            "evaluate", "--policy", "sweep", "--preset", "tiny", "--episodes", "1", "--json",
+            "--heatmap", str(tmp_path / "h.png"),
+        ).stdout,
+    }  # fmt: skip
+
+
+def test_every_json_output_has_one_style(tmp_path: Path) -> None:
+    for name, out in _json_outputs(tmp_path).items():
+        data = json.loads(out)
+        assert out == json.dumps(data, indent=2, sort_keys=True) + "\n", name  # nothing before, one style
+
+
+def test_tables_are_not_cut_at_80_columns(tmp_path: Path) -> None:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap"
+    out = dmarl("replay", str(golden)).stdout  # not a terminal: rich would use 80 columns
+    assert "…" not in out and "drone_1" in out and "coverage" in out
+    inspected = dmarl("inspect", str(golden)).stdout
+    assert "…" not in inspected and "/drone_1/calibration" in inspected
+
+
+def test_progress_reaches_a_log(tmp_path: Path) -> None:
+    env = {**os.environ, "DMARL_PROGRESS_EVERY_S": "0.05"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "dmarl", "pretrain", "--grid", "2x3", "--episodes", "3000", "--out",
+         str(tmp_path / "p.safetensors")],
+        capture_output=True, text=True, env=env, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    lines = [x for x in proc.stderr.splitlines() if x.startswith("pretraining 2x3: ")]
+    assert lines and lines[-1].startswith("pretraining 2x3: 3000/3000 (")  # the last one says it is done
+
+
+def test_a_table_never_cuts_a_long_value(capsys: pytest.CaptureFixture[str]) -> None:
+    from dmarl.commands.common import print_table
+
+    path = "runs/" + "offline_policy_" * 8 + "3x3.safetensors"
+    print_table(
+        "trained", [("checkpoint", path), ("mean importance weight (first -> last)", "1.000 -> 0.98")]
+    )
+    out = capsys.readouterr().out
+    assert path in out and "…" not in out

@@ -695,3 +695,19 @@ def test_writer_refuses_misuse(tmp_path: Path) -> None:
     with pytest.raises(RecordingError, match="schema_version '7'"):
         RecordingWriter(tmp_path / "v.mcap", {"schema_version": "7"})
     assert list(open_recording(path).events()) == [_grid(10, "d", 0, 0)]
+
+
+def test_the_writer_makes_the_new_file_name_durable(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    synced: list[str] = []
+    real = os.fsync
+
+    def fsync(fd: int) -> None:
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    path = tmp_path / "new.mcap"
+    with RecordingWriter(path, {"preset": "p"}):
+        pass
+    assert str(tmp_path) in synced  # the folder, after the file was created in it
+    assert synced.index(str(tmp_path)) > synced.index(str(path))

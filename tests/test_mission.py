@@ -52,3 +52,14 @@ def test_event_stream_structure() -> None:
     assert sink.flushes >= len({(s.episode, s.step) for s in steps})
     end = sink.events[-1]
     assert isinstance(end, ev.MissionEnd) and end.status == "completed" and end.steps == len(steps)
+
+
+def test_progress_reaches_its_total_when_episodes_end_early() -> None:
+    cfg = preset("tiny").replace(seed=1)
+    seen: list[tuple[int, int]] = []
+    result = Mission(cfg, load_policy("sweep", cfg)).run(
+        2, progress=lambda done, total: seen.append((done, total))
+    )
+    assert result.steps < 2 * 2 * cfg.episode.max_steps  # the sweep covers the grid early
+    assert seen[-1] == (2 * cfg.episode.max_steps, 2 * cfg.episode.max_steps)
+    assert [d for d, _ in seen] == sorted(d for d, _ in seen)

@@ -84,8 +84,7 @@ def fly(
 ) -> None:
     """Fly a mission (simulated by default) and record every step to an MCAP file.
 
-    Ctrl-C or SIGTERM stops it after landing every drone; the recording is then closed and
-    complete (the open episode closed with its true totals): exit 130 or 143.
+    Ctrl-C or SIGTERM: every drone lands and the recording is closed, then exit 130 or 143.
     """
     from rich.console import Console
 
