@@ -304,3 +304,15 @@ def test_a_table_never_cuts_a_long_value(capsys: pytest.CaptureFixture[str]) -> 
     )
     out = capsys.readouterr().out
     assert path in out and "…" not in out
+
+
+def test_the_example_mission_file_flies_and_passes_the_doctor(tmp_path: Path) -> None:
+    example = Path(__file__).parent.parent / "docs" / "example_mission.toml"
+    rec = tmp_path / "example.mcap"
+    out = json.loads(
+        dmarl("fly", "--config", str(example), "--policy", "sweep", "--out", str(rec), "--json").stdout
+    )
+    assert out["drones"] == ["drone_0", "drone_1"] and out["steps"] > 0
+    assert dmarl("doctor", str(rec)).returncode == 0
+    start = next(iter(open_recording(rec).events()))
+    assert isinstance(start, ev.MissionStart) and json.loads(start.config_json)["grid"]["cols"] == 4

@@ -5,7 +5,7 @@ modification time, or failing that the same SHA-256: a copied or touched file is
 rebuilt) and the same options, and its PLY and COLMAP project exist. Models run in worker
 processes (``concurrent.futures`` with the ``spawn`` start method; COLMAP's threads are split
 between them), or on a Ray cluster with ``engine="ray"`` when Ray is installed (the
-optional scale-out engine of DESIGN.md 9). Imports: dmarl.recon, dmarl.errors (ray lazily).
+optional scale-out engine). Imports: dmarl.recon, dmarl.errors (ray lazily).
 """
 
 from __future__ import annotations
