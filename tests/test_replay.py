@@ -316,3 +316,52 @@ def test_doctor_and_replay_agree_on_a_copy(tmp_path: Path) -> None:
     assert diagnose(copy).ok
     res = replay(open_recording(copy), verify=True)
     assert res.verify is not None and res.verify.ok and res.events == 38
+
+
+def test_doctor_holds_a_stopped_episode_to_its_reason(tmp_path: Path) -> None:
+    def stopped_first(e: ev.Event) -> ev.Event:
+        return (
+            dataclasses.replace(e, reason="interrupted")
+            if isinstance(e, ev.EpisodeEnd) and e.episode == 0
+            else e
+        )
+
+    report = diagnose(rewrite(RANDOM, tmp_path / "a.mcap", stopped_first))
+    messages = [p.message for p in report.problems]
+    assert (
+        "episode 1 starts after episode 0 was stopped (interrupted): a stopped episode is the last one"
+        in messages
+    )
+    assert "MissionEnd says completed, but episode 0 was stopped (interrupted)" in messages
+
+    src = tmp_path / "stopped.mcap"
+    _stopped_recording(src)
+    assert diagnose(src).ok
+
+    def unreasoned(e: ev.Event) -> ev.Event:
+        return dataclasses.replace(e, reason="") if isinstance(e, ev.EpisodeEnd) else e
+
+    report = diagnose(rewrite(src, tmp_path / "b.mcap", unreasoned))
+    assert any("closes it as ended, but the last step of" in p.message for p in report.problems)
+
+
+def _stopped_recording(path: Path) -> None:
+    from dmarl.learning.policies import RandomPolicy
+    from dmarl.mission import Mission, recording_metadata
+
+    class StopAtFifth(RandomPolicy):
+        calls = 0
+
+        def act(self, agent, obs, legal, rng):  # type: ignore[no-untyped-def]
+            self.calls += 1
+            if self.calls == 5:
+                raise KeyboardInterrupt
+            return super().act(agent, obs, legal, rng)
+
+    cfg = preset("tiny")
+    policy = StopAtFifth()
+    with (
+        RecordingWriter(path, recording_metadata(cfg, policy), fsync=False) as w,
+        pytest.raises(KeyboardInterrupt),
+    ):
+        Mission(cfg, policy, sink=w).run(1)
