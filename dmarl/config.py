@@ -26,6 +26,9 @@ from typing import Any, Literal, get_args, get_origin
 from dmarl.errors import ConfigError
 
 FACES: tuple[str, ...] = ("+x", "-x", "+y", "-y")
+LINKS: tuple[str, ...] = ("sim", "bebop", "replay")
+REAL_LINKS: tuple[str, ...] = ("bebop",)
+"""Links that fly hardware (one episode per mission; the safety layer in between)."""
 ACTIONS: tuple[str, ...] = ("left", "right", "up", "down")
 
 
@@ -79,12 +82,19 @@ class CameraConfig:
         _check(1 <= self.jpeg_quality <= 100, "camera.jpeg_quality", "1..100")
 
 
+SurfaceTexture = Literal["photo", "plain", "bricks"]
+
+
 @dataclass(frozen=True)
 class BoxSpec:
     center: tuple[float, float, float] = (0.0, 0.0, 0.5)
     """Centre of the box, world metres (z up)."""
     size: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Edge lengths along x, y, z, metres."""
+    texture: SurfaceTexture = "photo"
+    """What covers the box's faces: 'photo' (a piece of a real photograph, its own on every
+    face), 'plain' (a smooth painted wall: next to no features) or 'bricks' (one brick laid
+    again and again: features that repeat, so only the first picture of it is new)."""
 
 
 @dataclass(frozen=True)
@@ -100,6 +110,8 @@ class SceneConfig:
     bounding box of all boxes."""
     ground_size_m: float = 16.0
     """Side of the square textured ground centred on the object, metres."""
+    ground_texture: Literal["photo", "plain"] = "photo"
+    """'photo': a mosaic of photographs (features everywhere); 'plain': smooth concrete."""
     texture_px_per_m: float = 400.0
     """Texture resolution on box faces, pixels per metre."""
     featureless: bool = False
@@ -120,6 +132,7 @@ class SceneConfig:
         _check(len(self.boxes) >= 1, "scene.boxes", "at least one box")
         for i, b in enumerate(self.boxes):
             _check(all(s > 0 for s in b.size), f"scene.boxes[{i}].size", "positive sizes")
+            _check(b.texture in get_args(SurfaceTexture), f"scene.boxes[{i}].texture", "photo, plain, bricks")
             _check(
                 b.center[2] - b.size[2] / 2 >= -1e-9,
                 f"scene.boxes[{i}]",
@@ -141,30 +154,54 @@ class DroneConfig:
     start: tuple[int, int] = (-1, 0)
     """Start cell (row, col); negative indices count from the end, (-1, 0) = bottom-left."""
     link: str = "sim"
-    """Drone link: 'sim' (simulator) or 'bebop' (Parrot Bebop 2 through pyparrot)."""
+    """Drone link: 'sim' (simulator), 'bebop' (Parrot Bebop 2 through pyparrot) or 'replay'
+    (a recording served back: set by ``dmarl fly --link replay:FILE``, which names the file)."""
     ip_address: str = "192.168.42.1"
     """IP address of a real drone (link 'bebop' only)."""
+    no_fly: tuple[tuple[int, int], ...] = ()
+    """Cells (row, col) the drone may never enter (an obstacle, a tree, a cell a recording
+    served back never photographed); negative indices count from the end. A move into one
+    is refused like a move off the grid (reward case 'no_fly'); coverage counts the other
+    cells only."""
 
     def validate(self, grid: GridConfig) -> None:
         _check(self.face in FACES, f"drones[{self.name}].face", ", ".join(FACES))
-        _check(self.link in ("sim", "bebop"), f"drones[{self.name}].link", "sim, bebop")
-        r, c = self.start
+        _check(self.link in LINKS, f"drones[{self.name}].link", ", ".join(LINKS))
+        for key, cell in [("start", self.start)] + [(f"no_fly[{i}]", c) for i, c in enumerate(self.no_fly)]:
+            r, c = cell
+            _check(
+                -grid.rows <= r < grid.rows and -grid.cols <= c < grid.cols,
+                f"drones[{self.name}].{key}",
+                f"a cell inside the {grid.rows}x{grid.cols} grid",
+            )
+        blocked = self.no_fly_cells(grid)
         _check(
-            -grid.rows <= r < grid.rows and -grid.cols <= c < grid.cols,
-            f"drones[{self.name}].start",
-            f"a cell inside the {grid.rows}x{grid.cols} grid",
+            self.start_cell(grid) not in blocked, f"drones[{self.name}].no_fly", "cells other than the start"
         )
 
     def start_cell(self, grid: GridConfig) -> tuple[int, int]:
         return (self.start[0] % grid.rows, self.start[1] % grid.cols)
 
+    def no_fly_cells(self, grid: GridConfig) -> frozenset[tuple[int, int]]:
+        """The no-fly cells with negative indices resolved."""
+        return frozenset((r % grid.rows, c % grid.cols) for r, c in self.no_fly)
+
 
 ExistingReading = Literal["picture", "database"]
 IllegalRule = Literal["stay", "terminate"]
+Objective = Literal["features", "paper"]
 
 
 @dataclass(frozen=True)
 class RewardConfig:
+    objective: Objective = "features"
+    """Which reward a legal move earns. 'features' (default): a first visit earns the share
+    of a full picture's features that is new, |N| / episode.n_features; a revisit earns
+    nothing; every move costs ``step_cost``, so delaying coverage or re-photographing never
+    pays (measured: docs/learning.md). 'paper': the source paper's 1 for a first visit and
+    min(1, |N|/|E|) for a revisit, which pays for dithering before the last cell."""
+    step_cost: float = 0.1
+    """Cost of every legal move under the 'features' objective (0..1)."""
     max_visit: int = 10
     """A cell visited more than this many times before the move gives reward -1 (paper)."""
     hamming_threshold: int = 40
@@ -183,6 +220,8 @@ class RewardConfig:
     and end the drone's episode). A real drone link never executes an illegal move."""
 
     def validate(self) -> None:
+        _check(self.objective in get_args(Objective), "reward.objective", "features, paper")
+        _check(0.0 <= self.step_cost <= 1.0, "reward.step_cost", "0..1")
         _check(self.max_visit >= 1, "reward.max_visit", "an integer >= 1")
         _check(0 <= self.hamming_threshold < 256, "reward.hamming_threshold", "0..255 bits")
         _check(self.existing in get_args(ExistingReading), "reward.existing", "picture, database")
@@ -197,11 +236,16 @@ class EpisodeConfig:
     end_when_covered: bool = True
     """End a drone's episode once every cell of its face has been visited."""
     n_features: int = 500
-    """ORB features extracted per picture."""
+    """ORB features extracted per picture (also the full picture's worth of features that
+    the 'features' objective divides by)."""
+    max_pictures: int = 0
+    """Picture budget per drone per episode, the start picture included: the drone's
+    episode is truncated once it has taken this many (0 = no budget)."""
 
     def validate(self) -> None:
         _check(self.max_steps >= 1, "episode.max_steps", "an integer >= 1")
         _check(16 <= self.n_features <= 10000, "episode.n_features", "16..10000")
+        _check(self.max_pictures == 0 or self.max_pictures >= 2, "episode.max_pictures", "0 (none) or >= 2")
 
 
 @dataclass(frozen=True)
@@ -301,8 +345,31 @@ def _tiny() -> MissionConfig:
     )
 
 
+def _patchy() -> MissionConfig:
+    """A pile whose value is uneven: plain walls below, photo-textured crates above, a brick
+    pillar in front of one face, smooth concrete around, and a budget of 5 pictures per drone
+    for 9 cells: where a drone goes decides what it finds."""
+    return MissionConfig(
+        preset="patchy",
+        grid=GridConfig(rows=3, cols=3, cell_m=0.75),
+        camera=CameraConfig(fx=700.0, fy=700.0, tilt_deg=15.0, standoff_m=2.5),
+        scene=SceneConfig(
+            name="patchy",
+            boxes=(
+                BoxSpec(center=(0.0, 0.0, 0.6), size=(3.0, 3.0, 1.2), texture="plain"),
+                BoxSpec(center=(0.0, 0.0, 1.95), size=(3.0, 3.0, 1.5), texture="photo"),
+                BoxSpec(center=(0.9, 1.7, 1.35), size=(0.6, 0.4, 2.7), texture="bricks"),
+            ),
+            ground_texture="plain",
+            texture_px_per_m=300.0,
+        ),
+        episode=EpisodeConfig(max_steps=20, max_pictures=5),
+    )
+
+
 PRESETS: dict[str, typing.Callable[[], MissionConfig]] = {
     "paper-boxes": _paper_boxes,
+    "patchy": _patchy,
     "house": _house,
     "tiny": _tiny,
 }
@@ -397,6 +464,27 @@ def from_dict(data: dict[str, Any], base: MissionConfig | None = None) -> Missio
     merged = _merge(to_dict(base), data)
     cfg: MissionConfig = _build(MissionConfig, merged, "")
     return cfg.validate()
+
+
+LEGACY_VALUES: dict[str, dict[str, Any]] = {"reward": {"objective": "paper"}}
+"""Values of keys added after recordings already existed, as those recordings were flown:
+a recorded config lacking ``reward.objective`` was flown under the paper's reward. (Keys
+whose default reproduces the old behaviour, such as ``episode.max_pictures`` = 0 or
+``scene.seed`` = None, need no entry.)"""
+
+
+def from_recorded_dict(data: dict[str, Any]) -> MissionConfig:
+    """The config a recording was flown with, from the full config written into it.
+
+    Keys the recording lacks were added to dmarl after it was written; they take the value
+    that reproduces how it was flown (``LEGACY_VALUES``), not today's default.
+    """
+    data = dict(data)
+    for table, values in LEGACY_VALUES.items():
+        sub = data.get(table)
+        if isinstance(sub, dict):
+            data[table] = {**values, **sub}
+    return from_dict(data)
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

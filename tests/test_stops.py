@@ -38,6 +38,16 @@ from dmarl.world.scene import build_scene
 from dmarl.world.viewpoints import viewpoint_pose
 
 
+@pytest.fixture(autouse=True)
+def default_sigterm() -> Iterator[None]:
+    """SIGTERM as a fresh process has it (a Ray instance started by another test sets its own)."""
+    before = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
 class StopAt(RandomPolicy):
     """The random policy, raising ``error`` at its ``at``-th action."""
 
@@ -154,11 +164,16 @@ def closed_loopback_port() -> Iterator[str]:
         yield "127.0.0.1"
     finally:
         sock.close()
-        with warnings.catch_warnings():  # pyparrot 1.5.20 leaks its handshake socket when refused
+        with warnings.catch_warnings():  # collect pyparrot's leaked socket here, not in a later test
             warnings.simplefilter("ignore", ResourceWarning)
             gc.collect()
 
 
+PYPARROT_LEAK = pytest.mark.filterwarnings("ignore:unclosed <socket.socket:ResourceWarning")
+"""pyparrot 1.5.20 does not close its handshake socket when the connection is refused."""
+
+
+@PYPARROT_LEAK
 def test_an_unreachable_bebop_is_one_fault_and_the_other_drone_lands(
     tmp_path: Path, closed_loopback_port: str
 ) -> None:
@@ -269,6 +284,7 @@ def test_a_file_killed_before_its_first_step_has_nothing_to_recover(tmp_path: Pa
     assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "fixed.mcap").exists()
 
 
+@PYPARROT_LEAK
 def test_an_unreachable_bebop_is_one_clear_line_and_a_fault_in_the_recording(
     tmp_path: Path, closed_loopback_port: str
 ) -> None:

@@ -64,7 +64,7 @@ def resolve_policy(spec: str, cfg: Any) -> Any:
 
 def fly(
     preset: Annotated[
-        str | None, typer.Option(help="Mission preset: paper-boxes (the default), house, tiny.")
+        str | None, typer.Option(help="Mission preset: paper-boxes (the default), patchy, house, tiny.")
     ] = None,
     config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
     out: Annotated[
@@ -80,6 +80,14 @@ def fly(
     episodes: Annotated[
         int, typer.Option(min=1, help="Episodes to fly (each a fresh scan of the object).")
     ] = 1,
+    link: Annotated[
+        str,
+        typer.Option(
+            "--link",
+            help="sim (the config's links: simulator, or bebop drones) or replay:FILE.mcap "
+            "(every drone flies inside a recording; --preset/--config then set only the task).",
+        ),
+    ] = "sim",
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Fly a mission (simulated by default) and record every step to an MCAP file.
@@ -88,6 +96,8 @@ def fly(
     """
     from rich.console import Console
 
+    from dmarl.commands.common import parse_world
+    from dmarl.config import REAL_LINKS
     from dmarl.env import MissionEnv
     from dmarl.errors import DmarlError
     from dmarl.learning.policies import SweepPolicy
@@ -95,8 +105,19 @@ def fly(
     from dmarl.mission import Mission, recording_metadata, summary_dict
     from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, stop_reason
 
-    cfg = load_config(preset, config, seed)
-    real = [d.name for d in cfg.drones if d.link != "sim"]
+    world = parse_world(link)
+    env: MissionEnv | None = None
+    extra_meta: dict[str, str] = {}
+    if world.kind == "replay":
+        from dmarl.learning.rollouts import environment, replay_metadata, world_config
+
+        task = load_config(preset, config, seed) if preset or config else None
+        cfg = world_config(world, task, seed)
+        env = environment(world, cfg)
+        extra_meta = replay_metadata(world)
+    else:
+        cfg = load_config(preset, config, seed)
+    real = [d.name for d in cfg.drones if d.link in REAL_LINKS]
     if real and episodes > 1:
         raise ConfigError(
             f"real drones ({', '.join(real)}) fly one episode per mission: run dmarl fly again "
@@ -110,11 +131,12 @@ def fly(
     if path.exists():
         raise ConfigError(f"{path} already exists: choose another --out (recordings are never overwritten)")
     path.parent.mkdir(parents=True, exist_ok=True)
-    meta = recording_metadata(cfg, pol)
+    meta = {**recording_metadata(cfg, pol), **extra_meta}
     attachments = (
         [] if pol.checkpoint is None else [("policy.safetensors", "application/octet-stream", pol.checkpoint)]
     )
-    env = MissionEnv(cfg)  # the scene is built before the file exists: a stop now leaves nothing behind
+    if env is None:
+        env = MissionEnv(cfg)  # the scene is built before the file exists: a stop now leaves nothing behind
     stopped: KeyboardInterrupt | None = None
     try:
         with RecordingWriter(path, meta, attachments) as writer:

@@ -4,18 +4,25 @@ A mission stopped mid-episode (Ctrl-C, SIGTERM, a lost drone, or a kill found by
 ``recover``) must still end as a file whose totals are true. ``Tally`` folds the events as
 they are recorded and says, at any point, what the open episode's ``EpisodeEnd`` and the
 mission's ``MissionEnd`` are: per drone the return (the logged rewards summed in order), the
-length (its steps) and the coverage (the share of cells its latest visit grid counts), the
+length (its steps) and the coverage (the share of the cells it may enter that its latest
+visit grid counts: its no-fly cells, from the config in MissionStart, are left out), the
 pictures of the episode, and the descriptors the episode's database holds (each picture's new
 ones). These are the values the controller itself writes at the end of an episode and that
 ``dmarl replay --verify`` recomputes, so a closed stopped episode verifies.
 
-Pure: no I/O. Imports: dmarl.log.events.
+Pure: no I/O. Imports: numpy, dmarl.config, dmarl.core.grid, dmarl.log.events, dmarl.errors.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
+import numpy as np
+
+from dmarl.config import from_recorded_dict
+from dmarl.core import grid
+from dmarl.errors import ConfigError
 from dmarl.log import events as ev
 
 
@@ -43,6 +50,7 @@ class Tally:
     stopped_episode: int | None = None
     """The episode an EpisodeEnd with a reason closed (a stop), if any."""
     _open: _Open | None = field(default=None, repr=False)
+    _no_fly: dict[str, frozenset[tuple[int, int]]] = field(default_factory=dict, repr=False)
 
     @property
     def open_episode(self) -> int | None:
@@ -54,6 +62,7 @@ class Tally:
         o = self._open
         if isinstance(e, ev.MissionStart):
             self.agents = tuple(e.agents)
+            self._no_fly = _no_fly_cells(e.config_json)
         elif isinstance(e, ev.EpisodeStart):
             zero = dict.fromkeys(self.agents, 0.0)
             self._open = _Open(e.episode, dict(zero), dict.fromkeys(self.agents, 0), dict(zero))
@@ -69,7 +78,8 @@ class Tally:
                 o.database_size += int(e.new_mask.sum())
         elif isinstance(e, ev.VisitGrid):
             if o is not None and e.drone in o.coverage:
-                o.coverage[e.drone] = sum(c > 0 for c in e.counts) / len(e.counts)
+                visits = np.asarray(e.counts, dtype=np.int64).reshape(e.rows, e.cols)
+                o.coverage[e.drone] = grid.coverage(visits, self._no_fly.get(e.drone, frozenset()))
         elif isinstance(e, ev.EpisodeEnd):
             self.episodes_closed += 1
             self._open = None
@@ -107,6 +117,15 @@ class Tally:
             steps=self.steps,
             pictures=self.pictures,
         )
+
+
+def _no_fly_cells(config_json: str) -> dict[str, frozenset[tuple[int, int]]]:
+    """Each drone's no-fly cells, from a recorded config (none when it does not parse)."""
+    try:
+        cfg = from_recorded_dict(json.loads(config_json))
+    except (ValueError, TypeError, AttributeError, KeyError, ConfigError):
+        return {}
+    return {d.name: d.no_fly_cells(cfg.grid) for d in cfg.drones}
 
 
 __all__ = ["Tally"]
