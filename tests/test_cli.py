@@ -5,12 +5,14 @@ from __future__ import annotations
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
-import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from conftest import LONG_FLIGHT
 
 from dmarl.log import events as ev
 from dmarl.log.mcap_io import RecordingWriter, open_recording
@@ -94,27 +96,11 @@ def test_corrupt_files_are_refused_cleanly(tmp_path: Path) -> None:
     assert not (tmp_path / "recordings").exists()  # nothing half-written
 
 
-def test_sigkill_loses_at_most_the_step_in_flight(tmp_path: Path) -> None:
+def test_sigkill_loses_at_most_the_step_in_flight(
+    tmp_path: Path, long_flight: Callable[..., subprocess.Popen[str]]
+) -> None:
     rec = tmp_path / "killed.mcap"
-    args = [
-        "fly",
-        "--preset",
-        "tiny",
-        "--policy",
-        "random",
-        "--seed",
-        "9",
-        "--episodes",
-        "200",
-        "--out",
-        str(rec),
-    ]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dmarl", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 400_000):
-        time.sleep(0.2)
+    proc = long_flight(rec, 400_000, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert rec.stat().st_size >= 400_000, "the mission did not get far enough to test a crash"
@@ -135,7 +121,7 @@ def test_sigkill_loses_at_most_the_step_in_flight(tmp_path: Path) -> None:
     # The same config and seed flown to completion: what survived is an exact prefix of it.
     full_rec = tmp_path / "full.mcap"
     n_eps = max(e.episode for e in kept if isinstance(e, ev.EpisodeStart)) + 1
-    dmarl(*args[:-4], "--episodes", str(n_eps), "--out", str(full_rec))
+    dmarl(*LONG_FLIGHT[:-2], "--episodes", str(n_eps), "--out", str(full_rec))
     full = [ev.event_to_dict(e) for e in open_recording(full_rec).events()]
     got = [ev.event_to_dict(e) for e in kept[:-2]]
     assert got == full[: len(got)]
@@ -316,3 +302,21 @@ def test_the_example_mission_file_flies_and_passes_the_doctor(tmp_path: Path) ->
     assert dmarl("doctor", str(rec)).returncode == 0
     start = next(iter(open_recording(rec).events()))
     assert isinstance(start, ev.MissionStart) and json.loads(start.config_json)["grid"]["cols"] == 4
+
+
+@pytest.mark.parametrize("damage", ["a channel id flipped in the summary", "a duplicated byte range"])
+def test_the_damage_that_made_inspect_crash_is_one_verdict(tmp_path: Path, damage: str) -> None:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_untrained_s3.mcap"
+    data = bytearray(golden.read_bytes())
+    if damage == "a channel id flipped in the summary":  # was a KeyError in the summary lookup
+        footer = len(data) - 8 - 29
+        (summary_start,) = struct.unpack("<Q", data[footer + 9 : footer + 17])
+        at = data.index(b"/dmarl/mission_end", summary_start) - 2 - 4  # back over the schema id and length
+        data[at - 2] ^= 0x40  # the channel id
+    else:  # a range copied into the metadata record, so a string length lands in binary data
+        data[60:60] = data[5000:5100]
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(bytes(data))
+    for command in ("inspect", "doctor"):
+        proc = dmarl(command, str(path), check=False)
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr + proc.stdout

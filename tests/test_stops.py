@@ -12,7 +12,7 @@ import subprocess
 import sys
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -236,27 +236,11 @@ def dmarl(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[st
 @pytest.mark.parametrize(
     ("sig", "code", "word"), [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
 )
-def test_a_stopped_fly_leaves_a_sound_closed_file(tmp_path: Path, sig: int, code: int, word: str) -> None:
+def test_a_stopped_fly_leaves_a_sound_closed_file(
+    tmp_path: Path, sig: int, code: int, word: str, long_flight: Callable[..., subprocess.Popen[str]]
+) -> None:
     rec = tmp_path / "stopped.mcap"
-    args = [
-        "fly",
-        "--preset",
-        "tiny",
-        "--policy",
-        "random",
-        "--seed",
-        "9",
-        "--episodes",
-        "200",
-        "--out",
-        str(rec),
-    ]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dmarl", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 300_000):
-        time.sleep(0.1)
+    proc = long_flight(rec, 300_000, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == code, err
