@@ -141,6 +141,7 @@ def test_a_changed_chunk_index_fails_the_summary_crc(tmp_path: Path) -> None:
         ("no chunk CRC", None, "has no CRC"),
         ("a huge length field", None, "exceeds limit"),
         ("a longer length field", None, "length field says"),
+        ("a huge uncompressed size", None, "claims 1099511627776 bytes once decompressed"),
         ("a duplicated range", lambda d: d[:5000] + d[4000:5000] + d[5000:], "damaged record at byte"),
     ],
 )
@@ -151,6 +152,9 @@ def test_damage_is_named_and_never_called_a_crash(
     if name == "no chunk CRC":
         crc_at = offset + 9 + 8 + 8 + 8  # opcode, length, start and end times, uncompressed size
         data = DATA[:crc_at] + bytes(4) + DATA[crc_at + 4 :]
+    elif name == "a huge uncompressed size":
+        size_at = offset + 9 + 8 + 8  # opcode, length, start and end times
+        data = DATA[:size_at] + struct.pack("<Q", 2**40) + DATA[size_at + 8 :]
     elif name in ("a huge length field", "a longer length field"):
         (length,) = struct.unpack("<Q", DATA[offset + 1 : offset + 9])
         new = 2**40 if name == "a huge length field" else length + 100

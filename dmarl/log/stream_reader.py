@@ -58,6 +58,8 @@ from mcap.records import (
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 
 MAGIC = b"\x89MCAP0\r\n"
+MAX_RECORD_BYTES = 4 * 2**30
+"""mcap's own limit on a record (and here on a chunk's decompressed content), bytes."""
 Verdict = Literal["complete", "incomplete", "damaged"]
 
 _OPCODES: dict[type, int] = {
@@ -263,6 +265,8 @@ class FileStream:
     def _open_chunk(chunk: Chunk) -> list[McapRecord]:
         if chunk.uncompressed_crc == 0:
             raise CRCValidationError(0, 0, chunk)  # dmarl writes a CRC for every chunk
+        if chunk.uncompressed_size > MAX_RECORD_BYTES:  # never allocate what a damaged size claims
+            raise ValueError(f"claims {chunk.uncompressed_size} bytes once decompressed")
         return breakup_chunk(chunk, validate_crc=True)
 
     def _check_footer(self, start: int, footer: Footer) -> None:
