@@ -23,6 +23,7 @@ Imports: dmarl.log (reader, writer, closing, events), dmarl.errors.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -193,9 +194,8 @@ def _regrouped(
 
 
 def _upgraded(start: Event) -> Event:
+    """MissionStart says the schema its events are written in: today's."""
     if isinstance(start, MissionStart) and start.schema_version != SCHEMA_VERSION:
-        import dataclasses
-
         return dataclasses.replace(start, schema_version=SCHEMA_VERSION)
     return start
 
