@@ -1,6 +1,7 @@
 """dmarl.log: the mission events and their MCAP recordings.
 
-``dmarl.log.events`` defines the events once (cheap to import: numpy only);
+``dmarl.log.events`` defines the events once, on the field machinery of ``dmarl.log.fields``
+(cheap to import: numpy only);
 ``dmarl.log.schema`` derives their protobuf wire form; ``writer``, ``stream_reader``,
 ``reader``, ``recover`` and ``summary`` write, check, read and recover recordings (the only
 mcap importers; ``dmarl.log.mcap_io`` names them all); ``closing`` derives the end of a

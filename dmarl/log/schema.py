@@ -2,7 +2,7 @@
 
 dmarl's own messages (package ``dmarl``: ``dmarl.MissionStart``, ``dmarl.Step``,
 ``dmarl.Features``, ...) are protobuf descriptors built at import time from the event
-dataclasses' fields (``dmarl.log.events.fields_of``); nothing is hand-written, so the format
+dataclasses' fields (``dmarl.log.fields.fields_of``); nothing is hand-written, so the format
 is defined once. Field numbers follow declaration order. Kinds map to protobuf types:
 int -> sint64, float -> double, bool -> bool, str -> string, bytes -> bytes, tuples ->
 packed repeated fields, Pose -> ``dmarl.Pose`` (row-major rotation, translation), numpy
@@ -38,15 +38,8 @@ from google.protobuf.timestamp_pb2 import Timestamp
 
 from dmarl.core.geometry import Pose
 from dmarl.errors import RecordingError
-from dmarl.log.events import (
-    EVENT_TYPES,
-    Capture,
-    Event,
-    FieldSpec,
-    VisitGrid,
-    fields_of,
-    topic_of,
-)
+from dmarl.log.events import EVENT_TYPES, Capture, Event, VisitGrid, topic_of
+from dmarl.log.fields import FieldSpec, fields_of
 
 PACKAGE = "dmarl"
 WORLD_FRAME = "world"
