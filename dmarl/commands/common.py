@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from dmarl.errors import ConfigError, RecordingError
+from dmarl.errors import ConfigError
 
 if TYPE_CHECKING:
     from rich.table import Table
@@ -326,16 +326,7 @@ def json_dump(data: Any) -> str:
 
 def sound_recording(path: Path) -> Recording:
     """The recording at ``path``, or a one-line RecordingError when ``dmarl doctor`` finds a
-    problem in it (checked without decoding pictures): what is wrong and what to do."""
-    from dmarl.log.mcap_io import open_recording
-    from dmarl.replay.doctor import diagnose
+    problem in it (``dmarl.replay.doctor.require_sound``)."""
+    from dmarl.replay.doctor import require_sound
 
-    rec = open_recording(path)
-    report = diagnose(rec, decode_pictures=False)
-    if report.ok:
-        return rec
-    first = report.problems[0]
-    more = f" (and {len(report.problems) - 1} more)" if len(report.problems) > 1 else ""
-    fix = "" if "`dmarl recover`" in first.message else "; `dmarl recover` writes a sound copy when it can"
-    what = {"incomplete": "incomplete", "damaged": "damaged"}.get(rec.state, "not a sound recording")
-    raise RecordingError(f"{path} is {what}: {first}{more}{fix}; `dmarl doctor {path}` lists every problem")
+    return require_sound(path)

@@ -28,7 +28,8 @@ note, not a problem (exit 0). Unknown (non-dmarl) topics and faults are notes to
 the logged values reproduce is `dmarl replay --verify`'s job, not the doctor's.
 
 The file, metadata and schema checks are here; the checks of the event stream are in
-``dmarl.replay.doctor_checks``. Imports: stdlib, dmarl (cv2 only through dmarl.features.cv
+``dmarl.replay.doctor_checks``. ``require_sound(path)`` is the one verdict every command that
+builds on a recording asks for first: the recording, or a one-line RecordingError. Imports: stdlib, dmarl (cv2 only through dmarl.features.cv
 to decode pictures).
 """
 
@@ -41,7 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from dmarl.errors import DmarlError
+from dmarl.errors import DmarlError, RecordingError
 from dmarl.log import events as ev
 from dmarl.log.mcap_io import METADATA_KEYS
 from dmarl.replay.doctor_checks import EventChecker
@@ -200,3 +201,19 @@ def diagnose(recording: Path | Recording, decode_pictures: bool = True) -> Docto
     report.counts["channels"] = len(rec.channels)
     report.counts["size_bytes"] = rec.size_bytes
     return report
+
+
+def require_sound(path: Path) -> Recording:
+    """The recording at ``path`` when the doctor finds no problem in it (pictures not decoded);
+    otherwise RecordingError, one line: the file's state, the first problem, what to do."""
+    from dmarl.log.mcap_io import open_recording
+
+    rec = open_recording(path)
+    report = diagnose(rec, decode_pictures=False)
+    if report.ok:
+        return rec
+    first = report.problems[0]
+    more = f" (and {len(report.problems) - 1} more)" if len(report.problems) > 1 else ""
+    fix = "" if "`dmarl recover`" in first.message else "; `dmarl recover` writes a sound copy when it can"
+    what = {"incomplete": "incomplete", "damaged": "damaged"}.get(rec.state, "not a sound recording")
+    raise RecordingError(f"{path} is {what}: {first}{more}{fix}; `dmarl doctor {path}` lists every problem")
