@@ -293,7 +293,7 @@ def test_a_table_never_cuts_a_long_value(capsys: pytest.CaptureFixture[str]) -> 
 
 
 def test_the_example_mission_file_flies_and_passes_the_doctor(tmp_path: Path) -> None:
-    example = Path(__file__).parent.parent / "docs" / "example_mission.toml"
+    example = Path(__file__).parent.parent / "docs" / "examples" / "mission.toml"
     rec = tmp_path / "example.mcap"
     out = json.loads(
         dmarl("fly", "--config", str(example), "--policy", "sweep", "--out", str(rec), "--json").stdout

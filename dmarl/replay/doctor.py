@@ -29,8 +29,9 @@ the logged values reproduce is `dmarl replay --verify`'s job, not the doctor's.
 
 The file, metadata and schema checks are here; the checks of the event stream are in
 ``dmarl.replay.doctor_checks``. ``require_sound(path)`` is the one verdict every command that
-builds on a recording asks for first: the recording, or a one-line RecordingError. Imports: stdlib, dmarl (cv2 only through dmarl.features.cv
-to decode pictures).
+builds on a recording asks for first: the recording, or a one-line RecordingError.
+
+Imports: stdlib, dmarl (cv2 only through dmarl.features.cv to decode pictures).
 """
 
 from __future__ import annotations
