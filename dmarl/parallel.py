@@ -1,5 +1,5 @@
 """Parallel engines: run one top-level function over a list of tasks, in order, in this
-process, in local worker processes, or on Ray (DESIGN.md 9).
+process, in local worker processes, or on Ray.
 
 ``run_tasks(fn, tasks, engine, workers)`` returns ``[fn(t) for t in tasks]`` whichever
 engine runs them, so a caller's results never depend on the engine or the worker count (as

@@ -1,4 +1,5 @@
-"""Shared fixtures: the tiny mission config, and a view store of the test session's own.
+"""Shared fixtures: the tiny mission config, a long flight of it to stop in the middle, and a
+view store of the test session's own.
 
 Every test runs with ``DMARL_CACHE_DIR`` pointing at a fresh folder of this session (never
 the user's cache); renders made by one test are reused by the next, as in real use. Tests
@@ -8,11 +9,18 @@ that need an empty store or none at all set their own.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 
 from dmarl.config import MissionConfig, preset
+
+LONG_FLIGHT = ["fly", "--preset", "tiny", "--policy", "random", "--seed", "9", "--episodes", "200"]
+"""A tiny mission long enough to be stopped while it flies (``--out`` is added)."""
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -32,3 +40,20 @@ def _session_view_store(tmp_path_factory: pytest.TempPathFactory) -> Iterator[No
 @pytest.fixture
 def tiny() -> MissionConfig:
     return preset("tiny")
+
+
+@pytest.fixture
+def long_flight() -> Callable[..., subprocess.Popen[str]]:
+    """start(recording, min_bytes, **popen) runs LONG_FLIGHT into ``recording`` and returns
+    once the file holds ``min_bytes`` (or after two minutes; the caller checks the size)."""
+
+    def start(rec: Path, min_bytes: int, **popen: object) -> subprocess.Popen[str]:
+        proc: subprocess.Popen[str] = subprocess.Popen(  # type: ignore[call-overload]
+            [sys.executable, "-m", "dmarl", *LONG_FLIGHT, "--out", str(rec)], text=True, **popen
+        )
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < min_bytes):
+            time.sleep(0.1)
+        return proc
+
+    return start

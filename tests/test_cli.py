@@ -5,15 +5,17 @@ from __future__ import annotations
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
-import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from conftest import LONG_FLIGHT
 
 from dmarl.log import events as ev
-from dmarl.log.mcap_io import open_recording
+from dmarl.log.mcap_io import RecordingWriter, open_recording
 
 
 def dmarl(*args: str, cwd: Path | None = None, check: bool = True) -> subprocess.CompletedProcess[str]:
@@ -63,6 +65,11 @@ def test_fly_writes_under_recordings_by_default(tmp_path: Path) -> None:
         (["fly", "--preset", "castle"], "unknown preset 'castle'"),
         (["fly", "--config", "nope.toml"], "nope.toml not found"),
         (["fly", "--preset", "tiny", "--policy", "nonsense"], "unknown policy 'nonsense'"),
+        (
+            ["fly", "--preset", "tiny", "--policy", "/missing/file"],
+            "policy checkpoint /missing/file not found",
+        ),
+        (["fly", "--preset", "tiny", "--policy", "gone.safetensors"], "gone.safetensors not found"),
         (["inspect", "missing.mcap"], "not found"),
     ],
 )
@@ -89,51 +96,51 @@ def test_corrupt_files_are_refused_cleanly(tmp_path: Path) -> None:
     assert not (tmp_path / "recordings").exists()  # nothing half-written
 
 
-def test_sigkill_loses_at_most_the_step_in_flight(tmp_path: Path) -> None:
+def test_sigkill_loses_at_most_the_step_in_flight(
+    tmp_path: Path, long_flight: Callable[..., subprocess.Popen[str]]
+) -> None:
     rec = tmp_path / "killed.mcap"
-    args = [
-        "fly",
-        "--preset",
-        "tiny",
-        "--policy",
-        "random",
-        "--seed",
-        "9",
-        "--episodes",
-        "200",
-        "--out",
-        str(rec),
-    ]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dmarl", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 400_000):
-        time.sleep(0.2)
+    proc = long_flight(rec, 400_000, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert rec.stat().st_size >= 400_000, "the mission did not get far enough to test a crash"
 
-    info = json.loads(dmarl("inspect", str(rec), "--json").stdout)
-    assert not info["complete"]
+    inspected = dmarl("inspect", str(rec), "--json", check=False)
+    assert inspected.returncode == 1  # the same verdict as the doctor's
+    info = json.loads(inspected.stdout)
+    assert info["state"] == "incomplete" and not info["sound"]
     fixed = tmp_path / "fixed.mcap"
     assert "recovered" in dmarl("recover", str(rec), "--out", str(fixed)).stdout
+    assert dmarl("doctor", str(fixed)).returncode == 0  # what the README promises: a complete file
+    assert dmarl("replay", str(fixed), "--verify", "--no-render").returncode == 0
     kept = list(open_recording(fixed).events())
-    assert open_recording(fixed).complete
-    assert isinstance(kept[-1], ev.MissionEnd) and kept[-1].status == "interrupted"
+    assert isinstance(kept[-1], ev.MissionEnd) and kept[-1].status == "killed"
+    closing = kept[-2]
+    assert isinstance(closing, ev.EpisodeEnd) and closing.reason == "killed"
 
     # The same config and seed flown to completion: what survived is an exact prefix of it.
     full_rec = tmp_path / "full.mcap"
     n_eps = max(e.episode for e in kept if isinstance(e, ev.EpisodeStart)) + 1
-    dmarl(*args[:-4], "--episodes", str(n_eps), "--out", str(full_rec))
+    dmarl(*LONG_FLIGHT[:-2], "--episodes", str(n_eps), "--out", str(full_rec))
     full = [ev.event_to_dict(e) for e in open_recording(full_rec).events()]
-    got = [ev.event_to_dict(e) for e in kept[:-1]]
+    got = [ev.event_to_dict(e) for e in kept[:-2]]
     assert got == full[: len(got)]
     # what was kept ends on a whole mission step: every drone's move of the last kept step
     steps_full = [(e["episode"], e["step"]) for e in full if e["type"] == "Step"]
     steps_kept = [(e["episode"], e["step"]) for e in got if e["type"] == "Step"]
     assert len(steps_kept) > 20
     assert steps_kept.count(steps_kept[-1]) == steps_full.count(steps_kept[-1])
+    assert closing.lengths == tuple(  # closed at the step each drone had reached
+        max(
+            (
+                e["step"]
+                for e in got
+                if e["type"] == "Step" and e["drone"] == d and e["episode"] == closing.episode
+            ),
+            default=0,
+        )
+        for d in closing.drones
+    )
 
 
 def test_usage_errors_and_failed_checks_exit_non_zero_without_a_traceback(tmp_path: Path) -> None:
@@ -168,5 +175,148 @@ def test_verify_of_a_recording_cut_before_any_step_is_not_reported_ok(tmp_path: 
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(golden.read_bytes()[:20_000])  # metadata and attachments, no whole step
     proc = dmarl("replay", str(cut), "--verify", check=False)
-    assert proc.returncode == 1 and "nothing to verify" in proc.stderr and "incomplete" in proc.stderr
-    assert "Traceback" not in proc.stderr
+    assert proc.returncode == 1 and proc.stderr.startswith(f"error: {cut} is incomplete")
+    assert "verify: OK" not in proc.stdout and len(proc.stderr.strip().splitlines()) == 1
+    # a sound recording of a mission that never flew a step: nothing to verify, never "OK"
+    rec = open_recording(golden)
+    start = next(iter(rec.events()))
+    empty = tmp_path / "empty.mcap"
+    with RecordingWriter(empty, rec.metadata, rec.attachments, fsync=False) as w:
+        w.write(start)
+        w.write(ev.MissionEnd(start.t_ns, "link_lost", 0, 0, 0))
+        w.flush_step()
+    assert dmarl("doctor", str(empty)).returncode == 0
+    proc = dmarl("replay", str(empty), "--verify", check=False)
+    assert proc.returncode == 1 and "nothing to verify" in proc.stderr and "verify: OK" not in proc.stdout
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.98])
+def test_every_command_gives_a_cut_recording_the_same_verdict(tmp_path: Path, keep: float) -> None:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_untrained_s3.mcap"
+    cut = tmp_path / "cut.mcap"
+    data = golden.read_bytes()
+    cut.write_bytes(data[: int(len(data) * keep)])
+    for args in (
+        ["inspect", str(cut)],
+        ["doctor", str(cut)],
+        ["replay", str(cut), "--verify"],
+        ["view", str(cut), "--save", str(tmp_path / "cut.rrd")],
+        ["reconstruct", str(cut)],
+        ["train-from-log", str(cut), "--updates", "1", "--out", str(tmp_path / "p.safetensors")],
+    ):
+        proc = dmarl(*args, check=False)
+        assert proc.returncode == 1, (args, proc.stdout, proc.stderr)
+        assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "cut.rrd").exists() and not (tmp_path / "p.safetensors").exists()
+
+
+def test_a_chunk_failing_its_crc_is_not_called_complete(tmp_path: Path) -> None:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap"
+    data = bytearray(golden.read_bytes())
+    data[len(data) // 2] ^= 0x04  # inside a chunk
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    proc = dmarl("inspect", str(bad), check=False)
+    assert proc.returncode == 1 and "DAMAGED" in proc.stdout and "not sound" in proc.stdout
+    assert dmarl("doctor", str(bad), check=False).returncode == 1
+
+
+def test_fly_help_names_the_default_preset() -> None:
+    text = " ".join(dmarl("fly", "--help").stdout.replace("│", " ").split())
+    assert "Mission preset: paper-boxes (the default), patchy, house, tiny." in text
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["train", "--preset", "tiny", "--updates", "1", "--batch-episodes", "2"],
+        ["train-from-log", str(Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"),
+         "--updates", "1"],
+    ],
+)  # fmt: skip
+def test_init_none_trains_from_scratch(tmp_path: Path, args: list[str]) -> None:
+    proc = dmarl(*args, "--init", "none", "--out", str(tmp_path / "p.safetensors"), cwd=tmp_path)
+    assert "scratch" in " ".join(proc.stdout.replace("│", " ").split())
+    assert (tmp_path / "p.safetensors").is_file()
+
+
+def _json_outputs(tmp_path: Path) -> dict[str, str]:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+    return {
+        "inspect": dmarl("inspect", str(golden), "--json").stdout,
+        "doctor": dmarl("doctor", str(golden), "--json").stdout,
+        "replay": dmarl("replay", str(golden), "--json").stdout,
+        "recover": dmarl("recover", str(golden), "--out", str(tmp_path / "r.mcap"), "--json").stdout,
+        "fly": dmarl("fly", "--preset", "tiny", "--policy", "sweep", "--json", cwd=tmp_path).stdout,
+        "evaluate": dmarl(
+            "evaluate", "--policy", "sweep", "--preset", "tiny", "--episodes", "1", "--json",
+            "--heatmap", str(tmp_path / "h.png"),
+        ).stdout,
+    }  # fmt: skip
+
+
+def test_every_json_output_has_one_style(tmp_path: Path) -> None:
+    for name, out in _json_outputs(tmp_path).items():
+        data = json.loads(out)
+        assert out == json.dumps(data, indent=2, sort_keys=True) + "\n", name  # nothing before, one style
+
+
+def test_tables_are_not_cut_at_80_columns(tmp_path: Path) -> None:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap"
+    out = dmarl("replay", str(golden)).stdout  # not a terminal: rich would use 80 columns
+    assert "…" not in out and "drone_1" in out and "coverage" in out
+    inspected = dmarl("inspect", str(golden)).stdout
+    assert "…" not in inspected and "/drone_1/calibration" in inspected
+
+
+def test_progress_reaches_a_log(tmp_path: Path) -> None:
+    env = {**os.environ, "DMARL_PROGRESS_EVERY_S": "0.05"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "dmarl", "pretrain", "--grid", "2x3", "--episodes", "3000", "--out",
+         str(tmp_path / "p.safetensors")],
+        capture_output=True, text=True, env=env, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    lines = [x for x in proc.stderr.splitlines() if x.startswith("pretraining 2x3: ")]
+    assert lines and lines[-1].startswith("pretraining 2x3: 3000/3000 (")  # the last one says it is done
+
+
+def test_a_table_never_cuts_a_long_value(capsys: pytest.CaptureFixture[str]) -> None:
+    from dmarl.commands.common import print_table
+
+    path = "runs/" + "offline_policy_" * 8 + "3x3.safetensors"
+    print_table(
+        "trained", [("checkpoint", path), ("mean importance weight (first -> last)", "1.000 -> 0.98")]
+    )
+    out = capsys.readouterr().out
+    assert path in out and "…" not in out
+
+
+def test_the_example_mission_file_flies_and_passes_the_doctor(tmp_path: Path) -> None:
+    example = Path(__file__).parent.parent / "docs" / "examples" / "mission.toml"
+    rec = tmp_path / "example.mcap"
+    out = json.loads(
+        dmarl("fly", "--config", str(example), "--policy", "sweep", "--out", str(rec), "--json").stdout
+    )
+    assert out["drones"] == ["drone_0", "drone_1"] and out["steps"] > 0
+    assert dmarl("doctor", str(rec)).returncode == 0
+    start = next(iter(open_recording(rec).events()))
+    assert isinstance(start, ev.MissionStart) and json.loads(start.config_json)["grid"]["cols"] == 4
+
+
+@pytest.mark.parametrize("damage", ["a channel id flipped in the summary", "a duplicated byte range"])
+def test_the_damage_that_made_inspect_crash_is_one_verdict(tmp_path: Path, damage: str) -> None:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_untrained_s3.mcap"
+    data = bytearray(golden.read_bytes())
+    if damage == "a channel id flipped in the summary":  # was a KeyError in the summary lookup
+        footer = len(data) - 8 - 29
+        (summary_start,) = struct.unpack("<Q", data[footer + 9 : footer + 17])
+        at = data.index(b"/dmarl/mission_end", summary_start) - 2 - 4  # back over the schema id and length
+        data[at - 2] ^= 0x40  # the channel id
+    else:  # a range copied into the metadata record, so a string length lands in binary data
+        data[60:60] = data[5000:5100]
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(bytes(data))
+    for command in ("inspect", "doctor"):
+        proc = dmarl(command, str(path), check=False)
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr + proc.stdout

@@ -114,6 +114,22 @@ def test_a_recording_from_before_the_objective_key_still_verifies_under_the_pape
     assert doc.exit_code == 0, doc.output
 
 
+def test_a_schema_1_recording_still_opens_verifies_and_passes_the_doctor(tmp_path: Path) -> None:
+    """LEGACY was written with event schema version 1 (no EpisodeEnd.reason, no data-section CRC)."""
+    rec = open_recording(LEGACY)
+    assert rec.schema_version == 1 and rec.complete
+    ends = [e for e in rec.events() if isinstance(e, ev.EpisodeEnd)]
+    assert [e.reason for e in ends] == ["", ""]  # read as episodes that ran to their end
+    fixed = tmp_path / "upgraded.mcap"  # recover rewrites it in today's schema, events unchanged
+    assert runner.invoke(app, ["recover", str(LEGACY), "--out", str(fixed)]).exit_code == 0
+    upgraded = open_recording(fixed)
+    assert upgraded.schema_version == ev.SCHEMA_VERSION
+    old, new = list(rec.events()), list(upgraded.events())
+    assert new[0] == dataclasses.replace(old[0], schema_version=ev.SCHEMA_VERSION) and new[1:] == old[1:]
+    assert runner.invoke(app, ["doctor", str(fixed)]).exit_code == 0
+    assert runner.invoke(app, ["replay", str(fixed), "--verify", "--no-render"]).exit_code == 0
+
+
 def _verify_fails(path: Path) -> dict[str, object]:
     res = runner.invoke(app, ["replay", str(path), "--verify", "--json"])
     assert res.exit_code == 1, res.output

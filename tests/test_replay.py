@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from dmarl.cli import app
 from dmarl.config import MissionConfig, preset
-from dmarl.errors import ConfigError
+from dmarl.errors import ConfigError, RecordingError
 from dmarl.log import events as ev
 from dmarl.log.mcap_io import RecordingWriter, open_recording
 from dmarl.replay import golden
@@ -234,7 +234,7 @@ def test_doctor_reports_a_crashed_recording(tmp_path: Path) -> None:
     report = diagnose(src)
     checks = {p.check for p in report.problems}
     assert "file" in checks and "episodes" in checks
-    assert any("no summary" in p.message for p in report.problems)
+    assert any("without a summary" in p.message for p in report.problems)
     assert any("no MissionEnd" in p.message for p in report.problems)
 
 
@@ -258,8 +258,45 @@ def test_doctor_checks_the_attached_checkpoint(tmp_path: Path) -> None:
     assert [p.check for p in report.problems] == ["metadata"]
     assert "policy_sha256" in report.problems[0].message
     res = runner.invoke(app, ["replay", str(bad), "--verify", "--no-render", "--json"])
-    assert res.exit_code == 1
-    assert json.loads(res.output)["verify"]["first_divergence"]["field"] == "policy_sha256"
+    assert isinstance(res.exception, RecordingError) and "policy_sha256" in str(res.exception)
+    # the library checks the hash before it runs the network, and never uses a mismatched one
+    result = replay(open_recording(bad), verify=True, rerender=False)
+    assert result.verify is not None and not result.verify.ok
+    assert result.verify.first is not None and result.verify.first.field == "policy_sha256"
+    assert result.verify.checked["probabilities"] == 0
+    assert any("does not have the recorded hash: not used" in why for why in result.verify.skipped)
+
+
+def test_a_checkpoint_giving_no_probabilities_is_a_divergence_not_a_crash(tmp_path: Path) -> None:
+    import hashlib
+
+    import torch
+
+    from dmarl.learning import checkpoint as ck
+
+    src = GOLDEN_DIR / "tiny_untrained_s3.mcap"
+    rec = open_recording(src)
+    net = ck.from_bytes(rec.attachments[0][2]).network
+    with torch.no_grad():
+        for p in net.parameters():
+            p.fill_(float("nan"))
+    data = ck.to_bytes(net, (2, 3), {"untrained": True})
+    sha = hashlib.sha256(data).hexdigest()
+    nan = tmp_path / "nan.mcap"
+    with RecordingWriter(
+        nan,
+        {**rec.metadata, "policy_sha256": sha},
+        [("policy.safetensors", "application/octet-stream", data)],
+        fsync=False,
+    ) as w:
+        for e in rec.events():
+            w.write(dataclasses.replace(e, policy_sha256=sha) if isinstance(e, ev.MissionStart) else e)
+        w.flush_step()
+    assert diagnose(nan).ok  # the hash matches: the recording is sound, its policy is not
+    res = runner.invoke(app, ["replay", str(nan), "--verify", "--no-render", "--json"])
+    assert res.exit_code == 1, res.output
+    first = json.loads(res.stdout)["verify"]["first_divergence"]
+    assert first["field"] == "action_probs" and "no probabilities" in first["recomputed"]
 
 
 def test_fold_state_is_fresh_per_episode(flown: tuple[MissionConfig, list[ev.Event]]) -> None:
@@ -279,3 +316,52 @@ def test_doctor_and_replay_agree_on_a_copy(tmp_path: Path) -> None:
     assert diagnose(copy).ok
     res = replay(open_recording(copy), verify=True)
     assert res.verify is not None and res.verify.ok and res.events == 38
+
+
+def test_doctor_holds_a_stopped_episode_to_its_reason(tmp_path: Path) -> None:
+    def stopped_first(e: ev.Event) -> ev.Event:
+        return (
+            dataclasses.replace(e, reason="interrupted")
+            if isinstance(e, ev.EpisodeEnd) and e.episode == 0
+            else e
+        )
+
+    report = diagnose(rewrite(RANDOM, tmp_path / "a.mcap", stopped_first))
+    messages = [p.message for p in report.problems]
+    assert (
+        "episode 1 starts after episode 0 was stopped (interrupted): a stopped episode is the last one"
+        in messages
+    )
+    assert "MissionEnd says completed, but episode 0 was stopped (interrupted)" in messages
+
+    src = tmp_path / "stopped.mcap"
+    _stopped_recording(src)
+    assert diagnose(src).ok
+
+    def unreasoned(e: ev.Event) -> ev.Event:
+        return dataclasses.replace(e, reason="") if isinstance(e, ev.EpisodeEnd) else e
+
+    report = diagnose(rewrite(src, tmp_path / "b.mcap", unreasoned))
+    assert any("closes it as ended, but the last step of" in p.message for p in report.problems)
+
+
+def _stopped_recording(path: Path) -> None:
+    from dmarl.learning.policies import RandomPolicy
+    from dmarl.mission import Mission, recording_metadata
+
+    class StopAtFifth(RandomPolicy):
+        calls = 0
+
+        def act(self, agent, obs, legal, rng):  # type: ignore[no-untyped-def]
+            self.calls += 1
+            if self.calls == 5:
+                raise KeyboardInterrupt
+            return super().act(agent, obs, legal, rng)
+
+    cfg = preset("tiny")
+    policy = StopAtFifth()
+    with (
+        RecordingWriter(path, recording_metadata(cfg, policy), fsync=False) as w,
+        pytest.raises(KeyboardInterrupt),
+    ):
+        Mission(cfg, policy, sink=w).run(1)

@@ -30,6 +30,7 @@ from dmarl.commands.common import (
     print_table,
     progress_bar,
     record_paths,
+    sound_recording,
 )
 
 if TYPE_CHECKING:
@@ -217,6 +218,8 @@ def train_from_log_cmd(
 
     torch.set_num_threads(max(1, threads))
     files = expand_paths(recordings)
+    for f in files:
+        sound_recording(f)  # refuses, in one line, a recording the doctor rejects
     rl = _reinforce(lr, gamma, baseline, credit, entropy_coef, grad_clip, is_clip=is_clip)
     oc = OfflineConfig(
         updates=updates,

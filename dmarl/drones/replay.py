@@ -1,4 +1,4 @@
-"""The replay link: a recording served back as a drone (DESIGN.md 10).
+"""The replay link: a recording served back as a drone.
 
 A ``ReplayLink`` flies the grid of one face like the simulator, and its pictures are the
 recording's own, with the pose, keypoints and descriptors exactly as logged (the JPEG bytes

@@ -81,8 +81,13 @@ class PolicyOracle:
             data = blobs[0]
             want = metadata.get("policy_sha256", "")
             got = hashlib.sha256(data).hexdigest()
-            if want != got:
+            if want != got:  # checked before the checkpoint is used: never run a network we cannot trust
                 problems.append(Divergence(-1, -1, "", "policy_sha256", want or "''", got, "metadata"))
+                return (
+                    None,
+                    f"the attached {POLICY_ATTACHMENT} does not have the recorded hash: not used",
+                    problems,
+                )
             from dmarl.learning.policies import NetworkPolicy
             from dmarl.learning.weights import check_grid, read_weights
 
@@ -135,7 +140,10 @@ class PolicyOracle:
                 alt = self._alternatives.pop(0)()
                 alt.reset(self._starts)
                 self._candidates.append(alt)
-            got = self._candidates[k].act(s.drone, obs, legal, self._scratch)
+            try:
+                got = self._candidates[k].act(s.drone, obs, legal, self._scratch)
+            except (ValueError, RuntimeError) as e:  # e.g. a network whose probabilities are not finite
+                return [_div(s, "action_probs", s.action_probs, f"no probabilities: {type(e).__name__}: {e}")]
             first = first if first is not None else got
             if self._reproduces(s, got.probs):
                 choice = got

@@ -1,7 +1,7 @@
 """A recording as a world: the pictures it holds, per (face, cell), ready to be served back.
 
 Grid moves are deterministic and known; what a flight teaches is the pictures seen at each
-(face, cell) (DESIGN.md 10). :func:`read_views` collects every distinct picture of a
+(face, cell). :func:`read_views` collects every distinct picture of a
 recording ("takes": a simulated flight's jitter variants, a real flight's repeated passes)
 with its pose, keypoints and descriptors exactly as logged; :func:`replay_config` makes the
 mission config of a flight against them, and :class:`dmarl.drones.replay.ReplayLink` serves
