@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import subprocess
 import sys
 import time
@@ -196,13 +195,17 @@ def _fly(path: Path, name: str, seed: int, episodes: int) -> None:
     cfg = preset("tiny").replace(seed=seed)
     policy = load_policy(name, cfg, seed=seed)
     attachments = [] if policy.checkpoint is None else [("policy.safetensors", "x", policy.checkpoint)]
-    with RecordingWriter(path, recording_metadata(cfg, policy), attachments, fsync=False) as w:
+    meta = {**recording_metadata(cfg, policy), "created_utc": CREATED}  # the one volatile value, pinned
+    with RecordingWriter(path, meta, attachments, fsync=False) as w:
         Mission(cfg, policy, sink=w).run(episodes)
 
 
+CREATED = "2026-01-01T00:00:00Z"
+
+
 def _bytes(path: Path) -> bytes:
-    """The file's bytes with its creation time (the one volatile metadata value) blanked."""
-    return re.sub(rb"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", b"YYYY-MM-DDTHH:MM:SSZ", path.read_bytes())
+    """The file's bytes (its creation time is pinned, so the data section's CRC is too)."""
+    return path.read_bytes()
 
 
 def test_recordings_goldens_and_verification_are_the_same_with_the_store_cold_warm_and_off(

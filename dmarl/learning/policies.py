@@ -129,7 +129,13 @@ class NetworkPolicy:
 
     def act(self, agent: str, obs: Obs, legal: tuple[bool, ...], rng: np.random.Generator) -> ActionChoice:
         p = self.probabilities(obs)
-        p = p / p.sum()
+        total = float(p.sum())
+        if not (math.isfinite(total) and total > 0 and bool(np.all(p >= 0))):
+            raise CheckpointError(
+                f"policy {self.name} gives no probabilities ({p.tolist()}): its weights are not a "
+                "usable network; retrain it or use another checkpoint"
+            )
+        p = p / total
         a = sample(p, rng)
         return ActionChoice(
             a, (float(p[0]), float(p[1]), float(p[2]), float(p[3])), float(math.log(max(p[a], 1e-300)))

@@ -142,7 +142,7 @@ class PolicyOracle:
                 self._candidates.append(alt)
             try:
                 got = self._candidates[k].act(s.drone, obs, legal, self._scratch)
-            except (ValueError, RuntimeError) as e:  # e.g. a network whose probabilities are not finite
+            except (DmarlError, ValueError, RuntimeError) as e:  # a network giving no probabilities
                 return [_div(s, "action_probs", s.action_probs, f"no probabilities: {type(e).__name__}: {e}")]
             first = first if first is not None else got
             if self._reproduces(s, got.probs):
