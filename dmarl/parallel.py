@@ -10,7 +10,7 @@ tasks).
 
 - ``process`` with ``workers == 1``: in this process (the default everywhere).
 - ``process`` with ``workers > 1``: a ``ProcessPoolExecutor`` with the ``spawn`` start
-  method (no fork of torch or faiss state).
+  method (no fork of torch or faiss state), kept for the life of the process.
 - ``ray``: Ray tasks. ``ray.init`` joins the cluster named by ``RAY_ADDRESS`` when it is
   set (``RAY_ADDRESS=auto`` for the cluster this machine belongs to, or ``ray://HOST:10001``),
   else starts a local instance with ``workers`` CPUs, without the dashboard, that never
@@ -25,6 +25,7 @@ Imports: stdlib, dmarl.errors; ray lazily (the only module that imports it).
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import multiprocessing
 import os
@@ -71,15 +72,36 @@ def run_tasks(
             if on_done is not None:
                 on_done(i + 1, n)
         return out
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, n), mp_context=ctx) as pool:
-        futures = [pool.submit(fn, t) for t in tasks]
-        results = []
-        for i, f in enumerate(futures):
-            results.append(f.result())
-            if on_done is not None:
-                on_done(i + 1, n)
+    pool = _pool(workers)
+    futures = [pool.submit(fn, t) for t in tasks]
+    results = []
+    for i, f in enumerate(futures):
+        results.append(f.result())
+        if on_done is not None:
+            on_done(i + 1, n)
     return results
+
+
+_POOLS: dict[int, ProcessPoolExecutor] = {}
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    """The process pool of ``workers`` workers, kept for the life of this process: a training
+    run calls ``run_tasks`` once an update, and its workers keep their scenes and view caches
+    between updates (starting a spawned worker costs about a second)."""
+    pool = _POOLS.get(workers)
+    if pool is None:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+        _POOLS[workers] = pool
+        if len(_POOLS) == 1:
+            atexit.register(shutdown_pools)
+    return pool
+
+
+def shutdown_pools() -> None:
+    """Stop every worker process this process started."""
+    while _POOLS:
+        _POOLS.popitem()[1].shutdown(wait=True, cancel_futures=True)
 
 
 def ray_init(workers: int) -> None:
