@@ -39,3 +39,17 @@ def test_evaluation_is_the_same_on_ray_as_in_this_process(ray_instance: None) ->
 def test_bad_engines_are_refused(engine: str, workers: int) -> None:
     with pytest.raises(ConfigError):
         check_engine(engine, workers)
+
+
+def test_training_is_the_same_on_ray_as_in_this_process(ray_instance: None) -> None:
+    import torch
+
+    from dmarl.learning.reinforce import ReinforceConfig
+    from dmarl.learning.simtrain import SimTrainConfig, train_in_sim
+
+    cfg = preset("tiny")
+    tc = SimTrainConfig(updates=2, reinforce=ReinforceConfig(lr=0.05, batch_episodes=4), seed=5)
+    here = train_in_sim(cfg, tc)
+    on_ray = train_in_sim(cfg, tc, engine="ray", workers=2)
+    assert here.curves.to_dict() == on_ray.curves.to_dict()
+    assert all(torch.equal(p, q) for p, q in zip(here.net.parameters(), on_ray.net.parameters(), strict=True))
