@@ -116,21 +116,27 @@ def test_sigkill_loses_at_most_the_step_in_flight(
     kept = list(open_recording(fixed).events())
     assert isinstance(kept[-1], ev.MissionEnd) and kept[-1].status == "killed"
     closing = kept[-2]
-    assert isinstance(closing, ev.EpisodeEnd) and closing.reason == "killed"
+    assert isinstance(closing, ev.EpisodeEnd)
+    # The kill usually lands inside an episode, which recover closes as killed; now and then
+    # it lands between an episode's end and the next one's start: nothing is open then, and
+    # the last episode keeps its own, natural end.
+    between_episodes = closing.reason == ""
+    assert between_episodes or closing.reason == "killed"
+    survived = kept[:-1] if between_episodes else kept[:-2]
 
     # The same config and seed flown to completion: what survived is an exact prefix of it.
     full_rec = tmp_path / "full.mcap"
     n_eps = max(e.episode for e in kept if isinstance(e, ev.EpisodeStart)) + 1
     dmarl(*LONG_FLIGHT[:-2], "--episodes", str(n_eps), "--out", str(full_rec))
     full = [ev.event_to_dict(e) for e in open_recording(full_rec).events()]
-    got = [ev.event_to_dict(e) for e in kept[:-2]]
+    got = [ev.event_to_dict(e) for e in survived]
     assert got == full[: len(got)]
     # what was kept ends on a whole mission step: every drone's move of the last kept step
     steps_full = [(e["episode"], e["step"]) for e in full if e["type"] == "Step"]
     steps_kept = [(e["episode"], e["step"]) for e in got if e["type"] == "Step"]
     assert len(steps_kept) > 20
     assert steps_kept.count(steps_kept[-1]) == steps_full.count(steps_kept[-1])
-    assert closing.lengths == tuple(  # closed at the step each drone had reached
+    assert between_episodes or closing.lengths == tuple(  # closed at the step each drone had reached
         max(
             (
                 e["step"]
