@@ -319,7 +319,7 @@ class Mission:
         self.policy.reset(dict(env.starts))
         trajs = {a: Trajectory() for a in env.possible_agents}
         pictures = 0
-        recording = self.sink is not None  # events are built only for a recorder
+        recording = self.sink.sink is not None  # step events are built only for a recorder
         self._emit(
             ev.EpisodeStart(
                 t_ns=self.t_ns,

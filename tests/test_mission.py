@@ -63,3 +63,19 @@ def test_progress_reaches_its_total_when_episodes_end_early() -> None:
     assert result.steps < 2 * 2 * cfg.episode.max_steps  # the sweep covers the grid early
     assert seen[-1] == (2 * cfg.episode.max_steps, 2 * cfg.episode.max_steps)
     assert [d for d, _ in seen] == sorted(d for d, _ in seen)
+
+
+def test_a_mission_without_a_recorder_builds_no_step_events(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Training and evaluation fly without a recorder: they must not pay for events (JPEG
+    encoding above all) that nobody writes; the results are the same as with one."""
+    cfg = preset("tiny")
+    recorded = Mission(cfg, load_policy("random", cfg), sink=ListSink()).run(2)
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a step event was built without a recorder")
+
+    for name in ("_step_event", "_capture_event", "_visit_event", "_jpeg"):
+        monkeypatch.setattr(Mission, name, refuse)
+    bare = Mission(cfg, load_policy("random", cfg)).run(2)
+    assert [e.returns for e in bare.episodes] == [e.returns for e in recorded.episodes]
+    assert bare.pictures == recorded.pictures and bare.steps == recorded.steps
