@@ -313,3 +313,45 @@ def test_every_recording_train_from_log_writes_verifies(recordings: dict[str, Pa
         report = json.loads(out.output)["verify"]
         assert report["ok"] and report["checked"]["renders"] + report["checked"]["source_pictures"] > 0
     assert kinds == {"replay,replay", "sim,sim"}
+
+
+def test_a_real_flights_recording_is_a_world_like_any_other(
+    recordings: dict[str, Path], tmp_path: Path
+) -> None:
+    """The same flight as if a Bebop 2 had flown drone_0: the links differ, nothing else; it is
+    planned, replayed and trained on the same way (nothing depends on the link)."""
+    from dmarl.log.writer import RecordingWriter
+
+    src = open_recording(recordings["sweep"])
+    cfg = json.loads(src.metadata["config_json"])
+    cfg["drones"][0]["link"] = "bebop"
+    config_json = json.dumps(cfg, sort_keys=True)
+    meta = {**src.metadata, "config_json": config_json, "links": "bebop,sim"}
+    real = tmp_path / "real.mcap"
+    with RecordingWriter(real, meta, src.attachments, fsync=False) as w:
+        for e in src.events():
+            if isinstance(e, ev.MissionStart):
+                e = dataclasses.replace(e, links=("bebop", "sim"), config_json=config_json)
+            w.write(e)
+            w.flush_step()
+    views = read_views(real)
+    assert views.complete and views.cfg.drones[0].link == "bebop"
+    res = CliRunner().invoke(
+        app(),
+        [
+            "train-from-log",
+            str(real),
+            "--updates",
+            "2",
+            "--replay-rollouts",
+            "2",
+            "--init",
+            "none",
+            "--out",
+            str(tmp_path / "r.safetensors"),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    assert "real.mcap: replay" in res.output
+    report = evaluate_policy(preset("tiny"), "sweep", None, 2, seed=6, world=World("replay", str(real)))
+    assert report.coverage.mean == 1.0 and report.no_fly_total == 0
