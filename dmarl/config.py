@@ -21,7 +21,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args, get_origin
+from typing import Any, ClassVar, Literal, get_args, get_origin
 
 from dmarl.errors import ConfigError
 
@@ -99,6 +99,11 @@ class BoxSpec:
 
 @dataclass(frozen=True)
 class SceneConfig:
+    WRITTEN_WHEN_SET: ClassVar[frozenset[str]] = frozenset({"log_commanded_pose"})
+    """Keys added after recordings existed whose default reproduces the old behaviour:
+    ``to_dict`` leaves them out while at the default, so a config that does not use them
+    is written (into recordings, view-store keys) exactly as before they existed."""
+
     name: str = "boxes"
     """Human-readable scene name."""
     boxes: tuple[BoxSpec, ...] = (
@@ -123,6 +128,12 @@ class SceneConfig:
     """Standard deviation of the per-visit attitude error, degrees."""
     jitter_variants: int = 4
     """Number of distinct jittered renders cached per viewpoint (revisits pick one)."""
+    log_commanded_pose: bool = False
+    """Log what a real drone knows: each picture's logged pose is the commanded viewpoint,
+    while the picture is rendered from the jittered true pose, and every visit (the first
+    too) takes a jittered variant (1 .. jitter_variants - 1). The true pose follows from the
+    config and the recorded variant (``dmarl.recon.truth.true_poses``). Needs
+    jitter_variants >= 2 and some jitter. Written into a recording's config only when on."""
     seed: int | None = None
     """Seed of the scene itself (textures, the jitter of each variant); None = the
     mission's ``seed``. Training rollouts keep one scene while every update's missions get
@@ -142,6 +153,12 @@ class SceneConfig:
         _check(self.texture_px_per_m > 0, "scene.texture_px_per_m", "a positive number")
         _check(self.pose_jitter_m >= 0 and self.pose_jitter_deg >= 0, "scene.pose_jitter_*", ">= 0")
         _check(self.jitter_variants >= 1, "scene.jitter_variants", "an integer >= 1")
+        _check(
+            not self.log_commanded_pose
+            or (self.jitter_variants >= 2 and (self.pose_jitter_m > 0 or self.pose_jitter_deg > 0)),
+            "scene.log_commanded_pose",
+            "false, or true with jitter_variants >= 2 and pose_jitter_m or pose_jitter_deg > 0",
+        )
         _check(self.seed is None or self.seed >= 0, "scene.seed", "an integer >= 0 (or absent)")
 
 
@@ -367,11 +384,22 @@ def _patchy() -> MissionConfig:
     )
 
 
+def _paper_boxes_real() -> MissionConfig:
+    """paper-boxes as a real flight logs it: every picture is taken from a jittered true
+    pose (3 cm, 1 degree per axis) while the logged pose is the commanded viewpoint, so a
+    rebuild that trusts the logged poses is harmed (docs/reconstruct.md)."""
+    return MissionConfig(
+        preset="paper-boxes-real",
+        scene=SceneConfig(pose_jitter_m=0.03, pose_jitter_deg=1.0, log_commanded_pose=True),
+    )
+
+
 PRESETS: dict[str, typing.Callable[[], MissionConfig]] = {
     "paper-boxes": _paper_boxes,
     "patchy": _patchy,
     "house": _house,
     "tiny": _tiny,
+    "paper-boxes-real": _paper_boxes_real,
 }
 
 
@@ -388,7 +416,12 @@ def preset(name: str) -> MissionConfig:
 def to_dict(obj: Any) -> Any:
     """A plain JSON/TOML-friendly dict of a config (tuples become lists)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        quiet: frozenset[str] = getattr(type(obj), "WRITTEN_WHEN_SET", frozenset())
+        return {
+            f.name: to_dict(getattr(obj, f.name))
+            for f in dataclasses.fields(obj)
+            if not (f.name in quiet and getattr(obj, f.name) == f.default)
+        }
     if isinstance(obj, (tuple, list)):
         return [to_dict(v) for v in obj]
     return obj

@@ -303,7 +303,8 @@ def parse_world(text: str) -> Any:
 
 
 Preset = Annotated[
-    str | None, typer.Option("--preset", help="Mission preset: paper-boxes, patchy, house, tiny.")
+    str | None,
+    typer.Option("--preset", help="Mission preset: paper-boxes, patchy, house, tiny, paper-boxes-real."),
 ]
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Mission TOML file (instead of --preset).")]
 Record = Annotated[

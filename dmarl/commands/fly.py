@@ -64,7 +64,10 @@ def resolve_policy(spec: str, cfg: Any) -> Any:
 
 def fly(
     preset: Annotated[
-        str | None, typer.Option(help="Mission preset: paper-boxes (the default), patchy, house, tiny.")
+        str | None,
+        typer.Option(
+            help="Mission preset: paper-boxes (the default), patchy, house, tiny, paper-boxes-real."
+        ),
     ] = None,
     config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
     out: Annotated[

@@ -2,6 +2,9 @@
 
 A revisit picks one of the scene's jitter variants at random (first visits use the exact
 pose, variant 0), so a revisit gives a slightly different picture, as on a real drone.
+With ``scene.log_commanded_pose`` every visit picks a jittered variant (1 ..
+jitter_variants - 1) and the picture's pose is the commanded viewpoint (variant 0's), as a
+real drone logs it, while the picture is rendered from the jittered true pose.
 Every picture comes with what the view cache already holds for its view: features, JPEG
 bytes and its identity as a known view (``Picture.view``), so the controller extracts and
 encodes nothing and the novelty check can use the views' match tables
@@ -33,6 +36,7 @@ class SimLink:
         self.name, self.face = name, face
         self.rows, self.cols = grid_cfg.rows, grid_cfg.cols
         self.variants = max(1, scene_cfg.jitter_variants)
+        self.commanded = scene_cfg.log_commanded_pose
         self.views = views
         self.cell: Cell = (0, 0)
         self.flying = False
@@ -58,12 +62,15 @@ class SimLink:
     def capture(self, rng: np.random.Generator) -> Picture:
         seen = self.visits.get(self.cell, 0)
         self.visits[self.cell] = seen + 1
-        variant = 0 if seen == 0 or self.variants == 1 else int(rng.integers(1, self.variants))
+        if self.commanded:  # validated: variants >= 2
+            variant = int(rng.integers(1, self.variants))
+        else:
+            variant = 0 if seen == 0 or self.variants == 1 else int(rng.integers(1, self.variants))
         image, _ = self.views.get(self.face, self.cell, variant)
         shot = self.views.shot(self.face, self.cell, variant)
         return Picture(
             image=image,
-            pose=shot.pose,
+            pose=self.views.logged_pose(self.face, self.cell, variant),
             variant=variant,
             keypoints=shot.keypoints,
             descriptors=shot.descriptors,

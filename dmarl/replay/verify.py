@@ -225,11 +225,12 @@ class RenderOracle:
         except DmarlError as e:
             out.append(_div(c, "variant", c.variant, str(e)))
             return out
+        logged = self.views.logged_pose(face, (c.row, c.col), c.variant)
         if not (
-            np.array_equal(c.pose.rotation, r.pose.rotation)
-            and np.array_equal(c.pose.translation, r.pose.translation)
+            np.array_equal(c.pose.rotation, logged.rotation)
+            and np.array_equal(c.pose.translation, logged.translation)
         ):
-            out.append(_div(c, "pose", c.pose.translation, r.pose.translation))
+            out.append(_div(c, "pose", c.pose.translation, logged.translation))
         if c.jpeg != r.jpeg:
             out.append(_div(c, "jpeg", f"{len(c.jpeg)} bytes", f"{len(r.jpeg)} bytes, different"))
         if c.keypoints.shape != r.keypoints.shape or not np.array_equal(c.keypoints, r.keypoints):

@@ -200,6 +200,11 @@ class ViewCache:
         rng = jitter_rng(self.cfg.scene_seed, face, (row, col), variant)
         return jittered_pose(exact, rng, self.cfg.scene.pose_jitter_m, self.cfg.scene.pose_jitter_deg)
 
+    def logged_pose(self, face: str, cell: tuple[int, int], variant: int = 0) -> Pose:
+        """The pose a simulated drone logs for a variant's picture: the true (rendered) pose,
+        or with ``scene.log_commanded_pose`` the commanded viewpoint (variant 0's pose)."""
+        return self.pose(face, cell, 0 if self.cfg.scene.log_commanded_pose else variant)
+
     def get(self, face: str, cell: tuple[int, int], variant: int = 0) -> tuple[U8, Pose]:
         """(picture, pose) of viewpoint ``cell`` of ``face``, jitter ``variant``."""
         key = self._key(face, cell, variant)
