@@ -35,9 +35,13 @@ def reconstruct(
         Path | None, typer.Option(help="Folder for the model (default: beside the recording).")
     ] = None,
     poses: Annotated[
-        str | None,
-        typer.Option(help="known (triangulate with the recorded poses) or free (SfM). Default: picked."),
-    ] = None,
+        str,
+        typer.Option(
+            help="auto (picked: prior for real links or commanded poses, else known; free without "
+            "poses), known (triangulate with the recorded poses), prior (refine the recorded poses "
+            "by bundle adjustment) or free (SfM)."
+        ),
+    ] = "auto",
     pairs: Annotated[
         str | None,
         typer.Option(
@@ -68,8 +72,8 @@ def reconstruct(
     <stem>.recon.json."""
     from dmarl.recon.data import DENSE_MODES, EXTRACTORS, MAPPERS, PAIR_MODES, POSE_MODES, ReconOptions
 
-    if poses is not None and poses not in POSE_MODES:
-        raise ReconstructionError(f"bad --poses {poses!r}: expected one of {', '.join(POSE_MODES)}")
+    if poses != "auto" and poses not in POSE_MODES:
+        raise ReconstructionError(f"bad --poses {poses!r}: expected auto, {', '.join(POSE_MODES)}")
     if pairs is not None and pairs not in PAIR_MODES:
         raise ReconstructionError(f"bad --pairs {pairs!r}: expected one of {', '.join(PAIR_MODES)}")
     if mapper not in MAPPERS:
@@ -83,7 +87,7 @@ def reconstruct(
     if not tau > 0:
         raise ReconstructionError(f"bad --tau {tau}: expected a positive distance in metres")
     options = ReconOptions(
-        poses=poses,
+        poses=None if poses == "auto" else poses,  # type: ignore[arg-type]  # checked above
         pairs=pairs,
         mapper=mapper,
         extractor=extractor,

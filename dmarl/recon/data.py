@@ -18,9 +18,13 @@ import numpy.typing as npt
 
 from dmarl.core.geometry import Pose
 
-PoseMode = Literal["known", "free"]
+PoseMode = Literal["known", "free", "prior"]
 """``known``: triangulate with the recorded camera poses into one metric model (COLMAP's
-point triangulator); ``free``: structure from motion recovers the poses itself."""
+point triangulator); ``free``: structure from motion recovers the poses itself; ``prior``:
+the recorded poses are only priors (a real drone logs where it was sent, not where it was):
+they choose the pairs, incremental SfM recovers the poses from the pictures, and the model
+is aligned to the priors by the similarity that best fits both their camera centres and
+their orientations."""
 PairMode = Literal["exhaustive", "spatial", "sequential", "overlap"]
 """Which picture pairs are matched: every pair, nearest recorded positions, neighbours in
 capture order (per drone), or the pairs whose recorded views overlap (known poses and
@@ -34,7 +38,7 @@ Verify = Literal["poses", "ransac"]
 """SIFT implementation of a rebuild: OpenCV's (``dmarl.features.cv``) or COLMAP's."""
 """Free-pose mapper: COLMAP's incremental SfM or GLOMAP-style global SfM."""
 
-POSE_MODES: tuple[PoseMode, ...] = ("known", "free")
+POSE_MODES: tuple[PoseMode, ...] = ("known", "free", "prior")
 PAIR_MODES: tuple[PairMode, ...] = ("exhaustive", "spatial", "sequential", "overlap")
 MAPPERS: tuple[Mapper, ...] = ("incremental", "global")
 EXTRACTORS: tuple[Extractor, ...] = ("opencv", "colmap")
@@ -83,6 +87,12 @@ class ImageInput:
     depth_m: float | None = None
     """Expected distance to the surface along the optical axis, metres, when known (a
     mission's standoff and camera tilt give it); overlap pairing needs it."""
+    variant: int = 0
+    """Jitter variant of a simulated picture (the recorded one; 0 for real pictures)."""
+    pose_is_prior: bool = False
+    """The pose is where the drone was sent (a real link, or a simulator that logs the
+    commanded pose), not a measurement of where the picture was taken: the automatic pose
+    mode then refines it (``prior``)."""
 
     def __post_init__(self) -> None:
         if (self.jpeg is None) == (self.rgb is None):
@@ -121,6 +131,12 @@ class ReconOptions:
     epipolar_px: float = 4.0
     """Known poses: a match is kept when both points lie within this many pixels of each
     other's epipolar line (and the rays meet in front of both cameras); RANSAC is skipped."""
+    prior_position_sigma_m: float = 0.03
+    """Prior poses: how far (per axis, metres) a logged position may be from the true one;
+    with ``prior_rotation_sigma_deg`` it weighs the camera centres against the camera
+    orientations when the model is aligned to the priors (only the ratio matters)."""
+    prior_rotation_sigma_deg: float = 1.0
+    """Prior poses: how far (per axis, degrees) a logged orientation may be from the true one."""
     extractor: Extractor = "opencv"
     """SIFT implementation: ``opencv`` (several times cheaper on a CPU, measured in
     docs/reconstruct.md) or ``colmap`` (COLMAP's own extractor)."""
@@ -223,6 +239,13 @@ class ReconResult:
     center_errors: list[dict[str, Any]] = field(default_factory=list)
     """Free poses: camera-centre error of each model after similarity alignment to the
     recorded centres (see :func:`dmarl.recon.scoring.center_error`)."""
+    rotations: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3, 3)), repr=False)
+    """Camera-to-world rotations of the registered pictures (as ``centers``), in the frame of
+    ``xyz``."""
+    camera_index: npt.NDArray[np.int64] = field(
+        default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False
+    )
+    """Input picture of each row of ``centers`` / ``rotations``."""
 
     def summary(self) -> dict[str, Any]:
         """JSON-friendly summary (no arrays)."""

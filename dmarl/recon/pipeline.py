@@ -50,7 +50,7 @@ from dmarl.recon.data import (
 )
 from dmarl.recon.plan import choose_modes, select_pairs
 from dmarl.recon.ply import write_ply
-from dmarl.recon.scoring import Similarity, center_error
+from dmarl.recon.scoring import Similarity, align_to_priors, center_error, residual_error
 
 STAGES: tuple[str, ...] = ("write", "extract", "match", "map", "export", "dense", "densify")
 
@@ -206,7 +206,7 @@ def reconstruct(
             )
         with timer.stage("export"):
             models = [colmap.read_model(d, index) for d in model_dirs]
-            result = _assemble(images, models, poses)
+            result = _assemble(images, models, poses, opts)
             if result.points == 0:
                 raise ReconstructionError(
                     f"the model has no 3D points ({verified} verified pairs): expected pictures that overlap"
@@ -232,7 +232,7 @@ def reconstruct(
         mean_track_length=result.track,
         poses=poses,
         pairs=pair_mode,
-        mapper=opts.mapper if poses == "free" else None,
+        mapper=opts.mapper if poses != "known" else None,
         choice_reason=reason,
         num_pairs=len(name_pairs),
         verified_pairs=verified,
@@ -250,6 +250,8 @@ def reconstruct(
         centers=result.centers,
         aligned=result.aligned,
         center_errors=result.center_errors,
+        rotations=result.rotations,
+        camera_index=result.camera_index,
     )
 
 
@@ -348,6 +350,8 @@ class _Assembled:
         self.track = 0.0
         self.registered_index = np.zeros(0, dtype=np.int64)
         self.centers = np.zeros((0, 3))
+        self.rotations = np.zeros((0, 3, 3))
+        self.camera_index = np.zeros(0, dtype=np.int64)
         self.aligned = True
         self.notes: list[str] = []
         self.center_errors: list[dict[str, Any]] = []
@@ -355,30 +359,48 @@ class _Assembled:
         """World-from-model similarity of the largest free-pose model (None if unaligned)."""
 
 
-def _assemble(images: Sequence[ImageInput], models: list[SparseModel], poses: PoseMode) -> _Assembled:
+def _assemble(
+    images: Sequence[ImageInput], models: list[SparseModel], poses: PoseMode, opts: ReconOptions
+) -> _Assembled:
     """Merge the models into one world-frame cloud (free-pose models aligned to the
-    recorded camera centres; if one cannot be aligned, only the largest model is kept)."""
+    recorded camera centres, prior-pose models to the recorded centres and orientations;
+    if one cannot be aligned, only the largest model is kept)."""
     out = _Assembled()
     placed: list[tuple[SparseModel, npt.NDArray[np.float64], npt.NDArray[np.float64]]] = []
+    turned: list[npt.NDArray[np.float64]] = []
     for k, m in enumerate(models):
         if poses == "known":
             placed.append((m, m.xyz, m.centers))
+            turned.append(m.rotations)
             continue
         true = [images[i].pose for i in m.registered]
         sim = None
         if len(true) >= 3 and all(p is not None for p in true):
+            recorded = np.array([p.translation for p in true if p is not None])
             try:
-                err, sim = center_error(m.centers, np.array([p.translation for p in true if p is not None]))
+                err, sim = center_error(m.centers, recorded)
+                if poses == "prior":
+                    sim = align_to_priors(
+                        m.centers,
+                        m.rotations,
+                        recorded,
+                        np.array([p.rotation for p in true if p is not None]),
+                        opts.prior_position_sigma_m,
+                        np.radians(opts.prior_rotation_sigma_deg),
+                    )
+                    err = residual_error(sim, m.centers, recorded)
                 out.center_errors.append({"model": k, **err.to_dict()})
             except ValueError:
                 sim = None
         if sim is not None:
             placed.append((m, sim.apply(m.xyz), sim.apply(m.centers)))
+            turned.append(np.einsum("ij,njk->nik", sim.rotation, m.rotations))
             if k == 0:
                 out.similarity = sim
         elif k == 0:
             out.aligned = False
             placed.append((m, m.xyz, m.centers))
+            turned.append(m.rotations)
         else:
             out.notes.append(f"model {k} could not be aligned to the recorded poses: left out of the PLY")
     if not out.aligned and len(placed) > 1:
@@ -391,6 +413,8 @@ def _assemble(images: Sequence[ImageInput], models: list[SparseModel], poses: Po
     out.xyz = np.concatenate([x for _, x, _ in placed])
     out.rgb = np.concatenate([m.rgb for m, _, _ in placed])
     out.centers = np.concatenate([c for _, _, c in placed])
+    out.rotations = np.concatenate(turned[: len(placed)]).reshape(-1, 3, 3)
+    out.camera_index = np.concatenate([m.registered for m, _, _ in placed]).astype(np.int64)
     out.points = len(out.xyz)
     point_err = np.concatenate([m.error_px for m, _, _ in placed])
     out.reproj = float(point_err.mean()) if len(point_err) else 0.0

@@ -32,14 +32,23 @@ def choose_modes(images: Sequence[ImageInput], options: ReconOptions) -> tuple[P
     poses: PoseMode
     if options.poses is not None:
         if options.poses not in POSE_MODES:
-            raise ReconstructionError(f"unknown pose mode {options.poses!r}: expected known or free")
-        poses = options.poses
-        if poses == "known" and with_pose < n:
             raise ReconstructionError(
-                f"--poses known needs every picture's pose, but {n - with_pose} of {n} have none: "
+                f"unknown pose mode {options.poses!r}: expected one of {', '.join(POSE_MODES)}"
+            )
+        poses = options.poses
+        if poses in ("known", "prior") and with_pose < n:
+            raise ReconstructionError(
+                f"--poses {poses} needs every picture's pose, but {n - with_pose} of {n} have none: "
                 "use --poses free"
             )
         reasons.append(f"poses {poses} (asked)")
+    elif with_pose == n and any(im.pose_is_prior for im in images):
+        poses = "prior"
+        reasons.append(
+            "poses prior: the recorded poses are where the drones were sent (a real link, or a "
+            "simulator logging commanded poses), not where the pictures were taken, so they start "
+            "a bundle adjustment that refines them"
+        )
     elif with_pose == n:
         poses = "known"
         reasons.append(

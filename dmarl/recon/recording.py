@@ -52,6 +52,10 @@ class RecordingPictures:
     """Capture events in the recording (>= len(images): duplicates are used once)."""
     simulated: bool
     """Every drone flew the simulator link: the true scene is known and the model is scored."""
+    commanded: bool = False
+    """The logged poses are where the drones were sent, not measured: some drone flew a
+    link other than the simulator, or the simulator logged commanded poses
+    (``scene.log_commanded_pose``). The automatic pose mode then refines them (``prior``)."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +93,9 @@ def load_pictures(path: Path) -> RecordingPictures:
     depth_m = (
         None if config is None else config.camera.standoff_m / math.cos(math.radians(config.camera.tilt_deg))
     )
+    commanded = config is not None and (
+        any(d.link != "sim" for d in config.drones) or config.scene.log_commanded_pose
+    )
     seen: set[bytes] = set()
     intrinsics: Intrinsics | None = None
     captures = 0
@@ -120,6 +127,8 @@ def load_pictures(path: Path) -> RecordingPictures:
                 drone=event.drone,
                 t_ns=event.t_ns,
                 depth_m=depth_m,
+                variant=event.variant,
+                pose_is_prior=commanded,
             )
         )
     if intrinsics is None:
@@ -135,7 +144,7 @@ def load_pictures(path: Path) -> RecordingPictures:
             "expected pictures of textured surfaces from several viewpoints"
         )
     simulated = config is not None and all(d.link == "sim" for d in config.drones)
-    return RecordingPictures(images, intrinsics, config, captures, simulated)
+    return RecordingPictures(images, intrinsics, config, captures, simulated, commanded)
 
 
 def _config_of(metadata: dict[str, str]) -> MissionConfig | None:
@@ -239,7 +248,7 @@ def score_result(pics: RecordingPictures, result: ReconResult, tau_m: float) -> 
 
     assert pics.config is not None
     scene = build_scene(pics.config)
-    poses = [im.pose for im in pics.images if im.pose is not None]
+    poses = truth.true_poses(pics.config, pics.images, scene)
     ref = truth.seen_reference(scene, poses, pics.intrinsics, truth.sample_spacing(tau_m))
     faces = sorted({im.face for im in pics.images if im.face})
     out: dict[str, Any] = {}
@@ -250,7 +259,33 @@ def score_result(pics: RecordingPictures, result: ReconResult, tau_m: float) -> 
     else:
         out["score"] = None
         out["score_note"] = "the model could not be aligned to the world: not scored"
-    if result.poses == "free":
-        # the pipeline aligned each model to the recorded centres, which are the true ones here
+    if result.poses != "known":
+        # the pipeline aligned each model to the recorded centres (the true ones, unless the
+        # recording logs commanded poses)
         out["camera_center_error"] = result.center_errors
+    out.update(pose_scores(pics, result, poses))
     return out
+
+
+def pose_scores(pics: RecordingPictures, result: ReconResult, true: list[Any]) -> dict[str, Any]:
+    """The model's camera poses (world frame) and the logged ones against the simulator's
+    true poses (``pose_error``, ``logged_pose_error``; see dmarl.recon.scoring.pose_error)."""
+    import numpy as np
+
+    from dmarl.recon.scoring import pose_error
+
+    idx = [int(i) for i in result.camera_index]
+    model = pose_error(
+        result.centers,
+        result.rotations,
+        np.array([true[i].translation for i in idx]).reshape(-1, 3),
+        np.array([true[i].rotation for i in idx]).reshape(-1, 3, 3),
+    )
+    logged = [(im.pose, t) for im, t in zip(pics.images, true, strict=True) if im.pose is not None]
+    recorded = pose_error(
+        np.array([p.translation for p, _ in logged]).reshape(-1, 3),
+        np.array([p.rotation for p, _ in logged]).reshape(-1, 3, 3),
+        np.array([t.translation for _, t in logged]).reshape(-1, 3),
+        np.array([t.rotation for _, t in logged]).reshape(-1, 3, 3),
+    )
+    return {"pose_error": model.to_dict(), "logged_pose_error": recorded.to_dict()}

@@ -218,6 +218,48 @@ def umeyama(src: npt.ArrayLike, dst: npt.ArrayLike, with_scale: bool = True) -> 
     return Similarity(scale, rot, trans)
 
 
+def align_to_priors(
+    centers: npt.ArrayLike,
+    rotations: npt.ArrayLike,
+    prior_centers: npt.ArrayLike,
+    prior_rotations: npt.ArrayLike,
+    sigma_m: float,
+    sigma_rad: float,
+    iterations: int = 5,
+) -> Similarity:
+    """The similarity taking a model's cameras (centres (N, 3), camera-to-world rotations
+    (N, 3, 3)) onto noisy priors, fitting centres and orientations together.
+
+    Maximum likelihood for independent Gaussian errors of ``sigma_m`` per axis on the prior
+    centres and ``sigma_rad`` per axis on the prior orientations: the centres alone fix the
+    rotation only as well as the cameras are spread out (a 1 m grid against centimetres of
+    error), each camera's orientation adds its own measurement of it. Starts from Umeyama
+    on the centres; each iteration solves the rotation in closed form (SVD of the weighted
+    sum of both cross-covariances) and then the scale and translation.
+    """
+    a = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(prior_centers, dtype=np.float64).reshape(-1, 3)
+    rm = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    rp = np.asarray(prior_rotations, dtype=np.float64).reshape(-1, 3, 3)
+    if not (len(a) == len(b) == len(rm) == len(rp)):
+        raise ValueError("align_to_priors: model and prior cameras differ in number")
+    if not (sigma_m > 0 and sigma_rad > 0):
+        raise ValueError(f"align_to_priors: sigmas must be positive, got {sigma_m} m and {sigma_rad} rad")
+    sim = umeyama(a, b)
+    ma, mb = a.mean(0), b.mean(0)
+    a0, b0 = a - ma, b - mb
+    orient = np.einsum("nij,nkj->ik", rp, rm)  # sum of R_prior @ R_model^T
+    scale = sim.scale
+    rot = sim.rotation
+    for _ in range(iterations):
+        m = 2.0 * scale * (b0.T @ a0) / sigma_m**2 + orient / sigma_rad**2
+        u, _, vt = np.linalg.svd(m)
+        d = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(u @ vt)))])
+        rot = u @ d @ vt
+        scale = float(((a0 @ rot.T) * b0).sum() / max((a0**2).sum(), 1e-300))
+    return Similarity(scale, rot, mb - scale * rot @ ma)
+
+
 @dataclass
 class CenterError:
     """Camera-centre error of a free-pose model after similarity alignment."""
@@ -238,6 +280,14 @@ class CenterError:
         }
 
 
+def residual_error(sim: Similarity, estimated: npt.ArrayLike, true: npt.ArrayLike) -> CenterError:
+    """Camera-centre error left after a given similarity."""
+    err = np.linalg.norm(sim.apply(estimated) - np.asarray(true, dtype=np.float64).reshape(-1, 3), axis=1)
+    return CenterError(
+        len(err), sim.scale, float(np.median(err)), float(np.sqrt((err**2).mean())), float(err.max())
+    )
+
+
 def center_error(estimated: npt.ArrayLike, true: npt.ArrayLike) -> tuple[CenterError, Similarity]:
     """Align ``estimated`` camera centres to ``true`` ones (Umeyama) and measure the rest."""
     sim = umeyama(estimated, true)
@@ -251,6 +301,59 @@ def center_error(estimated: npt.ArrayLike, true: npt.ArrayLike) -> tuple[CenterE
             max_m=float(err.max()),
         ),
         sim,
+    )
+
+
+@dataclass
+class PoseError:
+    """Camera poses against the true ones: position (m) and rotation (degrees) errors."""
+
+    cameras: int
+    position_mean_m: float
+    position_median_m: float
+    position_max_m: float
+    rotation_mean_deg: float
+    rotation_median_deg: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "cameras": self.cameras,
+            "position_mean_m": _r(self.position_mean_m, 5),
+            "position_median_m": _r(self.position_median_m, 5),
+            "position_max_m": _r(self.position_max_m, 5),
+            "rotation_mean_deg": _r(self.rotation_mean_deg, 4),
+            "rotation_median_deg": _r(self.rotation_median_deg, 4),
+        }
+
+
+def pose_error(
+    centers: npt.ArrayLike,
+    rotations: npt.ArrayLike,
+    true_centers: npt.ArrayLike,
+    true_rotations: npt.ArrayLike,
+) -> PoseError:
+    """Errors of estimated camera-to-world poses (centres (N, 3), rotations (N, 3, 3)) against
+    the true ones, in the same (world) frame: no alignment here."""
+    c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    r = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    tc = np.asarray(true_centers, dtype=np.float64).reshape(-1, 3)
+    tr = np.asarray(true_rotations, dtype=np.float64).reshape(-1, 3, 3)
+    if not len(c) == len(r) == len(tc) == len(tr):
+        raise ValueError("pose_error: estimated and true poses differ in number")
+    if len(c) == 0:
+        nan = float("nan")
+        return PoseError(0, nan, nan, nan, nan, nan)
+    pos = np.linalg.norm(c - tc, axis=1)
+    rel = np.einsum("nji,njk->nik", r, tr)  # R_est^T R_true
+    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    ang = np.degrees(np.arccos(cos))
+    return PoseError(
+        len(c),
+        float(pos.mean()),
+        float(np.median(pos)),
+        float(pos.max()),
+        float(ang.mean()),
+        float(np.median(ang)),
     )
 
 

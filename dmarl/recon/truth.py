@@ -26,8 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from dmarl.config import MissionConfig
 from dmarl.core.geometry import Pose
-from dmarl.recon.data import Intrinsics
+from dmarl.recon.data import ImageInput, Intrinsics
 from dmarl.recon.scoring import CloudScore, nearest_within, score_cloud
 from dmarl.world.scene import Scene
 
@@ -59,6 +60,25 @@ class Reference:
     samples: F64
     labels: npt.NDArray[np.str_]
     spacing_m: float
+
+
+def true_poses(cfg: MissionConfig, images: Sequence[ImageInput], scene: Scene | None = None) -> list[Pose]:
+    """The pose each simulated picture was rendered from: its face, cell and recorded jitter
+    variant under the recording's config (geometry only, nothing rendered). With
+    ``scene.log_commanded_pose`` this differs from the logged (commanded) pose; otherwise
+    it is the logged pose (``replay --verify`` checks that)."""
+    from dmarl.world.viewcache import ViewCache
+
+    views = ViewCache(cfg, scene, store=None)
+    out = []
+    for im in images:
+        if im.face == "" or im.cell[0] < 0:
+            if im.pose is None:
+                raise ValueError(f"picture {im.name} has neither a cell nor a pose: no true pose")
+            out.append(im.pose)  # not a grid picture (e.g. an added view): its pose is its own
+            continue
+        out.append(views.pose(im.face, im.cell, im.variant))
+    return out
 
 
 def sample_spacing(tau_m: float) -> float:
