@@ -127,6 +127,10 @@ def _fmt(x: Any, nd: int = 3) -> str:
     return "-" if x is None else f"{x:.{nd}f}" if isinstance(x, float) else str(x)
 
 
+def _mm(x: Any) -> str:
+    return "-" if x is None else f"{x * 1000:.1f} mm"
+
+
 def _print_summary(s: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -148,6 +152,13 @@ def _print_summary(s: dict[str, Any]) -> None:
         con.print(
             f"  model {ce['model']}: camera centres after similarity alignment: median {ce['median_m']} m, "
             f"max {ce['max_m']} m over {ce['cameras']} cameras"
+        )
+    pe, le = s.get("pose_error"), s.get("logged_pose_error")
+    if pe and le and pe.get("cameras"):
+        con.print(
+            f"  camera poses against the simulator's truth: position mean {_mm(pe['position_mean_m'])}, "
+            f"rotation mean {_fmt(pe['rotation_mean_deg'], 3)} deg (the logged poses: "
+            f"{_mm(le['position_mean_m'])}, {_fmt(le['rotation_mean_deg'], 3)} deg)"
         )
     secs = ", ".join(f"{k} {v:.1f}" for k, v in s["seconds"].items())
     con.print(f"  seconds: {secs}")
