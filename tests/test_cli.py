@@ -223,7 +223,7 @@ def test_a_chunk_failing_its_crc_is_not_called_complete(tmp_path: Path) -> None:
 
 def test_fly_help_names_the_default_preset() -> None:
     text = " ".join(dmarl("fly", "--help").stdout.replace("│", " ").split())
-    assert "Mission preset: paper-boxes (the default), patchy, house, tiny." in text
+    assert "Mission preset: paper-boxes (the default), patchy, house, tiny, paper-boxes-real." in text
 
 
 @pytest.mark.parametrize(

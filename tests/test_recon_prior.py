@@ -9,7 +9,6 @@ in docs/reconstruct.md (tools/bench_prior_poses.py).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -160,7 +159,7 @@ def test_aligning_to_priors_uses_the_orientations() -> None:
     true_r = np.einsum("ij,njk->nik", true.rotation, model_r)
     exact = scoring.align_to_priors(model_c, model_r, true_c, true_r, 0.03, np.radians(1.0))
     np.testing.assert_allclose(exact.apply(model_c), true_c, atol=1e-9)
-    angle_err = {"umeyama": [], "both": []}
+    angle_err: dict[str, list[float]] = {"umeyama": [], "both": []}
     for _ in range(20):
         noisy_c = true_c + rng.normal(0, 0.03, true_c.shape)
         noisy_r = np.stack([r @ _small_rotation(rng, np.radians(1.0)) for r in true_r])

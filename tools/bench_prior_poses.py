@@ -29,6 +29,7 @@ import resource
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -118,7 +119,7 @@ def main() -> None:
         boxes, real = tmp / "boxes.mcap", tmp / "real.mcap"
         fly(preset("paper-boxes").replace(seed=args.seed), boxes)
         fly(preset("paper-boxes-real").replace(seed=args.seed), real)
-        runs = (
+        runs: tuple[tuple[str, Callable[[], dict[str, Any]]], ...] = (
             ("paper-boxes, known (true)", lambda: rebuild(boxes, tmp / "m1", ReconOptions(), args.tau)),
             ("real, true poses as known", lambda: rebuild_with_true_poses(real, tmp / "m2", args.tau)),
             (

@@ -9,7 +9,9 @@ Stages, each timed (``ReconResult.seconds``) and announced through ``on_stage``:
    matches are verified by the poses (epipolar band, cheirality) instead of RANSAC;
 4. ``map``: known poses -> COLMAP's point triangulator (one metric model, poses fixed);
    free poses -> incremental (or global) SfM, each model then aligned to the recorded
-   camera centres by a similarity when the pictures hold poses;
+   camera centres by a similarity when the pictures hold poses; prior poses (where the
+   drones were sent) -> the same SfM, each model aligned to the recorded centres and
+   orientations together (:func:`dmarl.recon.scoring.align_to_priors`);
 5. ``export``: ``<out>/sparse/0`` (COLMAP model; free runs may add ``sparse/1`` ...) and
    the PLY of the points in the world frame;
 6. ``dense`` / ``densify``: patch-match stereo + fusion into ``<out>/dense/fused.ply``
