@@ -35,9 +35,13 @@ def reconstruct(
         Path | None, typer.Option(help="Folder for the model (default: beside the recording).")
     ] = None,
     poses: Annotated[
-        str | None,
-        typer.Option(help="known (triangulate with the recorded poses) or free (SfM). Default: picked."),
-    ] = None,
+        str,
+        typer.Option(
+            help="auto (picked: prior for real links or commanded poses, else known; free without "
+            "poses), known (triangulate with the recorded poses), prior (refine the recorded poses "
+            "by bundle adjustment) or free (SfM)."
+        ),
+    ] = "auto",
     pairs: Annotated[
         str | None,
         typer.Option(
@@ -68,8 +72,8 @@ def reconstruct(
     <stem>.recon.json."""
     from dmarl.recon.data import DENSE_MODES, EXTRACTORS, MAPPERS, PAIR_MODES, POSE_MODES, ReconOptions
 
-    if poses is not None and poses not in POSE_MODES:
-        raise ReconstructionError(f"bad --poses {poses!r}: expected one of {', '.join(POSE_MODES)}")
+    if poses != "auto" and poses not in POSE_MODES:
+        raise ReconstructionError(f"bad --poses {poses!r}: expected auto, {', '.join(POSE_MODES)}")
     if pairs is not None and pairs not in PAIR_MODES:
         raise ReconstructionError(f"bad --pairs {pairs!r}: expected one of {', '.join(PAIR_MODES)}")
     if mapper not in MAPPERS:
@@ -83,7 +87,7 @@ def reconstruct(
     if not tau > 0:
         raise ReconstructionError(f"bad --tau {tau}: expected a positive distance in metres")
     options = ReconOptions(
-        poses=poses,
+        poses=None if poses == "auto" else poses,  # type: ignore[arg-type]  # checked above
         pairs=pairs,
         mapper=mapper,
         extractor=extractor,
@@ -123,6 +127,10 @@ def _fmt(x: Any, nd: int = 3) -> str:
     return "-" if x is None else f"{x:.{nd}f}" if isinstance(x, float) else str(x)
 
 
+def _mm(x: Any) -> str:
+    return "-" if x is None else f"{x * 1000:.1f} mm"
+
+
 def _print_summary(s: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -144,6 +152,13 @@ def _print_summary(s: dict[str, Any]) -> None:
         con.print(
             f"  model {ce['model']}: camera centres after similarity alignment: median {ce['median_m']} m, "
             f"max {ce['max_m']} m over {ce['cameras']} cameras"
+        )
+    pe, le = s.get("pose_error"), s.get("logged_pose_error")
+    if pe and le and pe.get("cameras"):
+        con.print(
+            f"  camera poses against the simulator's truth: position mean {_mm(pe['position_mean_m'])}, "
+            f"rotation mean {_fmt(pe['rotation_mean_deg'], 3)} deg (the logged poses: "
+            f"{_mm(le['position_mean_m'])}, {_fmt(le['rotation_mean_deg'], 3)} deg)"
         )
     secs = ", ".join(f"{k} {v:.1f}" for k, v in s["seconds"].items())
     con.print(f"  seconds: {secs}")
