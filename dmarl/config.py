@@ -26,10 +26,12 @@ from typing import Any, Literal, get_args, get_origin
 from dmarl.errors import ConfigError
 
 FACES: tuple[str, ...] = ("+x", "-x", "+y", "-y")
-LINKS: tuple[str, ...] = ("sim", "bebop", "replay")
+LINKS: tuple[str, ...] = ("sim", "bebop", "airsim", "replay")
 REAL_LINKS: tuple[str, ...] = ("bebop",)
 """Links that fly hardware (one episode per mission; the safety layer in between)."""
 ACTIONS: tuple[str, ...] = ("left", "right", "up", "down")
+AIRSIM_DEFAULT_ADDRESS = "127.0.0.1:41451"
+"""Where AirSim's RPC server listens by default (settings.json ``ApiServerPort``)."""
 
 
 @dataclass(frozen=True)
@@ -154,10 +156,20 @@ class DroneConfig:
     start: tuple[int, int] = (-1, 0)
     """Start cell (row, col); negative indices count from the end, (-1, 0) = bottom-left."""
     link: str = "sim"
-    """Drone link: 'sim' (simulator), 'bebop' (Parrot Bebop 2 through pyparrot) or 'replay'
-    (a recording served back: set by ``dmarl fly --link replay:FILE``, which names the file)."""
+    """Drone link: 'sim' (simulator), 'bebop' (Parrot Bebop 2 through pyparrot), 'airsim' (a
+    multirotor in AirSim or Cosys-AirSim, through the cosysairsim client) or 'replay' (a
+    recording served back: set by ``dmarl fly --link replay:FILE``, which names the file)."""
     ip_address: str = "192.168.42.1"
     """IP address of a real drone (link 'bebop' only)."""
+    address: str = ""
+    """host:port of the AirSim RPC server (link 'airsim' only); empty = 127.0.0.1:41451,
+    AirSim's default."""
+    vehicle: str = ""
+    """AirSim vehicle name, a key of settings.json's ``Vehicles`` (link 'airsim' only);
+    empty = AirSim's default vehicle."""
+    spawn_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Where the AirSim vehicle spawns: its X, Y, Z in settings.json, metres in AirSim's NED
+    frame from the PlayerStart, which is dmarl's world origin (link 'airsim' only)."""
     no_fly: tuple[tuple[int, int], ...] = ()
     """Cells (row, col) the drone may never enter (an obstacle, a tree, a cell a recording
     served back never photographed); negative indices count from the end. A move into one
@@ -167,6 +179,12 @@ class DroneConfig:
     def validate(self, grid: GridConfig) -> None:
         _check(self.face in FACES, f"drones[{self.name}].face", ", ".join(FACES))
         _check(self.link in LINKS, f"drones[{self.name}].link", ", ".join(LINKS))
+        if self.address:
+            _check(
+                parse_host_port(self.address) is not None,
+                f"drones[{self.name}].address",
+                "host:port with a port 1..65535 (e.g. 127.0.0.1:41451), or empty",
+            )
         for key, cell in [("start", self.start)] + [(f"no_fly[{i}]", c) for i, c in enumerate(self.no_fly)]:
             r, c = cell
             _check(
@@ -178,6 +196,13 @@ class DroneConfig:
         _check(
             self.start_cell(grid) not in blocked, f"drones[{self.name}].no_fly", "cells other than the start"
         )
+
+    def airsim_address(self) -> tuple[str, int]:
+        """(host, port) of the AirSim server of this drone."""
+        parsed = parse_host_port(self.address or AIRSIM_DEFAULT_ADDRESS)
+        if parsed is None:
+            raise ConfigError(f"bad value for drones[{self.name}].address: expected host:port")
+        return parsed
 
     def start_cell(self, grid: GridConfig) -> tuple[int, int]:
         return (self.start[0] % grid.rows, self.start[1] % grid.cols)
@@ -296,6 +321,18 @@ class MissionConfig:
 
     def replace(self, **changes: Any) -> MissionConfig:
         return dataclasses.replace(self, **changes).validate()
+
+
+def parse_host_port(address: str) -> tuple[str, int] | None:
+    """(host, port) of 'host:port' ('[::1]:port' for IPv6), or None when it is not one."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        return None
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not host or any(c.isspace() for c in host) or ("[" in host or "]" in host):
+        return None
+    return host, int(port)
 
 
 def _check(ok: bool, key: str, allowed: str) -> None:

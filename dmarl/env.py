@@ -274,8 +274,9 @@ def _view_index(links: dict[str, DroneLink], threshold: int) -> tuple[ViewIndex 
 
 def sim_links(cfg: MissionConfig) -> list[DroneLink]:
     """One link per configured drone: simulated ones share one view cache (and its view
-    store); ``link = "bebop"`` drones get a Bebop 2 link behind the safety layer (geofence,
-    watchdog, battery and altitude limits; see docs/hardware.md)."""
+    store); ``link = "bebop"`` drones get a Bebop 2 link and ``link = "airsim"`` drones an
+    AirSim link, each behind the safety layer (geofence, watchdog, battery and altitude
+    limits; see docs/hardware.md)."""
     from dmarl.world.viewcache import ViewCache
 
     views = ViewCache(cfg) if any(d.link == "sim" for d in cfg.drones) else None
@@ -299,6 +300,23 @@ def sim_links(cfg: MissionConfig) -> list[DroneLink]:
 
             bebop = BebopLink(d.name, d.face, cfg.grid, cfg.camera, poses=poses, ip_address=d.ip_address)
             links.append(SafeLink(bebop, cfg.grid, SafetyLimits()))
+        elif d.link == "airsim":
+            from dmarl.drones.airsim import AirSimLink
+            from dmarl.drones.safety import SafeLink, SafetyLimits
+            from dmarl.world.scene import build_scene
+            from dmarl.world.viewpoints import viewpoint_pose
+
+            scene = views.scene if views is not None else build_scene(cfg)
+
+            def cell_pose(cell: Cell, _face: str = d.face, _scene: Any = scene) -> Pose:
+                return viewpoint_pose(cfg, _scene, _face, cell)
+
+            host, port = d.airsim_address()
+            airsim = AirSimLink(
+                d.name, d.face, cfg.grid, cfg.camera, poses=cell_pose, host=host, port=port,
+                vehicle=d.vehicle, spawn_ned=d.spawn_ned,
+            )  # fmt: skip
+            links.append(SafeLink(airsim, cfg.grid, SafetyLimits()))
         else:
             from dmarl.drones.sim import SimLink
 
