@@ -121,7 +121,8 @@ def intrinsics_mismatch(camera: CameraConfig, width: int, height: int, fov_deg: 
 def settings_json(cfg: MissionConfig, camera_name: str = "front_center") -> dict[str, Any]:
     """An AirSim settings.json (as a dict) matching a mission: one SimpleFlight multirotor
     per AirSim drone (every drone when none has ``link = "airsim"``), named and placed as the
-    config says, its camera of the mission's size and FOV, pitched ``camera.tilt_deg`` down."""
+    config says, its camera of the mission's size and FOV, pitched ``camera.tilt_deg`` down,
+    and the drones' RPC port when they share one."""
     cam = cfg.camera
     drones = [d for d in cfg.drones if d.link == "airsim"] or list(cfg.drones)
     capture = {
@@ -150,4 +151,8 @@ def settings_json(cfg: MissionConfig, camera_name: str = "front_center") -> dict
                 }
             },
         }
-    return {"SettingsVersion": 2.0, "SimMode": "Multirotor", "Vehicles": vehicles}
+    settings: dict[str, Any] = {"SettingsVersion": 2.0, "SimMode": "Multirotor", "Vehicles": vehicles}
+    ports = {d.airsim_address()[1] for d in drones if d.link == "airsim"}
+    if len(ports) == 1:
+        settings["ApiServerPort"] = ports.pop()
+    return settings

@@ -1,8 +1,9 @@
 """The drone link interface: what the controller can ask of any drone.
 
 Links: the simulator (``dmarl.drones.sim``), Parrot Bebop 2 through pyparrot
-(``dmarl.drones.bebop``). Real links are wrapped by the safety layer
-(``dmarl.drones.safety``), which refuses any move that would leave the grid.
+(``dmarl.drones.bebop``), a multirotor in AirSim (``dmarl.drones.airsim``). Real links are
+wrapped by the safety layer (``dmarl.drones.safety``), which refuses any move that would
+leave the grid.
 Imports: numpy, dmarl.core.
 """
 
@@ -24,7 +25,7 @@ class Picture:
     """RGB picture, (H, W, 3) uint8."""
     pose: Pose
     """Camera-to-world pose the picture was taken from (ground truth in simulation,
-    the commanded viewpoint for a real drone)."""
+    the commanded viewpoint for a Bebop, the pose AirSim reports for an AirSim drone)."""
     variant: int = 0
     """Simulated jitter variant (0 = exact pose; always 0 for real drones)."""
     keypoints: npt.NDArray[np.float32] | None = None
@@ -58,7 +59,7 @@ class DroneLink(Protocol):
     name: str
     face: str
     kind: str
-    """'sim' or 'bebop'."""
+    """'sim', 'bebop', 'airsim' or 'replay'."""
 
     def connect(self) -> None: ...
 
