@@ -84,7 +84,7 @@ def fly(
         str,
         typer.Option(
             "--link",
-            help="sim (the config's links: simulator, or bebop drones) or replay:FILE.mcap "
+            help="sim (the config's links: simulator, bebop or airsim drones) or replay:FILE.mcap "
             "(every drone flies inside a recording; --preset/--config then set only the task).",
         ),
     ] = "sim",

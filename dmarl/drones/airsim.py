@@ -25,6 +25,7 @@ them), dmarl.
 
 from __future__ import annotations
 
+import asyncio
 import math
 import queue
 import threading
@@ -74,6 +75,22 @@ def _import_airsim() -> tuple[Any, Any]:
     return cosysairsim, msgpackrpc.error
 
 
+def _close_thread_loop() -> None:
+    """Close the asyncio loop msgpackrpc made for this thread (if it made one)."""
+    try:
+        loop = asyncio.get_event_loop_policy().get_event_loop()
+    except RuntimeError:
+        return
+    if not loop.is_running() and not loop.is_closed():
+        pending = asyncio.all_tasks(loop)  # msgpackrpc's read loop of the closed connection
+        for task in pending:
+            task.cancel()
+        if pending:
+            loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+        loop.close()
+    asyncio.set_event_loop(None)
+
+
 class _Worker:
     """One thread that owns the RPC client; ``call`` hands it a function and waits."""
 
@@ -86,6 +103,7 @@ class _Worker:
         while True:
             job = self._jobs.get()
             if job is None:
+                _close_thread_loop()
                 return
             fn, out, done = job
             try:
