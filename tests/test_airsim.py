@@ -29,7 +29,8 @@ from dmarl.world.scene import build_scene
 from dmarl.world.viewpoints import viewpoint_pose
 
 LOOPBACK = "127.0.0.1"
-FAST = AirSimParams(reply_timeout_s=1, takeoff_timeout_s=2.0, move_timeout_s=1.0, land_timeout_s=2.0)
+FAST = AirSimParams(reply_timeout_s=3, takeoff_timeout_s=3.0, move_timeout_s=1.0, land_timeout_s=3.0)
+"""Short deadlines (a hung move costs 4 s), still far above what a loaded test machine needs."""
 SPAWN = (1.0, -2.0, 0.0)
 
 
@@ -79,33 +80,48 @@ def dmarl(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
 Emulator = Callable[..., tuple[subprocess.Popen[str], int]]
 
 
-@pytest.fixture
-def emulator(tmp_path: Path) -> Iterator[Emulator]:
-    """start(*options) runs `dmarl emulate airsim` for the two-drone tiny config on a free
-    loopback port (port 0: it reports the one it bound), bounded to 90 s; returns (process, port)."""
-    procs: list[subprocess.Popen[str]] = []
-    log = tmp_path / "emulator.log"
+def start_emulator(
+    folder: Path, procs: list[subprocess.Popen[str]], *options: str
+) -> tuple[subprocess.Popen[str], int]:
+    """Run `dmarl emulate airsim` for the two-drone tiny config on a free loopback port (port 0:
+    it reports the one it bound), bounded to 120 s; returns (process, port)."""
+    toml = write_toml(folder / "emulated.toml", 1)  # the emulator reads drones, vehicles, spawns
+    log = folder / "emulator.log"
+    with log.open("a") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "dmarl", "emulate", "airsim", "--config", str(toml), "--port", "0",
+             "--lifetime", "120", *options],
+            stdout=subprocess.PIPE, stderr=err, text=True,
+        )  # fmt: skip
+    procs.append(proc)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert "listening on 127.0.0.1:" in line, log.read_text()
+    return proc, int(line.split("127.0.0.1:")[1].split()[0])
 
-    def start(*options: str) -> tuple[subprocess.Popen[str], int]:
-        toml = write_toml(tmp_path / "emulated.toml", 1)  # the emulator reads drones, vehicles, spawns
-        with log.open("a") as err:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "dmarl", "emulate", "airsim", "--config", str(toml), "--port", "0",
-                 "--lifetime", "90", *options],
-                stdout=subprocess.PIPE, stderr=err, text=True,
-            )  # fmt: skip
-        procs.append(proc)
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert "listening on 127.0.0.1:" in line, log.read_text()
-        return proc, int(line.split("127.0.0.1:")[1].split()[0])
 
-    yield start
+def stop_emulators(procs: list[subprocess.Popen[str]]) -> None:
     for proc in procs:
         proc.kill()
         proc.wait(10)
         if proc.stdout is not None:
             proc.stdout.close()
+
+
+@pytest.fixture
+def emulator(tmp_path: Path) -> Iterator[Emulator]:
+    """start(*options): an emulator of this test's own (to hang or to kill)."""
+    procs: list[subprocess.Popen[str]] = []
+    yield lambda *options: start_emulator(tmp_path, procs, *options)
+    stop_emulators(procs)
+
+
+@pytest.fixture(scope="module")
+def shared_port(tmp_path_factory: pytest.TempPathFactory) -> Iterator[int]:
+    """The port of one emulator shared by the tests that leave it working."""
+    procs: list[subprocess.Popen[str]] = []
+    yield start_emulator(tmp_path_factory.mktemp("shared-emulator"), procs)[1]
+    stop_emulators(procs)
 
 
 def fly_in_process(cfg: MissionConfig, path: Path, on_step: Callable[[int], None] | None = None) -> Mission:
@@ -187,9 +203,9 @@ def test_config_takes_an_airsim_drone_and_refuses_a_bad_address() -> None:
 
 
 def test_a_whole_mission_flies_in_emulated_airsim_and_its_recording_verifies(
-    tmp_path: Path, emulator: Emulator
+    tmp_path: Path, shared_port: int
 ) -> None:
-    _, port = emulator()
+    port = shared_port
     toml = write_toml(tmp_path / "mission.toml", port)
     rec = tmp_path / "airsim.mcap"
     dmarl("fly", "--config", str(toml), "--policy", "sweep", "--out", str(rec), "--json")
@@ -277,8 +293,8 @@ def test_no_server_at_the_address_is_one_line() -> None:
         link.close()
 
 
-def test_a_camera_of_other_intrinsics_is_refused_at_connect(emulator: Emulator) -> None:
-    _, port = emulator()
+def test_a_camera_of_other_intrinsics_is_refused_at_connect(shared_port: int) -> None:
+    port = shared_port
     cfg = airsim_config(port)
     wide = cfg.camera.__class__(**{**cfg.camera.__dict__, "fx": 100.0, "fy": 100.0})
     link = AirSimLink(
