@@ -4,6 +4,7 @@ camera model as pure functions. Every address used is 127.0.0.1."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import subprocess
@@ -142,8 +143,11 @@ def fly_in_process(cfg: MissionConfig, path: Path, on_step: Callable[[int], None
             mission = Mission(cfg, policy, sink=writer, env=env)
             progress = (lambda done, total: on_step(done)) if on_step is not None else None
             mission.run(1, progress=progress)
-    finally:
-        env.close()
+    except LinkError:
+        with contextlib.suppress(LinkError):  # as dmarl fly: the flight's error is the one to report
+            env.close()
+        raise
+    env.close()
     return mission
 
 
@@ -263,6 +267,7 @@ def test_a_lost_connection_is_one_line_a_fault_and_a_sound_recording(
     with pytest.raises(LinkError) as caught:
         fly_in_process(cfg, rec, on_step=kill_after_two_steps)
     message = str(caught.value)
+    assert message.startswith("drone_0: move"), message  # the move that found the server gone
     assert "lost the connection" in message or "did not answer" in message, message
     assert "\n" not in message
     events = list(open_recording(rec).events())

@@ -142,6 +142,7 @@ def fly(
     if env is None:
         env = MissionEnv(cfg)  # the scene is built before the file exists: a stop now leaves nothing behind
     stopped: KeyboardInterrupt | None = None
+    flight_failed = False
     try:
         with RecordingWriter(path, meta, attachments) as writer:
             mission = Mission(cfg, pol, sink=writer, env=env)
@@ -151,9 +152,17 @@ def fly(
                 except KeyboardInterrupt as e:
                     stopped = e
                 except DmarlError as e:
+                    flight_failed = True
                     raise type(e)(f"{e}; {_after_a_stop(mission, path)}") from None
     finally:
-        env.close()
+        try:
+            env.close()
+        except DmarlError:
+            # After a stopped or failed flight the landings were already tried and each failure is
+            # a Fault event the flight's own line names; a drone that still cannot be reached
+            # while closing must not replace that line.
+            if not flight_failed and stopped is None:
+                raise
     if stopped is not None:
         reason = stop_reason(stopped)
         typer.echo(f"{reason}: {_after_a_stop(mission, path)}", err=True)
