@@ -327,3 +327,11 @@ def test_emulate_cli_bebop_says_why_not_and_airsim_prints_settings() -> None:
     assert settings["SimMode"] == "Multirotor" and set(settings["Vehicles"]) == {"drone_0", "drone_1"}
     nowhere = dmarl("emulate", "airsim", "--preset", "nope", check=False)
     assert nowhere.returncode == 1 and len(nowhere.stderr.strip().splitlines()) == 1
+
+
+def test_a_missing_client_says_how_to_install_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "cosysairsim", None)  # import cosysairsim now raises ImportError
+    cfg = preset("tiny")
+    with pytest.raises(LinkError, match=r"pip install 'dmarl\[airsim\]'") as caught:
+        AirSimLink("d", "+x", cfg.grid, cfg.camera, {})
+    assert "\n" not in str(caught.value)
