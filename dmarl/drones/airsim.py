@@ -314,7 +314,8 @@ class AirSimLink:
         worker = self._worker
         if worker is None:
             raise LinkError(f"{self.name}: not connected; cannot {what}")
-        limit = (wait_s if wait_s is not None else self.params.reply_timeout_s) + 2.0
+        # msgpackrpc expires a request 1-2 s after its countdown (a tick a second): wait past that
+        limit = (wait_s if wait_s is not None else self.params.reply_timeout_s) + 3.0
         errors = self._rpc_errors
         try:
             finished, value = worker.call(fn, limit)
