@@ -13,7 +13,7 @@ import sys
 import typer
 
 from dmarl import __version__
-from dmarl.commands import cache, evaluate, fly, pretrain, recon, replay, train
+from dmarl.commands import cache, evaluate, fly, pretrain, recon, replay, serve, train
 from dmarl.errors import DmarlError
 
 app = typer.Typer(
@@ -40,7 +40,7 @@ def _root(
     """Record, replay and learn from multi-drone scanning missions."""
 
 
-for _module in (fly, pretrain, train, evaluate, replay, recon, cache):
+for _module in (fly, serve, pretrain, train, evaluate, replay, recon, cache):
     _module.register(app)
 
 

@@ -39,7 +39,7 @@ from dmarl.core import reward as rw
 from dmarl.core.geometry import Pose
 from dmarl.core.grid import Cell
 from dmarl.drones.link import DroneLink
-from dmarl.errors import ConfigError
+from dmarl.errors import ConfigError, DroneLost
 from dmarl.features.novelty import DescriptorDatabase
 from dmarl.features.views import ViewIndex
 
@@ -125,6 +125,9 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
         self.starts: dict[str, Cell] = {d.name: d.start_cell(cfg.grid) for d in cfg.drones}
         self.blocked: dict[str, frozenset[Cell]] = {d.name: d.no_fly_cells(cfg.grid) for d in cfg.drones}
         self.pictures: dict[str, int] = {}
+        self.lost: dict[str, str] = {}
+        """Drones lost in flight this episode (a remote agent that stopped answering) -> why:
+        they leave the episode without a step; the others fly on."""
         self._taken_off = False
 
     # -- PettingZoo API -------------------------------------------------------------
@@ -141,6 +144,7 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self.agents = list(self.possible_agents)
+        self.lost = {}
         self.database = DescriptorDatabase(self.cfg.reward.hamming_threshold, views=self.views)
         infos: dict[str, dict[str, Any]] = {}
         for agent in self.agents:
@@ -180,10 +184,16 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
                 parts = rw.illegal(self.cfg.reward, int(visits[cell]), case)
                 terminated = self.cfg.reward.illegal_rule == "terminate"
             else:
-                self.cells[agent] = self.links[agent].move(action)
-                target = self.cells[agent]
-                before = int(visits[target])
-                cap = self._capture(agent)
+                try:
+                    self.cells[agent] = self.links[agent].move(action)
+                    target = self.cells[agent]
+                    before = int(visits[target])
+                    cap = self._capture(agent)
+                except DroneLost as e:  # only a remote link raises it: the others fly on
+                    self.lost[agent] = str(e)
+                    self.steps[agent] -= 1
+                    self.cells[agent] = cell
+                    continue
                 parts = rw.move_reward(
                     self.cfg.reward,
                     before,
@@ -206,7 +216,7 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
             terms[agent] = terminated
             truncs[agent] = truncated
             infos[agent] = self._info(agent, cap, parts, illegal=not legal[action])
-        self.agents = [a for a in self.agents if not (terms[a] or truncs[a])]
+        self.agents = [a for a in self.agents if a in terms and not (terms[a] or truncs[a])]
         return obs, rewards, terms, truncs, infos
 
     def close(self) -> None:

@@ -32,6 +32,11 @@ class SafetyViolation(LinkError):
     """The safety layer refused a command (geofence, altitude, speed, battery, watchdog)."""
 
 
+class DroneLost(LinkError):
+    """A drone's remote agent stopped answering, or came back with its drone landed: the
+    mission goes on with the other drones (only remote links raise it)."""
+
+
 class ReconstructionError(DmarlError):
     """A reconstruction could not be built from a recording."""
 

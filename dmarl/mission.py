@@ -346,6 +346,11 @@ class Mission:
             acting = list(env.agents)
             next_obs, rewards, terms, truncs, infos = env.step({a: c.action for a, c in choices.items()})
             for agent in acting:
+                if agent not in infos:  # lost in flight (a remote agent stopped answering)
+                    self._emit(
+                        ev.Fault(t_ns=self.t_ns, drone=agent, kind="link_lost", message=env.lost[agent])
+                    )
+                    continue
                 info, choice, traj = infos[agent], choices[agent], trajs[agent]
                 cap = info["capture"]
                 traj.observations.append(obs[agent])
@@ -400,6 +405,7 @@ class Mission:
                 coverage=tuple(coverage[a] for a in env.possible_agents),
                 pictures=pictures,
                 database_size=len(env.database),
+                reason="link_lost" if env.lost else "",
             )
         )
         if self.sink is not None:
@@ -427,10 +433,14 @@ class Mission:
                 self.sink.flush_step()  # the MissionStart is durable before any drone is contacted
                 for e in range(episodes):
                     results.append(self.run_episode(e, on_step))
+                    if self.env.lost:  # an episode that lost a drone is the mission's last
+                        status = "link_lost"
+                        break
                     done[0] = (e + 1) * per  # an episode that ended early counts whole
                     if progress is not None:
                         progress(done[0], total)
-                status = "completed"
+                else:
+                    status = "completed"
             except BaseException as exc:
                 status = self._stopped_by(exc)
                 raise

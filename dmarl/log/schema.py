@@ -94,9 +94,10 @@ def _pose_file() -> descriptor_pb2.FileDescriptorProto:
     return f
 
 
-def _event_file(cls: type) -> descriptor_pb2.FileDescriptorProto:
-    short = message_name(cls).split(".", 1)[1]
-    f = descriptor_pb2.FileDescriptorProto(name=f"dmarl/{short}.proto", package=PACKAGE, syntax="proto3")
+def _event_file(cls: type, full_name: str | None = None) -> descriptor_pb2.FileDescriptorProto:
+    package, short = (full_name or message_name(cls)).rsplit(".", 1)
+    path = package.replace(".", "/")
+    f = descriptor_pb2.FileDescriptorProto(name=f"{path}/{short}.proto", package=package, syntax="proto3")
     m = f.message_type.add(name=short)
     for number, spec in enumerate(wire_fields(cls), start=1):
         fd = m.field.add(name=spec.name, number=number, json_name=spec.name)
@@ -121,6 +122,18 @@ for _cls in EVENT_TYPES:
     _DMARL_CLASSES[_cls] = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(message_name(_cls)))
 
 _EVENT_BY_MESSAGE: dict[str, type[Event]] = {message_name(c): c for c in _DMARL_CLASSES}
+
+
+def register_message(cls: type, full_name: str) -> Any:
+    """The protobuf class of any dataclass built on ``dmarl.log.fields`` (the network
+    messages of ``dmarl.net``), under ``full_name`` (not ``dmarl.*``: those are the
+    recording's); ``to_dmarl_message`` / ``from_dmarl_message`` then work on it too."""
+    if cls not in _DMARL_CLASSES:
+        if full_name.rsplit(".", 1)[0] == PACKAGE:
+            raise ValueError(f"{full_name}: the package {PACKAGE} holds the recording's messages only")
+        _POOL.Add(_event_file(cls, full_name))
+        _DMARL_CLASSES[cls] = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(full_name))
+    return _DMARL_CLASSES[cls]
 
 
 def message_class(cls: type) -> Any:

@@ -1,0 +1,258 @@
+"""``dmarl serve`` (the central control server of a split mission) and ``dmarl agent``
+(one per drone, next to it).
+
+The server holds the policy, the descriptor database, the mission state and the recorder;
+each agent flies its drone through its local safety layer, sends its pictures and state
+and receives each move (docs/hardware.md, "Several drones: a server and one agent each").
+
+Exit codes: 0 done; 1 one line on stderr saying what is wrong; 2 a usage error; 130 / 143
+stopped by Ctrl-C / SIGTERM (the server: every drone landed and the recording closed; an
+agent: its drone landed).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from dmarl.commands.common import json_dump, progress_bar
+from dmarl.commands.fly import _after_a_stop, default_recording_path, load_config, resolve_policy
+from dmarl.errors import ConfigError
+
+
+def _read(path: Path, what: str) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"cannot read the {what} {path}: {e.strerror or e}") from None
+
+
+def _token(path: Path) -> str:
+    from dmarl.net.protocol import read_token
+
+    data = _read(path, "token file")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: the token file is not text") from None
+    return read_token(text, str(path))
+
+
+def serve(
+    token_file: Annotated[Path, typer.Option(help="File holding the shared token (one line).")],
+    preset: Annotated[str | None, typer.Option(help="Mission preset (default paper-boxes).")] = None,
+    config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Recording to write.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed (overrides the config's).")] = None,
+    policy: Annotated[str, typer.Option(help="As for dmarl fly.")] = "default",
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to fly.")] = 1,
+    listen: Annotated[str, typer.Option(help="HOST:PORT to listen on (port 0: any free port).")] = (
+        "127.0.0.1:50051"
+    ),
+    tls_cert: Annotated[Path | None, typer.Option(help="TLS certificate (PEM); with --tls-key.")] = None,
+    tls_key: Annotated[Path | None, typer.Option(help="TLS private key (PEM); with --tls-cert.")] = None,
+    watchdog_s: Annotated[
+        float, typer.Option(help="An agent lands its drone after this long without a command.")
+    ] = 10.0,
+    reply_timeout_s: Annotated[
+        float, typer.Option(help="A drone whose agent does not answer within this is lost.")
+    ] = 5.0,
+    wait_s: Annotated[float, typer.Option(help="How long to wait for every drone's agent.")] = 120.0,
+    port_file: Annotated[Path | None, typer.Option(help="Write the port listened on here.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Hold the policy, the descriptor database and the recorder; fly the mission's drones
+    through their agents (`dmarl agent`), and record it as `dmarl fly` would."""
+    import json
+
+    from rich.console import Console
+
+    from dmarl.config import REAL_LINKS
+    from dmarl.env import MissionEnv
+    from dmarl.errors import DmarlError
+    from dmarl.features import cv
+    from dmarl.log.mcap_io import RecordingWriter
+    from dmarl.mission import Mission, recording_metadata, summary_dict
+    from dmarl.net.grpc_io import serve as listen_on
+    from dmarl.net.remote import Hub, NetSink
+    from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, stop_reason
+
+    if (tls_cert is None) != (tls_key is None):
+        raise ConfigError("give both --tls-cert and --tls-key, or neither")
+    token = _token(token_file)
+    cert = _read(tls_cert, "TLS certificate") if tls_cert is not None else None
+    key = _read(tls_key, "TLS key") if tls_key is not None else None
+    cfg = load_config(preset, config, seed)
+    real = [d.name for d in cfg.drones if d.link in REAL_LINKS]
+    if real and episodes > 1:
+        raise ConfigError(f"real drones ({', '.join(real)}) fly one episode per mission")
+    pol = resolve_policy(policy, cfg)
+    path = out if out is not None else default_recording_path(cfg.preset)
+    if path.exists():
+        raise ConfigError(f"{path} already exists: choose another --out (recordings are never overwritten)")
+    hub = Hub(cfg, token, watchdog_s, reply_timeout_s, decode_jpeg=cv.decode_jpeg)
+    console = Console(stderr=True)
+    served = listen_on(hub, listen, cert, key)
+    host = listen.rsplit(":", 1)[0]
+    console.print(f"dmarl serve: listening on {host}:{served.port} ({'TLS' if cert else 'no TLS'})")
+    if port_file is not None:
+        port_file.write_text(f"{served.port}\n")
+    stopped: KeyboardInterrupt | None = None
+    mission: Any = None
+    try:
+        missing = hub.wait_for_agents(wait_s)
+        if missing:
+            raise ConfigError(
+                f"no agent for {', '.join(missing)} within {wait_s:g} s: start `dmarl agent --drone NAME` "
+                "for each drone"
+            )
+        env = MissionEnv(cfg, links=[hub.link(d) for d in cfg.agents])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {
+            **recording_metadata(cfg, pol),
+            "net_agents": json.dumps(hub.agents(), sort_keys=True),
+            "net_transport": "grpc+tls" if cert else "grpc",
+        }
+        attachments = (
+            []
+            if pol.checkpoint is None
+            else [("policy.safetensors", "application/octet-stream", pol.checkpoint)]
+        )
+        with RecordingWriter(path, meta, attachments) as writer:
+            sink = NetSink(writer)
+            hub.record_to(sink)
+            mission = Mission(cfg, pol, sink=sink, env=env)
+            with progress_bar("flying", episodes * cfg.episode.max_steps, quiet=as_json) as advance:
+                try:
+                    result = mission.run(episodes, progress=advance)
+                except KeyboardInterrupt as e:
+                    stopped = e
+                except DmarlError as e:
+                    raise type(e)(f"{e}; {_after_a_stop(mission, path)}") from None
+    finally:
+        hub.finish()
+        served.stop(1.0)
+    if stopped is not None:
+        typer.echo(f"{stop_reason(stopped)}: {_after_a_stop(mission, path)}", err=True)
+        raise typer.Exit(EXIT_TERMINATED if isinstance(stopped, Terminated) else EXIT_INTERRUPTED)
+    summary = summary_dict(cfg, result)
+    summary.update(
+        policy=pol.name,
+        recording=str(path),
+        agents=hub.agents(),
+        faults=[f"{f.drone or 'mission'}: {f.kind}: {f.message}" for f in hub.faults],
+    )
+    if as_json:
+        typer.echo(json_dump(summary))
+        return
+    typer.echo(
+        f"dmarl serve {cfg.preset}: {summary['status']}, {summary['steps']} steps, "
+        f"{summary['pictures']} pictures, recording {path}"
+    )
+    for line in summary["faults"]:
+        typer.echo(f"  fault {line}")
+
+
+def _agent_link(cfg: Any, drone: str, link: str | None) -> Any:
+    """The drone's link behind the local safety layer."""
+    import dataclasses
+
+    from dmarl.drones.safety import SafeLink, SafetyLimits
+
+    d = next((x for x in cfg.drones if x.name == drone), None)
+    if d is None:
+        raise ConfigError(f"the server's mission has no drone {drone!r} (drones: {', '.join(cfg.agents)})")
+    if link is not None and link != d.link:
+        d = dataclasses.replace(d, link=link)
+        cfg = cfg.replace(drones=tuple(d if x.name == drone else x for x in cfg.drones))
+    if d.link == "sim":
+        from dmarl.drones.sim import SimLink
+        from dmarl.world.viewcache import ViewCache
+
+        raw: Any = SimLink(d.name, d.face, cfg.grid, cfg.scene, ViewCache(cfg))
+    else:
+        from dmarl.env import sim_links
+
+        raw = sim_links(cfg.replace(drones=(d,)))[0]
+    return raw if isinstance(raw, SafeLink) else SafeLink(raw, cfg.grid, SafetyLimits())
+
+
+def agent(
+    server: Annotated[str, typer.Option(help="The server's HOST:PORT.")],
+    drone: Annotated[str, typer.Option(help="The drone this agent flies (its name in the mission).")],
+    token_file: Annotated[Path, typer.Option(help="File holding the shared token (one line).")],
+    link: Annotated[
+        str | None, typer.Option(help="sim, bebop or airsim (default: the mission config's).")
+    ] = None,
+    ca_cert: Annotated[Path | None, typer.Option(help="CA certificate (PEM) of a TLS server.")] = None,
+    server_name: Annotated[
+        str | None, typer.Option(help="The name in the server's certificate (if not HOST).")
+    ] = None,
+    agent_id: Annotated[str | None, typer.Option(help="This agent's identity (default HOST/DRONE).")] = None,
+    give_up_s: Annotated[
+        float, typer.Option(help="Stop after the server has been out of reach this long.")
+    ] = 30.0,
+) -> None:
+    """Fly one drone for `dmarl serve`: pictures and state to the server, each move back,
+    through the local safety layer; lands the drone when the server stops answering."""
+    import json
+
+    from dmarl import config as cfgmod
+    from dmarl.features import cv
+    from dmarl.net.grpc_io import run_agent
+    from dmarl.net.messages import Command, Reply
+    from dmarl.net.protocol import AgentCore
+    from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, stop_reason
+
+    token = _token(token_file)
+    ca = _read(ca_cert, "CA certificate") if ca_cert is not None else None
+    ident = agent_id or f"{socket.gethostname()}/{drone}"
+    kind = link or ""
+    built: dict[str, Any] = {}
+
+    def say(line: str) -> None:
+        typer.echo(f"dmarl agent {drone}: {line}", err=True)
+
+    def hello() -> Reply:
+        return Reply(op="hello", drone=drone, agent=ident, kind=kind or built.get("kind", ""))
+
+    def on_welcome(cmd: Command) -> AgentCore:
+        cfg = cfgmod.from_dict(json.loads(cmd.config_json))
+        safe = _agent_link(cfg, drone, link)
+        built["link"] = safe
+        say(f"flying {safe.kind} drone {drone} for the server (agent {ident}, pid {os.getpid()})")
+        return AgentCore(
+            safe, drone, ident, encode_jpeg=lambda im: cv.encode_jpeg(im, cfg.camera.jpeg_quality)
+        )
+
+    if not kind:
+        # The hello names the link kind; without --link it is the config's, which only the
+        # server knows: ask for 'sim' unless told (the server refuses a mismatch, saying so).
+        kind = "sim"
+    try:
+        core = run_agent(
+            server,
+            token,
+            hello,
+            on_welcome,
+            ca_cert=ca,
+            server_name=server_name,
+            give_up_s=give_up_s,
+            say=say,
+        )
+    except KeyboardInterrupt as e:
+        say(f"{stop_reason(e)}: drone landed")
+        raise typer.Exit(EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED) from None
+    finally:
+        if "link" in built:
+            built["link"].close()
+    say("mission over: drone landed" if core is not None else "stopped")
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(serve)
+    app.command()(agent)

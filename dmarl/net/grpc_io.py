@@ -1,0 +1,237 @@
+"""The only grpc importer: the server's listening port and the agent's connection.
+
+One bidirectional streaming method, ``/dmarl.net.Mission/Fly``, registered as a generic
+handler that passes raw bytes: the messages are protobuf (``dmarl.net.messages``) decoded
+by dmarl itself, so a malformed one is answered with a ``refuse`` and recorded, never an
+exception inside gRPC. A message over ``MAX_MESSAGE_BYTES`` is refused by gRPC itself
+(RESOURCE_EXHAUSTED). The token travels in the call metadata (``authorization: Bearer
+...``); a wrong one ends the call with UNAUTHENTICATED. With a certificate and key the port
+is TLS; the agent then checks the server against ``--ca-cert``.
+
+The agent reconnects with doubling back-off (``protocol.backoff_s``) until the server has
+been out of reach for ``give_up_s``; meanwhile its watchdog lands the drone. Imports: grpc,
+dmarl.net.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import grpc
+
+from dmarl.errors import ConfigError, LinkError
+from dmarl.net.messages import (
+    MAX_MESSAGE_BYTES,
+    METHOD,
+    SERVICE,
+    Command,
+    Malformed,
+    Reply,
+    decode_command,
+    encode,
+)
+from dmarl.net.protocol import TOKEN_HEADER, AgentCore, backoff_s, bearer
+from dmarl.net.remote import Hub
+
+_OPTIONS: list[tuple[str, int | str]] = [
+    ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+    ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+    ("grpc.enable_http_proxy", 0),  # never through a proxy: only the address given
+    ("grpc.keepalive_time_ms", 2000),
+    ("grpc.keepalive_timeout_ms", 2000),
+    ("grpc.keepalive_permit_without_calls", 1),
+    ("grpc.http2.max_pings_without_data", 0),
+    ("grpc.http2.min_recv_ping_interval_without_data_ms", 1000),
+]
+
+
+# ----------------------------------------------------------------------------- server
+
+
+def _handler(hub: Hub) -> Callable[[Iterator[bytes], grpc.ServicerContext], Iterator[bytes]]:
+    def fly(requests: Iterator[bytes], context: grpc.ServicerContext) -> Iterator[bytes]:
+        metadata = {k: v for k, v in context.invocation_metadata() if isinstance(v, str)}
+        conn = hub.open_stream(context.peer(), metadata.get(TOKEN_HEADER))
+        if conn is None:
+            context.abort(grpc.StatusCode.UNAUTHENTICATED, "wrong or missing token")
+            return
+
+        def read() -> None:
+            try:
+                for data in requests:
+                    conn.receive(data)
+                    if conn.closed.is_set():
+                        break
+            except Exception:
+                pass  # the stream broke: the session notices below
+            finally:
+                conn.ended()
+
+        context.add_callback(conn.ended)
+        threading.Thread(target=read, name=f"dmarl read {context.peer()}", daemon=True).start()
+        yield from conn.outgoing(hub.hello_timeout_s)
+
+    return fly
+
+
+@dataclass
+class Served:
+    server: Any
+    port: int
+
+    def stop(self, grace_s: float = 1.0) -> None:
+        self.server.stop(grace_s).wait(grace_s + 1)
+
+
+def serve(hub: Hub, listen: str, cert: bytes | None = None, key: bytes | None = None) -> Served:
+    """Start listening on ``listen`` (HOST:PORT; port 0 picks one) for the hub's agents."""
+    n = len(hub.sessions)
+    workers = 4 * n + 8
+    handler = grpc.method_handlers_generic_handler(
+        SERVICE, {"Fly": grpc.stream_stream_rpc_method_handler(_handler(hub))}
+    )
+    server = grpc.server(
+        ThreadPoolExecutor(max_workers=workers, thread_name_prefix="dmarl serve"),
+        handlers=[handler],
+        options=_OPTIONS,
+        maximum_concurrent_rpcs=workers // 2,
+    )
+    try:
+        if cert is not None and key is not None:
+            port = server.add_secure_port(listen, grpc.ssl_server_credentials([(key, cert)]))
+        else:
+            port = server.add_insecure_port(listen)
+    except RuntimeError as e:
+        raise ConfigError(f"cannot listen on {listen}: {e}") from None
+    if port == 0:
+        raise ConfigError(f"cannot listen on {listen}: the address is in use or not this machine's")
+    server.start()
+    return Served(server, port)
+
+
+# ----------------------------------------------------------------------------- agent
+
+
+class AgentRefused(LinkError):
+    """The server refused this agent (wrong token, another agent's drone, ...)."""
+
+
+def run_agent(
+    target: str,
+    token: str,
+    hello: Callable[[], Reply],
+    on_welcome: Callable[[Command], AgentCore],
+    *,
+    ca_cert: bytes | None = None,
+    server_name: str | None = None,
+    give_up_s: float = 30.0,
+    call_deadline_s: float = 6 * 3600.0,
+    say: Callable[[str], None] = lambda s: None,
+    stop: threading.Event | None = None,
+) -> AgentCore | None:
+    """Fly one drone for the server at ``target`` until the mission is done.
+
+    ``hello()`` says who this agent is (before the welcome: its drone and link kind);
+    ``on_welcome(cmd)`` builds the drone's AgentCore from the mission config the first time.
+    Returns the core (its drone landed) when the server said done; raises AgentRefused when
+    refused and LinkError when the server stayed out of reach for ``give_up_s`` (the watchdog
+    landed the drone by then). ``stop`` (set from another thread) ends it like a kill would,
+    without landing (tests). Ctrl-C / SIGTERM: the drone is landed, then the exception goes on.
+    """
+    state: dict[str, AgentCore | None] = {"core": None}
+    done = threading.Event()
+    stop = stop if stop is not None else threading.Event()
+
+    def watchdog() -> None:
+        seen = 0
+        while not done.wait(0.05) and not stop.is_set():
+            core = state["core"]
+            if core is not None:
+                core.check_watchdog(time.monotonic())
+                while seen < len(core.notes):
+                    say(core.notes[seen])
+                    seen += 1
+
+    threading.Thread(target=watchdog, name="dmarl watchdog", daemon=True).start()
+    attempt, last_contact = 0, time.monotonic()
+    metadata = ((TOKEN_HEADER, bearer(token)),)
+    options = list(_OPTIONS)
+    if server_name:
+        options.append(("grpc.ssl_target_name_override", server_name))
+    try:
+        while not stop.is_set():
+            if ca_cert is not None:
+                channel = grpc.secure_channel(target, grpc.ssl_channel_credentials(ca_cert), options=options)
+            else:
+                channel = grpc.insecure_channel(target, options=options)
+            outbox: queue.Queue[bytes | None] = queue.Queue()
+            core = state["core"]
+            outbox.put(encode(core.hello() if core is not None else hello()))
+
+            def requests(box: queue.Queue[bytes | None] = outbox) -> Iterator[bytes]:
+                while True:
+                    item = box.get()
+                    if item is None:
+                        return
+                    yield item
+
+            fly = channel.stream_stream(METHOD)
+            call = fly(requests(), metadata=metadata, timeout=call_deadline_s)
+            try:
+                for data in call:
+                    if stop.is_set():
+                        break
+                    last_contact, attempt = time.monotonic(), 0
+                    cmd = decode_command(data)
+                    if isinstance(cmd, Malformed):
+                        say(f"ignored a bad message from the server: {cmd.reason}")
+                        continue
+                    if cmd.op == "refuse":
+                        raise AgentRefused(f"the server refused this agent: {cmd.message}")
+                    if cmd.op == "welcome":
+                        if state["core"] is None:
+                            state["core"] = on_welcome(cmd)
+                        state["core"].watchdog_s = cmd.watchdog_s  # type: ignore[union-attr]
+                        continue
+                    core = state["core"]
+                    if core is None:
+                        continue
+                    reply = core.handle(cmd, time.monotonic())
+                    if reply is not None:
+                        outbox.put(encode(reply))
+                    if core.finished:
+                        return core
+            except grpc.RpcError as e:
+                code = e.code() if hasattr(e, "code") else None
+                if code in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED):
+                    raise AgentRefused(f"the server refused this agent: {e.details()}") from None
+                if code == grpc.StatusCode.RESOURCE_EXHAUSTED:
+                    say(f"the server refused a message: {e.details()}")
+            finally:
+                outbox.put(None)
+                call.cancel()
+                channel.close()
+            if stop.is_set():
+                return state["core"]
+            away = time.monotonic() - last_contact
+            if away > give_up_s:
+                raise LinkError(f"the server at {target} has been out of reach for {away:.0f} s")
+            wait = backoff_s(attempt)
+            say(f"connection to {target} lost or refused; retrying in {wait:.1f} s")
+            if stop.wait(wait):
+                return state["core"]
+            attempt += 1
+        return state["core"]
+    finally:
+        done.set()
+        core = state["core"]
+        if core is not None and not stop.is_set():
+            core.land_now("the agent is stopping")
+            for note in core.notes[-1:]:
+                say(note)

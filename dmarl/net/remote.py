@@ -1,0 +1,473 @@
+"""The server's side of a split mission, free of any network library: the agents' streams
+as ``Connection`` objects fed bytes by the transport (``dmarl.net.grpc_io``), one
+``Session`` per drone, and ``RemoteLink``, a ``DroneLink`` over a session, so the mission
+controller (``dmarl.mission.Mission``) flies remote drones exactly as it flies local ones
+and writes the same recording.
+
+Rules:
+
+- identity: the first agent accepted for a drone binds it (its ``agent`` id); another id
+  for that drone, or that id for another drone, is refused (and recorded);
+- a command that gets no reply within ``reply_timeout_s`` (the agent died or stopped
+  answering) makes the drone lost (``DroneLost``): the mission goes on with the others; the
+  agent's own watchdog lands it (``dmarl.net.protocol``);
+- an agent that comes back (a new stream, same id) while its command waits: its drone still
+  flying, the command is re-sent and the mission resumes (the agent answers a command it
+  already ran from memory); its drone landed, the drone is lost;
+- every connected agent gets a ``hold`` every ``watchdog_s / 4`` seconds while the mission
+  loop makes progress, so a drone waiting for its turn is not landed by its watchdog, and a
+  hung server is (the holds stop once the loop has made no call for ``watchdog_s``);
+- refusals, bad messages, losses and reconnections are Fault events in the recording
+  (``NetSink``). Imports: numpy, dmarl.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from dmarl.config import MissionConfig, to_dict
+from dmarl.core.grid import Cell
+from dmarl.drones.link import LinkStatus, Picture
+from dmarl.errors import DroneLost, LinkError, SafetyViolation
+from dmarl.log import events as ev
+from dmarl.net.messages import Command, Malformed, Reply, decode_reply, encode, picture_of
+
+
+@dataclass
+class NetFault:
+    drone: str
+    kind: str
+    message: str
+
+
+class NetSink:
+    """The recorder's sink on the server: the mission's events, plus the network's faults
+    (queued from any thread, written at the next step after the MissionStart, before the
+    step's events; none after the MissionEnd)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self._pending: list[ev.Event] = []
+        self._faults: list[NetFault] = []
+        self._lock = threading.Lock()
+        self._started = False
+        self._ended = False
+        self.unwritten: list[NetFault] = []
+        """Faults that came after the MissionEnd (reported by ``dmarl serve``)."""
+
+    def fault(self, f: NetFault) -> None:
+        with self._lock:
+            if self._ended:
+                self.unwritten.append(f)
+            else:
+                self._faults.append(f)
+
+    def write(self, event: ev.Event) -> None:
+        self._pending.append(event)
+
+    def flush_step(self) -> None:
+        with self._lock:
+            faults, events = [], self._pending
+            self._pending = []
+            if self._started and events:
+                faults, self._faults = self._faults, []
+            t = events[0].t_ns if events else 0
+            for f in faults:
+                self.inner.write(ev.Fault(t_ns=t, drone=f.drone, kind=f.kind, message=f.message))
+            for e in events:
+                self.inner.write(e)
+                if isinstance(e, ev.MissionStart):
+                    self._started = True
+                if isinstance(e, ev.MissionEnd):
+                    self._ended = True
+                    self.unwritten.extend(self._faults)
+                    self._faults = []
+            self.inner.flush_step()
+
+
+class Connection:
+    """One agent's stream, as the transport sees it: bytes in, bytes out."""
+
+    def __init__(self, hub: Hub, peer: str) -> None:
+        self.hub, self.peer = hub, peer
+        self.outbox: queue.Queue[bytes | None] = queue.Queue()
+        self.session: Session | None = None
+        self.closed = threading.Event()
+        self.hello_seen = threading.Event()
+
+    def send(self, cmd: Command) -> None:
+        if not self.closed.is_set():
+            self.outbox.put(encode(replace(cmd, t_ns=time.time_ns())))
+
+    def close(self, why: Command | None = None) -> None:
+        if why is not None:
+            self.send(why)
+        self.closed.set()
+        self.outbox.put(None)
+
+    def receive(self, data: bytes) -> None:
+        """A message from the agent (the transport's reader thread)."""
+        msg = decode_reply(data)
+        if isinstance(msg, Malformed):
+            who = self.session.drone if self.session is not None else ""
+            self.hub.fault(who, "protocol", f"bad message from {self.peer}: {msg.reason}; stream closed")
+            self.close(Command(op="refuse", message=f"bad message: {msg.reason}"))
+            return
+        if msg.op == "hello":
+            self.hello_seen.set()
+            self.hub.attach(self, msg)
+        elif self.session is None:
+            self.hub.fault("", "protocol", f"{self.peer}: a {msg.op} before its hello; stream closed")
+            self.close(Command(op="refuse", message="send a hello first"))
+        else:
+            self.session.on_reply(self, msg)
+
+    def ended(self) -> None:
+        """The agent's side of the stream ended (it closed, died, or the network broke)."""
+        self.closed.set()
+        self.outbox.put(None)
+        if self.session is not None:
+            self.session.detach(self)
+
+    def outgoing(self, hello_timeout_s: float) -> Iterator[bytes]:
+        """What to send the agent, until the stream closes; no hello in time closes it."""
+        if not self.hello_seen.wait(hello_timeout_s) and not self.closed.is_set():
+            self.hub.fault(
+                "", "protocol", f"{self.peer}: no hello within {hello_timeout_s:g} s; stream closed"
+            )
+            self.close(Command(op="refuse", message=f"no hello within {hello_timeout_s:g} s"))
+        while True:
+            item = self.outbox.get()
+            if item is None:
+                while not self.outbox.empty():  # a last refuse sent just before closing
+                    last = self.outbox.get_nowait()
+                    if last is not None:
+                        yield last
+                return
+            yield item
+
+
+@dataclass
+class Session:
+    """One drone's side of the server: its agent's stream (when connected) and the command
+    in flight."""
+
+    drone: str
+    kind: str
+    hub: Hub
+    agent: str = ""
+    """The agent id bound to this drone ('' until the first hello is accepted)."""
+    peer: str = ""
+    conn: Connection | None = None
+    hello: Reply | None = None
+    lost: str = ""
+    """Why the drone is lost ('' while it is not)."""
+    airborne: bool = False
+    """Whether the server has taken this drone off (and not landed it)."""
+    replies: dict[int, Reply] = field(default_factory=dict)
+    pending: Command | None = None
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    joined: threading.Event = field(default_factory=threading.Event)
+
+    def attach(self, conn: Connection, hello: Reply) -> None:
+        with self.cond:
+            old, self.conn, self.hello, self.peer = self.conn, conn, hello, conn.peer
+            conn.session = self
+            resumed = self.agent != ""
+            self.agent = hello.agent
+            if old is not None and old is not conn:
+                old.close()
+            conn.send(
+                Command(
+                    op="welcome",
+                    config_json=self.hub.config_json,
+                    watchdog_s=self.hub.watchdog_s,
+                )
+            )
+            if resumed:
+                if self.airborne and not hello.flying and not self.lost:
+                    self.lost = (
+                        f"{self.drone}: agent {hello.agent} came back with its drone landed: drone lost"
+                    )
+                    self.hub.fault(self.drone, "link_lost", self.lost)
+                elif self.lost:
+                    self.hub.fault(
+                        self.drone, "reconnect", f"agent {hello.agent} came back after its drone was lost"
+                    )
+                    conn.send(Command(op="done"))
+                else:
+                    self.hub.fault(
+                        self.drone,
+                        "reconnect",
+                        f"agent {hello.agent} ({conn.peer}) came back, drone "
+                        f"{'still flying' if hello.flying else 'on the ground'}: resumed",
+                    )
+                    if self.pending is not None:
+                        conn.send(self.pending)
+            self.joined.set()
+            self.cond.notify_all()
+
+    def detach(self, conn: Connection) -> None:
+        with self.cond:
+            if self.conn is conn:
+                self.conn = None
+            self.cond.notify_all()
+
+    def on_reply(self, conn: Connection, reply: Reply) -> None:
+        with self.cond:
+            if conn is not self.conn:
+                return
+            self.replies[reply.seq] = reply
+            self.cond.notify_all()
+
+    def call(self, cmd: Command, timeout_s: float) -> Reply:
+        """Send ``cmd`` and wait for its reply (re-sent on a reconnection); DroneLost when
+        none comes within ``timeout_s`` or the drone is lost meanwhile."""
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            if self.lost:
+                raise DroneLost(self.lost)
+            self.pending = cmd
+            if self.conn is not None:
+                self.conn.send(cmd)
+            while cmd.seq not in self.replies:
+                left = deadline - time.monotonic()
+                if self.lost:
+                    self.pending = None
+                    raise DroneLost(self.lost)
+                if left <= 0:
+                    self.pending = None
+                    self.lost = (
+                        f"{self.drone}: agent {self.agent or '?'} stopped answering ({cmd.op} got no "
+                        f"reply within {timeout_s:g} s); its agent's watchdog lands the drone"
+                    )
+                    self.hub.fault(self.drone, "link_lost", self.lost)
+                    raise DroneLost(self.lost)
+                self.cond.wait(left)
+            self.pending = None
+            return self.replies.pop(cmd.seq)
+
+
+class Hub:
+    """Every drone's session, the token, and the keep-alive of the connected agents."""
+
+    def __init__(
+        self,
+        cfg: MissionConfig,
+        token: str,
+        watchdog_s: float = 10.0,
+        reply_timeout_s: float = 5.0,
+        hello_timeout_s: float = 10.0,
+        decode_jpeg: Callable[[bytes], Any] | None = None,
+    ) -> None:
+        import json
+
+        if not 0 < reply_timeout_s < watchdog_s:
+            from dmarl.errors import ConfigError
+
+            raise ConfigError(
+                f"the reply time-out ({reply_timeout_s:g} s) must be positive and shorter than the "
+                f"agents' watchdog ({watchdog_s:g} s): a drone waiting for a lost one would be landed"
+            )
+        self.cfg = cfg
+        self.token = token
+        self.watchdog_s, self.reply_timeout_s, self.hello_timeout_s = (
+            watchdog_s,
+            reply_timeout_s,
+            hello_timeout_s,
+        )
+        self.config_json = json.dumps(to_dict(cfg), sort_keys=True)
+        self.sessions = {d.name: Session(d.name, d.link, self) for d in cfg.drones}
+        self.sink: NetSink | None = None
+        self._early: list[NetFault] = []
+        self.faults: list[NetFault] = []
+        """Every fault, also those written to the recording."""
+        self._lock = threading.Lock()
+        self.progress_at = time.monotonic()
+        self.decision_s: list[float] = []
+        """Seconds from each picture's arrival to the next move sent to that drone."""
+        self.decode_jpeg = decode_jpeg
+        self._stop = threading.Event()
+        self._keepalive = threading.Thread(target=self._hold_loop, name="dmarl hold", daemon=True)
+        self._keepalive.start()
+
+    # -- faults
+
+    def fault(self, drone: str, kind: str, message: str) -> None:
+        f = NetFault(drone, kind, message)
+        with self._lock:
+            self.faults.append(f)
+            if self.sink is None:
+                self._early.append(f)
+                return
+        self.sink.fault(f)
+
+    def record_to(self, sink: NetSink) -> None:
+        with self._lock:
+            self.sink = sink
+            early, self._early = self._early, []
+        for f in early:
+            sink.fault(f)
+
+    # -- streams
+
+    def open_stream(self, peer: str, authorization: str | None) -> Connection | None:
+        """A new stream; None (and a Fault) when its token is wrong."""
+        from dmarl.net.protocol import token_ok
+
+        if not token_ok(authorization, self.token):
+            self.fault("", "auth", f"refused {peer}: {'wrong' if authorization else 'no'} token")
+            return None
+        return Connection(self, peer)
+
+    def attach(self, conn: Connection, hello: Reply) -> None:
+        from dmarl.net.messages import PROTOCOL_VERSION
+
+        def refuse(why: str) -> None:
+            self.fault(hello.drone if hello.drone in self.sessions else "", "refused", f"{conn.peer}: {why}")
+            conn.close(Command(op="refuse", message=why))
+
+        if hello.protocol != PROTOCOL_VERSION:
+            return refuse(f"protocol {hello.protocol}, this server speaks {PROTOCOL_VERSION}")
+        session = self.sessions.get(hello.drone)
+        if session is None:
+            return refuse(f"no drone {hello.drone!r} in this mission (drones: {', '.join(self.sessions)})")
+        if not hello.agent:
+            return refuse("the hello names no agent")
+        if session.agent and hello.agent != session.agent:
+            return refuse(f"{hello.drone} is flown by agent {session.agent}, not {hello.agent}")
+        other = next((s for s in self.sessions.values() if s.agent == hello.agent and s is not session), None)
+        if other is not None:
+            return refuse(f"agent {hello.agent} flies {other.drone}; one agent flies one drone")
+        if hello.kind != session.kind:
+            return refuse(
+                f"{hello.drone} has link {session.kind!r} in the mission config, "
+                f"the agent flies {hello.kind!r}"
+            )
+        session.attach(conn, hello)
+
+    def wait_for_agents(self, timeout_s: float, should_stop: Callable[[], bool] = lambda: False) -> list[str]:
+        """Wait until every drone's agent said hello; the drones still missing."""
+        deadline = time.monotonic() + timeout_s
+        for s in self.sessions.values():
+            while not s.joined.wait(0.1):
+                if time.monotonic() > deadline or should_stop():
+                    return [d for d, x in self.sessions.items() if not x.joined.is_set()]
+        return []
+
+    def agents(self) -> dict[str, dict[str, str]]:
+        """Which agent flies which drone (for the recording's metadata)."""
+        return {d: {"agent": s.agent, "peer": s.peer, "link": s.kind} for d, s in self.sessions.items()}
+
+    def link(self, drone: str) -> RemoteLink:
+        d = next(x for x in self.cfg.drones if x.name == drone)
+        return RemoteLink(self, self.sessions[drone], d.face, max(1, self.cfg.scene.jitter_variants))
+
+    def finish(self) -> None:
+        """The mission is over: tell every agent (they land and exit), stop the holds."""
+        self._stop.set()
+        for s in self.sessions.values():
+            with s.cond:
+                if s.conn is not None:
+                    s.conn.send(Command(op="done"))
+                    s.conn.close()
+
+    def _hold_loop(self) -> None:
+        while not self._stop.wait(self.watchdog_s / 4):
+            if time.monotonic() - self.progress_at > self.watchdog_s:
+                continue  # the mission loop is stuck: let the watchdogs land the drones
+            for s in self.sessions.values():
+                conn = s.conn
+                if conn is not None and not s.lost:
+                    conn.send(Command(op="hold"))
+
+
+class RemoteLink:
+    """A ``DroneLink`` whose drone is flown by a remote agent (the safety layer runs there)."""
+
+    def __init__(self, hub: Hub, session: Session, face: str, variants: int) -> None:
+        self.hub, self.session = hub, session
+        self.name, self.face, self.kind = session.drone, face, session.kind
+        self.variants = variants
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._visits: dict[Cell, int] = {}
+        self._cell: Cell = (0, 0)
+        self._picture_at: float | None = None
+        self._last = LinkStatus(False, False, float("nan"), (0, 0))
+
+    def _call(self, op: str, **kw: Any) -> Reply:
+        with self._lock:
+            self.hub.progress_at = time.monotonic()
+            self._seq += 1
+            cmd = Command(seq=self._seq, op=op, **kw)
+            if op == "move" and self._picture_at is not None:
+                self.hub.decision_s.append(time.perf_counter() - self._picture_at)
+                self._picture_at = None
+            reply = self.session.call(cmd, self.hub.reply_timeout_s)
+            self.hub.progress_at = time.monotonic()
+            self._last = reply.status()
+            if reply.op == "error":
+                err = SafetyViolation if reply.error_kind == "safety" else LinkError
+                message = (
+                    reply.error if reply.error.startswith(f"{self.name}:") else f"{self.name}: {reply.error}"
+                )
+                raise err(message)
+            return reply
+
+    def connect(self) -> None:
+        self._call("connect")
+
+    def takeoff(self, start: Cell) -> None:
+        self._call("takeoff", cell=start)
+        self.session.airborne = True
+        self._cell, self._visits = start, {}
+
+    def move(self, action: int) -> Cell:
+        reply = self._call("move", action=int(action))
+        self._cell = reply.cell
+        return reply.cell
+
+    def capture(self, rng: np.random.Generator) -> Picture:
+        variant = -1
+        if self.kind == "sim":  # the draw the simulated link makes in the one-process mission
+            seen = self._visits.get(self._cell, 0)
+            self._visits[self._cell] = seen + 1
+            variant = 0 if seen == 0 or self.variants == 1 else int(rng.integers(1, self.variants))
+        reply = self._call("capture", variant=variant)
+        if not reply.has_picture:
+            raise LinkError(f"{self.name}: the agent answered a capture without a picture")
+        self._picture_at = time.perf_counter()
+        image = self._image(reply)
+        return picture_of(reply, image)
+
+    def _image(self, reply: Reply) -> Any:
+        if self.hub.decode_jpeg is None:
+            raise LinkError(f"{self.name}: no JPEG decoder on the server")
+        try:
+            return self.hub.decode_jpeg(reply.jpeg)
+        except Exception as e:
+            raise LinkError(f"{self.name}: the agent's picture is not a JPEG: {e}") from None
+
+    def land(self) -> None:
+        if self.session.lost:
+            return  # out of reach: its agent's watchdog lands it
+        self._call("land")
+        self.session.airborne = False
+
+    def status(self) -> LinkStatus:
+        if self.session.lost:
+            return LinkStatus(False, False, self._last.battery_pct, self._last.cell)
+        if self.session.conn is None:
+            return LinkStatus(False, self._last.flying, self._last.battery_pct, self._last.cell)
+        return self._call("status").status()
+
+    def close(self) -> None:
+        pass
