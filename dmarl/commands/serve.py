@@ -173,7 +173,12 @@ def _agent_link(cfg: Any, drone: str, link: str | None) -> Any:
         from dmarl.drones.sim import SimLink
         from dmarl.world.viewcache import ViewCache
 
-        raw: Any = SimLink(d.name, d.face, cfg.grid, cfg.scene, ViewCache(cfg))
+        views = ViewCache(cfg)
+        for r in range(cfg.grid.rows):  # render (or read) every view now, not during the mission
+            for c in range(cfg.grid.cols):
+                for v in range(max(1, cfg.scene.jitter_variants)):
+                    views.shot(d.face, (r, c), v)
+        raw: Any = SimLink(d.name, d.face, cfg.grid, cfg.scene, views)
     else:
         from dmarl.env import sim_links
 

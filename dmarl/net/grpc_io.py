@@ -134,6 +134,7 @@ def run_agent(
     call_deadline_s: float = 6 * 3600.0,
     say: Callable[[str], None] = lambda s: None,
     stop: threading.Event | None = None,
+    freeze: threading.Event | None = None,
 ) -> AgentCore | None:
     """Fly one drone for the server at ``target`` until the mission is done.
 
@@ -142,7 +143,8 @@ def run_agent(
     Returns the core (its drone landed) when the server said done; raises AgentRefused when
     refused and LinkError when the server stayed out of reach for ``give_up_s`` (the watchdog
     landed the drone by then). ``stop`` (set from another thread) ends it like a kill would,
-    without landing (tests). Ctrl-C / SIGTERM: the drone is landed, then the exception goes on.
+    without landing; ``freeze`` (tests) makes it stop answering, its watchdog still running,
+    as a hung agent would. Ctrl-C / SIGTERM: the drone is landed, then the exception goes on.
     """
     state: dict[str, AgentCore | None] = {"core": None}
     done = threading.Event()
@@ -187,6 +189,8 @@ def run_agent(
                 for data in call:
                     if stop.is_set():
                         break
+                    if freeze is not None and freeze.is_set():
+                        continue
                     last_contact, attempt = time.monotonic(), 0
                     cmd = decode_command(data)
                     if isinstance(cmd, Malformed):

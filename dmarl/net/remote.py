@@ -8,15 +8,17 @@ Rules:
 
 - identity: the first agent accepted for a drone binds it (its ``agent`` id); another id
   for that drone, or that id for another drone, is refused (and recorded);
-- a command that gets no reply within ``reply_timeout_s`` (the agent died or stopped
-  answering) makes the drone lost (``DroneLost``): the mission goes on with the others; the
-  agent's own watchdog lands it (``dmarl.net.protocol``);
+- a command that gets no reply within ``reply_timeout_s`` (connect: ``connect_timeout_s``,
+  the agent prepares its drone; take-off and landing: ``flight_timeout_s``), as when the
+  agent died or stopped answering, makes the drone lost (``DroneLost``): the mission goes
+  on with the others; the agent's own watchdog lands it (``dmarl.net.protocol``);
 - an agent that comes back (a new stream, same id) while its command waits: its drone still
   flying, the command is re-sent and the mission resumes (the agent answers a command it
   already ran from memory); its drone landed, the drone is lost;
 - every connected agent gets a ``hold`` every ``watchdog_s / 4`` seconds while the mission
-  loop makes progress, so a drone waiting for its turn is not landed by its watchdog, and a
-  hung server is (the holds stop once the loop has made no call for ``watchdog_s``);
+  loop makes progress or waits for a reply within its deadline, so a drone waiting for its
+  turn is not landed by its watchdog, and a hung server's drones are (the holds stop once
+  the loop has made no call for ``watchdog_s`` past its deadline);
 - refusals, bad messages, losses and reconnections are Fault events in the recording
   (``NetSink``). Imports: numpy, dmarl.
 """
@@ -265,6 +267,8 @@ class Hub:
         watchdog_s: float = 10.0,
         reply_timeout_s: float = 5.0,
         hello_timeout_s: float = 10.0,
+        connect_timeout_s: float = 180.0,
+        flight_timeout_s: float = 60.0,
         decode_jpeg: Callable[[bytes], Any] | None = None,
     ) -> None:
         import json
@@ -290,7 +294,11 @@ class Hub:
         self.faults: list[NetFault] = []
         """Every fault, also those written to the recording."""
         self._lock = threading.Lock()
+        self.connect_timeout_s = connect_timeout_s
+        self.flight_timeout_s = flight_timeout_s
         self.progress_at = time.monotonic()
+        self.busy_until = self.progress_at
+        """Until when the mission loop waits for a reply within its deadline (not stuck)."""
         self.decision_s: list[float] = []
         """Seconds from each picture's arrival to the next move sent to that drone."""
         self.decode_jpeg = decode_jpeg
@@ -381,7 +389,8 @@ class Hub:
 
     def _hold_loop(self) -> None:
         while not self._stop.wait(self.watchdog_s / 4):
-            if time.monotonic() - self.progress_at > self.watchdog_s:
+            now = time.monotonic()
+            if now - self.progress_at > self.watchdog_s and now > self.busy_until:
                 continue  # the mission loop is stuck: let the watchdogs land the drones
             for s in self.sessions.values():
                 conn = s.conn
@@ -404,15 +413,23 @@ class RemoteLink:
         self._last = LinkStatus(False, False, float("nan"), (0, 0))
 
     def _call(self, op: str, **kw: Any) -> Reply:
+        hub = self.hub
         with self._lock:
-            self.hub.progress_at = time.monotonic()
+            timeout = {
+                "connect": hub.connect_timeout_s,
+                "takeoff": hub.flight_timeout_s,
+                "land": hub.flight_timeout_s,
+            }
+            wait_s = timeout.get(op, hub.reply_timeout_s)
+            hub.progress_at = time.monotonic()
+            hub.busy_until = max(hub.busy_until, hub.progress_at + wait_s)
             self._seq += 1
             cmd = Command(seq=self._seq, op=op, **kw)
             if op == "move" and self._picture_at is not None:
-                self.hub.decision_s.append(time.perf_counter() - self._picture_at)
+                hub.decision_s.append(time.perf_counter() - self._picture_at)
                 self._picture_at = None
-            reply = self.session.call(cmd, self.hub.reply_timeout_s)
-            self.hub.progress_at = time.monotonic()
+            reply = self.session.call(cmd, wait_s)
+            hub.progress_at = time.monotonic()
             self._last = reply.status()
             if reply.op == "error":
                 err = SafetyViolation if reply.error_kind == "safety" else LinkError
