@@ -174,10 +174,9 @@ def _agent_link(cfg: Any, drone: str, link: str | None) -> Any:
         from dmarl.world.viewcache import ViewCache
 
         views = ViewCache(cfg)
-        for r in range(cfg.grid.rows):  # render (or read) every view now, not during the mission
+        for r in range(cfg.grid.rows):  # render (or read) each first-visit view now, not in flight
             for c in range(cfg.grid.cols):
-                for v in range(max(1, cfg.scene.jitter_variants)):
-                    views.shot(d.face, (r, c), v)
+                views.shot(d.face, (r, c), 0)
         raw: Any = SimLink(d.name, d.face, cfg.grid, cfg.scene, views)
     else:
         from dmarl.env import sim_links

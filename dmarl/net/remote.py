@@ -112,6 +112,7 @@ class Connection:
         if why is not None:
             self.send(why)
         self.closed.set()
+        self.hello_seen.set()  # nothing more to wait for
         self.outbox.put(None)
 
     def receive(self, data: bytes) -> None:
@@ -134,6 +135,7 @@ class Connection:
     def ended(self) -> None:
         """The agent's side of the stream ended (it closed, died, or the network broke)."""
         self.closed.set()
+        self.hello_seen.set()
         self.outbox.put(None)
         if self.session is not None:
             self.session.detach(self)
@@ -198,7 +200,7 @@ class Session:
                     self.lost = (
                         f"{self.drone}: agent {hello.agent} came back with its drone landed: drone lost"
                     )
-                    self.hub.fault(self.drone, "link_lost", self.lost)
+                    self.hub.fault(self.drone, "reconnect", self.lost)
                 elif self.lost:
                     self.hub.fault(
                         self.drone, "reconnect", f"agent {hello.agent} came back after its drone was lost"
@@ -250,7 +252,7 @@ class Session:
                         f"{self.drone}: agent {self.agent or '?'} stopped answering ({cmd.op} got no "
                         f"reply within {timeout_s:g} s); its agent's watchdog lands the drone"
                     )
-                    self.hub.fault(self.drone, "link_lost", self.lost)
+                    self.hub.fault(self.drone, "link_lost", self.lost, record=False)  # the mission records it
                     raise DroneLost(self.lost)
                 self.cond.wait(left)
             self.pending = None
@@ -308,10 +310,12 @@ class Hub:
 
     # -- faults
 
-    def fault(self, drone: str, kind: str, message: str) -> None:
+    def fault(self, drone: str, kind: str, message: str, record: bool = True) -> None:
         f = NetFault(drone, kind, message)
         with self._lock:
             self.faults.append(f)
+            if not record:
+                return
             if self.sink is None:
                 self._early.append(f)
                 return

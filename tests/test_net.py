@@ -1,0 +1,623 @@
+"""A split mission (`dmarl serve` + one `dmarl agent` per drone) on loopback: the same
+recording as `dmarl fly`, a lost agent leaves its drone to its watchdog while the mission
+goes on, a killed server leaves a recoverable recording and landed drones, and a wrong
+token, garbage bytes or a malformed or oversized message never stop the server.
+
+Every socket is on 127.0.0.1; every server and agent stops by itself (bounded waits)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+import pytest
+
+from dmarl.commands.serve import _agent_link
+from dmarl.config import MissionConfig, from_dict, preset
+from dmarl.core import grid as gridlib
+from dmarl.drones.safety import SafeLink
+from dmarl.drones.sim import SimLink
+from dmarl.env import MissionEnv
+from dmarl.errors import LinkError, SafetyViolation
+from dmarl.features import cv
+from dmarl.learning.policies import load_policy
+from dmarl.log import events as ev
+from dmarl.log.mcap_io import RecordingWriter, open_recording, recover
+from dmarl.mission import Mission, recording_metadata
+from dmarl.net import grpc_io
+from dmarl.net.messages import METHOD, Command, Malformed, Reply, decode_command, decode_reply, encode
+from dmarl.net.protocol import AgentCore, backoff_s, bearer, token_ok
+from dmarl.net.remote import Connection, Hub, NetSink
+from dmarl.replay.doctor import diagnose
+from dmarl.replay.replayer import replay
+
+TOKEN = "test-token-0123456789abcdef"
+LOOPBACK = "127.0.0.1"
+
+
+@pytest.fixture(autouse=True)
+def default_sigterm() -> Iterator[None]:
+    before = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+def _verified(path: Path) -> list[ev.Event]:
+    report = diagnose(path)
+    assert report.ok, report.problems
+    res = replay(open_recording(path), verify=True)
+    assert res.verify is not None and res.verify.ok, res.verify.first
+    return list(open_recording(path).events())
+
+
+def _fly_here(path: Path, cfg: MissionConfig, policy: str) -> list[ev.Event]:
+    pol = load_policy(policy, cfg, seed=cfg.seed)
+    with RecordingWriter(path, recording_metadata(cfg, pol), fsync=False) as writer:
+        mission = Mission(cfg, pol, sink=writer)
+        try:
+            mission.run(1)
+        finally:
+            mission.env.close()
+    return list(open_recording(path).events())
+
+
+def _same(a: list[ev.Event], b: list[ev.Event]) -> bool:
+    def plain(events: list[ev.Event]) -> list[Any]:
+        return [ev.event_to_dict(e) for e in events if not isinstance(e, ev.Fault)]
+
+    return plain(a) == plain(b)
+
+
+# ----------------------------------------------------------------------------- pure parts
+
+
+def test_messages_round_trip_and_garbage_is_malformed() -> None:
+    kps = np.arange(20, dtype=np.float32).reshape(5, 4)
+    desc = np.arange(160, dtype=np.uint8).reshape(5, 32)
+    r = Reply(seq=7, op="ok", cell=(1, 2), has_features=True, keypoints=kps, descriptors=desc, jpeg=b"\xff")
+    back = decode_reply(encode(r))
+    assert isinstance(back, Reply) and back.seq == 7 and back.cell == (1, 2)
+    assert np.array_equal(back.keypoints, kps) and np.array_equal(back.descriptors, desc)
+    cmd = decode_command(encode(Command(seq=3, op="move", action=2)))
+    assert isinstance(cmd, Command) and (cmd.op, cmd.action) == ("move", 2)
+    for junk in (b"\xff\xff\xff", b"\x0a\xff", os.urandom(64), encode(Command(op="move"))[:1] + b"\x80"):
+        assert isinstance(decode_reply(junk), Malformed | Reply)
+        assert isinstance(decode_command(b"\x1a\x05move!"), Malformed)  # op not one of the commands
+
+
+def test_token_is_checked_and_back_off_doubles_to_a_cap() -> None:
+    assert token_ok(bearer(TOKEN), TOKEN)
+    assert not token_ok(bearer(TOKEN + "x"), TOKEN)
+    assert not token_ok(None, TOKEN)
+    assert not token_ok(bearer(""), "")
+    waits = [backoff_s(i) for i in range(10)]
+    assert waits[:3] == [0.2, 0.4, 0.8] and max(waits) == 5.0 and waits == sorted(waits)
+
+
+def test_an_agent_id_is_bound_to_one_drone(tiny: MissionConfig) -> None:
+    hub = Hub(tiny, TOKEN, watchdog_s=4, reply_timeout_s=2)
+    assert hub.open_stream("p0", "Bearer wrong-token") is None
+    assert hub.faults[-1].kind == "auth"
+
+    def hello(conn: Connection, drone: str, agent: str, kind: str = "sim") -> list[Command]:
+        hub.attach(conn, Reply(op="hello", drone=drone, agent=agent, kind=kind))
+        out = []
+        while not conn.outbox.empty():
+            item = conn.outbox.get_nowait()
+            if item is not None:
+                got = decode_command(item)
+                assert isinstance(got, Command)
+                out.append(got)
+        return out
+
+    a = hub.open_stream("p1", bearer(TOKEN))
+    assert a is not None and [c.op for c in hello(a, "drone_0", "agent-a")] == ["welcome"]
+    for drone, agent, kind in [
+        ("drone_0", "agent-b", "sim"),  # another agent for a bound drone
+        ("drone_1", "agent-a", "sim"),  # a bound agent for another drone
+        ("drone_9", "agent-c", "sim"),  # no such drone
+        ("drone_1", "agent-d", "bebop"),  # not the config's link
+    ]:
+        conn = hub.open_stream("p2", bearer(TOKEN))
+        assert conn is not None
+        assert [c.op for c in hello(conn, drone, agent, kind)] == ["refuse"]
+        assert conn.closed.is_set() and hub.faults[-1].kind == "refused"
+    hub.finish()
+
+
+class Counting:
+    """A simulated drone that counts every move it receives that would leave the grid."""
+
+    kind = "sim"
+
+    def __init__(self, rows: int, cols: int) -> None:
+        self.name, self.face = "drone_0", "+x"
+        self.rows, self.cols = rows, cols
+        self.cell: tuple[int, int] = (0, 0)
+        self.flying = False
+        self.sent = self.outside = 0
+
+    def connect(self) -> None:
+        pass
+
+    def takeoff(self, start: tuple[int, int]) -> None:
+        self.cell, self.flying = start, True
+
+    def move(self, action: int) -> tuple[int, int]:
+        self.sent += 1
+        nxt = gridlib.move(self.cell, action)
+        if not gridlib.inside(nxt, self.rows, self.cols):
+            self.outside += 1
+        self.cell = nxt
+        return nxt
+
+    def capture(self, rng: Any) -> Any:
+        raise AssertionError("not used")
+
+    def land(self) -> None:
+        self.flying = False
+
+    def status(self) -> Any:
+        from dmarl.drones.link import LinkStatus
+
+        return LinkStatus(True, self.flying, 100.0, self.cell)
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_policy_that_always_leaves_the_grid_sends_no_out_of_grid_command(tiny: MissionConfig) -> None:
+    """100,000 moves off the grid through the agent's supervisor (its safety layer), and
+    2,000 more through the agent's whole command path (message in, reply out)."""
+    drone = Counting(tiny.grid.rows, tiny.grid.cols)
+    safe = SafeLink(drone, tiny.grid)  # type: ignore[arg-type]
+    safe.takeoff((0, 0))
+    rng = np.random.default_rng(0)
+
+    def leaving() -> int:
+        cell = drone.cell
+        out = [a for a in range(4) if not gridlib.inside(gridlib.move(cell, a), drone.rows, drone.cols)]
+        return int(rng.choice(out))
+
+    refused = 0
+    for _ in range(100_000):
+        try:
+            safe.move(leaving())
+        except SafetyViolation:
+            refused += 1
+    assert (drone.outside, drone.sent, refused) == (0, 0, 100_000)
+    core = AgentCore(safe, "drone_0", "agent")
+    for i in range(2_000):
+        data = encode(Command(seq=i + 1, op="move", action=leaving()))
+        cmd = decode_command(data)
+        assert isinstance(cmd, Command)
+        reply = core.handle(cmd, 0.0)
+        assert reply is not None and reply.op == "error" and reply.error_kind == "safety"
+    assert (drone.outside, drone.sent) == (0, 0)
+    assert drone.flying and safe.grounded is None  # a refused move is no failure of the drone
+
+
+# ----------------------------------------------------------------------------- in-process missions
+
+
+class Split:
+    """A server (in this process) and one agent thread per drone, on loopback."""
+
+    def __init__(
+        self,
+        cfg: MissionConfig,
+        *,
+        watchdog_s: float = 3.0,
+        reply_timeout_s: float = 1.5,
+        cert: bytes | None = None,
+        key: bytes | None = None,
+        ca: bytes | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.hub = Hub(cfg, TOKEN, watchdog_s, reply_timeout_s, decode_jpeg=cv.decode_jpeg)
+        self.served = grpc_io.serve(self.hub, f"{LOOPBACK}:0", cert, key)
+        self.cores: dict[str, AgentCore] = {}
+        self.freeze = {d: threading.Event() for d in cfg.agents}
+        self.errors: dict[str, BaseException] = {}
+        self.threads = [threading.Thread(target=self._agent, args=(d, ca), daemon=True) for d in cfg.agents]
+        for t in self.threads:
+            t.start()
+
+    def _agent(self, drone: str, ca: bytes | None) -> None:
+        def hello() -> Reply:
+            return Reply(op="hello", drone=drone, agent=f"test/{drone}", kind="sim")
+
+        def welcome(cmd: Command) -> AgentCore:
+            cfg = from_dict(json.loads(cmd.config_json))
+            core = AgentCore(_agent_link(cfg, drone, None), drone, f"test/{drone}")
+            self.cores[drone] = core
+            return core
+
+        try:
+            grpc_io.run_agent(
+                f"localhost:{self.served.port}" if ca else f"{LOOPBACK}:{self.served.port}",
+                TOKEN,
+                hello,
+                welcome,
+                ca_cert=ca,
+                server_name="localhost" if ca else None,
+                give_up_s=2.0,
+                freeze=self.freeze[drone],
+            )
+        except BaseException as e:
+            self.errors[drone] = e
+
+    def fly(self, path: Path, policy: Any, episodes: int = 1) -> Mission:
+        assert self.hub.wait_for_agents(60) == []
+        env = MissionEnv(self.cfg, links=[self.hub.link(d) for d in self.cfg.agents])
+        meta = {**recording_metadata(self.cfg, policy), "net_agents": json.dumps(self.hub.agents())}
+        with RecordingWriter(path, meta, fsync=False) as writer:
+            sink = NetSink(writer)
+            self.hub.record_to(sink)
+            mission = Mission(self.cfg, policy, sink=sink, env=env)
+            mission.run(episodes)
+        return mission
+
+    def close(self) -> None:
+        self.hub.finish()
+        self.served.stop(0.5)
+        for t in self.threads:
+            t.join(10)
+
+
+class FreezeAt:
+    """Wraps a policy: at its ``at``-th action, ``then()`` runs."""
+
+    def __init__(self, policy: Any, at: int, then: Callable[[], None]) -> None:
+        self.policy, self.at, self.then, self.calls = policy, at, then, 0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.policy, name)
+
+    def act(self, agent: str, obs: Any, legal: Any, rng: Any) -> Any:
+        self.calls += 1
+        if self.calls == self.at:
+            self.then()
+        return self.policy.act(agent, obs, legal, rng)
+
+
+@pytest.mark.slow
+def test_a_hung_agent_lands_its_drone_and_the_mission_goes_on(tmp_path: Path) -> None:
+    cfg = preset("tiny").replace(seed=3)
+    split = Split(cfg)
+    try:
+        pol = FreezeAt(load_policy("random", cfg, seed=cfg.seed), 5, split.freeze["drone_1"].set)
+        mission = split.fly(tmp_path / "hung.mcap", pol)
+        deadline = time.monotonic() + 30  # its watchdog lands it within watchdog_s of the last command
+        while split.cores["drone_1"].watchdog_landings == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        split.close()
+    assert mission.result is not None and mission.result.status == "link_lost"
+    events = _verified(tmp_path / "hung.mcap")
+    faults = [e for e in events if isinstance(e, ev.Fault)]
+    assert [(f.drone, f.kind) for f in faults] == [("drone_1", "link_lost")]
+    steps = [e for e in events if isinstance(e, ev.Step)]
+    last_1 = max(s.step for s in steps if s.drone == "drone_1")
+    last_0 = [s for s in steps if s.drone == "drone_0"][-1]
+    assert last_0.step > last_1 and (last_0.terminated or last_0.truncated)  # the other flew on
+    end = next(e for e in events if isinstance(e, ev.EpisodeEnd))
+    assert end.reason == "link_lost"
+    # the hung agent's own watchdog landed its drone
+    core = split.cores["drone_1"]
+    assert core.watchdog_landings == 1
+    assert isinstance(core.link, SafeLink) and isinstance(core.link.link, SimLink)
+    assert not core.link.link.flying
+    assert not split.cores["drone_0"].link.status().flying
+
+
+@pytest.mark.slow
+def test_a_cut_stream_reconnects_and_resumes(tmp_path: Path) -> None:
+    cfg = preset("tiny").replace(seed=5)
+
+    def cut() -> None:
+        conn = split.hub.sessions["drone_0"].conn
+        assert conn is not None
+        conn.close()
+
+    split = Split(cfg, watchdog_s=5.0, reply_timeout_s=3.0)
+    try:
+        pol = FreezeAt(load_policy("random", cfg, seed=cfg.seed), 4, cut)
+        mission = split.fly(tmp_path / "cut.mcap", pol)
+    finally:
+        split.close()
+    assert mission.result is not None and mission.result.status == "completed"
+    events = _verified(tmp_path / "cut.mcap")
+    faults = [(e.drone, e.kind) for e in events if isinstance(e, ev.Fault)]
+    assert faults == [("drone_0", "reconnect")]
+    assert _same(events, _fly_here(tmp_path / "fly.mcap", cfg, "random"))
+
+
+@pytest.mark.slow
+def test_malformed_and_oversized_messages_get_an_error_and_the_server_goes_on(tmp_path: Path) -> None:
+    cfg = preset("tiny").replace(seed=6)
+    hub = Hub(cfg, TOKEN, 4.0, 2.0, decode_jpeg=cv.decode_jpeg)
+    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
+    target = f"{LOOPBACK}:{served.port}"
+    try:
+        with socket.create_connection((LOOPBACK, served.port), timeout=5) as s:
+            s.sendall(b"GET / HTTP/1.1\r\n\r\n" + os.urandom(4096))
+            s.settimeout(5)
+            try:
+                s.recv(100)
+            except OSError:
+                pass
+        with grpc.insecure_channel(target) as channel:
+            fly = channel.stream_stream(METHOD)
+            answers = list(
+                fly(iter([b"\xff\xfe garbage"]), metadata=(("authorization", bearer(TOKEN)),), timeout=10)
+            )
+            refused = decode_command(answers[-1])
+            assert (
+                isinstance(refused, Command) and refused.op == "refuse" and "bad message" in refused.message
+            )
+            with pytest.raises(grpc.RpcError) as big:
+                list(
+                    fly(iter([b"\x00" * (9 << 20)]), metadata=(("authorization", bearer(TOKEN)),), timeout=10)
+                )
+            assert big.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            with pytest.raises(grpc.RpcError) as wrong:
+                list(fly(iter([b""]), metadata=(("authorization", "Bearer nope"),), timeout=10))
+            assert wrong.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        assert {f.kind for f in hub.faults} == {"protocol", "auth"}
+        # still serving: an agent joins
+        core = AgentCore(_agent_link(cfg, "drone_0", None), "drone_0", "ok-agent")
+        done = threading.Event()
+
+        def run() -> None:
+            grpc_io.run_agent(target, TOKEN, core.hello, lambda cmd: core, give_up_s=2.0)
+            done.set()
+
+        threading.Thread(target=run, daemon=True).start()
+        assert hub.sessions["drone_0"].joined.wait(30)
+    finally:
+        hub.finish()
+        served.stop(0.5)
+    assert done.wait(10)
+
+
+@pytest.mark.slow
+def test_tls_with_a_certificate_and_key(tmp_path: Path) -> None:
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
+         "-days", "1", "-subj", "/CN=localhost", "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
+        check=True, capture_output=True, timeout=60,
+    )  # fmt: skip
+    cfg = preset("tiny").replace(seed=7)
+    split = Split(cfg, cert=cert.read_bytes(), key=key.read_bytes(), ca=cert.read_bytes())
+    try:
+        mission = split.fly(tmp_path / "tls.mcap", load_policy("random", cfg, seed=cfg.seed))
+    finally:
+        split.close()
+    assert mission.result is not None and mission.result.status == "completed"
+    _verified(tmp_path / "tls.mcap")
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+def _dmarl(*args: str, **popen: Any) -> subprocess.Popen[str]:
+    return subprocess.Popen(  # type: ignore[call-overload, no-any-return]
+        [sys.executable, "-m", "dmarl", *args],
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        **popen,
+    )
+
+
+def _serve(tmp: Path, out: Path, *extra: str) -> tuple[subprocess.Popen[str], int]:
+    token, port_file = tmp / "token", tmp / "port"
+    token.write_text(TOKEN + "\n")
+    proc = _dmarl(
+        "serve", "--token-file", str(token), "--listen", f"{LOOPBACK}:0", "--port-file", str(port_file),
+        "--out", str(out), "--wait-s", "60", "--json", *extra,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (port_file.exists() and port_file.read_text().strip()):
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    return proc, int(port_file.read_text())
+
+
+def _agent(tmp: Path, port: int, drone: str, *extra: str) -> subprocess.Popen[str]:
+    return _dmarl(
+        "agent", "--server", f"{LOOPBACK}:{port}", "--drone", drone, "--token-file", str(tmp / "token"),
+        "--give-up-s", "3", *extra,
+    )  # fmt: skip
+
+
+def _wait(proc: subprocess.Popen[str], timeout: float = 120) -> tuple[int, str, str]:
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
+
+
+@pytest.mark.slow
+def test_a_server_and_two_sim_agents_fly_paper_boxes_as_fly_does(tmp_path: Path) -> None:
+    cfg = preset("paper-boxes")
+    flown = _fly_here(tmp_path / "fly.mcap", cfg, "default")  # also fills the view store
+    rec = tmp_path / "served.mcap"
+    server, port = _serve(tmp_path, rec, "--preset", "paper-boxes")
+    try:
+        with socket.create_connection((LOOPBACK, port), timeout=5) as s:  # garbage on the port
+            s.sendall(os.urandom(2048))
+        bad_token = tmp_path / "bad"
+        bad_token.write_text("not-the-token-0123456789\n")
+        intruder = _dmarl(
+            "agent", "--server", f"{LOOPBACK}:{port}", "--drone", "drone_0", "--token-file", str(bad_token)
+        )
+        code, _, err = _wait(intruder, 60)
+        assert code == 1 and err.strip().splitlines()[-1].startswith("error: the server refused this agent")
+        assert "Traceback" not in err
+        agents = [_agent(tmp_path, port, d) for d in cfg.agents]
+        results = [_wait(a) for a in agents]
+        code, out, err = _wait(server)
+    finally:
+        for p in (server, *locals().get("agents", [])):
+            if p.poll() is None:
+                p.kill()
+    assert code == 0, err
+    assert all(r[0] == 0 for r in results), results
+    summary = json.loads(out)
+    assert summary["status"] == "completed" and summary["agents"]["drone_1"]["agent"].endswith("/drone_1")
+    events = _verified(rec)
+    assert _same(events, flown)  # the drones' recordings are the same whichever way they flew
+    faults = [e for e in events if isinstance(e, ev.Fault)]
+    assert [f.kind for f in faults] == ["auth"] and "wrong token" in faults[0].message
+    meta = open_recording(rec).metadata
+    assert set(json.loads(meta["net_agents"])) == {"drone_0", "drone_1"}
+
+
+@pytest.mark.slow
+def test_an_agent_killed_mid_mission_the_mission_ends_with_the_other(tmp_path: Path) -> None:
+    rec = tmp_path / "killed.mcap"
+    server, port = _serve(
+        tmp_path, rec, "--preset", "tiny", "--seed", "9", "--policy", "random", "--episodes", "200",
+        "--watchdog-s", "4", "--reply-timeout-s", "2",
+    )  # fmt: skip
+    agents = {d: _agent(tmp_path, port, d) for d in ("drone_0", "drone_1")}
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 150_000):
+            time.sleep(0.05)
+        agents["drone_1"].send_signal(signal.SIGKILL)
+        snapshot = tmp_path / "before.mcap"
+        shutil.copy(rec, snapshot)
+        code, out, err = _wait(server)
+        results = {d: _wait(a) for d, a in agents.items()}
+    finally:
+        for p in (server, *agents.values()):
+            if p.poll() is None:
+                p.kill()
+    assert code == 0, err
+    assert results["drone_0"][0] == 0 and results["drone_1"][0] == -signal.SIGKILL
+    assert json.loads(out)["status"] == "link_lost"
+    events = _verified(rec)
+    faults = [e for e in events if isinstance(e, ev.Fault)]
+    assert [(f.drone, f.kind) for f in faults] == [("drone_1", "link_lost")]
+    assert "stopped answering" in faults[0].message
+    before = [e for e in open_recording(snapshot).events() if isinstance(e, ev.Step)]
+    after = [e for e in events if isinstance(e, ev.Step)]
+    assert before and [ev.event_to_dict(e) for e in after[: len(before)]] == [
+        ev.event_to_dict(e) for e in before
+    ]  # nothing already recorded is lost
+    last = [s for s in after if s.episode == after[-1].episode]
+    assert any(s.drone == "drone_1" for s in before)
+    final_0 = [s for s in last if s.drone == "drone_0"][-1]
+    assert final_0.terminated or final_0.truncated  # the other drone finished its episode
+    assert open_recording(rec).metadata["net_agents"]
+
+
+@pytest.mark.slow
+def test_a_killed_server_its_agents_land_and_the_recording_recovers(tmp_path: Path) -> None:
+    cfg = preset("tiny")
+    rec = tmp_path / "server-killed.mcap"
+    server, port = _serve(
+        tmp_path, rec, "--preset", "tiny", "--seed", "9", "--policy", "random", "--episodes", "200",
+        "--watchdog-s", "1", "--reply-timeout-s", "0.8",
+    )  # fmt: skip
+    cores: dict[str, AgentCore] = {}
+    errors: dict[str, BaseException] = {}
+
+    def agent(drone: str) -> None:
+        def welcome(cmd: Command) -> AgentCore:
+            core = AgentCore(_agent_link(from_dict(json.loads(cmd.config_json)), drone, None), drone, drone)
+            cores[drone] = core
+            return core
+
+        try:
+            grpc_io.run_agent(
+                f"{LOOPBACK}:{port}",
+                TOKEN,
+                lambda: Reply(op="hello", drone=drone, agent=drone, kind="sim"),
+                welcome,
+                give_up_s=3.0,
+            )
+        except BaseException as e:
+            errors[drone] = e
+
+    threads = [threading.Thread(target=agent, args=(d,), daemon=True) for d in cfg.agents]
+    for t in threads:
+        t.start()
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 100_000):
+            time.sleep(0.05)
+        server.send_signal(signal.SIGKILL)
+        _wait(server)
+        for t in threads:
+            t.join(30)
+    finally:
+        if server.poll() is None:
+            server.kill()
+    for d in cfg.agents:
+        assert isinstance(errors.get(d), LinkError) and "out of reach" in str(errors[d])
+        core = cores[d]
+        assert core.watchdog_landings == 1, core.notes
+        assert isinstance(core.link, SafeLink) and not core.link.link.status().flying  # type: ignore[attr-defined]
+    fixed = tmp_path / "recovered.mcap"
+    report = recover(rec, fixed, check=lambda p: [str(x) for x in diagnose(p).problems])
+    assert report.steps > 0
+    assert diagnose(fixed).ok
+
+
+def test_bad_input_is_one_line_and_exit_1(tmp_path: Path) -> None:
+    (tmp_path / "short").write_text("abc\n")
+    proc = _dmarl("serve", "--token-file", str(tmp_path / "short"), "--preset", "tiny")
+    code, _, err = _wait(proc, 60)
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "at least 16 characters" in err
+    proc = _dmarl(
+        "agent", "--server", f"{LOOPBACK}:1", "--drone", "drone_0", "--token-file", str(tmp_path / "nope")
+    )
+    code, _, err = _wait(proc, 60)
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "cannot read the token file" in err
+
+
+def test_safety_violation_at_the_agent_reaches_the_server_as_one() -> None:
+    cfg = preset("tiny")
+    hub = Hub(cfg, TOKEN, 4.0, 2.0)
+    link = hub.link("drone_0")
+    session = hub.sessions["drone_0"]
+
+    class Loop:
+        """Answers the server's commands as an agent would, without a network."""
+
+        def __init__(self) -> None:
+            self.core = AgentCore(SafeLink(Counting(2, 3), cfg.grid), "drone_0", "a")  # type: ignore[arg-type]
+
+        def send(self, cmd: Command) -> None:
+            reply = self.core.handle(cmd, time.monotonic())
+            if reply is not None:
+                session.on_reply(session.conn, reply)  # type: ignore[arg-type]
+
+        def close(self) -> None:
+            pass
+
+    session.conn = Loop()  # type: ignore[assignment]
+    link.takeoff((0, 0))
+    with pytest.raises(SafetyViolation, match="would leave"):
+        link.move(0)
+    assert link.move(1) == (0, 1)
+    hub.finish()
