@@ -7,6 +7,7 @@ Every socket is on 127.0.0.1; every server and agent stops by itself (bounded wa
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -357,10 +358,8 @@ def test_malformed_and_oversized_messages_get_an_error_and_the_server_goes_on(tm
         with socket.create_connection((LOOPBACK, served.port), timeout=5) as s:
             s.sendall(b"GET / HTTP/1.1\r\n\r\n" + os.urandom(4096))
             s.settimeout(5)
-            try:
+            with contextlib.suppress(OSError):
                 s.recv(100)
-            except OSError:
-                pass
         with grpc.insecure_channel(target) as channel:
             fly = channel.stream_stream(METHOD)
             answers = list(
@@ -493,14 +492,24 @@ def test_a_server_and_two_sim_agents_fly_paper_boxes_as_fly_does(tmp_path: Path)
 @pytest.mark.slow
 def test_an_agent_killed_mid_mission_the_mission_ends_with_the_other(tmp_path: Path) -> None:
     rec = tmp_path / "killed.mcap"
+    long = tmp_path / "long.toml"  # one long episode: the kill comes in its middle
+    long.write_text('preset = "tiny"\nseed = 9\n[episode]\nmax_steps = 120\nend_when_covered = false\n')
     server, port = _serve(
-        tmp_path, rec, "--preset", "tiny", "--seed", "9", "--policy", "random", "--episodes", "200",
-        "--watchdog-s", "4", "--reply-timeout-s", "2",
-    )  # fmt: skip
+        tmp_path,
+        rec,
+        "--config",
+        str(long),
+        "--policy",
+        "random",
+        "--watchdog-s",
+        "4",
+        "--reply-timeout-s",
+        "2",
+    )
     agents = {d: _agent(tmp_path, port, d) for d in ("drone_0", "drone_1")}
     try:
         deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 150_000):
+        while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 100_000):
             time.sleep(0.05)
         agents["drone_1"].send_signal(signal.SIGKILL)
         snapshot = tmp_path / "before.mcap"

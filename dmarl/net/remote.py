@@ -177,12 +177,15 @@ class Session:
     """Whether the server has taken this drone off (and not landed it)."""
     replies: dict[int, Reply] = field(default_factory=dict)
     pending: Command | None = None
+    away_since: float | None = None
+    """When its stream ended (None while connected)."""
     cond: threading.Condition = field(default_factory=threading.Condition)
     joined: threading.Event = field(default_factory=threading.Event)
 
     def attach(self, conn: Connection, hello: Reply) -> None:
         with self.cond:
             old, self.conn, self.hello, self.peer = self.conn, conn, hello, conn.peer
+            self.away_since = None
             conn.session = self
             resumed = self.agent != ""
             self.agent = hello.agent
@@ -222,6 +225,7 @@ class Session:
         with self.cond:
             if self.conn is conn:
                 self.conn = None
+                self.away_since = time.monotonic()
             self.cond.notify_all()
 
     def on_reply(self, conn: Connection, reply: Reply) -> None:
@@ -242,7 +246,11 @@ class Session:
             if self.conn is not None:
                 self.conn.send(cmd)
             while cmd.seq not in self.replies:
-                left = deadline - time.monotonic()
+                now = time.monotonic()
+                if self.conn is None:  # gone: it has reply_timeout_s to come back, whatever the command
+                    self.away_since = self.away_since if self.away_since is not None else now
+                    deadline = min(deadline, self.away_since + self.hub.reply_timeout_s)
+                left = deadline - now
                 if self.lost:
                     self.pending = None
                     raise DroneLost(self.lost)
