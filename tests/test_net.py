@@ -265,6 +265,7 @@ class Split:
     def fly(self, path: Path, policy: Any, episodes: int = 1) -> Mission:
         assert self.hub.wait_for_agents(60) == []
         env = MissionEnv(self.cfg, links=[self.hub.link(d) for d in self.cfg.agents])
+        self.hub.bind(env)
         meta = {**recording_metadata(self.cfg, policy), "net_agents": json.dumps(self.hub.agents())}
         with RecordingWriter(path, meta, fsync=False) as writer:
             sink = NetSink(writer)

@@ -111,6 +111,7 @@ def serve(
                 "for each drone"
             )
         env = MissionEnv(cfg, links=[hub.link(d) for d in cfg.agents])
+        hub.bind(env)
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {
             **recording_metadata(cfg, pol),

@@ -60,7 +60,11 @@ class Command(EventBase):
     cell: tuple[int, int] = (0, 0)
     """takeoff: the start cell."""
     variant: int = -1
-    """capture: the jitter variant the server drew (simulated drones; -1 = none)."""
+    """capture (and move with then_capture): the jitter variant the server drew (simulated
+    drones; -1 = none)."""
+    then_capture: bool = False
+    """move: take the picture at the new cell and send it with the reply (one round trip
+    per step instead of two)."""
     config_json: str = ""
     """welcome: the mission config (``config.to_dict`` as JSON)."""
     watchdog_s: float = 0.0

@@ -163,6 +163,10 @@ class AgentCore:
                 link.takeoff(cmd.cell)
             elif cmd.op == "move":
                 link.move(cmd.action)
+                if cmd.then_capture:
+                    shot: Picture = link.capture(_Drawn(cmd.variant))  # type: ignore[arg-type]
+                    data = shot.jpeg if shot.jpeg is not None else self._jpeg(shot)
+                    return picture_reply(cmd.seq, shot, link.status(), data)
             elif cmd.op == "land":
                 link.land()
             elif cmd.op != "status":

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from dmarl.config import MissionConfig, to_dict
+from dmarl.core import grid as gridlib
 from dmarl.core.grid import Cell
 from dmarl.drones.link import LinkStatus, Picture
 from dmarl.errors import DroneLost, LinkError, SafetyViolation
@@ -390,6 +391,12 @@ class Hub:
         d = next(x for x in self.cfg.drones if x.name == drone)
         return RemoteLink(self, self.sessions[drone], d.face, max(1, self.cfg.scene.jitter_variants))
 
+    def bind(self, env: Any) -> None:
+        """Let the remote links of ``env`` draw from its generator (one round trip a step)."""
+        for link in env.links.values():
+            if isinstance(link, RemoteLink):
+                link.rng_of = lambda env=env: env.rng
+
     def finish(self) -> None:
         """The mission is over: tell every agent (they land and exit), stop the holds."""
         self._stop.set()
@@ -422,6 +429,9 @@ class RemoteLink:
         self._visits: dict[Cell, int] = {}
         self._cell: Cell = (0, 0)
         self._picture_at: float | None = None
+        self._taken: Reply | None = None
+        self.rng_of: Callable[[], np.random.Generator] | None = None
+        """The mission's generator of jitter draws (``Hub.bind``); None: two round trips a step."""
         self._last = LinkStatus(False, False, float("nan"), (0, 0))
 
     def _call(self, op: str, **kw: Any) -> Reply:
@@ -460,24 +470,43 @@ class RemoteLink:
         self._cell, self._visits = start, {}
 
     def move(self, action: int) -> Cell:
-        reply = self._call("move", action=int(action))
+        """One round trip: the move, and the picture at the new cell with its reply (the
+        environment takes one after every move it sends), when the mission's generator is
+        known (``rng_of``): the jitter variant is drawn here, as ``capture`` would."""
+        rng = self.rng_of() if self.rng_of is not None else None
+        if rng is None:
+            reply = self._call("move", action=int(action))
+        else:
+            target = gridlib.move(self._cell, int(action))
+            variant = self._draw(target, rng)
+            reply = self._call("move", action=int(action), variant=variant, then_capture=True)
+            self._taken = reply
+            self._picture_at = time.perf_counter()
         self._cell = reply.cell
         return reply.cell
 
     def capture(self, rng: np.random.Generator) -> Picture:
-        variant = -1
-        if self.kind == "sim":  # the draw the simulated link makes in the one-process mission
-            seen = self._visits.get(self._cell, 0)
-            self._visits[self._cell] = seen + 1
-            variant = 0 if seen == 0 or self.variants == 1 else int(rng.integers(1, self.variants))
-        reply = self._call("capture", variant=variant)
+        reply, self._taken = self._taken, None
+        if reply is None:
+            reply = self._call("capture", variant=self._draw(self._cell, rng))
+            self._picture_at = time.perf_counter()
         if not reply.has_picture:
             raise LinkError(f"{self.name}: the agent answered a capture without a picture")
-        self._picture_at = time.perf_counter()
-        image = self._image(reply)
-        return picture_of(reply, image)
+        return picture_of(reply, self._image(reply))
+
+    def _draw(self, cell: Cell, rng: np.random.Generator) -> int:
+        """The jitter variant the simulated link draws in the one-process mission (-1: none)."""
+        if self.kind != "sim":
+            return -1
+        seen = self._visits.get(cell, 0)
+        self._visits[cell] = seen + 1
+        return 0 if seen == 0 or self.variants == 1 else int(rng.integers(1, self.variants))
 
     def _image(self, reply: Reply) -> Any:
+        """The picture's pixels: with its features given (a simulated drone) only its shape is
+        used, so nothing is decoded; else its JPEG decoded (the features come from it)."""
+        if reply.has_features and reply.width > 0 and reply.height > 0:
+            return np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (reply.height, reply.width, 3))
         if self.hub.decode_jpeg is None:
             raise LinkError(f"{self.name}: no JPEG decoder on the server")
         try:
