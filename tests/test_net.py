@@ -30,7 +30,6 @@ from dmarl.config import MissionConfig, from_dict, preset
 from dmarl.core import grid as gridlib
 from dmarl.drones.safety import SafeLink
 from dmarl.drones.sim import SimLink
-from dmarl.env import MissionEnv
 from dmarl.errors import LinkError, SafetyViolation
 from dmarl.features import cv
 from dmarl.learning.policies import load_policy
@@ -40,7 +39,7 @@ from dmarl.mission import Mission, recording_metadata
 from dmarl.net import grpc_io
 from dmarl.net.messages import METHOD, Command, Malformed, Reply, decode_command, decode_reply, encode
 from dmarl.net.protocol import AgentCore, backoff_s, bearer, token_ok
-from dmarl.net.remote import Connection, Hub, NetSink
+from dmarl.net.remote import Connection, Hub, NetSink, RemoteMissionEnv
 from dmarl.replay.doctor import diagnose
 from dmarl.replay.replayer import replay
 
@@ -264,8 +263,7 @@ class Split:
 
     def fly(self, path: Path, policy: Any, episodes: int = 1) -> Mission:
         assert self.hub.wait_for_agents(60) == []
-        env = MissionEnv(self.cfg, links=[self.hub.link(d) for d in self.cfg.agents])
-        self.hub.bind(env)
+        env = RemoteMissionEnv(self.cfg, self.hub)
         meta = {**recording_metadata(self.cfg, policy), "net_agents": json.dumps(self.hub.agents())}
         with RecordingWriter(path, meta, fsync=False) as writer:
             sink = NetSink(writer)
@@ -468,10 +466,10 @@ def test_a_server_and_two_sim_agents_fly_paper_boxes_as_fly_does(tmp_path: Path)
         intruder = _dmarl(
             "agent", "--server", f"{LOOPBACK}:{port}", "--drone", "drone_0", "--token-file", str(bad_token)
         )
+        agents = [_agent(tmp_path, port, d) for d in cfg.agents]
         code, _, err = _wait(intruder, 60)
         assert code == 1 and err.strip().splitlines()[-1].startswith("error: the server refused this agent")
         assert "Traceback" not in err
-        agents = [_agent(tmp_path, port, d) for d in cfg.agents]
         results = [_wait(a) for a in agents]
         code, out, err = _wait(server)
     finally:
@@ -494,7 +492,7 @@ def test_a_server_and_two_sim_agents_fly_paper_boxes_as_fly_does(tmp_path: Path)
 def test_an_agent_killed_mid_mission_the_mission_ends_with_the_other(tmp_path: Path) -> None:
     rec = tmp_path / "killed.mcap"
     long = tmp_path / "long.toml"  # one long episode: the kill comes in its middle
-    long.write_text('preset = "tiny"\nseed = 9\n[episode]\nmax_steps = 120\nend_when_covered = false\n')
+    long.write_text('preset = "tiny"\nseed = 9\n[episode]\nmax_steps = 60\nend_when_covered = false\n')
     server, port = _serve(
         tmp_path,
         rec,
@@ -510,7 +508,7 @@ def test_an_agent_killed_mid_mission_the_mission_ends_with_the_other(tmp_path: P
     agents = {d: _agent(tmp_path, port, d) for d in ("drone_0", "drone_1")}
     try:
         deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 100_000):
+        while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 60_000):
             time.sleep(0.05)
         agents["drone_1"].send_signal(signal.SIGKILL)
         snapshot = tmp_path / "before.mcap"
@@ -595,13 +593,13 @@ def test_a_killed_server_its_agents_land_and_the_recording_recovers(tmp_path: Pa
 
 def test_bad_input_is_one_line_and_exit_1(tmp_path: Path) -> None:
     (tmp_path / "short").write_text("abc\n")
-    proc = _dmarl("serve", "--token-file", str(tmp_path / "short"), "--preset", "tiny")
-    code, _, err = _wait(proc, 60)
-    assert code == 1 and len(err.strip().splitlines()) == 1 and "at least 16 characters" in err
-    proc = _dmarl(
+    serve = _dmarl("serve", "--token-file", str(tmp_path / "short"), "--preset", "tiny")
+    agent = _dmarl(
         "agent", "--server", f"{LOOPBACK}:1", "--drone", "drone_0", "--token-file", str(tmp_path / "nope")
     )
-    code, _, err = _wait(proc, 60)
+    code, _, err = _wait(serve, 60)
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "at least 16 characters" in err
+    code, _, err = _wait(agent, 60)
     assert code == 1 and len(err.strip().splitlines()) == 1 and "cannot read the token file" in err
 
 

@@ -36,13 +36,12 @@ from typing import Any
 import numpy as np
 
 from dmarl.config import DroneConfig, MissionConfig, from_dict, preset
-from dmarl.env import MissionEnv
 from dmarl.features import cv
 from dmarl.learning.policies import load_policy
 from dmarl.log.mcap_io import RecordingWriter
 from dmarl.mission import Mission, recording_metadata
 from dmarl.net import grpc_io
-from dmarl.net.remote import Hub, NetSink
+from dmarl.net.remote import Hub, NetSink, RemoteMissionEnv
 
 TOKEN = "bench-token-0123456789abcdef"
 FACES = ("+x", "+y", "-x", "-y")
@@ -102,8 +101,7 @@ def fly_one(
         if missing:
             raise SystemExit(f"bench_serve: no agent for {missing}")
         pol = load_policy("default", cfg, seed=cfg.seed)
-        env = MissionEnv(cfg, links=[hub.link(d) for d in cfg.agents])
-        hub.bind(env)
+        env = RemoteMissionEnv(cfg, hub)
         t = time.perf_counter()
         with RecordingWriter(out, recording_metadata(cfg, pol)) as writer:
             sink = NetSink(writer)

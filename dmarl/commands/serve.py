@@ -72,13 +72,12 @@ def serve(
     from rich.console import Console
 
     from dmarl.config import REAL_LINKS
-    from dmarl.env import MissionEnv
     from dmarl.errors import DmarlError
     from dmarl.features import cv
     from dmarl.log.mcap_io import RecordingWriter
     from dmarl.mission import Mission, recording_metadata, summary_dict
     from dmarl.net.grpc_io import serve as listen_on
-    from dmarl.net.remote import Hub, NetSink
+    from dmarl.net.remote import Hub, NetSink, RemoteMissionEnv
     from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, stop_reason
 
     if (tls_cert is None) != (tls_key is None):
@@ -110,8 +109,7 @@ def serve(
                 f"no agent for {', '.join(missing)} within {wait_s:g} s: start `dmarl agent --drone NAME` "
                 "for each drone"
             )
-        env = MissionEnv(cfg, links=[hub.link(d) for d in cfg.agents])
-        hub.bind(env)
+        env = RemoteMissionEnv(cfg, hub)
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {
             **recording_metadata(cfg, pol),
@@ -216,14 +214,14 @@ def agent(
     token = _token(token_file)
     ca = _read(ca_cert, "CA certificate") if ca_cert is not None else None
     ident = agent_id or f"{socket.gethostname()}/{drone}"
-    kind = link or ""
+    kind = link or ""  # '' = the mission config's link for this drone
     built: dict[str, Any] = {}
 
     def say(line: str) -> None:
         typer.echo(f"dmarl agent {drone}: {line}", err=True)
 
     def hello() -> Reply:
-        return Reply(op="hello", drone=drone, agent=ident, kind=kind or built.get("kind", ""))
+        return Reply(op="hello", drone=drone, agent=ident, kind=kind)
 
     def on_welcome(cmd: Command) -> AgentCore:
         cfg = cfgmod.from_dict(json.loads(cmd.config_json))
@@ -234,10 +232,6 @@ def agent(
             safe, drone, ident, encode_jpeg=lambda im: cv.encode_jpeg(im, cfg.camera.jpeg_quality)
         )
 
-    if not kind:
-        # The hello names the link kind; without --link it is the config's, which only the
-        # server knows: ask for 'sim' unless told (the server refuses a mismatch, saying so).
-        kind = "sim"
     try:
         core = run_agent(
             server,

@@ -88,7 +88,7 @@ class Reply(EventBase):
     agent: str = ""
     """hello: the agent's identity (host and process)."""
     kind: str = ""
-    """hello: the drone's link kind (sim, bebop, ...)."""
+    """hello: the drone's link kind (sim, bebop, ...); '' = whatever the mission config says."""
     connected: bool = True
     flying: bool = False
     battery_pct: float = 100.0

@@ -25,6 +25,7 @@ Rules:
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -38,6 +39,7 @@ from dmarl.config import MissionConfig, to_dict
 from dmarl.core import grid as gridlib
 from dmarl.core.grid import Cell
 from dmarl.drones.link import LinkStatus, Picture
+from dmarl.env import MissionEnv
 from dmarl.errors import DroneLost, LinkError, SafetyViolation
 from dmarl.log import events as ev
 from dmarl.net.messages import Command, Malformed, Reply, decode_reply, encode, picture_of
@@ -177,6 +179,8 @@ class Session:
     airborne: bool = False
     """Whether the server has taken this drone off (and not landed it)."""
     replies: dict[int, Reply] = field(default_factory=dict)
+    arrived: dict[int, float] = field(default_factory=dict)
+    """When each reply came (perf_counter), for the decision latency."""
     pending: Command | None = None
     away_since: float | None = None
     """When its stream ended (None while connected)."""
@@ -234,18 +238,28 @@ class Session:
             if conn is not self.conn:
                 return
             self.replies[reply.seq] = reply
+            self.arrived[reply.seq] = time.perf_counter()
             self.cond.notify_all()
 
     def call(self, cmd: Command, timeout_s: float) -> Reply:
         """Send ``cmd`` and wait for its reply (re-sent on a reconnection); DroneLost when
         none comes within ``timeout_s`` or the drone is lost meanwhile."""
-        deadline = time.monotonic() + timeout_s
+        return self.wait(self.send(cmd, timeout_s))
+
+    def send(self, cmd: Command, timeout_s: float) -> tuple[Command, float, float]:
+        """Send ``cmd`` (the one command in flight); what ``wait`` needs."""
         with self.cond:
             if self.lost:
                 raise DroneLost(self.lost)
             self.pending = cmd
             if self.conn is not None:
                 self.conn.send(cmd)
+            return cmd, time.monotonic() + timeout_s, timeout_s
+
+    def wait(self, sent: tuple[Command, float, float]) -> Reply:
+        """The reply to a command ``send`` sent (see ``call``)."""
+        cmd, deadline, timeout_s = sent
+        with self.cond:
             while cmd.seq not in self.replies:
                 now = time.monotonic()
                 if self.conn is None:  # gone: it has reply_timeout_s to come back, whatever the command
@@ -367,7 +381,7 @@ class Hub:
         other = next((s for s in self.sessions.values() if s.agent == hello.agent and s is not session), None)
         if other is not None:
             return refuse(f"agent {hello.agent} flies {other.drone}; one agent flies one drone")
-        if hello.kind != session.kind:
+        if hello.kind and hello.kind != session.kind:  # '' = the config's link
             return refuse(
                 f"{hello.drone} has link {session.kind!r} in the mission config, "
                 f"the agent flies {hello.kind!r}"
@@ -430,11 +444,15 @@ class RemoteLink:
         self._cell: Cell = (0, 0)
         self._picture_at: float | None = None
         self._taken: Reply | None = None
+        self._dispatched: tuple[int, tuple[Command, float, float]] | None = None
         self.rng_of: Callable[[], np.random.Generator] | None = None
         """The mission's generator of jitter draws (``Hub.bind``); None: two round trips a step."""
         self._last = LinkStatus(False, False, float("nan"), (0, 0))
 
     def _call(self, op: str, **kw: Any) -> Reply:
+        return self._wait(self._send(op, **kw))
+
+    def _send(self, op: str, **kw: Any) -> tuple[Command, float, float]:
         hub = self.hub
         with self._lock:
             timeout = {
@@ -450,7 +468,15 @@ class RemoteLink:
             if op == "move" and self._picture_at is not None:
                 hub.decision_s.append(time.perf_counter() - self._picture_at)
                 self._picture_at = None
-            reply = self.session.call(cmd, wait_s)
+            return self.session.send(cmd, wait_s)
+
+    def _wait(self, sent: tuple[Command, float, float]) -> Reply:
+        hub = self.hub
+        with self._lock:
+            reply = self.session.wait(sent)
+            arrived = self.session.arrived.pop(sent[0].seq, None)
+            if reply.has_picture:
+                self._picture_at = arrived if arrived is not None else time.perf_counter()
             hub.progress_at = time.monotonic()
             self._last = reply.status()
             if reply.op == "error":
@@ -469,19 +495,32 @@ class RemoteLink:
         self.session.airborne = True
         self._cell, self._visits = start, {}
 
+    def dispatch(self, action: int) -> None:
+        """Send the move now, its reply awaited by ``move(action)`` (``RemoteMissionEnv``
+        sends every drone's move of a step at once)."""
+        self._dispatched = (int(action), self._send_move(int(action)))
+
+    def _send_move(self, action: int) -> tuple[Command, float, float]:
+        rng = self.rng_of() if self.rng_of is not None else None
+        if rng is None:
+            return self._send("move", action=action)
+        variant = self._draw(gridlib.move(self._cell, action), rng)
+        return self._send("move", action=action, variant=variant, then_capture=True)
+
     def move(self, action: int) -> Cell:
         """One round trip: the move, and the picture at the new cell with its reply (the
         environment takes one after every move it sends), when the mission's generator is
         known (``rng_of``): the jitter variant is drawn here, as ``capture`` would."""
-        rng = self.rng_of() if self.rng_of is not None else None
-        if rng is None:
-            reply = self._call("move", action=int(action))
+        dispatched, self._dispatched = self._dispatched, None
+        if dispatched is not None and dispatched[0] == int(action):
+            sent = dispatched[1]
         else:
-            target = gridlib.move(self._cell, int(action))
-            variant = self._draw(target, rng)
-            reply = self._call("move", action=int(action), variant=variant, then_capture=True)
+            if dispatched is not None:
+                self._wait(dispatched[1])  # pragma: no cover (the env moves as dispatched)
+            sent = self._send_move(int(action))
+        reply = self._wait(sent)
+        if reply.has_picture:
             self._taken = reply
-            self._picture_at = time.perf_counter()
         self._cell = reply.cell
         return reply.cell
 
@@ -489,7 +528,6 @@ class RemoteLink:
         reply, self._taken = self._taken, None
         if reply is None:
             reply = self._call("capture", variant=self._draw(self._cell, rng))
-            self._picture_at = time.perf_counter()
         if not reply.has_picture:
             raise LinkError(f"{self.name}: the agent answered a capture without a picture")
         return picture_of(reply, self._image(reply))
@@ -529,3 +567,25 @@ class RemoteLink:
 
     def close(self) -> None:
         pass
+
+
+class RemoteMissionEnv(MissionEnv):
+    """The mission environment over remote links: every drone's move of a step is sent at
+    once (they fly at the same time), then the step is taken as ``MissionEnv`` takes it, in
+    drone order (the novelty check, the rewards and the recording are the same); each
+    picture comes with its move's reply, its jitter variant drawn from this environment's
+    generator in the order the one-process mission draws it."""
+
+    def __init__(self, cfg: MissionConfig, hub: Hub) -> None:
+        super().__init__(cfg, links=[hub.link(d) for d in cfg.agents])
+        hub.bind(self)
+
+    def step(self, actions: dict[str, int]) -> Any:
+        for agent in self.agents:
+            link = self.links[agent]
+            action = int(actions[agent])
+            legal = gridlib.legal_mask(self.cells[agent], self.rows, self.cols, self.blocked[agent])
+            if isinstance(link, RemoteLink) and legal[action] and not link.session.lost:
+                with contextlib.suppress(DroneLost):  # the step finds it lost
+                    link.dispatch(action)
+        return super().step(actions)
