@@ -4,15 +4,17 @@ the drone's next move out) and missions per second, for 1, 4 and 16 simulated ag
     .venv/bin/python tools/bench_serve.py [--agents 1,4,16] [--missions 3] [--json]
 
 The servers run in this process (a ``Hub`` + gRPC port each, as `dmarl serve` builds them,
-recording with fsync as `dmarl serve` does); the agents run as threads of ONE other process
-(``--farm``), each flying its simulated drone through its safety layer, as `dmarl agent`
-does. A mission has at most 4 drones (one per face), so N agents fly ceil(N / 4) missions at
-once, each on its own port. Each configuration flies one warm-up mission (renders the
-jitter variants into the view store), then ``--missions`` measured ones.
+recording with fsync as `dmarl serve` does); the agents run as threads of other processes
+(``--farm``; spread over ``--agent-procs`` of them, default 4), each flying its simulated
+drone through its safety layer, as `dmarl agent` does. A mission has at most 4 drones (one
+per face), so N agents fly ceil(N / 4) missions at once, each on its own port. Each
+configuration flies one warm-up mission (renders the jitter variants into the view store),
+then ``--missions`` measured ones.
 
 - decision latency: from the moment a drone's picture has arrived at the server to the
-  moment its next move is sent (novelty check, recorder, policy, and the other drones'
-  turns of the step in between), every move of every measured mission: p50/p95/p99 in ms;
+  moment its next move is sent (the step's novelty checks and rewards in drone order, the
+  recorder, the policy; every drone's move of a step is sent at once, so a picture waits
+  for the step's other pictures), every move of every measured mission: p50/p95/p99 in ms;
 - missions_per_s: measured missions / wall time of the measured missions (the missions of a
   configuration fly at the same time);
 - lost_steps: drones lost (Fault link_lost) plus missions that did not complete.
@@ -53,9 +55,9 @@ def mission_config(n: int, k: int) -> MissionConfig:
     return preset("paper-boxes").replace(drones=drones, seed=k)
 
 
-def farm(ports: list[int], sizes: list[int], stop_file: Path) -> None:
-    """Agents (threads), one per drone, each joining the next mission on its port until
-    ``stop_file`` exists."""
+def farm(jobs: list[tuple[int, str]], stop_file: Path) -> None:
+    """Agents (threads), one per (port, drone), each joining the next mission on its port
+    until ``stop_file`` exists."""
     from dmarl.commands.serve import _agent_link
     from dmarl.net.messages import Command, Reply
     from dmarl.net.protocol import AgentCore
@@ -80,11 +82,7 @@ def farm(ports: list[int], sizes: list[int], stop_file: Path) -> None:
             except Exception:
                 time.sleep(0.2)
 
-    threads = [
-        threading.Thread(target=agent, args=(port, f"m{k}_d{i}"), daemon=True)
-        for k, (port, n) in enumerate(zip(ports, sizes, strict=True))
-        for i in range(n)
-    ]
+    threads = [threading.Thread(target=agent, args=job, daemon=True) for job in jobs]
     for t in threads:
         t.start()
     while not stop_file.exists():
@@ -117,14 +115,17 @@ def fly_one(
     return {"wall_s": wall, "status": result.status, "steps": result.steps, "lost": lost}
 
 
-def run_config(n_agents: int, missions: int, tmp: Path) -> dict[str, Any]:
+def run_config(n_agents: int, missions: int, tmp: Path, procs: int) -> dict[str, Any]:
     k = math.ceil(n_agents / 4)
     sizes = [min(4, n_agents - 4 * i) for i in range(k)]
     ports = [free_port() for _ in range(k)]
     stop = tmp / f"stop-{n_agents}"
-    proc = subprocess.Popen(
-        [sys.executable, __file__, "--farm", ",".join(map(str, ports)), ",".join(map(str, sizes)), str(stop)]
-    )
+    jobs = [f"{ports[k_]}:m{k_}_d{i}" for k_, n in enumerate(sizes) for i in range(n)]
+    n_procs = min(len(jobs), procs)
+    farms = [
+        subprocess.Popen([sys.executable, __file__, "--farm", str(stop), *jobs[j::n_procs]])
+        for j in range(n_procs)
+    ]
     rows: list[dict[str, Any]] = []
     latencies: list[float] = []
     walls: list[float] = []
@@ -158,11 +159,13 @@ def run_config(n_agents: int, missions: int, tmp: Path) -> dict[str, Any]:
                 latencies.extend(h.decision_s)
     finally:
         stop.touch()
-        proc.wait(30)
+        for proc in farms:
+            proc.wait(30)
     ms = np.array(latencies) * 1000
     return {
         "agents": n_agents,
         "missions_at_once": k,
+        "agent_processes": n_procs,
         "measured_missions": len(rows),
         "decisions": len(latencies),
         "decision_ms_p50": round(float(np.percentile(ms, 50)), 2),
@@ -184,20 +187,20 @@ def free_port() -> int:
 
 
 def main() -> None:
-    if len(sys.argv) == 5 and sys.argv[1] == "--farm":
-        farm(
-            [int(p) for p in sys.argv[2].split(",")],
-            [int(n) for n in sys.argv[3].split(",")],
-            Path(sys.argv[4]),
-        )
+    if len(sys.argv) >= 3 and sys.argv[1] == "--farm":
+        jobs = [(int(job.split(":")[0]), job.split(":")[1]) for job in sys.argv[3:]]
+        farm(jobs, Path(sys.argv[2]))
         return
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--agents", default="1,4,16", help="comma-separated agent counts")
     ap.add_argument("--missions", type=int, default=3, help="measured missions per configuration")
+    ap.add_argument(
+        "--agent-procs", type=int, default=4, help="processes the agents are spread over (threads in each)"
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
-        rows = [run_config(int(n), args.missions, Path(d)) for n in args.agents.split(",")]
+        rows = [run_config(int(n), args.missions, Path(d), args.agent_procs) for n in args.agents.split(",")]
     report = {"cores": os.cpu_count(), "load_avg": [round(x, 2) for x in os.getloadavg()], "results": rows}
     if args.json:
         print(json.dumps(report, indent=2))
@@ -205,7 +208,8 @@ def main() -> None:
     print(f"cores {report['cores']}, load average {report['load_avg']}")
     for r in rows:
         print(
-            f"{r['agents']:>3} agents ({r['missions_at_once']} missions at once): decision p50/p95/p99 "
+            f"{r['agents']:>3} agents in {r['agent_processes']} processes ({r['missions_at_once']} missions "
+            "at once): decision p50/p95/p99 "
             f"{r['decision_ms_p50']}/{r['decision_ms_p95']}/{r['decision_ms_p99']} ms over {r['decisions']} "
             f"moves, {r['missions_per_s']} missions/s, lost steps {r['lost_steps']} of {r['steps']}"
         )
