@@ -629,3 +629,42 @@ def test_safety_violation_at_the_agent_reaches_the_server_as_one() -> None:
         link.move(0)
     assert link.move(1) == (0, 1)
     hub.finish()
+
+
+@pytest.mark.slow
+def test_sigterm_lands_what_each_process_flies(tmp_path: Path) -> None:
+    rec = tmp_path / "sigterm.mcap"
+    long = tmp_path / "long.toml"
+    long.write_text('preset = "tiny"\nseed = 2\n[episode]\nmax_steps = 100000\nend_when_covered = false\n')
+    server, port = _serve(
+        tmp_path,
+        rec,
+        "--config",
+        str(long),
+        "--policy",
+        "random",
+        "--watchdog-s",
+        "4",
+        "--reply-timeout-s",
+        "2",
+    )
+    agents = {d: _agent(tmp_path, port, d) for d in ("drone_0", "drone_1")}
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 60_000):
+            time.sleep(0.05)
+        agents["drone_1"].send_signal(signal.SIGTERM)
+        code_1, _, err_1 = _wait(agents["drone_1"])
+        server.send_signal(signal.SIGTERM)
+        code, _, err = _wait(server)
+        code_0, _, err_0 = _wait(agents["drone_0"])
+    finally:
+        for p in (server, *agents.values()):
+            if p.poll() is None:
+                p.kill()
+    assert code_1 == 143 and "terminated: drone landed" in err_1, err_1
+    assert code == 143 and "every drone landed" in err, err
+    assert code_0 == 0 and "mission over: drone landed" in err_0, err_0
+    events = _verified(rec)
+    end = events[-1]
+    assert isinstance(end, ev.MissionEnd) and end.status == "terminated"
