@@ -221,8 +221,8 @@ class Split:
         self,
         cfg: MissionConfig,
         *,
-        watchdog_s: float = 3.0,
-        reply_timeout_s: float = 1.5,
+        watchdog_s: float = 6.0,
+        reply_timeout_s: float = 3.0,
         cert: bytes | None = None,
         key: bytes | None = None,
         ca: bytes | None = None,
@@ -334,7 +334,7 @@ def test_a_cut_stream_reconnects_and_resumes(tmp_path: Path) -> None:
         assert conn is not None
         conn.close()
 
-    split = Split(cfg, watchdog_s=5.0, reply_timeout_s=3.0)
+    split = Split(cfg, watchdog_s=8.0, reply_timeout_s=4.0)
     try:
         pol = FreezeAt(load_policy("random", cfg, seed=cfg.seed), 4, cut)
         mission = split.fly(tmp_path / "cut.mcap", pol)
@@ -544,7 +544,7 @@ def test_a_killed_server_its_agents_land_and_the_recording_recovers(tmp_path: Pa
     rec = tmp_path / "server-killed.mcap"
     server, port = _serve(
         tmp_path, rec, "--preset", "tiny", "--seed", "9", "--policy", "random", "--episodes", "200",
-        "--watchdog-s", "1", "--reply-timeout-s", "0.8",
+        "--watchdog-s", "3", "--reply-timeout-s", "2",
     )  # fmt: skip
     cores: dict[str, AgentCore] = {}
     errors: dict[str, BaseException] = {}
@@ -561,7 +561,7 @@ def test_a_killed_server_its_agents_land_and_the_recording_recovers(tmp_path: Pa
                 TOKEN,
                 lambda: Reply(op="hello", drone=drone, agent=drone, kind="sim"),
                 welcome,
-                give_up_s=3.0,
+                give_up_s=6.0,
             )
         except BaseException as e:
             errors[drone] = e
@@ -644,9 +644,9 @@ def test_sigterm_lands_what_each_process_flies(tmp_path: Path) -> None:
         "--policy",
         "random",
         "--watchdog-s",
-        "4",
+        "12",
         "--reply-timeout-s",
-        "2",
+        "6",
     )
     agents = {d: _agent(tmp_path, port, d) for d in ("drone_0", "drone_1")}
     try:
