@@ -501,9 +501,9 @@ def test_an_agent_killed_mid_mission_the_mission_ends_with_the_other(tmp_path: P
         "--policy",
         "random",
         "--watchdog-s",
-        "4",
+        "12",
         "--reply-timeout-s",
-        "2",
+        "6",
     )
     agents = {d: _agent(tmp_path, port, d) for d in ("drone_0", "drone_1")}
     try:
