@@ -663,8 +663,11 @@ def test_sigterm_lands_what_each_process_flies(tmp_path: Path) -> None:
             if p.poll() is None:
                 p.kill()
     assert code_1 == 143 and "terminated: drone landed" in err_1, err_1
-    assert code == 143 and "every drone landed" in err, err
+    # drone_1's agent landed it and left; the server says so, or (when it had not yet noticed)
+    # that it could not land it: never that drone_0 failed
+    assert code == 143 and ("every drone landed" in err or "landing FAILED for drone_1 (" in err), err
     assert code_0 == 0 and "mission over: drone landed" in err_0, err_0
     events = _verified(rec)
     end = events[-1]
     assert isinstance(end, ev.MissionEnd) and end.status == "terminated"
+    assert not [e for e in events if isinstance(e, ev.Fault) and e.drone == "drone_0"]
