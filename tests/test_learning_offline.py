@@ -293,6 +293,23 @@ def test_a_flight_inside_a_recording_is_recorded_and_verifies(
     assert report["ok"] and report["checked"]["source_pictures"] == report["checked"]["pictures"] > 0
 
 
+def test_a_damaged_recording_is_no_world(recordings: dict[str, Path], tmp_path: Path) -> None:
+    """--link replay: gives a recording the doctor's verdict, like every other command: a cut
+    copy is refused in one line, and nothing is flown or written."""
+    cut = tmp_path / "cut.mcap"
+    data = recordings["sweep"].read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "inside.mcap"
+    for args in (
+        ["fly", "--link", f"replay:{cut}", "--out", str(out)],
+        ["evaluate", "--policy", "sweep", "--link", f"replay:{cut}", "--episodes", "1"],
+    ):
+        res = CliRunner().invoke(dmarl_app, args)
+        assert res.exit_code == 1, res.output
+        assert "is incomplete" in str(res.exception) and "dmarl doctor" in str(res.exception)
+    assert not out.exists()
+
+
 def test_every_recording_train_from_log_writes_verifies(recordings: dict[str, Path], tmp_path: Path) -> None:
     """--record keeps the rollouts flown inside the recordings and in the simulator; every one
     passes `dmarl replay --verify` (pictures checked against the source recording or re-rendered)."""

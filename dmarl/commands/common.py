@@ -298,6 +298,7 @@ def parse_world(text: str) -> Any:
         path = Path(text[len("replay:") :])
         if not path.is_file():
             raise ConfigError(f"--link {text}: recording {path} not found")
+        sound_recording(path)  # a world is built from a sound recording only, as train-from-log's
         return World("replay", str(path))
     raise ConfigError(f"bad --link {text!r}: expected sim or replay:FILE.mcap")
 
