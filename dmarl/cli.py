@@ -38,6 +38,9 @@ def _root(
     ),
 ) -> None:
     """Record, replay and learn from multi-drone scanning missions."""
+    from dmarl.commands.common import progress_interval_s
+
+    progress_interval_s()  # a bad DMARL_PROGRESS_EVERY_S is refused before any command starts
 
 
 for _module in (fly, serve, pretrain, train, evaluate, replay, recon, cache, emulate):

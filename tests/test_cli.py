@@ -326,3 +326,20 @@ def test_the_damage_that_made_inspect_crash_is_one_verdict(tmp_path: Path, damag
     for command in ("inspect", "doctor"):
         proc = dmarl(command, str(path), check=False)
         assert proc.returncode == 1 and "Traceback" not in proc.stderr + proc.stdout
+
+
+@pytest.mark.parametrize("value", ["abc", "0", "-5", "nan"])
+def test_a_bad_progress_interval_is_refused_before_anything_starts(tmp_path: Path, value: str) -> None:
+    out = tmp_path / "x.mcap"
+    proc = subprocess.run(
+        [sys.executable, "-m", "dmarl", "fly", "--preset", "tiny", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "DMARL_PROGRESS_EVERY_S": value},
+    )
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        f"error: bad DMARL_PROGRESS_EVERY_S={value!r}: expected a positive number of seconds"
+    ]
+    assert not out.exists()

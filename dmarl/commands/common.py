@@ -18,6 +18,7 @@ Imports: typer, rich (lazily), dmarl; torch and the recorder only inside the hel
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import threading
@@ -100,10 +101,16 @@ def _stderr_is_a_file() -> bool:
 
 def progress_interval_s() -> float:
     """Seconds between two progress lines in a log (``DMARL_PROGRESS_EVERY_S``, default 10)."""
-    try:
-        return max(0.01, float(os.environ.get("DMARL_PROGRESS_EVERY_S", PROGRESS_EVERY_S)))
-    except ValueError:
+    text = os.environ.get("DMARL_PROGRESS_EVERY_S")
+    if text is None or text == "":
         return PROGRESS_EVERY_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"bad DMARL_PROGRESS_EVERY_S={text!r}: expected a positive number of seconds")
+    return value
 
 
 @contextmanager
