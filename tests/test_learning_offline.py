@@ -372,3 +372,17 @@ def test_a_real_flights_recording_is_a_world_like_any_other(
     assert "real.mcap: replay" in res.output
     report = evaluate_policy(preset("tiny"), "sweep", None, 2, seed=6, world=World("replay", str(real)))
     assert report.coverage.mean == 1.0 and report.no_fly_total == 0
+
+
+def test_an_evaluation_inside_a_recording_keeps_its_own_heatmap(
+    recordings: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    heatmaps = []
+    for link in ("sim", f"replay:{recordings['sweep']}"):
+        args = ["evaluate", "--policy", "sweep", "--preset", "tiny", "--episodes", "1", "--link", link, "--json"]
+        res = CliRunner().invoke(dmarl_app, args)
+        assert res.exit_code == 0, res.output
+        heatmaps.append(Path(json.loads(res.output)["heatmap"]))
+    assert heatmaps[0] != heatmaps[1] and all(h.is_file() for h in heatmaps)
+    assert heatmaps[1].name == f"evaluate_sweep.coverage_tiny_in_{recordings['sweep'].stem}.png"

@@ -66,13 +66,19 @@ def evaluate_cmd(
         )
     from dmarl.learning.plots import plot_coverage_heatmaps
 
+    # one name per (policy, world): an evaluation inside a recording never overwrites the
+    # simulator's, and the title says where it was flown
+    where = cfg.preset if world.kind == "sim" else f"{cfg.preset}_in_{Path(world.source).stem}"
     if heatmap is None:
         p = Path(policy)
         if p.suffix == ".safetensors" and p.exists():
-            heatmap = p.with_name(f"{p.stem}.coverage_{cfg.preset}.png")
+            heatmap = p.with_name(f"{p.stem}.coverage_{where}.png")
         else:
-            heatmap = Path("runs") / f"evaluate_{policy}_{cfg.preset}.coverage.png"
-    plot_coverage_heatmaps(report.heatmaps, heatmap, f"{name} on {cfg.preset}: {episodes} episodes")
+            heatmap = Path("runs") / f"evaluate_{policy}.coverage_{where}.png"
+    title = f"{name} on {cfg.preset}: {episodes} episodes"
+    if world.kind != "sim":
+        title += f" in {Path(world.source).name}"
+    plot_coverage_heatmaps(report.heatmaps, heatmap, title)
     out = report.to_dict()
     out["heatmap"] = str(heatmap)
     if as_json:
