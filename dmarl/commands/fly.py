@@ -233,7 +233,8 @@ def inspect(
             state += f", stopped ({info['status']})"
         console.print(
             f"[bold]{recording}[/] ({_human_size(int(info['size_bytes']))}, {state})\n"
-            f"  preset {info['preset']}, drones {', '.join(info['drones'])}, episodes {info['episodes']}, "
+            f"  preset {info['preset']}, drones {', '.join(info['drones']) or 'none'}, "
+            f"episodes {info['episodes']}, "
             f"steps {info['steps']}, pictures {info['pictures']}, "
             f"duration {info['duration_s']:.1f} s (log time)",
             highlight=False,

@@ -236,8 +236,9 @@ def doctor(
         con = Console(soft_wrap=True)
         c = report.counts
         con.print(
-            f"[bold]dmarl doctor[/] {recording}: {c.get('Step', 0)} steps, {c.get('Capture', 0)} pictures, "
-            f"{c.get('EpisodeStart', 0)} episodes, {c.get('channels', 0)} channels"
+            f"[bold]dmarl doctor[/] {recording}: {_count(c.get('Step', 0), 'step')}, "
+            f"{_count(c.get('Capture', 0), 'picture')}, {_count(c.get('EpisodeStart', 0), 'episode')}, "
+            f"{_count(c.get('channels', 0), 'channel')}"
         )
         for note in report.notes:
             con.print(f"  note: {note}", markup=False)
@@ -257,3 +258,8 @@ def register(app: typer.Typer) -> None:
     app.command()(replay)
     app.command()(view)
     app.command()(doctor)
+
+
+def _count(n: int, noun: str) -> str:
+    """'1 episode', '2 episodes'."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
