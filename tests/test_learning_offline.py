@@ -380,8 +380,8 @@ def test_an_evaluation_inside_a_recording_keeps_its_own_heatmap(
     monkeypatch.chdir(tmp_path)
     heatmaps = []
     for link in ("sim", f"replay:{recordings['sweep']}"):
-        args = ["evaluate", "--policy", "sweep", "--preset", "tiny", "--episodes", "1", "--link", link, "--json"]
-        res = CliRunner().invoke(dmarl_app, args)
+        args = ["--preset", "tiny", "--episodes", "1", "--link", link, "--json"]
+        res = CliRunner().invoke(dmarl_app, ["evaluate", "--policy", "sweep", *args])
         assert res.exit_code == 0, res.output
         heatmaps.append(Path(json.loads(res.output)["heatmap"]))
     assert heatmaps[0] != heatmaps[1] and all(h.is_file() for h in heatmaps)
