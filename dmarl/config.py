@@ -16,6 +16,7 @@ Conventions (used everywhere in dmarl):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import tomllib
 import types
 import typing
@@ -508,9 +509,15 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     raise ConfigError(f"unsupported config type at {key}")  # pragma: no cover
 
 
+@functools.cache
+def _fields_of(cls: type) -> tuple[dict[str, Any], tuple[str, ...]]:
+    """A config dataclass's resolved type hints and field names (resolving them is slow, and
+    every rollout task rebuilds its config)."""
+    return typing.get_type_hints(cls), tuple(f.name for f in dataclasses.fields(cls))
+
+
 def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
+    hints, names = _fields_of(cls)
     unknown = sorted(set(data) - set(names))
     if unknown:
         where = f"{prefix}." if prefix else ""

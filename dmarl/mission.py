@@ -61,14 +61,17 @@ class _StepSink:
         self._pending.append(event)
 
     def flush_step(self) -> None:
-        with signals_held():
+        if self.sink is None:  # nothing is written: no half-written step to guard against
             for event in self._pending:
-                if self.sink is not None:
-                    self.sink.write(event)
                 self.tally.feed(event)
             self._pending.clear()
-            if self.sink is not None:
-                self.sink.flush_step()
+            return
+        with signals_held():
+            for event in self._pending:
+                self.sink.write(event)
+                self.tally.feed(event)
+            self._pending.clear()
+            self.sink.flush_step()
 
     def discard(self) -> None:
         """Drop the step in flight (a stop loses at most that step, as a kill does)."""

@@ -147,7 +147,17 @@ class Scene:
         return float(self.config.ground_size_m) / 2
 
     def face_frame(self, face: str) -> FaceFrame:
-        """Frame of one of the object's four faces."""
+        """Frame of one of the object's four faces (computed once per face; its arrays are
+        read-only)."""
+        cache: dict[str, FaceFrame] = self.__dict__.setdefault("_face_frames", {})
+        frame = cache.get(face)
+        if frame is None:
+            frame = cache[face] = self._face_frame(face)
+            for a in (frame.center, frame.normal, frame.right, frame.up):
+                a.flags.writeable = False
+        return frame
+
+    def _face_frame(self, face: str) -> FaceFrame:
         check_face(face)
         lo, hi = self.bbox_lo, self.bbox_hi
         normal = _normal(face)
