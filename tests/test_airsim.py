@@ -9,6 +9,7 @@ import json
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -335,3 +336,46 @@ def test_a_missing_client_says_how_to_install_it(monkeypatch: pytest.MonkeyPatch
     with pytest.raises(LinkError, match=r"pip install 'dmarl\[airsim\]'") as caught:
         AirSimLink("d", "+x", cfg.grid, cfg.camera, {})
     assert "\n" not in str(caught.value)
+
+
+def test_a_split_mission_with_an_airsim_agent_flies_and_verifies(tmp_path: Path, shared_port: int) -> None:
+    """`dmarl serve` plus two `dmarl agent`s, each flying an emulated AirSim drone through its
+    own link: the path a user takes to rehearse a split mission with AirSim."""
+    toml = write_toml(tmp_path / "mission.toml", shared_port)
+    token = tmp_path / "token"
+    token.write_text("a-token-for-this-test\n")
+    rec, port_file = tmp_path / "split.mcap", tmp_path / "port"
+    run = [sys.executable, "-m", "dmarl"]
+    server = subprocess.Popen(
+        [*run, "serve", "--config", str(toml), "--token-file", str(token), "--listen", f"{LOOPBACK}:0",
+         "--port-file", str(port_file), "--policy", "sweep", "--out", str(rec), "--wait-s", "60"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    agents: list[subprocess.Popen[str]] = []
+    try:
+        deadline = time.monotonic() + 60
+        while not (port_file.exists() and port_file.read_text().strip()) and time.monotonic() < deadline:
+            assert server.poll() is None, server.communicate()
+            time.sleep(0.2)
+        port = int(port_file.read_text())
+        for drone in ("drone_0", "drone_1"):
+            args = ["agent", "--server", f"{LOOPBACK}:{port}", "--drone", drone, "--token-file", str(token)]
+            agent = subprocess.Popen(
+                [*run, *args, "--link", "airsim"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+            )
+            agents.append(agent)
+        out, err = server.communicate(timeout=120)
+        assert server.returncode == 0, err
+        assert "completed" in out
+        for agent in agents:
+            said, _ = agent.communicate(timeout=60)
+            assert agent.returncode == 0 and "flying airsim drone" in said and "drone landed" in said, said
+    finally:
+        for p in (server, *agents):
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert dmarl("doctor", str(rec)).returncode == 0
+    assert dmarl("replay", str(rec), "--verify", "--no-render").returncode == 0
+    start = next(e for e in open_recording(rec).events() if isinstance(e, ev.MissionStart))
+    assert start.links == ("airsim", "airsim")
