@@ -284,8 +284,8 @@ def recover(
     if report.dropped_events:
         done.append(f"dropped the partial step in flight ({report.dropped_events} events)")
     if report.lost_bytes:
-        done.append(f"{report.lost_bytes} bytes at the end of {recording} could not be read")
-    typer.echo("; ".join(done) + ": `dmarl doctor` accepts it")
+        done.append(f"{report.lost_bytes} bytes at the end of {recording} could not be read (not copied)")
+    typer.echo("; ".join(done) + f". `dmarl doctor` accepts {out}.")
 
 
 def register(app: typer.Typer) -> None:
