@@ -288,7 +288,13 @@ class Mission:
         )
 
     def start(self) -> None:
-        meta = recording_metadata(self.cfg, self.policy)
+        # the config's JSON and the policy's hash are for a recorder; without one (training
+        # rollouts) nothing reads them, and they cost more than a step
+        meta = (
+            recording_metadata(self.cfg, self.policy)
+            if self.sink.sink is not None
+            else {"config_json": "", "policy_sha256": ""}
+        )
         self._emit(
             ev.MissionStart(
                 t_ns=self.t_ns,

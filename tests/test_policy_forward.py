@@ -145,3 +145,60 @@ def test_training_recordings_flown_by_torch_verify(tmp_path: Path) -> None:
         res = replay(open_recording(p), verify=True)
         assert res.verify is not None and res.verify.ok, res.verify.first
         assert res.verify.checked["probabilities"] > 0
+
+
+def test_choose_is_the_numpy_definition_bit_for_bit() -> None:
+    """The Python-float draw of a network step gives exactly the action, probabilities and
+    log-probability of the numpy definition, from the same generator state: on random
+    weights, float32 softmax outputs, zeros, and weights near the float64 limits."""
+    from dmarl.learning.policies import choose, choose_reference
+
+    g = np.random.default_rng(1)
+    drawn = 0
+    for i in range(20000):
+        kind = i % 4
+        if kind == 0:
+            p = g.random(4)
+        elif kind == 1:
+            p = np.exp(g.normal(0, 5, 4)).astype(np.float32).astype(np.float64)
+        elif kind == 2:
+            p = g.random(4)
+            p[g.integers(4)] = 0.0
+            if i % 8 == 2:
+                p[:3] = 0.0
+        else:
+            p = g.random(4) * 10.0 ** float(g.integers(-300, 300))
+        seed = int(g.integers(1 << 62))
+        got = choose(p, np.random.default_rng(seed))
+        assert got == choose_reference(p, np.random.default_rng(seed))
+        drawn += got is not None
+    assert drawn > 19000  # (some of the zeroed weights are all zeros: no distribution)
+    for bad in ([0.0, 0.0, 0.0, 0.0], [np.nan, 1, 1, 1], [-1e-9, 1, 1, 1], [np.inf, 1, 1, 1]):
+        p = np.array(bad, dtype=np.float64)
+        assert choose(p, np.random.default_rng(0)) is None
+        assert choose_reference(p, np.random.default_rng(0)) is None
+
+
+def test_the_torch_pass_without_module_calls_is_the_module_bit_for_bit() -> None:
+    """A torch policy calls the network's own kernels directly: the same float32 bits as
+    calling the module, also after the parameters are updated in place; a network of
+    another shape is called as a module."""
+    path = default_checkpoint_path(3, 3)
+    assert path is not None
+    policy = NetworkPolicy(ck.load(path), "t")
+    assert policy._layers is not None
+    net = policy.net
+    rng = np.random.default_rng(0)
+    for step in range(3):
+        for obs in observations(3, 3, 100, rng):
+            with torch.no_grad():
+                want = net(torch.from_numpy(obs)).double().numpy()
+            assert np.array_equal(policy.probabilities(obs), want)
+        with torch.no_grad():  # an optimiser's step: in place
+            for prm in net.parameters():
+                prm.add_(torch.full_like(prm, 0.01 * (step + 1)))
+    from dmarl.learning.policies import _torch_layers
+
+    other = ck.load(path).network
+    other.body.append(torch.nn.Tanh())
+    assert _torch_layers(other) is None

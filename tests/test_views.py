@@ -166,6 +166,28 @@ def test_a_view_known_with_other_descriptors_takes_the_general_path() -> None:
         DescriptorDatabase(41, views=index)
 
 
+def test_registered_descriptors_cannot_change_behind_the_index() -> None:
+    """A view's descriptors are kept as given only when nothing can change them (read-only
+    over ``bytes``, as shots are); any other array is copied, so changing it afterwards
+    makes it another set of descriptors for that view."""
+    rng = np.random.default_rng(2)
+    a = rng.integers(0, 256, (30, 32), dtype=np.uint8)
+    index = ViewIndex(40)
+    vid = index.register("a", a)
+    assert vid is not None
+    a[0, 0] ^= 1  # the caller's array changes after registering it
+    assert not index.holds(vid, a) and index.register("a", a) is None
+    a.setflags(write=False)  # read-only, but its owner could make it writeable again
+    assert index.register("b", a) is not None and index._desc[1] is not a
+    frozen = np.frombuffer(a.tobytes(), np.uint8).reshape(30, 32)
+    vid_c = index.register("c", frozen)
+    assert vid_c is not None and index._desc[vid_c] is frozen and index.holds(vid_c, frozen)
+    assert index.holds(vid_c, frozen.copy())  # equal bytes in another array: still this view
+    shot = ViewCache(preset("tiny"), store=None).shot("+x", (0, 0))
+    assert not shot.descriptors.flags.writeable and isinstance(shot.descriptors.base, bytes | np.ndarray)
+    assert index.register("shot", shot.descriptors) is not None and index._desc[-1] is shot.descriptors
+
+
 def test_hamming_pairs_lists_exactly_the_pairs_within_the_threshold() -> None:
     rng = np.random.default_rng(2)
     q = rng.integers(0, 256, (70, 32), dtype=np.uint8)

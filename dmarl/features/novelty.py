@@ -242,6 +242,8 @@ class DescriptorDatabase:
         self._views = views
         self._present: list[int] = []
         self._present_set: set[int] = set()
+        self._ensured: dict[int, int] = {}
+        """View -> how many of ``_present`` its blocks were ensured with (blocks only grow)."""
         self._inserted: BoolArray = np.zeros(0, dtype=bool)
         self._foreign: U8 = np.zeros((0, DESCRIPTOR_BYTES), dtype=np.uint8)
         self._foreign_n = 0
@@ -287,6 +289,7 @@ class DescriptorDatabase:
         other._exact_n = self._exact_n
         other._present = list(self._present)
         other._present_set = set(self._present_set)
+        other._ensured = dict(self._ensured)
         other._inserted = self._inserted.copy()
         other._foreign = self._foreign.copy()
         other._foreign_n = self._foreign_n
@@ -366,8 +369,9 @@ class DescriptorDatabase:
         stored descriptors of known views through the match tables, the rest by a scan."""
         views = self._views
         assert views is not None
-        if self._present:
+        if self._present and self._ensured.get(view) != len(self._present):
             views.ensure(view, self._present)
+            self._ensured[view] = len(self._present)
         if self._inserted.shape[0] < views.total:
             grown = np.zeros(views.total, dtype=bool)
             grown[: self._inserted.shape[0]] = self._inserted

@@ -43,6 +43,17 @@ Block = tuple[I32, I32]
 """(rows in the view, rows in the partner) of every descriptor pair within the threshold."""
 
 
+def _frozen(a: npt.NDArray[np.uint8]) -> bool:
+    """Whether ``a``'s bytes cannot change: it and every array it views are read-only and
+    the memory is a ``bytes`` object (as the view store's and the view cache's shots are)."""
+    x: object = a
+    while isinstance(x, np.ndarray):
+        if x.flags.writeable:
+            return False
+        x = x.base
+    return isinstance(x, bytes)
+
+
 class BlockStore(Protocol):
     """Where blocks outlive a process (the view store implements it)."""
 
@@ -86,8 +97,10 @@ class ViewIndex:
         vid = self._ids.get(key)
         if vid is not None:
             return vid if self.holds(vid, descriptors) else None
-        d = np.array(_check(descriptors), copy=True)
-        d.setflags(write=False)
+        d = _check(descriptors)
+        if not _frozen(d):  # kept as given when nothing can change it (a shot's descriptors)
+            d = np.array(d, copy=True)
+            d.setflags(write=False)
         vid = len(self._keys)
         self._keys.append(key)
         self._ids[key] = vid
@@ -112,6 +125,8 @@ class ViewIndex:
         if not 0 <= vid < len(self._desc):
             return False
         mine = self._desc[vid]
+        if mine is descriptors:  # the very array registered (frozen: see ``register``)
+            return True
         return bool(mine.shape == np.shape(descriptors) and np.array_equal(mine, descriptors))
 
     def key(self, vid: int) -> str:

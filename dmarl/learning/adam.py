@@ -37,7 +37,7 @@ class Adam:
             elif p.grad is not None:
                 p.grad.zero_()
 
-    @torch.no_grad()  # type: ignore[misc]  # torch's decorator is untyped
+    @torch.no_grad()  # type: ignore[misc, unused-ignore]  # untyped in some torch versions
     def step(self) -> None:
         for p, step_t, exp_avg, exp_avg_sq in zip(
             self.params, self._step, self._exp_avg, self._exp_avg_sq, strict=True

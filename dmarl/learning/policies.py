@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -111,6 +111,7 @@ class NetworkPolicy:
 
             self._torch = torch
             self.net = ckpt.network
+            self._layers = _torch_layers(self.net)
 
     @property
     def checkpoint(self) -> bytes | None:
@@ -123,23 +124,95 @@ class NetworkPolicy:
         if isinstance(self.ckpt, Weights):
             return self.ckpt.probabilities(obs)
         torch = self._torch
-        with torch.no_grad():
-            p = self.net(torch.from_numpy(np.asarray(obs, dtype=np.float32))).double().numpy()
-        return np.asarray(p, dtype=np.float64)
+        x = torch.from_numpy(np.asarray(obs, dtype=np.float32))
+        if self._layers is None:
+            with torch.no_grad():
+                p = self.net(x)
+        else:  # the network's own kernels, without the module calls around them
+            linear = torch.nn.functional.linear
+            *hidden, (w_out, b_out) = self._layers
+            for w, b in hidden:
+                x = linear(x, w, b).tanh_()
+            p = linear(x, w_out, b_out).softmax(-1)
+        return np.asarray(p.numpy(), dtype=np.float64)  # float32 to float64: exact
 
     def act(self, agent: str, obs: Obs, legal: tuple[bool, ...], rng: np.random.Generator) -> ActionChoice:
-        p = self.probabilities(obs)
-        total = float(p.sum())
-        if not (math.isfinite(total) and total > 0 and bool(np.all(p >= 0))):
+        choice = choose(self.probabilities(obs), rng)
+        if choice is None:
             raise CheckpointError(
-                f"policy {self.name} gives no probabilities ({p.tolist()}): its weights are not a "
-                "usable network; retrain it or use another checkpoint"
+                f"policy {self.name} gives no probabilities ({self.probabilities(obs).tolist()}): "
+                "its weights are not a usable network; retrain it or use another checkpoint"
             )
-        p = p / total
-        a = sample(p, rng)
-        return ActionChoice(
-            a, (float(p[0]), float(p[1]), float(p[2]), float(p[3])), float(math.log(max(p[a], 1e-300)))
-        )
+        return choice
+
+
+def choose(p: npt.NDArray[np.float64], rng: np.random.Generator) -> ActionChoice | None:
+    """The action drawn from the (4,) weights ``p`` normalised, with its probabilities and
+    log-probability; None when ``p`` is no distribution (negative, not finite, or all 0).
+
+    The arithmetic of ``choose_reference`` on Python floats (a network step costs more in
+    numpy's call overheads than in its sums): the same sequential sums, divisions and
+    right-side search, so bit for bit the same answer from the same generator state.
+    """
+    w = p.tolist()
+    total = 0.0
+    for x in w:
+        total += x
+    if not (math.isfinite(total) and total > 0 and all(x >= 0 for x in w)):
+        return None
+    q = [x / total for x in w]
+    cdf = []
+    acc = 0.0
+    for x in q:
+        acc += x
+        cdf.append(acc)
+    last = cdf[-1]
+    u = rng.random()
+    a = sum(1 for c in cdf if c / last <= u)  # u < 1 = cdf[-1] / last, so a < len(q)
+    return ActionChoice(a, (q[0], q[1], q[2], q[3]), math.log(max(q[a], 1e-300)))
+
+
+def choose_reference(p: npt.NDArray[np.float64], rng: np.random.Generator) -> ActionChoice | None:
+    """``choose`` in numpy (its definition: normalise, then ``sample``)."""
+    total = float(p.sum())
+    if not (math.isfinite(total) and total > 0 and bool(np.all(p >= 0))):
+        return None
+    p = p / total
+    a = sample(p, rng)
+    return ActionChoice(
+        a, (float(p[0]), float(p[1]), float(p[2]), float(p[3])), float(math.log(max(p[a], 1e-300)))
+    )
+
+
+def _torch_layers(net: Any) -> list[tuple[Any, Any]] | None:
+    """The (weight, bias) parameters of a :class:`~dmarl.learning.network.PolicyNetwork`
+    whose body is exactly Linear, Tanh, ..., Linear, detached (views of the parameters'
+    storage, so an optimiser's in-place updates are seen, and no graph is built); None for
+    any other network (it is called)."""
+    from torch import nn
+
+    body = getattr(net, "body", None)
+    if type(net).forward is not _network_forward() or not isinstance(body, nn.Sequential):
+        return None
+    mods = list(body)
+    if not mods or len(mods) % 2 != 1:
+        return None
+    layers = []
+    for i, m in enumerate(mods):
+        if i % 2 == 1:
+            if type(m) is not nn.Tanh:
+                return None
+            continue
+        if type(m) is not nn.Linear or not isinstance(m, nn.Linear) or m.bias is None:
+            return None
+        layers.append((m.weight.detach(), m.bias.detach()))
+    return layers
+
+
+def _network_forward() -> Any:
+    from dmarl.learning.network import PolicyNetwork
+
+    return PolicyNetwork.forward
 
 
 def sample(p: npt.NDArray[np.float64], rng: np.random.Generator) -> int:

@@ -50,7 +50,8 @@ class Tally:
     stopped_episode: int | None = None
     """The episode an EpisodeEnd with a reason closed (a stop), if any."""
     _open: _Open | None = field(default=None, repr=False)
-    _no_fly: dict[str, frozenset[tuple[int, int]]] = field(default_factory=dict, repr=False)
+    _no_fly: dict[str, frozenset[tuple[int, int]]] | None = field(default_factory=dict, repr=False)
+    _config_json: str = field(default="", repr=False)
 
     @property
     def open_episode(self) -> int | None:
@@ -62,7 +63,8 @@ class Tally:
         o = self._open
         if isinstance(e, ev.MissionStart):
             self.agents = tuple(e.agents)
-            self._no_fly = _no_fly_cells(e.config_json)
+            self._config_json = e.config_json
+            self._no_fly = None  # parsed on the first VisitGrid (an unrecorded mission has none)
         elif isinstance(e, ev.EpisodeStart):
             zero = dict.fromkeys(self.agents, 0.0)
             self._open = _Open(e.episode, dict(zero), dict.fromkeys(self.agents, 0), dict(zero))
@@ -79,6 +81,8 @@ class Tally:
         elif isinstance(e, ev.VisitGrid):
             if o is not None and e.drone in o.coverage:
                 visits = np.asarray(e.counts, dtype=np.int64).reshape(e.rows, e.cols)
+                if self._no_fly is None:
+                    self._no_fly = _no_fly_cells(self._config_json)
                 o.coverage[e.drone] = grid.coverage(visits, self._no_fly.get(e.drone, frozenset()))
         elif isinstance(e, ev.EpisodeEnd):
             self.episodes_closed += 1

@@ -241,8 +241,8 @@ class FileStream:
         if opcode != _OPCODES[type(rec)]:
             return f"a record of unknown type {opcode:#04x}"
         builder = RecordBuilder()
-        rec.write(builder)  # type: ignore[no-untyped-call]
-        size = len(builder.end()) - 9  # type: ignore[no-untyped-call]
+        rec.write(builder)  # type: ignore[no-untyped-call, unused-ignore]
+        size = len(builder.end()) - 9  # type: ignore[no-untyped-call, unused-ignore]
         if start + 9 + length != end or size != length:
             return f"the {name} record's length field says {length} bytes, its fields take {size}"
         if isinstance(rec, Header) != (start == len(MAGIC)):

@@ -112,6 +112,7 @@ class ViewCache:
         self._images: OrderedDict[ViewKey, tuple[U8, Pose]] = OrderedDict()
         self._shots: dict[ViewKey, Shot] = {}
         self._keys: dict[ViewKey, str] = {}
+        self._poses: dict[ViewKey, Pose] = {}
         self._indexes: dict[int, ViewIndex] = {}
         self.hits = 0
         """Number of ``get`` calls answered from memory."""
@@ -193,12 +194,19 @@ class ViewCache:
 
     def pose(self, face: str, cell: tuple[int, int], variant: int = 0) -> Pose:
         """The pose of a variant (no rendering)."""
-        face, row, col, variant = self._key(face, cell, variant)
-        exact = viewpoint_pose(self.cfg, self.scene, face, (row, col))
-        if variant == 0:
-            return exact
-        rng = jitter_rng(self.cfg.scene_seed, face, (row, col), variant)
-        return jittered_pose(exact, rng, self.cfg.scene.pose_jitter_m, self.cfg.scene.pose_jitter_deg)
+        key = self._key(face, cell, variant)
+        found = self._poses.get(key)
+        if found is None:
+            face, row, col, variant = key
+            found = viewpoint_pose(self.cfg, self.scene, face, (row, col))
+            if variant != 0:
+                rng = jitter_rng(self.cfg.scene_seed, face, (row, col), variant)
+                sc = self.cfg.scene
+                found = jittered_pose(found, rng, sc.pose_jitter_m, sc.pose_jitter_deg)
+            found.rotation.setflags(write=False)
+            found.translation.setflags(write=False)
+            self._poses[key] = found  # a pure function of the key: computed once per cache
+        return found
 
     def logged_pose(self, face: str, cell: tuple[int, int], variant: int = 0) -> Pose:
         """The pose a simulated drone logs for a variant's picture: the true (rendered) pose,
@@ -253,7 +261,7 @@ class ViewCache:
             kps, desc = cv.extract_orb(img, self.cfg.episode.n_features)
             jpeg = cv.encode_jpeg(img, self.cfg.camera.jpeg_quality)
             self.extractions += 1
-            found = Shot(sid, pose, _readonly(kps), _readonly(desc), jpeg)
+            found = Shot(sid, pose, _readonly(kps), _immutable(desc), jpeg)
             if self.store is not None:
                 arrays = _pose_arrays(pose) | {
                     "keypoints": kps,
@@ -361,6 +369,13 @@ def _pose_of(a: Mapping[str, npt.NDArray[Any]]) -> Pose | None:
 
 def _fits(a: Mapping[str, npt.NDArray[Any]], want: Mapping[str, tuple[tuple[int, ...], Any]]) -> bool:
     return all(k in a and a[k].shape == shape and a[k].dtype == dtype for k, (shape, dtype) in want.items())
+
+
+def _immutable(a: npt.NDArray[Any]) -> Any:
+    """A read-only copy of ``a`` over ``bytes`` (nothing can change it; the novelty index
+    then keeps it as given, like a shot loaded from the store)."""
+    b = np.ascontiguousarray(a)
+    return np.frombuffer(b.tobytes(), dtype=b.dtype).reshape(b.shape)
 
 
 def _readonly(a: npt.NDArray[Any]) -> Any:
