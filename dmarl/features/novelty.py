@@ -379,7 +379,7 @@ class DescriptorDatabase:
         rows, cols = views.relation(view)
         seen = np.zeros(q.shape[0], dtype=bool)
         if rows.size:
-            seen[rows[self._inserted[cols]]] = True
+            seen[rows.compress(self._inserted.take(cols))] = True  # (take/compress: faster than [])
         if self._foreign_n:
             self._scan(q, seen, self._foreign, self._foreign_n)
         return seen
