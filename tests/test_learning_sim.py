@@ -133,6 +133,29 @@ def test_evaluate_cli_prints_json_and_draws_heatmaps(tmp_path: Path) -> None:
     data = json.loads(result.output)
     assert data["coverage_mean"] == 1.0 and data["illegal_moves"] == 0.0 and data["episodes"] == 2
     assert heat.is_file() and heat.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    from dmarl.features import cv
+
+    picture = cv.decode_png(heat.read_bytes())
+    yellow = np.all(picture == cv.viridis(1.0), axis=-1)  # every cell visited in both episodes
+    assert yellow.sum() > 0.1 * picture.shape[0] * picture.shape[1]
+
+
+def test_heatmap_cells_take_the_colour_of_their_value_and_long_titles_fit() -> None:
+    from dmarl.features import cv
+    from dmarl.learning.heatmap import heatmap_image
+
+    values = np.array([[0.0, 0.25, 1.0], [0.5, 0.75, 0.1]])
+    img = heatmap_image({"+x": values, "-y": values[::-1]}, "t")
+    for face_values in (values, values[::-1]):
+        for v in face_values.ravel():
+            # each cell is a block of its colour (the value's text covers only its middle)
+            assert np.all(img == cv.viridis(v), axis=-1).sum() > 200
+    title = "a policy with a long name on a preset: 50 episodes in a_recording_with_a_long_name.mcap"
+    wide = heatmap_image({"+x": np.zeros((1, 2))}, title)
+    assert wide.shape[1] >= cv.text_size(title, 0.5)[0] + 20
+    dark = np.any(wide[:30] < 128, axis=-1)  # the title's ink, inside the picture on both sides
+    cols = np.flatnonzero(dark.any(axis=0))
+    assert cols.min() > 0 and cols.max() < wide.shape[1] - 1
 
 
 def test_train_cli_from_a_pretrained_checkpoint_and_records(tmp_path: Path) -> None:

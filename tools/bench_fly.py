@@ -11,10 +11,13 @@ each next to its baseline, and the novelty check against cv2.BFMatcher.
   rollouts, after the same run once), next to the same rollouts with every picture scanned
   instead of looked up in the views' match tables; the rewards must be the same.
 - ``cold_fly_s``: `dmarl fly` as a new process, second run of the same mission (median of
-  --repeats), next to a run with the view store off (``DMARL_CACHE=off``: every picture
-  rendered and described, as before the store). The same for `dmarl evaluate --episodes 50`
+  --repeats; Python's bytecode cache on, as an installed dmarl runs), next to a run with the
+  view store off (``DMARL_CACHE=off``: every picture rendered and described, as before the
+  store). The same for `dmarl evaluate --episodes 50`
   and `dmarl replay --verify` of the flown recording.
-The load average is printed with the figures: the machine is shared.
+The load average is printed with the figures (the machine is shared), and a fixed Python
+loop's time as a yardstick for comparing machines. ``warm_steps_per_s`` is the median of
+--repeats runs.
 """
 
 from __future__ import annotations
@@ -121,17 +124,37 @@ def warm_training(preset_name: str, updates: int, lookup: bool) -> tuple[float, 
     return float(spent[0]), int(spent[1]), list(result.curves.return_mean)
 
 
+def command_env() -> dict[str, str]:
+    """The environment of the timed commands: this one, with Python's bytecode cache on
+    (PYTHONDONTWRITEBYTECODE dropped), as an installed dmarl runs; without it every command
+    compiles dmarl's modules from source again (about 0.25 s on the project's machines)."""
+    return {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def command_s(args: list[str], env: dict[str, str] | None = None) -> float:
     """Wall seconds of one `dmarl` command as a new process."""
     t = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "dmarl", *args], check=True, capture_output=True, env=env)
+    subprocess.run(
+        [sys.executable, "-m", "dmarl", *args], check=True, capture_output=True, env=env or command_env()
+    )
     return time.perf_counter() - t
+
+
+def machine_reference_ms() -> float:
+    """Milliseconds of a fixed pure-Python loop (``sum(range(10**6))``, best of 5): a yardstick
+    for comparing figures taken on different machines."""
+    best = float("inf")
+    for _ in range(5):
+        t = time.perf_counter()
+        sum(range(10**6))
+        best = min(best, time.perf_counter() - t)
+    return 1000 * best
 
 
 def commands(preset_name: str, repeats: int, tmp: Path) -> dict[str, float]:
     """Cold-process times of fly (second run), evaluate and replay --verify, and their
     baselines with the view store off."""
-    off = {**os.environ, "DMARL_CACHE": "off"}
+    off = {**command_env(), "DMARL_CACHE": "off"}
     fly = ["fly", "--preset", preset_name, "--json"]
     rec = tmp / "cold_0.mcap"
     command_s([*fly, "--out", str(tmp / "first.mcap")])  # fills the view store
@@ -210,7 +233,9 @@ def main() -> None:
             rec_t.append(dt)
             inside.append(rec_s / dt)
         cmd = commands(args.preset, args.repeats, Path(d))
-    warm_s, warm_steps, warm_returns = warm_training(args.preset, args.updates, lookup=True)
+    warm = [warm_training(args.preset, args.updates, lookup=True) for _ in range(args.repeats)]
+    warm_rates = [n / s for s, n, _ in warm]
+    _, warm_steps, warm_returns = warm[0]
     scan_s, scan_steps, scan_returns = warm_training(args.preset, args.updates, lookup=False)
     sps = steps / statistics.median(rec_t)
     sps_no = steps / statistics.median(norec_t)
@@ -231,10 +256,15 @@ def main() -> None:
     out = {
         "preset": args.preset,
         "load_average": [round(x, 2) for x in load],
-        "warm_steps_per_s": round(warm_steps / warm_s, 1),
+        "machine_reference_ms": round(machine_reference_ms(), 1),
+        "bytecode_cache": "on",
+        "warm_steps_per_s": round(statistics.median(warm_rates), 1),
+        "warm_steps_per_s_range": [round(min(warm_rates), 1), round(max(warm_rates), 1)],
         "warm_steps_per_s_scan": round(scan_steps / scan_s, 1),
         "warm_drone_steps": warm_steps,
-        "warm_same_rewards": warm_returns == scan_returns and warm_steps == scan_steps,
+        "warm_same_rewards": warm_returns == scan_returns
+        and warm_steps == scan_steps
+        and all(r == warm_returns and n == warm_steps for _, n, r in warm),
         **cmd,
         "drone_steps": steps,
         "steps_per_s": round(sps, 2),
@@ -251,11 +281,17 @@ def main() -> None:
     if args.json:
         print(json.dumps(out, indent=2))
         return
-    print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (this machine is shared)")
     print(
-        f"training rollouts {args.preset}: {out['warm_steps_per_s']:.0f} drone-steps/s "
-        f"(every picture scanned instead: {out['warm_steps_per_s_scan']:.0f}/s; {warm_steps} drone-steps, "
-        f"same rewards: {out['warm_same_rewards']}; target >= 2000)"
+        f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (this machine is shared); "
+        f"machine yardstick sum(range(10**6)) {out['machine_reference_ms']:.1f} ms; "
+        "commands run with the bytecode cache on"
+    )
+    lo, hi = out["warm_steps_per_s_range"]
+    print(
+        f"training rollouts {args.preset}: {out['warm_steps_per_s']:.0f} drone-steps/s, median of "
+        f"{args.repeats} ({lo:.0f}-{hi:.0f}) "
+        f"(every picture scanned instead: {out['warm_steps_per_s_scan']:.0f}/s; "
+        f"{warm_steps} drone-steps, same rewards: {out['warm_same_rewards']}; target >= 2000)"
     )
     print(
         f"dmarl fly, new process, second run: {out['cold_fly_s']:.2f} s "

@@ -64,7 +64,7 @@ def evaluate_cmd(
         report = evaluate(
             cfg, name, data, episodes, seed, world=world, engine=eng, workers=workers, on_episode=advance
         )
-    from dmarl.learning.plots import plot_coverage_heatmaps
+    from dmarl.learning.heatmap import write_heatmaps
 
     # one name per (policy, world): an evaluation inside a recording never overwrites the
     # simulator's, and the title says where it was flown
@@ -78,7 +78,7 @@ def evaluate_cmd(
     title = f"{name} on {cfg.preset}: {episodes} episodes"
     if world.kind != "sim":
         title += f" in {Path(world.source).name}"
-    plot_coverage_heatmaps(report.heatmaps, heatmap, title)
+    write_heatmaps(report.heatmaps, heatmap, title)
     out = report.to_dict()
     out["heatmap"] = str(heatmap)
     if as_json:

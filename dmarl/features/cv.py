@@ -16,6 +16,8 @@ everywhere in dmarl, and the RGB <-> BGR swap OpenCV needs happens only inside t
   picture codecs for recordings; undecodable bytes raise :class:`~dmarl.errors.RecordingError`.
 - :func:`bf_min_distances`: ``cv2.BFMatcher(NORM_HAMMING)`` nearest distances, the baseline
   that :mod:`dmarl.features.novelty` is tested and benchmarked against.
+- :func:`viridis`, :func:`put_text`, :func:`text_size`: the colour map and text of the
+  coverage heatmaps (:mod:`dmarl.learning.heatmap`), drawn without matplotlib's import.
 
 Imports: numpy, cv2, dmarl.errors.
 """
@@ -186,6 +188,35 @@ def decode_jpeg(data: bytes) -> U8:
 def encode_png(image_rgb: U8) -> bytes:
     """Lossless PNG bytes of an RGB uint8 picture."""
     return _encode(image_rgb, ".png", [])
+
+
+def viridis(values: npt.ArrayLike) -> U8:
+    """RGB uint8 colours of values in [0, 1] (clipped) on OpenCV's viridis map, shape (..., 3)."""
+    v = np.clip(np.nan_to_num(np.asarray(values, dtype=np.float64)), 0.0, 1.0)
+    idx = np.round(v * 255).astype(np.uint8)
+    bgr = cv2.applyColorMap(idx.reshape(-1, 1), cv2.COLORMAP_VIRIDIS).reshape(*v.shape, 3)
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def text_size(text: str, scale: float, thickness: int = 1) -> tuple[int, int, int]:
+    """(width, height above the baseline, depth below it) in pixels of ``text`` drawn by
+    :func:`put_text`."""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
+    return int(w), int(h), int(base)
+
+
+def put_text(
+    image_rgb: U8,
+    text: str,
+    org: tuple[int, int],
+    scale: float,
+    rgb: tuple[int, int, int],
+    thickness: int = 1,
+) -> None:
+    """Draw ``text`` in place, its baseline's left end at ``org`` = (x, y), antialiased."""
+    colour = (int(rgb[0]), int(rgb[1]), int(rgb[2]))  # drawing is per channel: RGB in, RGB out
+    font, aa = cv2.FONT_HERSHEY_SIMPLEX, cv2.LINE_AA
+    cv2.putText(image_rgb, text, (int(org[0]), int(org[1])), font, scale, colour, thickness, aa)
 
 
 def decode_png(data: bytes) -> U8:

@@ -1,4 +1,5 @@
-"""Pictures of learning: learning curves, pretrained-versus-scratch, coverage heatmaps.
+"""Pictures of learning: learning curves, pretrained-versus-scratch (the coverage heatmaps
+of ``evaluate`` are drawn by :mod:`dmarl.learning.heatmap`, without matplotlib).
 
 Writes PNG files with matplotlib's Agg backend (no display needed); every function takes
 plain data (lists, arrays) and the output path and returns the path. The only module of
@@ -113,31 +114,6 @@ def plot_comparison(
         ax.legend()
     fig.suptitle(title)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def plot_coverage_heatmaps(heatmaps: Mapping[str, npt.NDArray[np.float64]], path: Path, title: str) -> Path:
-    """One panel per face: the share of episodes in which each cell was visited
-    (row 0 at the top, col 0 at the left as the drone sees the face)."""
-    plt = _pyplot()
-    n = max(1, len(heatmaps))
-    fig, axes = plt.subplots(1, n, figsize=(3.2 * n + 0.8, 3.2), squeeze=False)
-    im = None
-    for ax, (face, h) in zip(axes[0], heatmaps.items(), strict=True):
-        im = ax.imshow(h, vmin=0.0, vmax=1.0, cmap="viridis")
-        for (r, c), v in np.ndenumerate(h):
-            ax.text(c, r, f"{v:.2f}", ha="center", va="center", color="w" if v < 0.6 else "k", fontsize=8)
-        ax.set_title(f"face {face}")
-        ax.set_xticks(range(h.shape[1]))
-        ax.set_yticks(range(h.shape[0]))
-        ax.set_xlabel("col")
-        ax.set_ylabel("row")
-    if im is not None:
-        fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="share of episodes visited")
-    fig.suptitle(title)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
