@@ -195,3 +195,35 @@ def test_first_difference_names_event_and_field() -> None:
     assert "reward" in diff
     assert golden.first_difference(a, a) is None
     assert golden.first_difference(a, a + a) == "1 events expected, 2 got"
+
+
+def test_verify_judges_novelty_through_the_known_views_and_still_catches_a_changed_mask(
+    tmp_path: Path,
+) -> None:
+    """A simulated recording's novelty is refolded through the views' match tables (the
+    fold's database has the view index) and gives the logged masks; a mask changed in
+    the file, descriptors intact, is still a divergence on that path."""
+    from dmarl.replay.replayer import replay
+
+    src = golden_path("tiny_sweep_s1")
+    seen: list[bool] = []
+    res = replay(
+        open_recording(src),
+        verify=True,
+        observer=lambda e, o, fold: seen.append(fold.database.views is not None),
+    )
+    assert res.verify is not None and res.verify.ok, res.verify.first
+    assert seen and seen[-1]
+    scanned = replay(open_recording(src), verify=True, rerender=False)  # no views: every picture scanned
+    assert scanned.verify is not None and scanned.verify.ok
+    assert [e.to_dict() for e in scanned.episodes] == [e.to_dict() for e in res.episodes]
+
+    def change(e: ev.Event) -> ev.Event:
+        if isinstance(e, ev.Capture) and (e.episode, e.step, e.drone) == (0, 2, "drone_0"):
+            m = np.array(e.new_mask)
+            m[0] = not m[0]
+            return dataclasses.replace(e, new_mask=m)
+        return e
+
+    first = _verify_fails(rewrite(src, tmp_path / "mask.mcap", change))
+    assert (first["episode"], first["step"], first["drone"], first["field"]) == (0, 2, "drone_0", "new_mask")

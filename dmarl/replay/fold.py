@@ -18,14 +18,14 @@ Ordering facts the fold relies on (they are how :mod:`dmarl.mission` writes even
 step before anything else of that drone; within a mission step drones appear in
 ``MissionStart.agents`` order, which is the order their pictures met the database.
 
-No I/O, clock or randomness. Imports: numpy, dmarl.config, dmarl.core, dmarl.features.novelty,
+No I/O, clock or randomness. Imports: numpy, dmarl.config, dmarl.core, dmarl.features (novelty, views),
 dmarl.log.events.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,6 +37,7 @@ from dmarl.core import grid
 from dmarl.core import reward as rw
 from dmarl.core.grid import Cell
 from dmarl.features.novelty import DescriptorDatabase
+from dmarl.features.views import ViewIndex
 from dmarl.log import events as ev
 
 I64 = npt.NDArray[np.int64]
@@ -208,6 +209,19 @@ class MissionFold:
         self._base = 0
         self._pending: dict[str, _Pending] = {}
         self._pictures = 0
+        self._views: ViewIndex | None = None
+        self._view_of: Callable[[ev.Capture], int | None] | None = None
+
+    def use_known_views(self, index: ViewIndex, view_of: Callable[[ev.Capture], int | None]) -> None:
+        """Judge novelty through the match tables of ``index`` (exact: tested against the
+        brute-force definition) for every picture ``view_of`` names a view of; the database
+        checks that the picture's descriptors are exactly that view's, and scans any other
+        picture. Call it before the first episode (later, it applies from the next one)."""
+        if index.threshold != self.reward_cfg.hamming_threshold:
+            return
+        self._views, self._view_of = index, view_of
+        if len(self.database) == 0:
+            self.database = DescriptorDatabase(self.reward_cfg.hamming_threshold, views=index)
 
     # -- public -------------------------------------------------------------------------
 
@@ -300,7 +314,7 @@ class MissionFold:
         self.episode = e.episode
         self._base = self.mission_step + 1
         self.mission_step = self._base
-        self.database = DescriptorDatabase(self.reward_cfg.hamming_threshold)
+        self.database = DescriptorDatabase(self.reward_cfg.hamming_threshold, views=self._views)
         self._pictures = 0
         starts = {d.name: d.start_cell(self.cfg.grid) for d in self.cfg.drones}
         cells = [(e.cells[i], e.cells[i + 1]) for i in range(0, len(e.cells), 2)]
@@ -327,8 +341,9 @@ class MissionFold:
         return st
 
     def _check_novelty(self, c: ev.Capture) -> npt.NDArray[np.bool_]:
+        view = self._view_of(c) if self._view_of is not None else None
         mask = np.asarray(
-            self.database.check_and_add(np.asarray(c.descriptors, dtype=np.uint8)), dtype=np.bool_
+            self.database.check_and_add(np.asarray(c.descriptors, dtype=np.uint8), view), dtype=np.bool_
         )
         if self.reward_cfg.hamming_threshold == self.cfg.reward.hamming_threshold:
             self._compare(c, "new_mask", c.new_mask, mask)

@@ -176,6 +176,7 @@ def replay(
             if report is not None and rerender:
                 if links and all(k == "sim" for k in links):
                     render = RenderOracle(cfg)
+                    _known_views(fold, render)
                 elif links and all(k == "replay" for k in links):
                     source, why_not = SourceOracle.from_metadata(rec.metadata)
                     if why_not:
@@ -224,6 +225,24 @@ def replay(
         wall_s=time.perf_counter() - t,
         log_s=(last_t - (first_t or 0)) / 1e9,
     )
+
+
+def _known_views(fold: MissionFold, render: RenderOracle) -> None:
+    """Let the fold judge a simulated recording's novelty through the match tables of the
+    views the render oracle reproduces (in the view store after a first verify): each
+    picture's view is registered with the descriptors the simulator gives it, and the fold's
+    database takes the table path only where the recorded descriptors are exactly those."""
+    views = render.views
+    index = views.novelty_index(fold.reward_cfg.hamming_threshold)
+
+    def view_of(c: ev.Capture) -> int | None:
+        try:
+            shot = views.shot(c.face, (c.row, c.col), c.variant)
+        except (ConfigError, ValueError):  # no view of this mission: the capture is scanned
+            return None
+        return index.register(shot.key, shot.descriptors)
+
+    fold.use_known_views(index, view_of)
 
 
 def _oracles(
