@@ -18,14 +18,17 @@ Where and how much (docs/world.md, "View store"):
 
 Entry format (no pickle): ``MAGIC`` (8 bytes), the header length (4 bytes, little
 endian), a JSON header (kind, digest, and per array its name, dtype, shape, offset, size),
-the arrays' raw bytes, and the SHA-256 of everything before it (32 bytes). An entry whose
-checksum, magic, header or sizes do not match is *corrupt*: it is never used, the caller
-recomputes it and the new result replaces it. Writes go to a temporary file in the same
-folder, then ``os.replace`` renames it into place, so concurrent processes only ever see
-whole entries (two processes computing one entry write the same bytes; the last rename
-wins). An unusable folder raises :class:`~dmarl.errors.CacheError` naming the fix.
+the arrays' raw bytes, and the CRC-32 of everything before it (4 bytes, little endian; it
+catches the damage a disk or a cut write does, at six times SHA-256's speed here: the view
+store is a cache of this machine's own results, not a defence against tampering; format 1
+used SHA-256). An entry whose checksum, magic, header or sizes do not match is *corrupt*:
+it is never used, the caller recomputes it and the new result replaces it. Writes go to a
+temporary file in the same folder, then ``os.replace`` renames it into place, so
+concurrent processes only ever see whole entries (two processes computing one entry write
+the same bytes; the last rename wins). An unusable folder raises
+:class:`~dmarl.errors.CacheError` naming the fix.
 
-Imports: numpy, stdlib (hashlib, json, os, importlib.metadata), dmarl.errors.
+Imports: numpy, stdlib (hashlib, json, os, zlib, importlib.metadata), dmarl.errors.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import json
 import os
 import tempfile
 import time
+import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -47,9 +51,9 @@ import numpy.typing as npt
 
 from dmarl.errors import CacheError
 
-FORMAT = 1
+FORMAT = 2
 """Version of the entry format and of the key layout; part of every key."""
-MAGIC = b"DMARLVS1"
+MAGIC = b"DMARLVS2"
 DEFAULT_MAX_MB = 2048
 """Default bound of the store's size (the house preset's 400 views take about 400 MB)."""
 EVICT_TO = 0.8
@@ -356,15 +360,15 @@ def encode(kind: str, key: str, arrays: Mapping[str, npt.ArrayLike]) -> bytes:
         offset += len(raw)
     header = json.dumps({"kind": kind, "key": key, "arrays": table}, separators=(",", ":")).encode()
     body = b"".join([MAGIC, len(header).to_bytes(4, "little"), header, *chunks])
-    return body + hashlib.sha256(body).digest()
+    return body + zlib.crc32(body).to_bytes(4, "little")
 
 
 def decode(data: bytes, kind: str, key: str) -> Arrays | None:
     """The arrays of an entry, or None when it is not a whole, intact entry of (kind, key)."""
-    if len(data) < len(MAGIC) + 4 + 32 or not data.startswith(MAGIC):
+    if len(data) < len(MAGIC) + 4 + 4 or not data.startswith(MAGIC):
         return None
-    body = memoryview(data)[:-32]
-    if hashlib.sha256(body).digest() != data[-32:]:
+    body = memoryview(data)[:-4]
+    if zlib.crc32(body) != int.from_bytes(data[-4:], "little"):
         return None
     n = int.from_bytes(data[8:12], "little")
     start = 12 + n
