@@ -131,6 +131,28 @@ def test_real_descriptors_of_the_simulator_match_the_definition() -> None:
         run(views, order, t, {0: flip(views[3][:50], t, rng)}, ViewIndex(t))
 
 
+def test_runs_of_known_pictures_then_a_scan_see_every_stored_descriptor() -> None:
+    """Known-view insertions reach the stored buffer only when something reads it: after a
+    run of them, a picture of no known view, ``descriptors()`` and a copy all see them."""
+    rng = np.random.default_rng(5)
+    views = adversarial_views(40, rng)
+    index = ViewIndex(40)
+    ids = [index.register(digest({"view": i, "run": 1}), v) for i, v in enumerate(views)]
+    db, ref = DescriptorDatabase(40, views=index), Reference(40)
+    for i in (0, 2, 1, 3):
+        assert np.array_equal(db.check_and_add(views[i], ids[i]), ref.check_and_add(views[i]))
+    assert len(db) == len(ref.stored)
+    twin = db.copy()
+    stranger = np.concatenate([views[4][:5], rng.integers(0, 256, (5, 32), dtype=np.uint8)])
+    want = ref.check_and_add(stranger)
+    assert np.array_equal(db.check_and_add(stranger), want)
+    assert np.array_equal(twin.check_and_add(stranger), want)
+    for i in (5, 0):
+        assert np.array_equal(db.check_and_add(views[i], ids[i]), ref.check_and_add(views[i]))
+    got = np.sort(db.descriptors().view("V32").ravel())
+    assert np.array_equal(got, np.sort(ref.stored.view("V32").ravel()))
+
+
 def test_is_new_asks_without_storing_and_copies_are_independent() -> None:
     rng = np.random.default_rng(0)
     views = adversarial_views(40, rng)

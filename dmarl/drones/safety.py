@@ -359,6 +359,11 @@ def _links(links: Iterable[DroneLink] | Mapping[str, DroneLink]) -> list[DroneLi
     return list(links.values()) if isinstance(links, Mapping) else list(links)
 
 
+_LANDS_AT_ONCE = frozenset({"sim", "replay"})
+"""Link kinds whose ``land`` returns at once (no drone to wait for): landed in the caller's
+thread, without a thread each (a training run lands its simulated drones every episode)."""
+
+
 def land_all(
     links: Iterable[DroneLink] | Mapping[str, DroneLink], timeout_s: float = 120.0
 ) -> dict[str, str | None]:
@@ -381,7 +386,10 @@ def land_all(
             done[i].set()
 
     for i in todo:
-        threading.Thread(target=land, args=(i,), daemon=True, name=f"dmarl land {every[i].name}").start()
+        if getattr(every[i], "kind", "") in _LANDS_AT_ONCE:
+            land(i)  # a simulated or replayed drone lands without waiting for anything
+        else:
+            threading.Thread(target=land, args=(i,), daemon=True, name=f"dmarl land {every[i].name}").start()
     deadline = time.monotonic() + timeout_s
     for i in todo:
         # Event.wait is interruptible: a second Ctrl-C leaves the landings running in their threads.

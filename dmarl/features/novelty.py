@@ -235,6 +235,11 @@ class DescriptorDatabase:
         self._threads = int(threads) if threads is not None else _default_threads()
         self._buf: U8 = np.zeros((_MIN_CAPACITY, DESCRIPTOR_BYTES), dtype=np.uint8)
         self._n = 0
+        """Stored descriptors, counting the ``_later`` ones not yet copied into ``_buf``."""
+        self._buf_n = 0
+        self._later: list[tuple[int, BoolArray]] = []
+        """(view, mask) of known-view insertions not yet copied into ``_buf`` (the view
+        index's descriptors never change): copied when something reads ``_buf``."""
         self._exact: set[bytes] = set()
         self._exact_n = 0
         """``_exact`` holds the first ``_exact_n`` stored rows (brought up to date by a scan)."""
@@ -243,7 +248,8 @@ class DescriptorDatabase:
         self._present: list[int] = []
         self._present_set: set[int] = set()
         self._ensured: dict[int, int] = {}
-        """View -> how many of ``_present`` its blocks were ensured with (blocks only grow)."""
+        """View -> how many of ``_present`` (append-only) its blocks were ensured with; blocks
+        are never removed, so only the views present since then need checking."""
         self._inserted: BoolArray = np.zeros(0, dtype=bool)
         self._foreign: U8 = np.zeros((0, DESCRIPTOR_BYTES), dtype=np.uint8)
         self._foreign_n = 0
@@ -273,6 +279,7 @@ class DescriptorDatabase:
 
     def descriptors(self) -> U8:
         """The stored descriptors, uint8 (M, 32), in insertion order (a read-only view)."""
+        self._settle()
         view = self._buf[: self._n]
         view.flags.writeable = False
         return view
@@ -283,8 +290,9 @@ class DescriptorDatabase:
         other = DescriptorDatabase(
             self._threshold, backend=self._want, threads=self._threads, views=self._views
         )
+        self._settle()
         other._buf = self._buf.copy()
-        other._n = self._n
+        other._n = other._buf_n = self._n
         other._exact = set(self._exact)
         other._exact_n = self._exact_n
         other._present = list(self._present)
@@ -306,11 +314,23 @@ class DescriptorDatabase:
             self._foreign_n += d.shape[0]
 
     def _append(self, d: U8) -> None:
-        n_new = self._n + d.shape[0]
+        self._settle()
+        self._write(d)
+
+    def _write(self, d: U8) -> None:
+        n_new = self._buf_n + d.shape[0]
         if n_new > self._buf.shape[0]:
-            self._buf = _grow(self._buf, self._n, np.zeros((0, DESCRIPTOR_BYTES), np.uint8), n_new)
-        self._buf[self._n : n_new] = d
-        self._n = n_new
+            self._buf = _grow(self._buf, self._buf_n, np.zeros((0, DESCRIPTOR_BYTES), np.uint8), n_new)
+        self._buf[self._buf_n : n_new] = d
+        self._buf_n = self._n = n_new
+
+    def _settle(self) -> None:
+        """Copy the known-view insertions still owed into ``_buf``."""
+        if self._later:
+            assert self._views is not None
+            later, self._later = self._later, []
+            for view, mask in later:
+                self._write(self._views.descriptors(view)[mask])
 
     def is_new(self, desc: U8, view: int | None = None) -> BoolArray:
         """Per descriptor (uint8 (N, 32)): True when every stored one is more than ``threshold``
@@ -320,10 +340,11 @@ class DescriptorDatabase:
 
     def _is_new(self, q: U8, view: int | None) -> BoolArray:
         if view is not None:
-            return ~self._seen_known(q, view)
+            return self._new_known(q, view)
         new = np.ones(q.shape[0], dtype=bool)
         if q.shape[0] == 0 or self._n == 0:
             return new
+        self._settle()
         if self._exact_n < self._n:
             self._exact.update(row.tobytes() for row in self._buf[self._exact_n : self._n])
             self._exact_n = self._n
@@ -347,13 +368,15 @@ class DescriptorDatabase:
             self.add(q[new])
             return new
         assert self._views is not None
-        self._append(q[new])
+        n_new = int(np.count_nonzero(new))
+        if n_new:  # copied into the buffer when it is read (a mission's lookups never read it)
+            self._later.append((view, new.copy()))
+            self._n += n_new
         if view not in self._present_set:
             self._present_set.add(view)
             self._present.append(view)
-        idx = self._views.offset(view) + np.flatnonzero(new)
-        if idx.size:
-            self._inserted[idx] = True
+        off = self._views.offset(view)
+        self._inserted[off : off + new.shape[0]] |= new
         return new
 
     # ------------------------------------------------------------------ known views
@@ -364,25 +387,28 @@ class DescriptorDatabase:
             return None
         return view
 
-    def _seen_known(self, q: U8, view: int) -> BoolArray:
-        """Which of the picture's descriptors have a stored one within the threshold: the
+    def _new_known(self, q: U8, view: int) -> BoolArray:
+        """Which of the picture's descriptors have no stored one within the threshold: the
         stored descriptors of known views through the match tables, the rest by a scan."""
         views = self._views
         assert views is not None
-        if self._present and self._ensured.get(view) != len(self._present):
-            views.ensure(view, self._present)
+        done = self._ensured.get(view, 0)
+        if done < len(self._present):  # only views present since the last time are new partners
+            views.ensure(view, self._present[done:])
             self._ensured[view] = len(self._present)
         if self._inserted.shape[0] < views.total:
             grown = np.zeros(views.total, dtype=bool)
             grown[: self._inserted.shape[0]] = self._inserted
             self._inserted = grown
         rows, cols = views.relation(view)
-        seen = np.zeros(q.shape[0], dtype=bool)
+        new = np.ones(q.shape[0], dtype=bool)
         if rows.size:
-            seen[rows.compress(self._inserted.take(cols))] = True  # (take/compress: faster than [])
+            new[rows.compress(self._inserted.take(cols))] = False  # (take/compress: faster than [])
         if self._foreign_n:
+            seen = ~new
             self._scan(q, seen, self._foreign, self._foreign_n)
-        return seen
+            new = ~seen
+        return new
 
     # ------------------------------------------------------------------ the scan
 

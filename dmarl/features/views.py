@@ -129,6 +129,10 @@ class ViewIndex:
             return True
         return bool(mine.shape == np.shape(descriptors) and np.array_equal(mine, descriptors))
 
+    def descriptors(self, vid: int) -> U8:
+        """The descriptors view ``vid`` was registered with (read-only, never changed)."""
+        return self._desc[vid]
+
     def key(self, vid: int) -> str:
         return self._keys[vid]
 

@@ -70,6 +70,9 @@ class RolloutTask:
     forward: Forward = "torch"
     """Which forward pass flies a network: 'torch' (float32, what training differentiates:
     rollouts that train) or 'numpy' (float64, no torch import: evaluation)."""
+    env_key: str = ""
+    """The cache key of the environment (``environment_key``), computed once for a batch of
+    tasks that differ only in their seeds; '' = computed by the task."""
 
 
 def episode_seed(seed: int, update: int, index: int) -> int:
@@ -112,11 +115,17 @@ def replay_metadata(world: World) -> dict[str, str]:
     return {"replay_source": views.source, "replay_source_sha256": views.sha256}
 
 
-def environment(world: World, cfg: MissionConfig) -> Any:
-    """The (cached) environment of ``world`` for ``cfg``; its seed is set by each mission."""
+def environment_key(world: World, cfg: MissionConfig) -> str:
+    """What the environment of ``world`` for ``cfg`` is cached under (every field but the seed)."""
+    return world.kind + "|" + world.source + "|" + json.dumps(to_dict(cfg.replace(seed=0)), sort_keys=True)
+
+
+def environment(world: World, cfg: MissionConfig, key: str = "") -> Any:
+    """The (cached) environment of ``world`` for ``cfg``; its seed is set by each mission.
+    ``key``: ``environment_key(world, cfg)`` when the caller has it."""
     from dmarl.env import MissionEnv
 
-    key = world.kind + "|" + world.source + "|" + json.dumps(to_dict(cfg.replace(seed=0)), sort_keys=True)
+    key = key or environment_key(world, cfg)
     env = _ENVS.get(key)
     if env is None:
         if world.kind == "sim":
@@ -161,7 +170,7 @@ def task_policy(task: RolloutTask) -> Policy:
 def fly_task(task: RolloutTask) -> EpisodeResult:
     """Fly one task (a top-level function: engines call it in their workers)."""
     cfg = world_config(task.world, task.cfg)
-    env = environment(task.world, cfg)
+    env = environment(task.world, cfg, task.env_key if task.world.kind == "sim" else "")
     policy = task_policy(task)
     if not task.record:
         return Mission(cfg, policy, env=env).run(1).episodes[0]
@@ -203,9 +212,10 @@ def make_tasks(
     """One task per seed; the scene stays the one of ``cfg`` (``scene.seed`` pinned) while
     every episode gets its own mission seed, so each recording names the scene it was flown in."""
     pinned = cfg.replace(scene=dataclasses.replace(cfg.scene, seed=cfg.scene_seed))
+    key = environment_key(world, pinned) if world.kind == "sim" else ""  # a sim task flies cfg as is
     return [
         RolloutTask(
-            pinned.replace(seed=s), world, policy_name, checkpoint, record(i) if record else "", forward
+            pinned.replace(seed=s), world, policy_name, checkpoint, record(i) if record else "", forward, key
         )
         for i, s in enumerate(seeds)
     ]
