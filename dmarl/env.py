@@ -125,6 +125,8 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
         self.starts: dict[str, Cell] = {d.name: d.start_cell(cfg.grid) for d in cfg.drones}
         self.blocked: dict[str, frozenset[Cell]] = {d.name: d.no_fly_cells(cfg.grid) for d in cfg.drones}
         self.pictures: dict[str, int] = {}
+        self._unseen: dict[str, int] = {}
+        """Cells outside the no-fly ones not visited yet, per drone (0: the face is covered)."""
         self.lost: dict[str, str] = {}
         """Drones lost in flight this episode (a remote agent that stopped answering) -> why:
         they leave the episode without a step; the others fly on."""
@@ -157,6 +159,8 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
             self.steps[agent] = 0
             cap = self._capture(agent)
             self.visits[agent][self.cells[agent]] += 1
+            blocked = self.blocked[agent]
+            self._unseen[agent] = self.rows * self.cols - len(blocked) - (self.cells[agent] not in blocked)
             self.pictures[agent] = 1
             infos[agent] = self._info(agent, cap, None, illegal=False)
         self._taken_off = True
@@ -203,8 +207,10 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
                     self.cfg.episode.n_features,
                 )
                 visits[target] += 1
+                if before == 0 and target not in blocked:
+                    self._unseen[agent] -= 1
                 self.pictures[agent] += 1
-            if self.cfg.episode.end_when_covered and grid.covered(visits, blocked):
+            if self.cfg.episode.end_when_covered and self._unseen[agent] == 0:  # grid.covered, counted
                 terminated = True
             budget = self.cfg.episode.max_pictures
             truncated = not terminated and (

@@ -138,6 +138,25 @@ def test_no_fly_cells_are_refused_like_the_edge_and_left_out_of_coverage() -> No
     assert term["drone_0"] and env.visits["drone_0"][1, 1] == 0  # covered without the no-fly cell
 
 
+def test_a_face_ends_covered_exactly_when_every_allowed_cell_is_visited() -> None:
+    """The environment counts unvisited cells instead of scanning the visit counts: over
+    random flights, with and without no-fly cells, a drone's episode ends covered exactly
+    when ``grid.covered`` says so."""
+    base = preset("tiny")
+    rng = np.random.default_rng(3)
+    for no_fly in ((), ((1, 1),), ((0, 2), (1, 1))):
+        drones = tuple(dataclasses.replace(d, no_fly=no_fly) for d in base.drones)
+        env = MissionEnv(base.replace(drones=drones))
+        for episode in range(15):
+            env.reset(seed=episode)
+            while env.agents:
+                acts = {a: int(rng.integers(4)) for a in env.agents}
+                _, _, term, _, _ = env.step(acts)
+                for a, ended in term.items():
+                    covered = grid.covered(env.visits[a], env.blocked[a])
+                    assert ended == covered, (no_fly, episode, a, env.visits[a])
+
+
 def test_picture_budget_truncates_a_drone_episode() -> None:
     cfg = preset("tiny")
     cfg = cfg.replace(episode=dataclasses.replace(cfg.episode, max_pictures=3))
