@@ -48,7 +48,8 @@ for _module in (fly, serve, pretrain, train, evaluate, replay, recon, cache, emu
 
 
 def main() -> None:
-    """Console entry point: DmarlError -> one line, exit 1; Ctrl-C -> exit 130; SIGTERM -> 143.
+    """Console entry point: DmarlError or OSError -> one line, exit 1; Ctrl-C -> exit 130;
+    SIGTERM -> 143.
 
     Typer's standalone mode prints usage errors itself and turns ``typer.Exit(code)`` into
     the process's exit code; a DmarlError passes through it to here. SIGTERM raises
@@ -62,6 +63,11 @@ def main() -> None:
             app()
     except DmarlError as e:
         typer.echo(f"error: {e}", err=True)
+        sys.exit(1)
+    except OSError as e:  # a file the command could not read or write, not named by it: still one line
+        where = f"{e.filename}: " if e.filename else ""
+        fix = "check the path, its permissions and free space"
+        typer.echo(f"error: {where}{e.strerror or e}; {fix}", err=True)
         sys.exit(1)
     except SystemExit as e:  # typer turns an uncaught KeyboardInterrupt into exit 130
         cause = getattr(e.__context__, "__cause__", None)

@@ -159,6 +159,42 @@ def test_usage_errors_and_failed_checks_exit_non_zero_without_a_traceback(tmp_pa
     assert proc.returncode == 1 and "1 problem" in proc.stdout
 
 
+def test_outputs_that_cannot_be_written_are_refused_in_one_line_before_the_work(tmp_path: Path) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")  # a folder cannot be made inside a file
+    cases = [
+        ("evaluate", "--preset", "tiny", "--episodes", "2", "--heatmap", str(blocker / "h.png")),
+        ("evaluate", "--preset", "tiny", "--episodes", "2", "--heatmap", str(tmp_path)),
+        ("pretrain", "--grid", "2x3", "--episodes", "50", "--out", str(blocker / "p.safetensors")),
+        ("train", "--preset", "tiny", "--updates", "1", "--out", str(blocker / "t.safetensors")),
+    ]
+    for args in cases:
+        proc = dmarl(*args, cwd=tmp_path, check=False)
+        assert proc.returncode == 1, (args, proc.stderr)
+        assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert proc.stderr.startswith("error: ") and (
+            "cannot write" in proc.stderr or "is a folder" in proc.stderr
+        )
+        assert not (tmp_path / "runs").exists()  # refused before anything was flown or trained
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+def test_an_os_error_no_command_names_is_still_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import dmarl.cli as cli
+
+    def app() -> None:
+        raise FileNotFoundError(2, "No such file or directory", "/nowhere/x.mcap")
+
+    monkeypatch.setattr(cli, "app", app)
+    with pytest.raises(SystemExit) as exit_:
+        cli.main()
+    err = capsys.readouterr().err
+    assert exit_.value.code == 1 and err.startswith("error: /nowhere/x.mcap: No such file or directory;")
+    assert len(err.strip().splitlines()) == 1
+
+
 def test_view_without_a_display_says_what_to_do_instead_of_hanging(monkeypatch: pytest.MonkeyPatch) -> None:
     for var in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
         monkeypatch.delenv(var, raising=False)

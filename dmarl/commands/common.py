@@ -244,6 +244,20 @@ Threads = Annotated[
 ]
 
 
+def writable_file(path: Path, what: str) -> Path:
+    """``path`` when a file can be written there (its folder created); a ConfigError naming
+    the problem otherwise. Commands call it before the work whose result goes there."""
+    if path.is_dir():
+        raise ConfigError(f"{what} {path} is a folder: give a file name")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"cannot write {what} {path}: {e.strerror}; choose another path") from None
+    if not os.access(path.parent, os.W_OK):
+        raise ConfigError(f"cannot write {what} {path}: its folder is not writable; choose another path")
+    return path
+
+
 def mission_config(preset_name: str | None, config: Path | None, seed: int | None) -> Any:
     from dmarl.commands.fly import load_config
 

@@ -22,6 +22,7 @@ from dmarl.commands.common import (
     print_table,
     progress_bar,
     set_torch_threads,
+    writable_file,
 )
 
 
@@ -60,10 +61,6 @@ def evaluate_cmd(
     task = mission_config(preset, config, seed) if world.kind == "sim" or preset or config else None
     cfg = world_config(world, task, seed)
     name, data = policy_spec(policy, cfg, seed)
-    with progress_bar(f"evaluating {name}", episodes) as advance:
-        report = evaluate(
-            cfg, name, data, episodes, seed, world=world, engine=eng, workers=workers, on_episode=advance
-        )
     from dmarl.learning.heatmap import write_heatmaps
 
     # one name per (policy, world): an evaluation inside a recording never overwrites the
@@ -75,6 +72,11 @@ def evaluate_cmd(
             heatmap = p.with_name(f"{p.stem}.coverage_{where}.png")
         else:
             heatmap = Path("runs") / f"evaluate_{policy}.coverage_{where}.png"
+    writable_file(heatmap, "heatmap")  # before the episodes are flown, not after
+    with progress_bar(f"evaluating {name}", episodes) as advance:
+        report = evaluate(
+            cfg, name, data, episodes, seed, world=world, engine=eng, workers=workers, on_episode=advance
+        )
     title = f"{name} on {cfg.preset}: {episodes} episodes"
     if world.kind != "sim":
         title += f" in {Path(world.source).name}"

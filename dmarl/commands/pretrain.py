@@ -26,6 +26,7 @@ from dmarl.commands.common import (
     parse_hidden,
     print_table,
     progress_bar,
+    writable_file,
 )
 
 if TYPE_CHECKING:
@@ -101,6 +102,7 @@ def pretrain_cmd(
         net = start_ck.network
         net.train()
     out = out or Path("runs") / f"pretrain_{rows}x{cols}.safetensors"
+    writable_file(out, "checkpoint")  # before the training, not after
     t0 = time.perf_counter()
     with progress_bar(f"pretraining {rows}x{cols}", episodes) as advance:
         result = pretrain(cfg, net, progress=advance)

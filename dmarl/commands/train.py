@@ -31,6 +31,7 @@ from dmarl.commands.common import (
     progress_bar,
     record_paths,
     sound_recording,
+    writable_file,
 )
 
 if TYPE_CHECKING:
@@ -110,6 +111,7 @@ def train_cmd(
     net, source = initial_network(init, rows, cols, tc.hidden, seed)
     train_config: dict[str, Any] = {**tc.to_dict(), "preset": cfg.preset, "init": source}
     out = out or Path("runs") / f"train_{cfg.preset}.safetensors"
+    writable_file(out, "checkpoint")  # before the training, not after
     t0 = time.perf_counter()
     with progress_bar(f"training on {cfg.preset}", updates) as advance:
         result = train_in_sim(
@@ -261,6 +263,7 @@ def train_from_log_cmd(
         "episode": to_dict(task.episode),
     }
     out = out or Path("runs") / f"offline_{rows}x{cols}.safetensors"
+    writable_file(out, "checkpoint")  # before the training, not after
     t0 = time.perf_counter()
     with progress_bar("learning from the recordings", updates) as advance:
         result = train_from_log(
