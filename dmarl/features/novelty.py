@@ -316,13 +316,15 @@ class DescriptorDatabase:
     def _append(self, d: U8) -> None:
         self._settle()
         self._write(d)
+        self._n = self._buf_n
 
     def _write(self, d: U8) -> None:
+        """Copy ``d`` into ``_buf`` after its filled rows (``_n`` already counts what is owed)."""
         n_new = self._buf_n + d.shape[0]
         if n_new > self._buf.shape[0]:
             self._buf = _grow(self._buf, self._buf_n, np.zeros((0, DESCRIPTOR_BYTES), np.uint8), n_new)
         self._buf[self._buf_n : n_new] = d
-        self._buf_n = self._n = n_new
+        self._buf_n = n_new
 
     def _settle(self) -> None:
         """Copy the known-view insertions still owed into ``_buf``."""

@@ -72,7 +72,8 @@ class RolloutTask:
     rollouts that train) or 'numpy' (float64, no torch import: evaluation)."""
     env_key: str = ""
     """The cache key of the environment (``environment_key``), computed once for a batch of
-    tasks that differ only in their seeds; '' = computed by the task."""
+    simulator tasks that differ only in their seeds; '' = computed by the task (a replay
+    world's config is the recording's, known only then)."""
 
 
 def episode_seed(seed: int, update: int, index: int) -> int:
@@ -170,7 +171,7 @@ def task_policy(task: RolloutTask) -> Policy:
 def fly_task(task: RolloutTask) -> EpisodeResult:
     """Fly one task (a top-level function: engines call it in their workers)."""
     cfg = world_config(task.world, task.cfg)
-    env = environment(task.world, cfg, task.env_key if task.world.kind == "sim" else "")
+    env = environment(task.world, cfg, task.env_key)
     policy = task_policy(task)
     if not task.record:
         return Mission(cfg, policy, env=env).run(1).episodes[0]
