@@ -488,11 +488,15 @@ def test_a_server_and_two_sim_agents_fly_paper_boxes_as_fly_does(tmp_path: Path)
     assert set(json.loads(meta["net_agents"])) == {"drone_0", "drone_1"}
 
 
-@pytest.mark.slow
-def test_an_agent_killed_mid_mission_the_mission_ends_with_the_other(tmp_path: Path) -> None:
-    rec = tmp_path / "killed.mcap"
-    long = tmp_path / "long.toml"  # one long episode: the kill comes in its middle
-    long.write_text('preset = "tiny"\nseed = 9\n[episode]\nmax_steps = 60\nend_when_covered = false\n')
+def _long_split_mission(
+    tmp_path: Path, rec: Path, seed: int, max_steps: int
+) -> tuple[subprocess.Popen[str], dict[str, subprocess.Popen[str]]]:
+    """A server flying one long random episode of tiny with an agent per drone, returned once
+    the recording holds some 60 kB of steps (or after 90 s)."""
+    long = tmp_path / "long.toml"
+    long.write_text(
+        f'preset = "tiny"\nseed = {seed}\n[episode]\nmax_steps = {max_steps}\nend_when_covered = false\n'
+    )
     server, port = _serve(
         tmp_path,
         rec,
@@ -510,6 +514,18 @@ def test_an_agent_killed_mid_mission_the_mission_ends_with_the_other(tmp_path: P
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 60_000):
             time.sleep(0.05)
+    except BaseException:
+        for p in (server, *agents.values()):
+            p.kill()
+        raise
+    return server, agents
+
+
+@pytest.mark.slow
+def test_an_agent_killed_mid_mission_the_mission_ends_with_the_other(tmp_path: Path) -> None:
+    rec = tmp_path / "killed.mcap"
+    server, agents = _long_split_mission(tmp_path, rec, seed=9, max_steps=60)  # the kill comes mid-episode
+    try:
         agents["drone_1"].send_signal(signal.SIGKILL)
         snapshot = tmp_path / "before.mcap"
         shutil.copy(rec, snapshot)
@@ -634,25 +650,8 @@ def test_safety_violation_at_the_agent_reaches_the_server_as_one() -> None:
 @pytest.mark.slow
 def test_sigterm_lands_what_each_process_flies(tmp_path: Path) -> None:
     rec = tmp_path / "sigterm.mcap"
-    long = tmp_path / "long.toml"
-    long.write_text('preset = "tiny"\nseed = 2\n[episode]\nmax_steps = 100000\nend_when_covered = false\n')
-    server, port = _serve(
-        tmp_path,
-        rec,
-        "--config",
-        str(long),
-        "--policy",
-        "random",
-        "--watchdog-s",
-        "12",
-        "--reply-timeout-s",
-        "6",
-    )
-    agents = {d: _agent(tmp_path, port, d) for d in ("drone_0", "drone_1")}
+    server, agents = _long_split_mission(tmp_path, rec, seed=2, max_steps=100000)
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and (not rec.exists() or rec.stat().st_size < 60_000):
-            time.sleep(0.05)
         agents["drone_1"].send_signal(signal.SIGTERM)
         code_1, _, err_1 = _wait(agents["drone_1"])
         server.send_signal(signal.SIGTERM)
