@@ -198,9 +198,14 @@ def realistic_descriptors(n: int, rng: np.random.Generator) -> np.ndarray:
 
 def bench_novelty(
     db_size: int, query: np.ndarray, data: np.ndarray, threshold: int, repeats: int
-) -> tuple[float, float, bool]:
+) -> tuple[float, float, bool, float]:
+    """(ms of is_new, ms of BFMatcher, exact, ms of the first is_new, which builds the
+    multi-index): medians of ``repeats`` after the first."""
     db = DescriptorDatabase(threshold)
     db.add(data[:db_size])
+    t = time.perf_counter()
+    first = db.is_new(query)
+    first_ms = 1000 * (time.perf_counter() - t)
     ours, theirs = [], []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -209,8 +214,8 @@ def bench_novelty(
         t = time.perf_counter()
         dmin = cv.bf_min_distances(query, data[:db_size])
         theirs.append(time.perf_counter() - t)
-    exact = bool(np.array_equal(mask, dmin > threshold))
-    return 1000 * statistics.median(ours), 1000 * statistics.median(theirs), exact
+    exact = bool(np.array_equal(mask, dmin > threshold) and np.array_equal(first, mask))
+    return 1000 * statistics.median(ours), 1000 * statistics.median(theirs), exact, first_ms
 
 
 def main() -> None:
@@ -250,8 +255,9 @@ def main() -> None:
         for b in bits:
             near[row, b // 8] ^= np.uint8(1 << (b % 8))
     query = np.concatenate([near, rng.integers(0, 256, size=(250, 32), dtype=np.uint8)])
-    n10, b10, e10 = bench_novelty(10_000, query, data, threshold, 7)
-    n100, b100, e100 = bench_novelty(100_000, query, data, threshold, 7)
+    bench_novelty(10_000, query, data, threshold, 1)  # compiles (or loads) the index's kernels
+    n10, b10, e10, f10 = bench_novelty(10_000, query, data, threshold, 7)
+    n100, b100, e100, f100 = bench_novelty(100_000, query, data, threshold, 7)
 
     out = {
         "preset": args.preset,
@@ -276,6 +282,8 @@ def main() -> None:
         "novelty_ms_100k": round(n100, 2),
         "bfmatcher_ms_100k": round(b100, 2),
         "speedup_100k": round(b100 / n100, 2),
+        "novelty_first_ms_10k": round(f10, 2),
+        "novelty_first_ms_100k": round(f100, 2),
         "novelty_exact": e10 and e100,
     }
     if args.json:
@@ -313,10 +321,13 @@ def main() -> None:
     print(
         f"novelty check, 500 descriptors per picture (threshold {threshold}), exact: {out['novelty_exact']}"
     )
-    print(f"  db 10k : dmarl {n10:7.2f} ms   cv2.BFMatcher {b10:7.2f} ms   ({b10 / n10:.1f}x)")
+    print(
+        f"  db 10k : dmarl {n10:7.2f} ms   cv2.BFMatcher {b10:7.2f} ms   ({b10 / n10:.1f}x)"
+        f"   first query, building the multi-index: {f10:.0f} ms"
+    )
     print(
         f"  db 100k: dmarl {n100:7.2f} ms   cv2.BFMatcher {b100:7.2f} ms   ({b100 / n100:.1f}x,"
-        " target >= 20x; the known-view lookup of missions: tools/bench_novelty.py)"
+        f" target >= 20x)   first query, building the multi-index: {f100:.0f} ms"
     )
 
 

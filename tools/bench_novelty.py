@@ -1,8 +1,9 @@
 """Benchmark exact novelty checks: ms per picture of 500 ORB-sized descriptors.
 
 Compares cv2.BFMatcher (k=1), faiss IndexBinaryFlat (k=1 search, range_search; 1 and 2
-OpenMP threads), a plain blocked faiss.hammings scan, and dmarl's DescriptorDatabase (faiss
-and numpy backends, 1 and 2 threads, with and without the probe) on
+OpenMP threads), faiss IndexBinaryMultiHash (range_search with dmarl's plan), a plain
+blocked faiss.hammings scan, and dmarl's DescriptorDatabase (faiss and numpy backends, 1 and
+2 threads, with its multi-index, and scanning only, with and without the probe) on
 
 - random 256-bit descriptors (every query new: no early exit possible);
 - a mission-like database of real ORB descriptors: textured faces made of crops of the
@@ -42,6 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import measure_threshold as mt
 
 import dmarl.features.novelty as nv
+from dmarl.features import mih
 from dmarl.features.cv import bf_min_distances, extract_orb
 from dmarl.features.novelty import DescriptorDatabase
 
@@ -135,6 +137,10 @@ def mission_database(
     return stored, queries
 
 
+BUILD_S: dict[str, float] = {}
+"""Seconds of the first is_new of each DescriptorDatabase (the multi-index is built there)."""
+
+
 def methods(db: np.ndarray, threshold: int) -> dict[str, Callable[[np.ndarray], object]]:
     out: dict[str, Callable[[np.ndarray], object]] = {}
     bf = cv2.BFMatcher(cv2.NORM_HAMMING)
@@ -160,11 +166,25 @@ def methods(db: np.ndarray, threshold: int) -> dict[str, Callable[[np.ndarray], 
         return [nv._faiss_min_distances(q, db[s : s + 2048], scratch) for s in range(0, len(db), 2048)]
 
     out["faiss.hammings blocks, full scan, 1 thread"] = full_scan
+    p = mih.plan(threshold, len(db))
+    if p is not None:  # faiss's own multi-index hashing with dmarl's plan (exact: same bound)
+        multi = faiss.IndexBinaryMultiHash(256, p.substrings, p.key_bits)
+        multi.nflip = p.radius
+        multi.add(db)
+        out["faiss IndexBinaryMultiHash range_search, 2 threads"] = omp(
+            2, lambda q: multi.range_search(q, threshold + 1)
+        )
     for backend, threads in (("faiss", 1), ("faiss", 2), ("numpy", 2)):
         d = DescriptorDatabase(threshold, backend=backend, threads=threads)  # type: ignore[arg-type]
         d.add(db)
+        t = time.perf_counter()
+        d.is_new(db[:1])  # builds the multi-index (where it is used): timed apart
+        BUILD_S[f"{backend}, {threads}"] = time.perf_counter() - t
         out[f"DescriptorDatabase {backend}, {threads} thread{'s' if threads > 1 else ''}"] = d.is_new
-    d2 = DescriptorDatabase(threshold, threads=2)
+    scan_only = DescriptorDatabase(threshold, threads=2, multi_index=False)
+    scan_only.add(db)
+    out["DescriptorDatabase faiss, 2 threads, scan only (no multi-index)"] = scan_only.is_new
+    d2 = DescriptorDatabase(threshold, threads=2, multi_index=False)
     d2.add(db)
 
     def no_probe(q: np.ndarray) -> object:
@@ -175,7 +195,7 @@ def methods(db: np.ndarray, threshold: int) -> dict[str, Callable[[np.ndarray], 
         finally:
             nv._PROBE_MIN_BLOCKS = saved
 
-    out["DescriptorDatabase faiss, 2 threads, no probe"] = no_probe
+    out["DescriptorDatabase faiss, 2 threads, scan only, no probe"] = no_probe
     return out
 
 
@@ -270,6 +290,9 @@ def main() -> None:
             sets[f"mission, T={t}"] = (t, *mission_database(rng, m, t))
         for name, (t, db, qsets) in sets.items():
             ms = methods(db, t)
+            p = mih.plan(t, len(db))
+            build = ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in BUILD_S.items())
+            print(f"\nM={m} {name}: multi-index {p} (first query, which builds it: {build})")
             for qs in qsets.values():
                 for q in qs:
                     ref = bf_min_distances(q, db) > t

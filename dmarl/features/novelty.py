@@ -7,26 +7,34 @@ it was before that picture, then inserts all of the picture's new descriptors (t
 descriptors of the same picture that are close to each other are both inserted).
 
 Exactness: the answer is the brute-force answer, ``min_j d(q, x_j) > threshold``, computed
-without approximation. Speed comes from four things that cannot change the answer:
+without approximation. Speed comes from five things that cannot change the answer:
 
-1. a fast exact kernel: ``faiss.hammings`` (the full query x block distance matrix with a
-   SIMD popcount, about 2x faster per pair than ``IndexBinaryFlat.search``) on blocks of
-   2048 stored descriptors, spread over worker threads (faiss releases the GIL);
-2. early exit per query: a query is settled as "seen" at the first block that holds a
-   stored descriptor within the threshold (a witness) and leaves the scan;
-3. block order: blocks are scanned newest first, and a probe of 32 queries, settled first,
+1. a multi-index (:mod:`dmarl.features.mih`, compiled with numba): from 8192 stored
+   descriptors on, where the threshold allows (40 bits: 14 tables of 18-bit substrings,
+   probed within 2 bits), a descriptor within the threshold must share a substring within
+   the probe radius (the pigeonhole bound), so only the few rows in the probed buckets are
+   compared, in full. Rows stored since the index was built (at most 1/8 of it) are scanned,
+   and so is a query whose buckets hold more than a quarter of the database; the index is
+   rebuilt over everything when that tail grows past 1/8;
+2. a fast exact kernel for the scans: ``faiss.hammings`` (the full query x block distance
+   matrix with a SIMD popcount, about 2x faster per pair than ``IndexBinaryFlat.search``) on
+   blocks of 2048 stored descriptors, spread over worker threads (faiss releases the GIL);
+3. early exit per query: a query is settled as "seen" at the first block (or bucket) that
+   holds a stored descriptor within the threshold (a witness);
+4. block order: blocks are scanned newest first, and a probe of 32 queries, settled first,
    counts which blocks hold their witnesses; the rest of the picture visits those blocks
    first (a picture's witnesses lie in the few earlier pictures that overlap it);
-4. an exact-duplicate index (a hash set of the stored 32-byte strings): a revisit that
+5. an exact-duplicate index (a hash set of the stored 32-byte strings): a revisit that
    renders the very same picture finds those witnesses without any scan.
 
 A query is only called "seen" with a concrete stored descriptor within the threshold, and
 only called "new" after it was compared with every stored descriptor, so the answer does not
-depend on the block order, the probe, the thread schedule or the backend. Without faiss a
-pure numpy kernel (``np.bitwise_count`` on uint64 words) gives the same answers about 7-10x
-slower (docs/features.md has the measured speeds).
+depend on the index, the block order, the probe, the thread schedule or the backend. Without
+faiss a pure numpy kernel (``np.bitwise_count`` on uint64 words) gives the same answers
+about 7-10x slower; without numba (or with ``multi_index=False``) everything is scanned
+(docs/features.md has the measured speeds).
 
-Imports: numpy, faiss (optional), dmarl.errors.
+Imports: numpy, faiss (optional), dmarl.features.mih, dmarl.errors.
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dmarl.errors import ConfigError
+from dmarl.features import mih
 
 if TYPE_CHECKING:
     from dmarl.features.views import ViewIndex
@@ -73,6 +82,21 @@ _PROBE = 32
 _PROBE_MIN_BLOCKS = 4
 """Below this many blocks the probe cannot save enough to pay for itself."""
 _MIN_CAPACITY = 1024
+_INDEX_MIN_ROWS = 8192
+"""Below this many stored rows the scan is as fast as the multi-index (``mih.plan`` decides
+above it)."""
+_INDEX_MAX_ROWS = 1_000_000
+"""The multi-index keeps its tables below about 450 MB (14 copies of the rows at T = 40);
+larger databases are scanned."""
+_INDEX_TAIL_SHARE = 8
+"""Rows stored after the index was built are scanned until they are this share of it
+(1/8), then the index is rebuilt over everything: rebuilds cost O(rows) and come
+geometrically further apart, so a mission pays a constant per stored row."""
+_INDEX_TAIL_MIN = 4096
+_INDEX_CANDIDATE_SHARE = 4
+"""A query whose buckets hold more than 1/4 of the indexed rows is scanned instead."""
+_INDEX_PARALLEL_MIN = 64
+"""Queries at which the multi-index lookups are split between worker threads."""
 _PAIRS_CELLS = 1 << 20
 """Distance-matrix cells per block of ``hamming_pairs`` (4 MB of int32: about an L2 cache)."""
 
@@ -198,7 +222,8 @@ class DescriptorDatabase:
     strictly greater than this (bits, 0..255). ``backend``: ``"faiss"``, ``"numpy"`` or
     ``"auto"`` (faiss when available); every backend gives the same answers. ``threads``:
     worker threads for large scans (default: the CPUs this process may use, at most 8).
-    ``views``: a :class:`~dmarl.features.views.ViewIndex` of known views (same threshold);
+    ``multi_index``: use the multi-index for large databases (False: always scan; the same
+    answers). ``views``: a :class:`~dmarl.features.views.ViewIndex` of known views (same threshold);
     a picture checked with ``view=`` its id there is judged by the index's match tables
     instead of a scan (same answer, see the module doc of :mod:`dmarl.features.views`).
 
@@ -213,6 +238,7 @@ class DescriptorDatabase:
         backend: Backend = "auto",
         threads: int | None = None,
         views: ViewIndex | None = None,
+        multi_index: bool = True,
     ) -> None:
         if isinstance(threshold, bool) or not isinstance(threshold, int | np.integer):
             raise ConfigError(f"bad value for reward.hamming_threshold: {threshold!r}; expected an integer")
@@ -232,6 +258,10 @@ class DescriptorDatabase:
             )
         self._threshold = int(threshold)
         self._want: Backend = backend
+        self._multi = bool(multi_index)
+        self._indexes: dict[str, mih.MultiIndex] = {}
+        """Slot ("stored", "foreign") -> the multi-index over a prefix of that buffer (immutable,
+        so copies share it)."""
         self._threads = int(threads) if threads is not None else _default_threads()
         self._buf: U8 = np.zeros((_MIN_CAPACITY, DESCRIPTOR_BYTES), dtype=np.uint8)
         self._n = 0
@@ -288,8 +318,13 @@ class DescriptorDatabase:
         """An independent database with the same contents and settings (the view index,
         which only ever grows, is shared)."""
         other = DescriptorDatabase(
-            self._threshold, backend=self._want, threads=self._threads, views=self._views
+            self._threshold,
+            backend=self._want,
+            threads=self._threads,
+            views=self._views,
+            multi_index=self._multi,
         )
+        other._indexes = dict(self._indexes)
         self._settle()
         other._buf = self._buf.copy()
         other._n = other._buf_n = self._n
@@ -352,7 +387,7 @@ class DescriptorDatabase:
             self._exact_n = self._n
         # exact duplicates are witnesses at distance 0, found without a scan
         seen = np.fromiter((row.tobytes() in self._exact for row in q), dtype=bool, count=q.shape[0])
-        self._scan(q, seen, self._buf, self._n)
+        self._scan(q, seen, self._buf, self._n, "stored")
         new &= ~seen
         return new
 
@@ -408,18 +443,68 @@ class DescriptorDatabase:
             new[rows.compress(self._inserted.take(cols))] = False  # (take/compress: faster than [])
         if self._foreign_n:
             seen = ~new
-            self._scan(q, seen, self._foreign, self._foreign_n)
+            self._scan(q, seen, self._foreign, self._foreign_n, "foreign")
             new = ~seen
         return new
 
     # ------------------------------------------------------------------ the scan
 
-    def _scan(self, q: U8, seen: BoolArray, buf: U8, n: int) -> None:
-        """Set ``seen[i]`` for every query with a descriptor of ``buf[:n]`` within the threshold."""
+    def _scan(self, q: U8, seen: BoolArray, buf: U8, n: int, slot: str) -> None:
+        """Set ``seen[i]`` for every query with a descriptor of ``buf[:n]`` within the threshold:
+        the multi-index over the rows it holds, the scan over the rest (and for the queries
+        the index left unsettled)."""
+        index = self._index(slot, buf, n)
+        if index is None:
+            self._scan_rows(q, seen, ~seen, buf, 0, n)
+            return
+        todo = np.flatnonzero(~seen)
+        if todo.size == 0:
+            return
+        hit, settled = self._lookup(index, np.ascontiguousarray(q[todo]))
+        seen[todo[hit]] = True
+        heavy = np.zeros_like(seen)
+        heavy[todo[~settled]] = True
+        if heavy.any():  # crowded buckets: these queries are scanned over every row
+            self._scan_rows(q, seen, heavy, buf, 0, n)
+        if n > index.size:  # rows stored since the index was built
+            self._scan_rows(q, seen, ~seen & ~heavy, buf, index.size, n)
+
+    def _index(self, slot: str, buf: U8, n: int) -> mih.MultiIndex | None:
+        """The multi-index of ``slot``, rebuilt when the rows stored since are too many; None
+        where the scan is as fast (few rows, a large threshold, no numba, or turned off)."""
+        if not self._multi or n < _INDEX_MIN_ROWS or n > _INDEX_MAX_ROWS:
+            return None
+        index = self._indexes.get(slot)
+        if index is not None and n - index.size <= max(_INDEX_TAIL_MIN, index.size // _INDEX_TAIL_SHARE):
+            return index
+        p = mih.plan(self._threshold, n)
+        if p is None or not mih.available():
+            return None
+        index = self._indexes[slot] = mih.MultiIndex(buf[:n], p)
+        return index
+
+    def _lookup(self, index: mih.MultiIndex, q: U8) -> tuple[BoolArray, BoolArray]:
+        """``index.seen`` on worker threads (its kernel releases the GIL)."""
+        limit = max(1, index.size // _INDEX_CANDIDATE_SHARE)
+        workers = min(self._threads, q.shape[0] // _INDEX_PARALLEL_MIN)
+        if workers <= 1:
+            return index.seen(q, limit)
+        # interleaved rows: a picture's new descriptors (the slow queries) are spread evenly
+        parts = [q[w::workers] for w in range(workers)]
+        futures = [_pool(workers).submit(index.seen, part, limit) for part in parts]
+        hit = np.empty(q.shape[0], dtype=bool)
+        settled = np.empty(q.shape[0], dtype=bool)
+        for w, f in enumerate(futures):
+            hit[w::workers], settled[w::workers] = f.result()
+        return hit, settled
+
+    def _scan_rows(self, q: U8, seen: BoolArray, todo: BoolArray, buf: U8, lo: int, n: int) -> None:
+        """Set ``seen[i]`` for the queries in ``todo`` with a descriptor of ``buf[lo:n]`` within
+        the threshold (blocks, early exit, probe)."""
         step = _FAISS_BLOCK if self.backend == "faiss" else _NUMPY_BLOCK
         # blocks of the stored array, newest first: the pictures just before this one overlap it most
-        blocks = [(max(0, hi - step), hi) for hi in range(n, 0, -step)]
-        todo = ~seen
+        blocks = [(max(lo, hi - step), hi) for hi in range(n, lo, -step)]
+        todo = todo & ~seen
         n_todo = int(todo.sum())
         if n_todo == 0:
             return
@@ -432,11 +517,11 @@ class DescriptorDatabase:
             probe = np.zeros_like(todo)
             probe[idx[np.linspace(0, idx.size - 1, _PROBE).astype(np.int64)]] = True
             hits = np.zeros(len(blocks), dtype=np.int64)
-            self._run(q, seen, probe, buf, n, blocks, hits)
+            self._run(q, seen, probe, buf, n - lo, blocks, hits)
             order = np.argsort(-hits, kind="stable")  # most witnesses first, ties newest first
             blocks = [blocks[i] for i in order]
             todo &= ~probe
-        self._run(q, seen, todo, buf, n, blocks, None)
+        self._run(q, seen, todo, buf, n - lo, blocks, None)
 
     def _run(
         self,
@@ -448,7 +533,8 @@ class DescriptorDatabase:
         blocks: list[tuple[int, int]],
         hits: I64 | None,
     ) -> None:
-        """Scan ``blocks`` for the queries in ``todo`` (early exit per query), on worker threads."""
+        """Scan ``blocks`` (``n`` rows in all) for the queries in ``todo`` (early exit per query),
+        on worker threads."""
         workers = self._threads
         if int(todo.sum()) * n < _PARALLEL_MIN_PAIRS:
             workers = 1

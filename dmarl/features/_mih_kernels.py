@@ -1,0 +1,127 @@
+"""The compiled kernels of :mod:`dmarl.features.mih` (numba; imported only through it).
+
+Module-level functions, so that numba's on-disk cache (``cache=True``) finds them again in
+the next process instead of compiling them anew (about 2.5 s here).
+
+Imports: numpy, numba.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numba
+import numpy as np
+from numba.core import types
+from numba.extending import intrinsic
+
+
+def _popcount(typingctx: Any, x: Any) -> Any:
+    """llvm.ctpop of a uint64: one POPCNT instruction where the CPU has it."""
+    sig = types.uint64(types.uint64)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.ctpop(args[0])
+
+    return sig, codegen
+
+
+popcount: Any = intrinsic(_popcount)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def key(words: Any, i: int, start: int, b: int) -> Any:
+    """Bits start .. start+b-1 of row i (big-endian words: the row's first bit is the
+    top bit of its first word once the words are byte-swapped)."""
+    w = start // 64
+    off = start % 64
+    mask = (np.uint64(1) << np.uint64(b)) - np.uint64(1)
+    if off + b <= 64:
+        v = words[i, w] >> np.uint64(64 - off - b)
+    else:
+        low = off + b - 64
+        v = (words[i, w] << np.uint64(low)) | (words[i, w + 1] >> np.uint64(64 - low))
+    return np.int64(v & mask)
+
+
+@numba.njit(cache=True, nogil=True)
+def build(rows: Any, be: Any, m: int, b: int, table: Any, offsets: Any) -> None:
+    n = rows.shape[0]
+    nb = 1 << b
+    for h in range(m):
+        base = h * (nb + 1)
+        for i in range(nb + 1):
+            offsets[base + i] = 0
+        for i in range(n):
+            offsets[base + key(be, i, h * b, b) + 1] += 1
+        acc = h * n
+        for i in range(nb + 1):
+            acc += offsets[base + i]
+            offsets[base + i] = acc
+        # offsets[base + k] is now the end of bucket k - 1, i.e. where bucket k starts
+        for i in range(n):
+            k = base + key(be, i, h * b, b)
+            j = offsets[k]
+            for w in range(4):
+                table[j, w] = rows[i, w]
+            offsets[k] = j + 1
+        # each bucket's entry now holds its end: shift back to starts
+        for i in range(nb, 0, -1):
+            offsets[base + i] = offsets[base + i - 1]
+        offsets[base] = h * n
+
+
+@numba.njit(cache=True, nogil=True)
+def query_keys(qbe: Any, m: int, b: int) -> Any:
+    out = np.empty((qbe.shape[0], m), np.int64)
+    for i in range(qbe.shape[0]):
+        for h in range(m):
+            out[i, h] = key(qbe, i, h * b, b)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def query(
+    qrows: Any,
+    qkeys: Any,
+    m: int,
+    b: int,
+    masks: Any,
+    offsets: Any,
+    table: Any,
+    threshold: int,
+    limit: int,
+    seen: Any,
+    settled: Any,
+) -> None:
+    nb = 1 << b
+    nf = masks.shape[0]
+    for i in range(qrows.shape[0]):
+        q0, q1, q2, q3 = qrows[i, 0], qrows[i, 1], qrows[i, 2], qrows[i, 3]
+        found = False
+        total = 0
+        # table by table: a table's offsets stay in cache while its buckets are probed
+        for h in range(m):
+            base = h * (nb + 1)
+            qk = qkeys[i, h]
+            for f in range(nf):
+                k = base + (qk ^ masks[f])
+                lo = offsets[k]
+                hi = offsets[k + 1]
+                total += hi - lo
+                for j in range(lo, hi):
+                    d = (
+                        popcount(q0 ^ table[j, 0])
+                        + popcount(q1 ^ table[j, 1])
+                        + popcount(q2 ^ table[j, 2])
+                        + popcount(q3 ^ table[j, 3])
+                    )
+                    if d <= threshold:
+                        found = True
+                        break
+                if found or total > limit:
+                    break
+            if found or total > limit:
+                break
+        seen[i] = found
+        settled[i] = found or total <= limit

@@ -1,0 +1,184 @@
+"""The multi-index (dmarl.features.mih) and the database's use of it, held to brute force."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import pytest
+import skimage.data
+
+from dmarl.features import cv, mih
+from dmarl.features.novelty import DescriptorDatabase
+
+U8 = npt.NDArray[np.uint8]
+
+pytestmark = pytest.mark.skipif(not mih.available(), reason="numba is not importable")
+
+
+def random_desc(rng: np.random.Generator, n: int) -> U8:
+    return rng.integers(0, 256, (n, 32), dtype=np.uint8)
+
+
+def flip(desc: U8, bits: npt.NDArray[np.int64]) -> U8:
+    """``desc`` with the given bit positions flipped (bit 0 = the high bit of byte 0, the
+    big-endian order of the index's substrings)."""
+    out = desc.copy()
+    for b in bits:
+        out[..., b // 8] ^= np.uint8(0x80 >> (b % 8))
+    return out
+
+
+def spread_flips(p: mih.Plan, k: int, rng: np.random.Generator) -> npt.NDArray[np.int64]:
+    """``k`` bit positions spread over the substrings as evenly as possible: every substring
+    gets ``r + 1`` flips where it can (so that it misses its own probes) before any gets
+    more: the case the pigeonhole bound is tight for."""
+    per = np.zeros(p.substrings, np.int64)
+    left = k
+    for level in range(1, p.key_bits + 1):
+        for h in rng.permutation(p.substrings):
+            if left and per[h] < level:
+                per[h] += 1
+                left -= 1
+    bits = [
+        h * p.key_bits + b for h in range(p.substrings) for b in rng.choice(p.key_bits, per[h], replace=False)
+    ]
+    tail = np.arange(p.substrings * p.key_bits, 256)  # bits no substring hashes
+    extra = rng.choice(tail, min(left, tail.size), replace=False) if left else np.zeros(0, np.int64)
+    return np.array(bits + list(extra), np.int64)
+
+
+def brute_seen(q: U8, db: U8, threshold: int) -> npt.NDArray[np.bool_]:
+    return cv.bf_min_distances(q, db) <= threshold
+
+
+def real_descriptors() -> U8:
+    """ORB descriptors of scikit-image photographs and warped views of them (about 12k)."""
+    out = []
+    for name in ("astronaut", "coffee", "chelsea", "rocket", "immunohistochemistry"):
+        img = np.asarray(getattr(skimage.data, name)(), dtype=np.uint8)
+        h, w = img.shape[:2]
+        for shear in (0.0, 0.04):
+            hom = np.array([[1.0, shear, 7.0], [-shear / 2, 1.0, 3.0], [1e-5, 0.0, 1.0]])
+            out.append(cv.extract_orb(np.asarray(cv2.warpPerspective(img, hom, (w, h)), np.uint8), 1500)[1])
+    return np.concatenate(out)
+
+
+# ----------------------------------------------------------------------------- plans
+
+
+@pytest.mark.parametrize("n", [1000, 8192, 100_000, 1_000_000])
+def test_every_plan_is_exact_by_the_pigeonhole_bound(n: int) -> None:
+    for threshold in range(256):
+        p = mih.plan(threshold, n)
+        if p is None:
+            continue
+        assert p.substrings * (p.radius + 1) > threshold
+        assert p.substrings * p.key_bits <= 256
+    assert mih.plan(40, 100_000) is not None  # the default threshold is hashed at scale
+    assert mih.plan(200, 100_000) is None  # and a threshold this large is not
+
+
+def test_a_plan_that_is_not_exact_is_refused() -> None:
+    with pytest.raises(ValueError, match="not exact"):
+        mih.Plan(40, 13, 18, 2)  # 13 x 3 = 39 <= 40
+    with pytest.raises(ValueError, match="256 bits"):
+        mih.Plan(40, 14, 19, 2)
+
+
+def test_flip_masks_are_every_mask_within_the_radius() -> None:
+    masks = mih.flip_masks(12, 2)
+    assert masks.size == len(set(masks.tolist())) == 1 + 12 + 66
+    assert masks[0] == 0 and all(bin(int(m)).count("1") <= 2 for m in masks)
+
+
+# ----------------------------------------------------------------------------- the index
+
+
+PLANS = [mih.Plan(40, 14, 18, 2), mih.Plan(40, 21, 12, 1), mih.Plan(20, 11, 20, 1), mih.Plan(0, 1, 16, 0)]
+
+
+@pytest.mark.parametrize("p", PLANS, ids=str)
+def test_index_equals_brute_force_at_the_threshold_with_flips_spread_over_the_substrings(p: mih.Plan) -> None:
+    rng = np.random.default_rng(p.substrings)
+    stored = random_desc(rng, 6000)
+    index = mih.MultiIndex(stored, p)
+    picks = rng.choice(len(stored), 80, replace=False)
+    for k in sorted({max(0, p.threshold - 1), p.threshold, p.threshold + 1}):
+        q = np.stack([flip(stored[i], spread_flips(p, k, rng)) for i in picks])
+        assert np.all(cv.bf_min_distances(q, stored) == k)  # the planted one is the nearest
+        seen, settled = index.seen(q)
+        assert settled.all()
+        np.testing.assert_array_equal(seen, np.full(len(q), k <= p.threshold), err_msg=f"{k} flipped bits")
+    q = random_desc(rng, 300)
+    seen, _ = index.seen(q)
+    np.testing.assert_array_equal(seen, brute_seen(q, stored, p.threshold))
+
+
+def test_index_equals_brute_force_on_real_orb_descriptors() -> None:
+    rng = np.random.default_rng(7)
+    real = real_descriptors()
+    stored, rest = real[: len(real) * 2 // 3], real[len(real) * 2 // 3 :]
+    q = np.concatenate([rest, flip(stored[rng.choice(len(stored), 200)], rng.choice(256, 30, replace=False))])
+    for threshold in (24, 40, 60):
+        p = mih.plan(threshold, 100_000) or mih.Plan(threshold, threshold + 1, 256 // (threshold + 1), 0)
+        seen, settled = mih.MultiIndex(stored, p).seen(q)
+        assert settled.all()
+        ref = brute_seen(q, stored, threshold)
+        assert 0 < ref.sum() < len(q)
+        np.testing.assert_array_equal(seen, ref)
+
+
+def test_crowded_buckets_stop_early_and_are_left_unsettled() -> None:
+    rng = np.random.default_rng(8)
+    base = random_desc(rng, 1)
+    # 3000 rows that share the first 200 bits: every table but the last holds them in one bucket
+    crowd = np.repeat(base, 3000, axis=0)
+    crowd[:, 25:] = rng.integers(0, 256, (3000, 7), dtype=np.uint8)
+    stored = np.concatenate([crowd, random_desc(rng, 3000)])
+    p = mih.Plan(40, 14, 18, 2)
+    q = np.concatenate([flip(base, np.arange(200 - 60, 200)), random_desc(rng, 20)])
+    q[0, 25:] = rng.integers(0, 256, 7, dtype=np.uint8)  # no crowd row is within 40 of it
+    seen, settled = mih.MultiIndex(stored, p).seen(q, max_candidates=500)
+    assert not settled[0] and not seen[0]
+    assert settled[1:].all()
+    np.testing.assert_array_equal(seen[1:], brute_seen(q[1:], stored, 40))
+
+
+def test_empty_queries_and_an_empty_index() -> None:
+    p = mih.Plan(40, 14, 18, 2)
+    rng = np.random.default_rng(9)
+    seen, settled = mih.MultiIndex(random_desc(rng, 0), p).seen(random_desc(rng, 5))
+    assert not seen.any() and settled.all()
+    seen, _ = mih.MultiIndex(random_desc(rng, 50), p).seen(random_desc(rng, 0))
+    assert seen.shape == (0,)
+
+
+# ----------------------------------------------------------------------------- the database
+
+
+def test_database_with_the_index_equals_brute_force_while_it_grows() -> None:
+    """Pictures added one by one across index rebuilds (the rows since the last build are
+    scanned), checked at every step with and without the index, against brute force."""
+    rng = np.random.default_rng(10)
+    threshold = 40
+    with_index = DescriptorDatabase(threshold)
+    without = DescriptorDatabase(threshold, multi_index=False)
+    stored = np.zeros((0, 32), np.uint8)
+    for step in range(30):
+        pic = random_desc(rng, 500)
+        if len(stored):
+            pic[:200] = flip(
+                stored[rng.choice(len(stored), 200)], rng.choice(256, 35 + step % 10, replace=False)
+            )
+        ref = ~brute_seen(pic, stored, threshold) if len(stored) else np.ones(len(pic), bool)
+        a, b = with_index.check_and_add(pic), without.check_and_add(pic)
+        np.testing.assert_array_equal(a, ref, err_msg=f"picture {step}")
+        np.testing.assert_array_equal(b, ref)
+        stored = np.concatenate([stored, pic[ref]])
+    assert len(with_index) == len(stored) > 8192
+    assert with_index._indexes  # the index was used (and rebuilt on the way)
+    twin = with_index.copy()
+    twin.add(random_desc(rng, 5000))
+    q = random_desc(rng, 100)
+    np.testing.assert_array_equal(with_index.is_new(q), ~brute_seen(q, stored, threshold))
