@@ -45,7 +45,7 @@ def key(words: Any, i: int, start: int, b: int) -> Any:
 
 
 @numba.njit(cache=True, nogil=True)
-def build(rows: Any, be: Any, m: int, b: int, table: Any, offsets: Any) -> None:
+def build(rows: Any, be: Any, m: int, b: int, table: Any, offsets: Any, occupied: Any) -> None:
     n = rows.shape[0]
     nb = 1 << b
     for h in range(m):
@@ -69,6 +69,13 @@ def build(rows: Any, be: Any, m: int, b: int, table: Any, offsets: Any) -> None:
         for i in range(nb, 0, -1):
             offsets[base + i] = offsets[base + i - 1]
         offsets[base] = h * n
+        # one bit a bucket, set where it holds rows (h's bits at h * nb / 64 words)
+        wbase = h * (nb >> 6)
+        for i in range(nb >> 6):
+            occupied[wbase + i] = 0
+        for i in range(nb):
+            if offsets[base + i + 1] > offsets[base + i]:
+                occupied[wbase + (i >> 6)] |= np.uint64(1) << np.uint64(i & 63)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -88,6 +95,7 @@ def query(
     b: int,
     masks: Any,
     offsets: Any,
+    occupied: Any,
     table: Any,
     threshold: int,
     limit: int,
@@ -100,12 +108,17 @@ def query(
         q0, q1, q2, q3 = qrows[i, 0], qrows[i, 1], qrows[i, 2], qrows[i, 3]
         found = False
         total = 0
-        # table by table: a table's offsets stay in cache while its buckets are probed
+        # table by table; a bucket's bit (the bit sets of all tables fit a core's L2 cache)
+        # is read before its offsets (which do not), and most probed buckets are empty
         for h in range(m):
             base = h * (nb + 1)
+            wbase = h * (nb >> 6)
             qk = qkeys[i, h]
             for f in range(nf):
-                k = base + (qk ^ masks[f])
+                kk = qk ^ masks[f]
+                if (occupied[wbase + (kk >> 6)] >> np.uint64(kk & 63)) & np.uint64(1) == 0:
+                    continue
+                k = base + kk
                 lo = offsets[k]
                 hi = offsets[k + 1]
                 total += hi - lo

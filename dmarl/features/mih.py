@@ -45,6 +45,7 @@ WORDS = BITS // 64
 _MAX_KEY_BITS = 20
 """At most 2^20 buckets a table (4 MB of offsets)."""
 _MIN_KEY_BITS = 10
+"""(And at least 64 buckets: one word of the occupancy bits.)"""
 _MAX_RADIUS = 3
 # Costs in ns measured on this project's 2-core Xeon (numba 0.68, faiss 1.16): a probe is
 # a cache miss into the offsets, a candidate a popcount of four words read in sequence, a
@@ -152,13 +153,14 @@ class MultiIndex:
         self._table = np.empty((p.substrings * n, WORDS), np.uint64)
         dtype = np.int64 if p.substrings * n >= 2**31 else np.int32
         self._offsets = np.empty(p.substrings * ((1 << p.key_bits) + 1), dtype)
+        self._occupied = np.empty(p.substrings * max(1, (1 << p.key_bits) // 64), np.uint64)
         self._masks = flip_masks(p.key_bits, p.radius)
         build = _kernels()[0]
-        build(rows, be, p.substrings, p.key_bits, self._table, self._offsets)
+        build(rows, be, p.substrings, p.key_bits, self._table, self._offsets, self._occupied)
 
     @property
     def nbytes(self) -> int:
-        return int(self._table.nbytes + self._offsets.nbytes)
+        return int(self._table.nbytes + self._offsets.nbytes + self._occupied.nbytes)
 
     def seen(self, q: U8, max_candidates: int | None = None) -> tuple[BoolArray, BoolArray]:
         """(seen, settled) per query (uint8 (N, 32)): ``seen`` when a stored descriptor is
@@ -182,6 +184,7 @@ class MultiIndex:
             p.key_bits,
             self._masks,
             self._offsets,
+            self._occupied,
             self._table,
             p.threshold,
             limit,
