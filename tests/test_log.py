@@ -711,3 +711,38 @@ def test_the_writer_makes_the_new_file_name_durable(tmp_path: Path, monkeypatch:
         pass
     assert str(tmp_path) in synced  # the folder, after the file was created in it
     assert synced.index(str(tmp_path)) > synced.index(str(path))
+
+
+def test_a_small_recordings_events_are_decoded_once_and_a_large_ones_each_time(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import dmarl.log.reader as reader
+
+    path = tmp_path / "m.mcap"
+    groups = mission_groups()
+    write_groups(path, groups)
+    expected = [e for g in groups for e in g]
+    rec = open_recording(path)
+    first = list(rec.events())
+    assert first == expected
+    half = next(iter(rec.events()))  # a pass over the kept events, left early
+    path.rename(tmp_path / "gone.mcap")
+    assert half == expected[0]
+    second = list(rec.events())  # kept from the first whole pass: the file is not read again
+    assert second == expected and all(a is b for a, b in zip(first, second, strict=True))
+    (tmp_path / "gone.mcap").rename(path)
+
+    monkeypatch.setattr(reader, "EVENT_CACHE_MAX_BYTES", path.stat().st_size - 1)
+    big = open_recording(path)
+    assert list(big.events()) == expected
+    path.rename(tmp_path / "gone.mcap")
+    with pytest.raises(OSError):
+        list(big.events())  # read from the file each time
+
+    early = open_recording(tmp_path / "gone.mcap")
+    monkeypatch.setattr(reader, "EVENT_CACHE_MAX_BYTES", 32 << 20)
+    for _ in early.events():
+        break  # left after one event: nothing is kept
+    (tmp_path / "gone.mcap").unlink()
+    with pytest.raises(OSError):
+        list(early.events())

@@ -4,10 +4,13 @@
 CRC and record checked) and returns a ``Recording``: its metadata, attachments, channels and
 message counts, and the file's verdict (``state``: complete, incomplete or damaged, with the
 ``problems`` found). ``Recording.events()`` yields the events in file order (= log-time
-order). When the data section could not be read to its end (a crash, or damage) it yields the
-events of every whole chunk before the stop and drops a trailing partial step: a drone's step
-(its Step, Capture and VisitGrid, in any order, the VisitGrid last as the controller writes
-them) is kept only when its VisitGrid is there.
+order); a recording of up to 32 MB keeps them after the first whole pass (they are immutable:
+frozen dataclasses, read-only arrays), so a command that checks a recording and then folds it
+decodes it once, and later passes see the file as it was read first. When the data section
+could not be read to its end (a crash, or damage) it yields the events of every whole chunk
+before the stop and drops a trailing partial step: a drone's step (its Step, Capture and
+VisitGrid, in any order, the VisitGrid last as the controller writes them) is kept only when
+its VisitGrid is there.
 
 A file that is not a dmarl recording at all raises a ``RecordingError`` subclass naming the
 file, what was found and what to do.
@@ -128,6 +131,10 @@ class _TailGuard:
         return list(self._held)
 
 
+EVENT_CACHE_MAX_BYTES = 32 << 20
+"""Recordings up to this size keep their decoded events after the first whole pass."""
+
+
 @dataclass(frozen=True)
 class Recording:
     """An opened dmarl recording (see ``open_recording``)."""
@@ -158,6 +165,8 @@ class Recording:
     """Metadata records other than ``dmarl`` (e.g. ``dmarl.recovery``)."""
     damaged_attachments: tuple[str, ...] = ()
     """Attachments left out of ``attachments`` because they fail their CRC."""
+    _decoded: list[tuple[Event, ...]] = field(default_factory=list, init=False, repr=False, compare=False)
+    """The events of the first whole pass (recordings up to EVENT_CACHE_MAX_BYTES)."""
 
     @property
     def complete(self) -> bool:
@@ -170,8 +179,16 @@ class Recording:
         When the data section was not read to its end: the events of every whole chunk before
         the stop, without a trailing partial step.
         """
+        if self._decoded:
+            yield from self._decoded[0]
+            return
+        keep: list[Event] | None = [] if self.size_bytes <= EVENT_CACHE_MAX_BYTES else None
         for ev, _ in EventStream(self):
+            if keep is not None:
+                keep.append(ev)
             yield ev
+        if keep is not None and not self._decoded:  # a pass read to its end, without an error
+            self._decoded.append(tuple(keep))
 
 
 @dataclass
