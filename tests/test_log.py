@@ -730,6 +730,10 @@ def test_a_small_recordings_events_are_decoded_once_and_a_large_ones_each_time(
     assert half == expected[0]
     second = list(rec.events())  # kept from the first whole pass: the file is not read again
     assert second == expected and all(a is b for a, b in zip(first, second, strict=True))
+    capture = next(e for e in second if isinstance(e, Capture))
+    for array in (capture.pose.rotation, capture.pose.translation, capture.descriptors):
+        with pytest.raises(ValueError, match="read-only"):
+            array[0] = 0  # kept events are shared: none of their arrays can be changed
     (tmp_path / "gone.mcap").rename(path)
 
     monkeypatch.setattr(reader, "EVENT_CACHE_MAX_BYTES", path.stat().st_size - 1)

@@ -84,6 +84,8 @@ def test_a_plan_that_is_not_exact_is_refused() -> None:
         mih.Plan(40, 13, 18, 2)  # 13 x 3 = 39 <= 40
     with pytest.raises(ValueError, match="256 bits"):
         mih.Plan(40, 14, 19, 2)
+    with pytest.raises(ValueError, match="key_bits"):
+        mih.Plan(99, 50, 5, 1)  # fewer than 64 buckets a table
 
 
 def test_flip_masks_are_every_mask_within_the_radius() -> None:
@@ -121,7 +123,7 @@ def test_index_equals_brute_force_on_real_orb_descriptors() -> None:
     stored, rest = real[: len(real) * 2 // 3], real[len(real) * 2 // 3 :]
     q = np.concatenate([rest, flip(stored[rng.choice(len(stored), 200)], rng.choice(256, 30, replace=False))])
     for threshold in (24, 40, 60):
-        p = mih.plan(threshold, 100_000) or mih.Plan(threshold, threshold + 1, 256 // (threshold + 1), 0)
+        p = mih.plan(threshold, 100_000) or mih.Plan(threshold, 16, 16, 3)  # 16 x 4 > 60: exact, if slow
         seen, settled = mih.MultiIndex(stored, p).seen(q)
         assert settled.all()
         ref = brute_seen(q, stored, threshold)

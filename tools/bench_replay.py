@@ -69,8 +69,8 @@ def main() -> None:
         n_events = sum(1 for _ in rec.events())
         n_pictures = sum(1 for e in rec.events() if isinstance(e, ev.Capture))
 
-        def read_only() -> None:
-            for _ in rec.events():
+        def read_only() -> None:  # a fresh Recording each time: a small one keeps its events
+            for _ in open_recording(path).events():
                 pass
 
         def replay_and_decode() -> None:
@@ -78,12 +78,12 @@ def main() -> None:
                 if isinstance(event, ev.Capture):
                     cv.decode_jpeg(event.jpeg)
 
-            replay(rec, observer=decode)
+            replay(open_recording(path), observer=decode)
 
         t_read = median_time(read_only, args.repeats)
-        t_replay = median_time(lambda: replay(rec), args.repeats)
+        t_replay = median_time(lambda: replay(open_recording(path)), args.repeats)
         t_decode = median_time(replay_and_decode, args.repeats)
-        t_verify = median_time(lambda: replay(rec, verify=True), 1)
+        t_verify = median_time(lambda: replay(open_recording(path), verify=True), 1)
         rrd = Path(tmp) / "bench.rrd"
 
         def rrd_once() -> None:

@@ -45,7 +45,6 @@ WORDS = BITS // 64
 _MAX_KEY_BITS = 20
 """At most 2^20 buckets a table (4 MB of offsets)."""
 _MIN_KEY_BITS = 10
-"""(And at least 64 buckets: one word of the occupancy bits.)"""
 _MAX_RADIUS = 3
 # Costs in ns measured on this project's 2-core Xeon (numba 0.68, faiss 1.16): a probe is
 # a cache miss into the offsets, a candidate a popcount of four words read in sequence, a
@@ -69,8 +68,10 @@ class Plan:
     def __post_init__(self) -> None:
         if self.substrings * (self.radius + 1) <= self.threshold:
             raise ValueError(f"{self} is not exact: substrings x (radius + 1) must exceed the threshold")
-        if self.substrings * self.key_bits > BITS or not 1 <= self.key_bits <= _MAX_KEY_BITS:
+        if self.substrings * self.key_bits > BITS:
             raise ValueError(f"{self}: the substrings do not fit 256 bits")
+        if not 6 <= self.key_bits <= _MAX_KEY_BITS:  # 64 buckets or more: whole words of occupancy bits
+            raise ValueError(f"{self}: key_bits must be 6..{_MAX_KEY_BITS}")
 
     @property
     def probes(self) -> int:
@@ -153,7 +154,7 @@ class MultiIndex:
         self._table = np.empty((p.substrings * n, WORDS), np.uint64)
         dtype = np.int64 if p.substrings * n >= 2**31 else np.int32
         self._offsets = np.empty(p.substrings * ((1 << p.key_bits) + 1), dtype)
-        self._occupied = np.empty(p.substrings * max(1, (1 << p.key_bits) // 64), np.uint64)
+        self._occupied = np.empty(p.substrings * ((1 << p.key_bits) // 64), np.uint64)
         self._masks = flip_masks(p.key_bits, p.radius)
         build = _kernels()[0]
         build(rows, be, p.substrings, p.key_bits, self._table, self._offsets, self._occupied)

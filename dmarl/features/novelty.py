@@ -86,8 +86,9 @@ _INDEX_MIN_ROWS = 8192
 """Below this many stored rows the scan is as fast as the multi-index (``mih.plan`` decides
 above it)."""
 _INDEX_MAX_ROWS = 1_000_000
-"""The multi-index keeps its tables below about 450 MB (14 copies of the rows at T = 40);
-larger databases are scanned."""
+"""The multi-index keeps its tables below about 450 MB at T = 40 (14 copies of the rows; up
+to 550 MB at other thresholds, and twice that while a rebuild holds the old index and the
+new); larger databases are scanned."""
 _INDEX_TAIL_SHARE = 8
 """Rows stored after the index was built are scanned until they are this share of it
 (1/8), then the index is rebuilt over everything: rebuilds cost O(rows) and come

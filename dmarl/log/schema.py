@@ -289,7 +289,10 @@ def _from_wire(spec: FieldSpec, msg: Any, n: int) -> Any:
         r, t = list(msg.pose.rotation), list(msg.pose.translation)
         if len(r) != 9 or len(t) != 3:
             raise ValueError(f"pose: {len(r)} rotation and {len(t)} translation values, expected 9 and 3")
-        return Pose(np.array(r).reshape(3, 3), np.array(t))
+        pose = Pose(np.array(r).reshape(3, 3), np.array(t))
+        pose.rotation.setflags(write=False)  # decoded events are immutable (a recording may keep them)
+        pose.translation.setflags(write=False)
+        return pose
     v = getattr(msg, spec.name)
     return tuple(v) if k in ("ints", "floats", "bools", "strs") else v
 
