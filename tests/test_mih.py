@@ -184,3 +184,18 @@ def test_database_with_the_index_equals_brute_force_while_it_grows() -> None:
     twin.add(random_desc(rng, 5000))
     q = random_desc(rng, 100)
     np.testing.assert_array_equal(with_index.is_new(q), ~brute_seen(q, stored, threshold))
+
+
+def test_without_numba_the_database_scans_and_gives_the_same_answers(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "numba", None)  # import numba now raises ImportError
+    monkeypatch.setattr(mih, "_AVAILABLE", [])
+    assert not mih.available()
+    rng = np.random.default_rng(11)
+    stored = random_desc(rng, 20_000)
+    q = np.concatenate([random_desc(rng, 100), flip(stored[:100], rng.choice(256, 40, replace=False))])
+    db = DescriptorDatabase(40)
+    db.add(stored)
+    np.testing.assert_array_equal(db.is_new(q), ~brute_seen(q, stored, 40))
+    assert not db._indexes  # no index was built: everything was scanned

@@ -113,13 +113,18 @@ def flip_masks(bits: int, radius: int) -> npt.NDArray[np.int64]:
     return np.array(masks, dtype=np.int64)
 
 
+_AVAILABLE: list[bool] = []
+
+
 def available() -> bool:
-    """Whether numba imports (without it the database scans instead)."""
-    try:
-        importlib.import_module("numba")
-    except ImportError:  # pragma: no cover - numba is a declared dependency
-        return False
-    return True
+    """Whether numba imports (without it the database scans instead); asked once a process."""
+    if not _AVAILABLE:
+        try:
+            importlib.import_module("numba")
+            _AVAILABLE.append(True)
+        except ImportError:  # numba is a declared dependency; tested with the import blocked
+            _AVAILABLE.append(False)
+    return _AVAILABLE[0]
 
 
 _KERNELS: list[Any] = []
