@@ -1,7 +1,7 @@
 """The compiled kernels of :mod:`dmarl.features.mih` (numba; imported only through it).
 
 Module-level functions, so that numba's on-disk cache (``cache=True``) finds them again in
-the next process instead of compiling them anew (about 2.5 s here).
+the next process instead of compiling them anew (about 3 s here, including numba's import).
 
 Imports: numpy, numba.
 """
