@@ -235,19 +235,31 @@ def test_all_builds_in_parallel_worker_processes(
 def test_all_runs_on_a_local_ray_instance(
     tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    rec, s = tiny_rec
+    """Ray workers build the model this process builds on one thread (see the test above:
+    only one COLMAP thread is deterministic; CI once saw 598 points against 618 when this
+    process used both cores and the workers one each)."""
+    from dmarl.recon.recording import rebuild_recording
+
+    rec, _ = tiny_rec
+    (tmp_path / "ref").mkdir()
+    ref = shutil.copy(rec, tmp_path / "ref" / "tiny.mcap")
+    reference = rebuild_recording(ref, options=ReconOptions(num_threads=1), tau_m=TINY_TAU_M)
     for name in ("a.mcap", "b.mcap"):
         (tmp_path / name).write_bytes(rec.read_bytes())
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     result = runner.invoke(
         app,
-        ["reconstruct", str(tmp_path), "--all", "--engine", "ray", "--jobs", "2", "--tau", str(TINY_TAU_M)],
+        [
+            *("reconstruct", str(tmp_path), "--all", "--engine", "ray"),
+            *("--jobs", "2", "--threads", "1", "--tau", str(TINY_TAU_M)),
+        ],
     )
     assert result.exit_code == 0, result.output
     assert "a.mcap" in result.output and "b.mcap" in result.output and "failed" not in result.output
     for name in ("a", "b"):
         summary = json.loads((tmp_path / f"{name}.recon.json").read_text())
-        assert summary["registered"] == 12 and summary["points"] == s["points"]
+        assert summary["registered"] == 12 and summary["points"] == reference["points"]
+        assert summary["fscore"] == reference["fscore"]
     from dmarl.parallel import ray_shutdown
 
     ray_shutdown()

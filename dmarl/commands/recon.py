@@ -64,6 +64,14 @@ def reconstruct(
         typer.Option(help="auto (CUDA patch-match, else the CPU densifier), cuda, cpu or off."),
     ] = "auto",
     seed: Annotated[int, typer.Option(help="Seed of COLMAP's RANSAC and mapper.")] = 0,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="Threads per model (default: all cores; with --all, cores / jobs). COLMAP gives "
+            "the same model for a seed only on one thread: --threads 1 for a reproducible build.",
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", help="Show COLMAP's own log.")] = False,
 ) -> None:
@@ -94,6 +102,7 @@ def reconstruct(
         dense=dense,
         seed=seed,
         verbose=verbose,
+        num_threads=-1 if threads is None else threads,
     )
     if all_:
         _reconstruct_all(path, out, options, tau, jobs, force, engine, as_json)
