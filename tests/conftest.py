@@ -9,6 +9,7 @@ that need an empty store or none at all set their own.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -21,6 +22,18 @@ from dmarl.config import MissionConfig, preset
 
 LONG_FLIGHT = ["fly", "--preset", "tiny", "--policy", "random", "--seed", "9", "--episodes", "200"]
 """A tiny mission long enough to be stopped while it flies (``--out`` is added)."""
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _ctrl_c_as_on_a_terminal() -> Iterator[None]:
+    """Ctrl-C behaves as in a foreground terminal, also when the suite runs as a background
+    job (``cmd &`` starts with SIGINT ignored, and Python then never raises
+    KeyboardInterrupt; the stop tests would see nothing). Children inherit the default."""
+    saved = signal.getsignal(signal.SIGINT)
+    if saved == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, saved)
 
 
 @pytest.fixture(autouse=True, scope="session")
