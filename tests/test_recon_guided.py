@@ -110,3 +110,174 @@ def test_both_extractors_rebuild_a_face_with_known_poses(extractor: str, tmp_pat
     assert res.poses == "known" and res.pairs == "overlap"
     assert res.registered == len(images) and res.points > 100
     assert res.mean_reprojection_error_px < 1.0
+
+
+def reference_guided(
+    xa: np.ndarray,
+    da: np.ndarray,
+    xb: np.ndarray,
+    db: np.ndarray,
+    a: Pose,
+    b: Pose,
+    band: float,
+    k: np.ndarray = K,
+) -> np.ndarray:
+    """guided_matches by its definition, on every pair (numpy, O(Na * Nb))."""
+    ia, jb = np.meshgrid(np.arange(len(xa)), np.arange(len(xb)), indexing="ij")
+    cand = np.c_[ia.ravel(), jb.ravel()]
+    allowed = np.zeros((len(xa), len(xb)), bool)
+    ok = guided.allowed_matches(cand, xa, xb, a, b, k, band)
+    allowed[ok[:, 0], ok[:, 1]] = True
+    dots = np.where(allowed, da.astype(np.int64) @ db.astype(np.int64).T, 0)
+
+    def one_way(d: np.ndarray) -> np.ndarray:
+        best = np.full(len(d), -1)
+        for i, row in enumerate(d):
+            order = np.argsort(-row, kind="stable")
+            d1, d2 = row[order[0]], (row[order[1]] if len(row) > 1 else 0)
+            if d1 <= 0:
+                continue
+            a1 = np.arccos(min(d1 / 512.0**2, 1.0))
+            a2 = np.arccos(min(d2 / 512.0**2, 1.0))
+            if a1 <= guided.MAX_DISTANCE and a1 < guided.MAX_RATIO * a2:
+                best[i] = order[0]
+        return best
+
+    ab, ba = one_way(dots), one_way(dots.T)
+    return np.array([(i, j) for i, j in enumerate(ab) if j >= 0 and ba[j] == i], dtype=np.int64).reshape(
+        -1, 2
+    )
+
+
+def sift_like(rng: np.random.Generator, n: int) -> np.ndarray:
+    """uint8 descriptors of norm about 512, as COLMAP stores SIFT (L1-root)."""
+    d = rng.gamma(0.6, size=(n, 128))
+    d = np.sqrt(d / d.sum(1, keepdims=True)) * 512
+    return np.minimum(np.round(d), 255).astype(np.uint8)
+
+
+def sideways_views(tilt_deg: float) -> tuple[Pose, Pose, np.ndarray]:
+    """Two cameras side by side looking the same way (the drones' grid): epipolar lines
+    horizontal (``tilt_deg`` 0) or nearly so."""
+    r = look_rotation([0.0, 1.0, 0.0])
+    t = np.radians(tilt_deg)
+    roll = np.array([[np.cos(t), -np.sin(t), 0.0], [np.sin(t), np.cos(t), 0.0], [0.0, 0.0, 1.0]])
+    a = Pose(r, np.array([0.0, -3.0, 0.5]))
+    b = Pose(r @ roll, np.array([0.5, -3.0, 0.5]))
+    rng = np.random.default_rng(1)
+    return a, b, rng.uniform([-1, -0.5, -0.2], [1.5, 0.5, 1.2], size=(200, 3))
+
+
+VIEWS = {
+    "general": two_views,
+    "sideways": lambda: sideways_views(0.0),
+    "rolled": lambda: sideways_views(1e-7),
+    "barely rolled": lambda: sideways_views(1e-18),
+}
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("views", sorted(VIEWS))
+def test_guided_matching_equals_its_brute_force_definition(views: str, seed: int) -> None:
+    """True correspondences (noisy descriptors), clutter, near-duplicates and points just
+    inside and outside the band, for lines of any slope, exactly horizontal and nearly so:
+    the kernel gives exactly what every pair gives."""
+    rng = np.random.default_rng(seed)
+    a, b, pts = VIEWS[views]()
+    xa, xb = project(a, pts), project(b, pts)
+    desc = sift_like(rng, len(pts))
+    noise = rng.integers(-12, 13, size=desc.shape)
+    da = desc
+    db = np.clip(desc.astype(int) + noise, 0, 255).astype(np.uint8)
+    f = guided.fundamental(a, b, K)
+    line = np.c_[xa, np.ones(len(xa))] @ f.T
+    normal = line[:, :2] / np.hypot(line[:, 0], line[:, 1])[:, None]
+    band = 2.0
+    xb = xb + normal * rng.uniform(-2.5, 2.5, size=(len(xb), 1))  # some inside the band, some out
+    clutter_a = rng.uniform([0, 0], SIZE, size=(150, 2))
+    clutter_b = rng.uniform([0, 0], SIZE, size=(170, 2))
+    dup = rng.integers(0, len(pts), 40)  # near-duplicate descriptors: ambiguous for the ratio test
+    xa = np.concatenate([xa, clutter_a])
+    xb = np.concatenate([xb, clutter_b, xb[dup] + rng.normal(0, 0.5, (40, 2))])
+    da = np.concatenate([da, sift_like(rng, 150)])
+    db = np.concatenate([db, sift_like(rng, 170), db[dup]])
+    got = guided.guided_matches(xa, da, xb, db, a, b, K, band)
+    want = reference_guided(xa, da, xb, db, a, b, band)
+    np.testing.assert_array_equal(got, want)
+    assert 20 < len(got) < len(pts)  # the case exercises both outcomes
+    # the reverse direction is the same matching, mirrored
+    back = guided.guided_matches(xb, db, xa, da, b, a, K, band)
+    np.testing.assert_array_equal(back[np.lexsort((back[:, 0], back[:, 1]))][:, ::-1], got)
+
+
+def test_guided_matching_of_nothing_and_of_lone_candidates() -> None:
+    a, b, pts = two_views()
+    empty = np.zeros((0, 2))
+    none = np.zeros((0, 128), np.uint8)
+    d = sift_like(np.random.default_rng(1), 1)
+    assert guided.guided_matches(empty, none, project(b, pts[:1]), d, a, b, K, 2.0).shape == (0, 2)
+    lone = guided.guided_matches(project(a, pts[:1]), d, project(b, pts[:1]), d, a, b, K, 2.0)
+    np.testing.assert_array_equal(lone, [[0, 0]])  # identical descriptors, no rival: kept
+    far = guided.guided_matches(project(a, pts[:1]), d, project(b, pts[1:2]), d, a, b, K, 2.0)
+    assert far.shape == (0, 2)  # the same descriptor, off the epipolar line: not allowed
+
+
+def face_pictures(cfg_name: str = "tiny") -> tuple[list[ImageInput], Intrinsics]:
+    cfg = preset(cfg_name)
+    cache = ViewCache(cfg)
+    images = []
+    for r in range(cfg.grid.rows):
+        for c in range(cfg.grid.cols):
+            img, pose = cache.get("+x", (r, c))
+            images.append(ImageInput(f"{r}{c}.png", rgb=np.array(img), pose=pose, face="+x", depth_m=2.8))
+    cam = cfg.camera
+    return images, Intrinsics(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+
+
+def test_guided_matching_of_real_sift_equals_its_definition() -> None:
+    """Rendered pictures' SIFT (repeated texture, many near-equal descriptors) in COLMAP's
+    uint8 form and convention, between grid neighbours and across the grid."""
+    from dmarl.features import cv
+
+    images, intr = face_pictures()
+    k = intrinsics_matrix(intr.fx, intr.fy, intr.cx, intr.cy)
+    feats = []
+    for im in images[:4]:
+        kps, desc = cv.extract_sift(im.rgb, 600, 0.03)  # type: ignore[arg-type]
+        d = desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
+        feats.append(
+            (
+                kps[:, :2].astype(np.float64) + 0.5,
+                np.minimum(np.round(np.sqrt(d) * 512), 255).astype(np.uint8),
+            )
+        )
+    for i, j in ((0, 1), (0, 3), (2, 1)):
+        (xa, da), (xb, db) = feats[i], feats[j]
+        a, b = images[i].pose, images[j].pose
+        assert a is not None and b is not None
+        got = guided.guided_matches(xa, da, xb, db, a, b, k, 4.0)
+        np.testing.assert_array_equal(got, reference_guided(xa, da, xb, db, a, b, 4.0, k))
+        assert len(got) > 50
+
+
+def test_guided_and_colmap_matchers_rebuild_the_same_face(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    images, intr = face_pictures()
+    results = {}
+    for name, opts in (
+        ("guided", ReconOptions(dense="off")),
+        ("colmap", ReconOptions(matcher="colmap", dense="off")),
+    ):
+        results[name] = reconstruct(images, intr, tmp_path / name, opts)
+    for res in results.values():
+        assert res.registered == len(images) and res.points > 100 and res.mean_reprojection_error_px < 1.0
+    g, c = results["guided"], results["colmap"]
+    assert abs(g.points - c.points) < 0.15 * c.points  # different matchers, about the same model
+    # without numba the guided matcher is COLMAP's: the same model as matcher = "colmap"
+    monkeypatch.setattr(guided, "guided_available", lambda: False)
+    fallback = reconstruct(images, intr, tmp_path / "fallback", ReconOptions(dense="off", num_threads=1))
+    one = reconstruct(
+        images, intr, tmp_path / "one", ReconOptions(matcher="colmap", dense="off", num_threads=1)
+    )
+    assert fallback.points == one.points and fallback.verified_pairs == one.verified_pairs

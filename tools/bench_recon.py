@@ -138,6 +138,7 @@ CHOICES: tuple[tuple[str, dict[str, Any]], ...] = (
     ("overlap_neighbors 8", {"overlap_neighbors": 8}),
     ("pairs exhaustive", {"pairs": "exhaustive"}),
     ("verify ransac", {"verify": "ransac"}),
+    ("matcher colmap (every keypoint, then filtered by the poses)", {"matcher": "colmap"}),
     ("densify_stride 3", {"densify_stride": 3}),
     ("extractor colmap", {"extractor": "colmap"}),
 )

@@ -49,6 +49,13 @@ def reconstruct(
         ),
     ] = None,
     extractor: Annotated[str, typer.Option(help="SIFT implementation: opencv or colmap.")] = "opencv",
+    matcher: Annotated[
+        str,
+        typer.Option(
+            help="Known poses: guided (nearest neighbours among the keypoints the poses allow) "
+            "or colmap (COLMAP's matcher over every keypoint, then filtered by the poses)."
+        ),
+    ] = "guided",
     mapper: Annotated[str, typer.Option(help="Free-pose mapper: incremental or global.")] = "incremental",
     tau: Annotated[float, typer.Option(help="F-score distance threshold, metres.")] = 0.02,
     all_: Annotated[bool, typer.Option("--all", help="Rebuild every recording in the folder PATH.")] = False,
@@ -78,7 +85,15 @@ def reconstruct(
     """Rebuild a COLMAP model (and PLY) from a recording; score it against the true scene
     for simulated recordings. Outputs go beside the recording: <stem>.colmap/, <stem>.ply,
     <stem>.recon.json."""
-    from dmarl.recon.data import DENSE_MODES, EXTRACTORS, MAPPERS, PAIR_MODES, POSE_MODES, ReconOptions
+    from dmarl.recon.data import (
+        DENSE_MODES,
+        EXTRACTORS,
+        MAPPERS,
+        MATCHERS,
+        PAIR_MODES,
+        POSE_MODES,
+        ReconOptions,
+    )
 
     if poses != "auto" and poses not in POSE_MODES:
         raise ReconstructionError(f"bad --poses {poses!r}: expected auto, {', '.join(POSE_MODES)}")
@@ -88,6 +103,8 @@ def reconstruct(
         raise ReconstructionError(f"bad --mapper {mapper!r}: expected one of {', '.join(MAPPERS)}")
     if extractor not in EXTRACTORS:
         raise ReconstructionError(f"bad --extractor {extractor!r}: expected one of {', '.join(EXTRACTORS)}")
+    if matcher not in MATCHERS:
+        raise ReconstructionError(f"bad --matcher {matcher!r}: expected one of {', '.join(MATCHERS)}")
     if dense not in DENSE_MODES:
         raise ReconstructionError(f"bad --dense {dense!r}: expected one of {', '.join(DENSE_MODES)}")
     if engine not in ("process", "ray"):
@@ -99,6 +116,7 @@ def reconstruct(
         pairs=pairs,
         mapper=mapper,
         extractor=extractor,
+        matcher=matcher,  # type: ignore[arg-type]  # checked above
         dense=dense,
         seed=seed,
         verbose=verbose,

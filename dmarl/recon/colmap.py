@@ -236,6 +236,32 @@ def keypoint_positions(database: Path) -> dict[str, npt.NDArray[np.float64]]:
         db.close()
 
 
+def read_features(database: Path) -> dict[str, tuple[npt.NDArray[np.float64], npt.NDArray[np.uint8]]]:
+    """Every picture's keypoint positions (N, 2; COLMAP pixel convention) and uint8 SIFT
+    descriptors (N, 128; COLMAP's L1-root form)."""
+    db = pycolmap.Database.open(database)
+    try:
+        out = {}
+        for im in db.read_all_images():
+            xy = np.asarray(db.read_keypoints(im.image_id), dtype=np.float64)[:, :2]
+            desc = np.asarray(db.read_descriptors(im.image_id).data, dtype=np.uint8).reshape(len(xy), -1)
+            out[im.name] = (np.ascontiguousarray(xy), np.ascontiguousarray(desc))
+        return out
+    finally:
+        db.close()
+
+
+def write_matches(database: Path, matches: Mapping[tuple[str, str], npt.NDArray[np.int64]]) -> None:
+    """Store matches found outside COLMAP (the putative ones, as its matcher stores them)."""
+    db = pycolmap.Database.open(database)
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        for (a, b), m in matches.items():
+            db.write_matches(ids[a], ids[b], np.ascontiguousarray(m, dtype=np.uint32).reshape(-1, 2))
+    finally:
+        db.close()
+
+
 def write_verified(database: Path, verified: Mapping[tuple[str, str], npt.NDArray[np.int64]]) -> int:
     """Store matches verified by the known poses as calibrated two-view geometries (the
     correspondences the point triangulator follows); the number with >= MIN_INLIERS."""

@@ -43,6 +43,10 @@ PAIR_MODES: tuple[PairMode, ...] = ("exhaustive", "spatial", "sequential", "over
 MAPPERS: tuple[Mapper, ...] = ("incremental", "global")
 EXTRACTORS: tuple[Extractor, ...] = ("opencv", "colmap")
 VERIFIES: tuple[Verify, ...] = ("poses", "ransac")
+Matcher = Literal["guided", "colmap"]
+"""How known-pose pictures are matched: nearest neighbours among the pairs the poses allow
+(``guided``), or COLMAP's nearest neighbours over every keypoint, then filtered (``colmap``)."""
+MATCHERS: tuple[Matcher, ...] = ("guided", "colmap")
 DENSE_MODES: tuple[DenseMode, ...] = ("auto", "cuda", "cpu", "off")
 
 
@@ -128,6 +132,11 @@ class ReconOptions:
     verify: Verify = "poses"
     """Known poses: verify matches by the recorded poses (``poses``: the epipolar band and
     cheirality, no model to fit) or by COLMAP's RANSAC (``ransac``, as free poses do)."""
+    matcher: Matcher = "guided"
+    """Known poses verified by the poses: ``guided`` seeks each keypoint's nearest neighbour
+    only among the keypoints the poses allow with it (``dmarl.recon.guided.guided_matches``,
+    COLMAP's ratio test and cross-check among those; numba); ``colmap`` runs COLMAP's matcher
+    over every keypoint and keeps what the poses allow (also used when numba is missing)."""
     epipolar_px: float = 4.0
     """Known poses: a match is kept when both points lie within this many pixels of each
     other's epipolar line (and the rays meet in front of both cameras); RANSAC is skipped."""

@@ -10,16 +10,25 @@ two pictures: their fundamental matrix is known, so
 - **verification by the poses** (:func:`allowed_matches`): a putative match is kept when
   both points lie within ``band_px`` of each other's epipolar line (the symmetric epipolar
   distance) and the two rays meet in front of both cameras, instead of a RANSAC fit of a
-  model that is already known.
+  model that is already known;
+- **matching guided by the poses** (:func:`guided_matches`): the nearest neighbours are
+  sought only among the pairs the poses allow (COLMAP's ratio test, distance limit and
+  cross-check among those), so each keypoint is compared with the few dozen that lie in
+  its epipolar band instead of every keypoint of the other picture. A numba kernel
+  (``_guided_kernels.py``, compiled on first use); :func:`guided_available` says whether
+  numba imports.
 
 Conventions: pixel coordinates are COLMAP's (the upper-left pixel's centre is (0.5, 0.5));
 poses are camera-to-world (``dmarl.core.geometry.Pose``); ``k`` is the 3x3 intrinsic
-matrix shared by all pictures. Imports: numpy, dmarl.core.geometry.
+matrix shared by all pictures. Imports: numpy, dmarl.core.geometry; numba through
+``_guided_kernels`` (on first use).
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -100,6 +109,71 @@ def allowed_matches(
     ok &= (za > 0) & (zb > 0)
     out: I64 = m[ok]
     return out
+
+
+MAX_RATIO = 0.8
+"""COLMAP's SIFT ratio test (``SiftMatchingOptions.max_ratio``)."""
+MAX_DISTANCE = 0.7
+"""COLMAP's SIFT distance limit: the angle between the two descriptors, radians."""
+CELL_PX = 16.0
+"""Guided matching: side of the grid cells that keypoints are binned in (speed only)."""
+
+
+def guided_available() -> bool:
+    """Whether numba imports (the guided matcher's kernel needs it)."""
+    from dmarl.features import mih
+
+    return mih.available()
+
+
+_KERNEL: list[Any] = []
+
+
+def guided_matches(
+    xa: npt.ArrayLike,
+    da: npt.ArrayLike,
+    xb: npt.ArrayLike,
+    db: npt.ArrayLike,
+    a: Pose,
+    b: Pose,
+    k: F64,
+    band_px: float,
+    max_ratio: float = MAX_RATIO,
+    max_distance: float = MAX_DISTANCE,
+) -> I64:
+    """Matches (M, 2: index into ``xa``, index into ``xb``) of uint8 SIFT descriptors
+    (COLMAP's L1-root form, norm 512) among the pairs :func:`allowed_matches` would allow.
+
+    For each keypoint of a, its best partner by dot product among the keypoints of b that
+    the poses allow with it; kept when the angle acos(dot / 512^2) is at most
+    ``max_distance`` and below ``max_ratio`` times the second best's (a lone candidate is
+    compared against a dot of 0, as COLMAP does), and when the same holds from b's side
+    (cross-check). Ties fail the ratio test. Rows in increasing index of a. Releases the
+    GIL: pairs can be matched on worker threads.
+    """
+    if not _KERNEL:
+        _KERNEL.append(importlib.import_module("dmarl.recon._guided_kernels").match)
+    pa = np.ascontiguousarray(np.asarray(xa, dtype=np.float64).reshape(-1, 2))
+    pb = np.ascontiguousarray(np.asarray(xb, dtype=np.float64).reshape(-1, 2))
+    if len(pa) == 0 or len(pb) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    ua = np.ascontiguousarray(np.asarray(da, dtype=np.uint8).reshape(len(pa), -1))
+    ub = np.ascontiguousarray(np.asarray(db, dtype=np.uint8).reshape(len(pb), -1))
+    if ua.shape[1] != ub.shape[1]:
+        raise ValueError(f"descriptors of different lengths: {ua.shape[1]} and {ub.shape[1]}")
+    k_inv = np.linalg.inv(k)
+    ra = np.ascontiguousarray(_homogeneous(pa) @ k_inv.T @ a.rotation.T)
+    rb = np.ascontiguousarray(_homogeneous(pb) @ k_inv.T @ b.rotation.T)
+    w = np.ascontiguousarray(a.translation - b.translation)
+    out = np.empty((min(len(pa), len(pb)), 2), dtype=np.int64)
+    f = np.ascontiguousarray(fundamental(a, b, k))
+    extent = float(np.ptp(pb, axis=0).max()) if len(pb) else 0.0
+    cell = max(CELL_PX, extent / 1024)  # at most ~1024 x 1024 cells, whatever the coordinates
+    n = _KERNEL[0](
+        pa, ua, pb, ub, f, float(band_px), ra, rb, w, cell, float(max_ratio), float(max_distance), out
+    )
+    result: I64 = out[:n].copy()
+    return result
 
 
 def view_overlap(
