@@ -330,3 +330,13 @@ def test_bad_arguments_are_reported() -> None:
         db.is_new(np.zeros((3, 16), np.uint8))
     with pytest.raises(ValueError, match="uint8"):
         db.add(np.zeros((3, 32), np.int64))  # type: ignore[arg-type]
+
+
+def test_own_threads_only_turns_opencv_threads_off_and_restores_them() -> None:
+    before = cv2.getNumThreads()
+    with cv.own_threads_only():
+        assert cv2.getNumThreads() == 1
+        with cv.own_threads_only():
+            assert cv2.getNumThreads() == 1
+        assert cv2.getNumThreads() == 1  # the outer section still runs
+    assert cv2.getNumThreads() == before

@@ -39,7 +39,7 @@ def match(
     world (z = 1 in its camera); ``w``: camera a's centre minus camera b's. A pair (i, j) is
     allowed when both points lie within ``band`` of each other's epipolar line and the rays'
     closest approach is in front of both cameras. Then COLMAP's rules, one way and the other:
-    the best allowed partner by descriptor dot product (the first on ties), kept when its
+    the best allowed partner by descriptor dot product (a tie fails the ratio test), kept when its
     angle acos(dot / 512^2) is at most ``max_distance`` and below ``max_ratio`` times the
     second best's (a lone partner is compared against a dot of 0); kept both ways.
     """
@@ -68,18 +68,28 @@ def match(
     for j in range(nb):
         order[fill[cell_of[j]]] = j
         fill[cell_of[j]] += 1
-    # the length of each b point's epipolar line in a (l' = F^T x_b): the distance in a
-    norm_b = np.empty(nb)
-    for j in range(nb):
-        l0 = f[0, 0] * xb[j, 0] + f[1, 0] * xb[j, 1] + f[2, 0]
-        l1 = f[0, 1] * xb[j, 0] + f[1, 1] * xb[j, 1] + f[2, 1]
-        norm_b[j] = math.hypot(l0, l1)
+    # b's points copied in cell order: the inner loop below reads memory in sequence
+    px = np.empty(nb)
+    py = np.empty(nb)
+    norm_b = np.empty(nb)  # the length of (F^T x_b)[:2]: the distance of x_a to b's line is |e| / it
+    rbx = np.empty(nb)
+    rby = np.empty(nb)
+    rbz = np.empty(nb)
     cc_b = np.empty(nb)
     e_b = np.empty(nb)
-    for j in range(nb):
-        cc_b[j] = rb[j, 0] * rb[j, 0] + rb[j, 1] * rb[j, 1] + rb[j, 2] * rb[j, 2]
-        e_b[j] = rb[j, 0] * w[0] + rb[j, 1] * w[1] + rb[j, 2] * w[2]
-    best_a = np.full(na, -1, np.int64)
+    desc_b = np.empty((nb, dim), np.uint8)
+    for p in range(nb):
+        j = order[p]
+        px[p], py[p] = xb[j, 0], xb[j, 1]
+        l0 = f[0, 0] * xb[j, 0] + f[1, 0] * xb[j, 1] + f[2, 0]
+        l1 = f[0, 1] * xb[j, 0] + f[1, 1] * xb[j, 1] + f[2, 1]
+        norm_b[p] = math.hypot(l0, l1)
+        rbx[p], rby[p], rbz[p] = rb[j, 0], rb[j, 1], rb[j, 2]
+        cc_b[p] = rb[j, 0] * rb[j, 0] + rb[j, 1] * rb[j, 1] + rb[j, 2] * rb[j, 2]
+        e_b[p] = rb[j, 0] * w[0] + rb[j, 1] * w[1] + rb[j, 2] * w[2]
+        for k in range(dim):
+            desc_b[p, k] = db[j, k]
+    best_a = np.full(na, -1, np.int64)  # positions p in cell order
     dot1_a = np.zeros(na, np.int64)
     dot2_a = np.zeros(na, np.int64)
     best_b = np.full(nb, -1, np.int64)
@@ -94,8 +104,9 @@ def match(
             continue
         n0, n1, n2 = l0 / norm_a, l1 / norm_a, l2 / norm_a
         row_a = da[i]
-        aa = ra[i, 0] * ra[i, 0] + ra[i, 1] * ra[i, 1] + ra[i, 2] * ra[i, 2]
-        d_i = ra[i, 0] * w[0] + ra[i, 1] * w[1] + ra[i, 2] * w[2]
+        rax, ray, raz = ra[i, 0], ra[i, 1], ra[i, 2]
+        aa = rax * rax + ray * ray + raz * raz
+        d_i = rax * w[0] + ray * w[1] + raz * w[2]
         for r in range(nrows):
             y0 = oy + r * cell
             y1 = y0 + cell
@@ -117,51 +128,47 @@ def match(
                 # clamped first: a nearly horizontal line gives x far beyond any integer
                 c0 = int((max(xlo, ox) - ox) // cell)
                 c1 = min(ncols - 1, int((min(xhi, mx) - ox) // cell))
-            for c in range(r * ncols + c0, r * ncols + c1 + 1):
-                for q in range(starts[c], starts[c + 1]):
-                    j = order[q]
-                    e = abs(l0 * xb[j, 0] + l1 * xb[j, 1] + l2)
-                    if e > band * norm_a or e > band * norm_b[j]:
-                        continue
-                    bb = ra[i, 0] * rb[j, 0] + ra[i, 1] * rb[j, 1] + ra[i, 2] * rb[j, 2]
-                    den = aa * cc_b[j] - bb * bb
-                    if den == 0.0:
-                        continue
-                    s = (bb * e_b[j] - cc_b[j] * d_i) / den
-                    t = (aa * e_b[j] - bb * d_i) / den
-                    if not (s > 0.0 and t > 0.0):
-                        continue
-                    row_b = db[j]
-                    acc = np.int32(0)
-                    for k in range(dim):  # exact: 128 products of bytes stay below 2^31
-                        acc += np.int32(row_a[k]) * np.int32(row_b[k])
-                    dot = np.int64(acc)
-                    if dot > dot1_a[i] or (dot == dot1_a[i] and best_a[i] >= 0 and j < best_a[i]):
-                        if best_a[i] >= 0:
-                            dot2_a[i] = dot1_a[i]
-                        dot1_a[i] = dot
-                        best_a[i] = j
-                    elif dot > dot2_a[i]:
-                        dot2_a[i] = dot
-                    if dot > dot1_b[j] or (dot == dot1_b[j] and best_b[j] >= 0 and i < best_b[j]):
-                        if best_b[j] >= 0:
-                            dot2_b[j] = dot1_b[j]
-                        dot1_b[j] = dot
-                        best_b[j] = i
-                    elif dot > dot2_b[j]:
-                        dot2_b[j] = dot
+            # the cells of a row are consecutive in cell order: one run of points
+            for p in range(starts[r * ncols + c0], starts[r * ncols + c1 + 1]):
+                e = abs(l0 * px[p] + l1 * py[p] + l2)
+                if e > band * norm_a or e > band * norm_b[p]:
+                    continue
+                bb = rax * rbx[p] + ray * rby[p] + raz * rbz[p]
+                den = aa * cc_b[p] - bb * bb
+                if den == 0.0:
+                    continue
+                s = (bb * e_b[p] - cc_b[p] * d_i) / den
+                t = (aa * e_b[p] - bb * d_i) / den
+                if not (s > 0.0 and t > 0.0):
+                    continue
+                acc = 0
+                for k in range(dim):  # exact in int64
+                    acc += np.int32(row_a[k]) * np.int32(desc_b[p, k])
+                # the first best stays on ties (and a tie fails the ratio test either way)
+                if acc > dot1_a[i]:
+                    dot2_a[i] = dot1_a[i]
+                    dot1_a[i] = acc
+                    best_a[i] = p
+                elif acc > dot2_a[i]:
+                    dot2_a[i] = acc
+                if acc > dot1_b[p]:
+                    dot2_b[p] = dot1_b[p]
+                    dot1_b[p] = acc
+                    best_b[p] = i
+                elif acc > dot2_b[p]:
+                    dot2_b[p] = acc
     norm = 1.0 / (512.0 * 512.0)
     n = 0
     for i in range(na):
-        j = best_a[i]
-        if j < 0 or best_b[j] != i:
+        p = best_a[i]
+        if p < 0 or best_b[p] != i:
             continue
         if not _passes(dot1_a[i], dot2_a[i], norm, max_ratio, max_distance):
             continue
-        if not _passes(dot1_b[j], dot2_b[j], norm, max_ratio, max_distance):
+        if not _passes(dot1_b[p], dot2_b[p], norm, max_ratio, max_distance):
             continue
         out[n, 0] = i
-        out[n, 1] = j
+        out[n, 1] = order[p]
         n += 1
     return n
 

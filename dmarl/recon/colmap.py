@@ -311,8 +311,10 @@ def triangulate_known(
     num_threads: int,
     seed: int,
     two_view_tracks: bool = False,
+    refinements: int = 5,
 ) -> Path:
-    """Known-pose model: points triangulated with every picture's pose held fixed.
+    """Known-pose model: points triangulated with every picture's pose held fixed, then
+    ``refinements`` rounds of bundle adjustment of the points.
 
     ``cam_from_world`` maps picture names to 3x4 ``[R | t]`` world-to-camera matrices.
     Writes a COLMAP model to ``out_dir`` and returns it.
@@ -337,6 +339,7 @@ def triangulate_known(
     options.num_threads = num_threads
     options.random_seed = seed
     options.triangulation.ignore_two_view_tracks = not two_view_tracks
+    options.ba_global_max_refinements = refinements
     out_dir.mkdir(parents=True, exist_ok=True)
     with _stage("point triangulation"):
         result = pycolmap.triangulate_points(rec, database, image_dir, out_dir, options=options)

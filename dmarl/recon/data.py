@@ -159,6 +159,11 @@ class ReconOptions:
     two_view_tracks: bool = True
     """Keep points seen by only two pictures (COLMAP drops them by default; on paper-boxes
     keeping them raised completeness at 2 cm from 0.33 to 0.40 at the same precision)."""
+    point_refinements: int = 0
+    """Known poses: rounds of bundle adjustment of the triangulated points (the poses stay
+    fixed; COLMAP's ``ba_global_max_refinements``, 5 by default). 0 measured on paper-boxes:
+    the same F-score at 2 cm (0.839 against 0.836) for a third of the mapping time
+    (docs/reconstruct.md)."""
     num_threads: int = -1
     """Threads for COLMAP (-1 = all cores)."""
     densify_stride: int = 4

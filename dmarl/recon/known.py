@@ -38,7 +38,7 @@ def opencv_sift(
         return cv.extract_sift(rgb, opts.max_features, opts.sift_contrast)
 
     threads = opts.num_threads if opts.num_threads > 0 else (os.cpu_count() or 1)
-    with ThreadPoolExecutor(max(1, threads)) as pool:
+    with cv.own_threads_only(), ThreadPoolExecutor(max(1, threads)) as pool:
         return list(pool.map(one, images))
 
 

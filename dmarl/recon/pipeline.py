@@ -195,6 +195,7 @@ def reconstruct(
                         opts.num_threads,
                         opts.seed,
                         opts.two_view_tracks,
+                        opts.point_refinements,
                     )
                 ]
             else:
