@@ -143,7 +143,7 @@ def match(
                     continue
                 acc = 0
                 for k in range(dim):  # exact in int64
-                    acc += np.int32(row_a[k]) * np.int32(desc_b[p, k])
+                    acc += np.int32(row_a[k]) * np.int32(desc_b[p, k])  # type: ignore[assignment]
                 # the first best stays on ties (and a tie fails the ratio test either way)
                 if acc > dot1_a[i]:
                     dot2_a[i] = dot1_a[i]
