@@ -28,7 +28,7 @@ from dmarl.log.mcap_io import open_recording
 from dmarl.recon import pairs, scoring, truth
 from dmarl.recon.data import ImageInput, Intrinsics, ReconOptions
 from dmarl.recon.pipeline import choose_modes, reconstruct
-from dmarl.recon.recording import Outputs
+from dmarl.recon.recording import Outputs, rebuild_recording
 from dmarl.world.render import ViewCache
 from dmarl.world.scene import build_scene
 
@@ -213,7 +213,6 @@ def test_all_builds_in_parallel_worker_processes(
     So both sides build on one COLMAP thread.
     """
     from dmarl.recon.batch import rebuild_all
-    from dmarl.recon.recording import rebuild_recording
 
     rec, _ = tiny_rec
     one_thread = ReconOptions(num_threads=1)
@@ -238,7 +237,6 @@ def test_all_runs_on_a_local_ray_instance(
     """Ray workers build the model this process builds on one thread (see the test above:
     only one COLMAP thread is deterministic; CI once saw 598 points against 618 when this
     process used both cores and the workers one each)."""
-    from dmarl.recon.recording import rebuild_recording
 
     rec, _ = tiny_rec
     (tmp_path / "ref").mkdir()
@@ -344,6 +342,12 @@ def test_depth_prior_is_exact_on_a_plane_and_voxels_merge() -> None:
     assert inside.mean() > 0.8
     np.testing.assert_allclose(got[inside], want[inside], atol=1e-9)
     assert np.all(np.isnan(mvs.prior_inverse_depth(uv, inv_z, rows, cols, max_edge=1.0)))
+    # the compiled rasterisation gives the same values, also off the plane
+    bumpy = inv_z + rng.normal(0, 0.01, len(uv))
+    np.testing.assert_array_equal(
+        mvs.prior_inverse_depth(uv, bumpy, rows, cols, 40.0, compiled=True),
+        mvs.prior_inverse_depth(uv, bumpy, rows, cols, 40.0),
+    )
     xyz, rgb = mvs.merge_voxels(
         np.array([[0.001, 0.001, 0.001], [0.003, 0.003, 0.003], [0.5, 0.5, 0.5]]),
         np.array([[0, 0, 0], [100, 100, 100], [7, 7, 7]], dtype=np.uint8),
@@ -352,3 +356,29 @@ def test_depth_prior_is_exact_on_a_plane_and_voxels_merge() -> None:
     assert len(xyz) == 2
     np.testing.assert_allclose(xyz[0], [0.002, 0.002, 0.002])
     assert rgb[0].tolist() == [50, 50, 50]
+
+
+def test_compiled_depth_search_gives_the_numpy_densifier_points(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The numba kernel and the numpy loop search the same depths the same way: the same
+    dense points to rounding (a point or two may fall on the other side of a threshold)."""
+    from dmarl.recon import mvs
+
+    rec, _ = tiny_rec
+    seen: list[tuple[Any, Any]] = []
+    real = mvs.densify
+
+    def capture(*a: Any, **k: Any) -> Any:
+        seen.append((a, k))
+        return real(*a, **k)
+
+    monkeypatch.setattr(mvs, "densify", capture)
+    rebuild_recording(
+        shutil.copy(rec, tmp_path / "t.mcap"), options=ReconOptions(dense="cpu"), tau_m=TINY_TAU_M
+    )
+    (a, k) = seen[0]
+    clouds = {c: real(*a, **{**k, "compiled": c})[0] for c in (True, False)}
+    assert len(clouds[False]) > 1000
+    keys = {c: {tuple(p) for p in np.round(xyz / 1e-5).astype(np.int64)} for c, xyz in clouds.items()}
+    assert len(keys[True] ^ keys[False]) <= 0.002 * len(keys[False])

@@ -16,15 +16,19 @@ each reference picture:
    neighbours saw it; a parabola through the scores refines it.
 
 Points from every reference are merged on a voxel grid (``voxel_m``). Pure numpy/scipy,
-no I/O: pictures come in as arrays. Imports: numpy, scipy (ndimage, spatial),
-dmarl.core.geometry.
+no I/O: pictures come in as arrays. The search of step 2 runs in a numba kernel
+(``_mvs_kernels.py``, compiled on first use) where numba imports, else in numpy; the two
+agree to rounding (tested). Imports: numpy, scipy (ndimage, spatial), dmarl.core.geometry;
+numba through ``_mvs_kernels`` (on first use).
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -81,13 +85,19 @@ def neighbours(poses: Sequence[Pose], opts: DensifyOptions) -> list[list[int]]:
 
 
 def prior_inverse_depth(
-    uv: F64, inv_z: F64, rows: npt.NDArray[np.int64], cols: npt.NDArray[np.int64], max_edge: float
+    uv: F64,
+    inv_z: F64,
+    rows: npt.NDArray[np.int64],
+    cols: npt.NDArray[np.int64],
+    max_edge: float,
+    compiled: bool = False,
 ) -> F64:
     """Inverse depth on the lattice ``rows`` x ``cols`` (pixel centres at +0.5), linear
     inside a Delaunay triangulation of ``uv``; NaN outside it and in long-edged triangles.
 
     The triangles are rasterised onto the lattice directly (each short triangle covers a
-    small box of lattice points), which stays fast whatever the point layout.
+    small box of lattice points), which stays fast whatever the point layout; ``compiled``
+    rasterises in the numba kernel (the same values).
     """
     out = np.full((len(rows), len(cols)), np.nan)
     if len(uv) < 3:
@@ -124,6 +134,23 @@ def prior_inverse_depth(
     inv[ok, 0, 1] = -m[ok, 0, 1] / det[ok]
     inv[ok, 1, 0] = -m[ok, 1, 0] / det[ok]
     vals = inv_z[simp]  # (T, 3)
+    if compiled:
+        _kernels().rasterise(
+            np.ascontiguousarray(p),
+            np.ascontiguousarray(vals),
+            inv,
+            ok,
+            j0,
+            j1,
+            i0,
+            i1,
+            c0,
+            cstep,
+            r0,
+            rstep,
+            out,
+        )
+        return out
     chunk = max(1, 2_000_000 // (box * box))
     for a in range(0, len(simp), chunk):
         sl = slice(a, a + chunk)
@@ -166,6 +193,22 @@ def _box(a: F64, w: int) -> F64:
     return out
 
 
+_KERNEL: list[Any] = []
+
+
+def kernel_available() -> bool:
+    """Whether the compiled depth search can run (numba imports)."""
+    from dmarl.features import mih
+
+    return mih.available()
+
+
+def _kernels() -> Any:
+    if not _KERNEL:
+        _KERNEL.append(importlib.import_module("dmarl.recon._mvs_kernels"))
+    return _KERNEL[0]
+
+
 def densify_one(
     ref: int,
     grays: Sequence[F32],
@@ -175,8 +218,10 @@ def densify_one(
     observed_xyz: F64,
     nbrs: Sequence[int],
     opts: DensifyOptions,
+    stack: F32 | None = None,
 ) -> tuple[F64, U8]:
-    """Dense points (world) and colours from one reference picture."""
+    """Dense points (world) and colours from one reference picture. With ``stack`` (the
+    grays as one (pictures, h, w) array) the search runs in the compiled kernel."""
     if len(nbrs) < 2 or len(observed_xyz) < 3:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.uint8)
     h, w = grays[ref].shape
@@ -191,7 +236,7 @@ def densify_one(
     front = pc[:, 2] > 1e-3
     pc = pc[front]
     puv = np.stack([k[0, 0] * pc[:, 0] / pc[:, 2] + k[0, 2], k[1, 1] * pc[:, 1] / pc[:, 2] + k[1, 2]], axis=1)
-    inv0 = prior_inverse_depth(puv, 1.0 / pc[:, 2], rows, cols, opts.max_edge_px)
+    inv0 = prior_inverse_depth(puv, 1.0 / pc[:, 2], rows, cols, opts.max_edge_px, stack is not None)
     have = np.isfinite(inv0) & (inv0 > 0)
     if not have.any():
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.uint8)
@@ -211,7 +256,26 @@ def densify_one(
     offsets = np.arange(-opts.half_range, opts.half_range + 1) * opts.step_m
     scores = np.full((len(offsets), *u.shape), np.nan)
     seen_by = np.zeros((len(offsets), *u.shape), dtype=np.int64)
-    for n in nbrs:
+    if stack is not None:
+        inv_n = [poses[n].inverse() for n in nbrs]
+        a_all = np.stack([k @ (cn.rotation @ centre + cn.translation) for cn in inv_n])
+        b_all = np.ascontiguousarray(np.stack([(ray @ cn.rotation.T) @ k.T for cn in inv_n]))
+        _kernels().score_depths(
+            stack,
+            np.asarray(nbrs, dtype=np.int64),
+            a_all,
+            b_all,
+            np.ascontiguousarray(d0),
+            np.ascontiguousarray(have),
+            np.ascontiguousarray(ref_img),
+            np.ascontiguousarray(mr),
+            np.ascontiguousarray(vr),
+            offsets,
+            win,
+            scores,
+            seen_by,
+        )
+    for n in nbrs if stack is None else ():
         cn = poses[n].inverse()
         # projection of X(d) into n is (a + d b) / (a2 + d b2): affine numerator and denominator
         a = k @ (cn.rotation @ centre + cn.translation)
@@ -265,9 +329,13 @@ def densify(
     tracks: Sequence[npt.NDArray[np.int64]],
     opts: DensifyOptions | None = None,
     threads: int = 1,
+    compiled: bool | None = None,
 ) -> tuple[F64, U8]:
-    """Dense points and colours from every picture (see the module doc)."""
+    """Dense points and colours from every picture (see the module doc); ``compiled``:
+    the depth search in the numba kernel (None: where numba imports) or in numpy."""
     o = opts or DensifyOptions()
+    use_kernel = kernel_available() if compiled is None else compiled
+    stack = np.ascontiguousarray(np.stack(grays), dtype=np.float32) if use_kernel and len(grays) else None
     observed: list[list[int]] = [[] for _ in poses]
     for p, t in enumerate(tracks):
         for i in t:
@@ -276,7 +344,7 @@ def densify(
 
     def one(r: int) -> tuple[F64, U8]:
         idx = np.array(observed[r], dtype=np.int64)
-        return densify_one(r, grays, rgbs[r], poses, k, sparse_xyz[idx], nb[r], o)
+        return densify_one(r, grays, rgbs[r], poses, k, sparse_xyz[idx], nb[r], o, stack)
 
     # numpy and scipy.ndimage release the GIL in their loops: threads share the work
     with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
