@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from benchlib import machine_reference_ms
 
 from dmarl.config import preset
 from dmarl.env import MissionEnv
@@ -138,17 +139,6 @@ def command_s(args: list[str], env: dict[str, str] | None = None) -> float:
         [sys.executable, "-m", "dmarl", *args], check=True, capture_output=True, env=env or command_env()
     )
     return time.perf_counter() - t
-
-
-def machine_reference_ms() -> float:
-    """Milliseconds of a fixed pure-Python loop (``sum(range(10**6))``, best of 5): a yardstick
-    for comparing figures taken on different machines."""
-    best = float("inf")
-    for _ in range(5):
-        t = time.perf_counter()
-        sum(range(10**6))
-        best = min(best, time.perf_counter() - t)
-    return 1000 * best
 
 
 def commands(preset_name: str, repeats: int, tmp: Path) -> dict[str, float]:

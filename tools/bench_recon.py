@@ -32,6 +32,7 @@ import json
 import os
 import resource
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -39,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from benchlib import machine_reference_ms
 
 from dmarl.config import MissionConfig, preset
 from dmarl.learning.policies import load_policy
@@ -131,7 +133,7 @@ BASELINE = ReconOptions(
 """The known-pose rebuild as it was: COLMAP's SIFT, every pair, RANSAC, densifier stride 3."""
 
 CHOICES: tuple[tuple[str, dict[str, Any]], ...] = (
-    ("default (opencv SIFT 0.03, overlap pairs of 6 partners, verified by poses, stride 4)", {}),
+    ("default (opencv SIFT 0.03, overlap pairs of 6 partners, guided matching, no point BA, stride 4)", {}),
     ("sift_contrast 0.02", {"sift_contrast": 0.02}),
     ("sift_contrast 0.04", {"sift_contrast": 0.04}),
     ("max_features 2500", {"max_features": 2500}),
@@ -139,6 +141,7 @@ CHOICES: tuple[tuple[str, dict[str, Any]], ...] = (
     ("pairs exhaustive", {"pairs": "exhaustive"}),
     ("verify ransac", {"verify": "ransac"}),
     ("matcher colmap (every keypoint, then filtered by the poses)", {"matcher": "colmap"}),
+    ("point_refinements 5 (COLMAP's default)", {"point_refinements": 5}),
     ("densify_stride 3", {"densify_stride": 3}),
     ("extractor colmap", {"extractor": "colmap"}),
 )
@@ -158,6 +161,14 @@ def bench_known(sweep: Path, tmp: Path, tau: float, repeats: int) -> dict[str, A
         timed_rebuild(sweep, tmp / "known-ours", ReconOptions(poses="known"), tau) for _ in range(repeats)
     ]
     base = [timed_rebuild(sweep, tmp / "known-base", BASELINE, tau) for _ in range(repeats)]
+    # the command as a user runs it: a new process (imports, numba's cached kernels loaded)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    cmd = [sys.executable, "-m", "dmarl", "reconstruct", str(sweep), "--poses", "known"]
+    command = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        subprocess.run([*cmd, "--out", str(tmp / "cmd"), "--json"], check=True, capture_output=True, env=env)
+        command.append(time.perf_counter() - t0)
 
     def med(rows: list[dict[str, Any]], key: str) -> float:
         return round(statistics.median(float(r[key]) for r in rows), 2)
@@ -167,6 +178,7 @@ def bench_known(sweep: Path, tmp: Path, tau: float, repeats: int) -> dict[str, A
         "known_pose_s": med(ours, "wall_s"),
         "known_pose_cpu_s": med(ours, "cpu_s"),
         "known_pose_fscore": ours[0]["fscore"],
+        "known_pose_command_s": round(statistics.median(command), 2),
         "baseline_s": med(base, "wall_s"),
         "baseline_cpu_s": med(base, "cpu_s"),
         "baseline_fscore": base[0]["fscore"],
@@ -267,6 +279,7 @@ def main() -> None:
         "seed": args.seed,
         "tau_m": args.tau,
         "load_average": [round(x, 2) for x in os.getloadavg()],
+        "machine_reference_ms": round(machine_reference_ms(), 1),
     }
     sections = set(args.sections.split(","))
     with tempfile.TemporaryDirectory() as td:
@@ -300,13 +313,17 @@ def main() -> None:
         print(text)
         return
     k = results["known"]
-    print(f"load average {' '.join(str(x) for x in results['load_average'])} (this machine is shared)")
+    print(
+        f"load average {' '.join(str(x) for x in results['load_average'])} (this machine is shared); "
+        f"yardstick {results['machine_reference_ms']} ms"
+    )
     print(
         f"reconstruct --poses known, {k['pictures']} pictures: {k['known_pose_s']:.2f} s "
         f"(CPU {k['known_pose_cpu_s']:.2f} s), F-score at {args.tau * 100:.0f} cm "
         f"{k['known_pose_fscore']:.4f}; "
         f"baseline {k['baseline_s']:.2f} s (CPU {k['baseline_cpu_s']:.2f} s), F {k['baseline_fscore']:.4f}: "
-        f"{k['speedup']}x (target <= 5 s, F >= 0.83)"
+        f"{k['speedup']}x (target <= 5 s, F >= 0.83); the command as a new process "
+        f"{k['known_pose_command_s']:.2f} s"
     )
 
 
