@@ -95,9 +95,8 @@ def test_known_poses_with_viewing_distances_pair_by_overlap() -> None:
         choose_modes(bare, ReconOptions(pairs="overlap"))
 
 
-@pytest.mark.parametrize("extractor", ["opencv", "colmap"])
-def test_both_extractors_rebuild_a_face_with_known_poses(extractor: str, tmp_path: Path) -> None:
-    cfg = preset("tiny")
+def face_pictures(cfg_name: str = "tiny") -> tuple[list[ImageInput], Intrinsics]:
+    cfg = preset(cfg_name)
     cache = ViewCache(cfg)
     images = []
     for r in range(cfg.grid.rows):
@@ -105,7 +104,12 @@ def test_both_extractors_rebuild_a_face_with_known_poses(extractor: str, tmp_pat
             img, pose = cache.get("+x", (r, c))
             images.append(ImageInput(f"{r}{c}.png", rgb=np.array(img), pose=pose, face="+x", depth_m=2.8))
     cam = cfg.camera
-    k = Intrinsics(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    return images, Intrinsics(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+
+
+@pytest.mark.parametrize("extractor", ["opencv", "colmap"])
+def test_both_extractors_rebuild_a_face_with_known_poses(extractor: str, tmp_path: Path) -> None:
+    images, k = face_pictures()
     res = reconstruct(images, k, tmp_path / "m", ReconOptions(extractor=extractor, dense="off"))  # type: ignore[arg-type]
     assert res.poses == "known" and res.pairs == "overlap"
     assert res.registered == len(images) and res.points > 100
@@ -220,18 +224,6 @@ def test_guided_matching_of_nothing_and_of_lone_candidates() -> None:
     np.testing.assert_array_equal(lone, [[0, 0]])  # identical descriptors, no rival: kept
     far = guided.guided_matches(project(a, pts[:1]), d, project(b, pts[1:2]), d, a, b, K, 2.0)
     assert far.shape == (0, 2)  # the same descriptor, off the epipolar line: not allowed
-
-
-def face_pictures(cfg_name: str = "tiny") -> tuple[list[ImageInput], Intrinsics]:
-    cfg = preset(cfg_name)
-    cache = ViewCache(cfg)
-    images = []
-    for r in range(cfg.grid.rows):
-        for c in range(cfg.grid.cols):
-            img, pose = cache.get("+x", (r, c))
-            images.append(ImageInput(f"{r}{c}.png", rgb=np.array(img), pose=pose, face="+x", depth_m=2.8))
-    cam = cfg.camera
-    return images, Intrinsics(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
 
 
 def test_guided_matching_of_real_sift_equals_its_definition() -> None:

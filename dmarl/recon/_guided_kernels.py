@@ -144,19 +144,8 @@ def match(
                 acc = 0
                 for k in range(dim):  # exact in int64
                     acc += np.int32(row_a[k]) * np.int32(desc_b[p, k])  # type: ignore[assignment]
-                # the first best stays on ties (and a tie fails the ratio test either way)
-                if acc > dot1_a[i]:
-                    dot2_a[i] = dot1_a[i]
-                    dot1_a[i] = acc
-                    best_a[i] = p
-                elif acc > dot2_a[i]:
-                    dot2_a[i] = acc
-                if acc > dot1_b[p]:
-                    dot2_b[p] = dot1_b[p]
-                    dot1_b[p] = acc
-                    best_b[p] = i
-                elif acc > dot2_b[p]:
-                    dot2_b[p] = acc
+                _offer(best_a, dot1_a, dot2_a, i, p, acc)
+                _offer(best_b, dot1_b, dot2_b, p, i, acc)
     norm = 1.0 / (512.0 * 512.0)
     n = 0
     for i in range(na):
@@ -171,6 +160,18 @@ def match(
         out[n, 1] = order[p]
         n += 1
     return n
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _offer(best: Any, dot1: Any, dot2: Any, row: int, partner: int, dot: int) -> None:
+    """A candidate partner with this dot product for ``row``: the best and second best kept
+    (the first best stays on ties, and a tie fails the ratio test either way)."""
+    if dot > dot1[row]:
+        dot2[row] = dot1[row]
+        dot1[row] = dot
+        best[row] = partner
+    elif dot > dot2[row]:
+        dot2[row] = dot
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
