@@ -307,6 +307,9 @@ def test_folder_without_all_and_bad_mode_are_refused(tmp_path: Path) -> None:
     assert isinstance(r.exception, ReconstructionError) and "bad --poses" in str(r.exception)
     r = runner.invoke(app, ["reconstruct", str(tmp_path), "--all"])
     assert isinstance(r.exception, ReconstructionError) and "no .mcap recordings" in str(r.exception)
+    for opt, value in (("--matcher", "fastest"), ("--threads", "0"), ("--jobs", "0")):
+        r = runner.invoke(app, ["reconstruct", str(tmp_path), "--all", opt, value])
+        assert isinstance(r.exception, ReconstructionError) and f"bad {opt}" in str(r.exception)
 
 
 def test_free_poses_align_to_the_recorded_centres(tmp_path: Path) -> None:
@@ -342,6 +345,8 @@ def test_depth_prior_is_exact_on_a_plane_and_voxels_merge() -> None:
     assert inside.mean() > 0.8
     np.testing.assert_allclose(got[inside], want[inside], atol=1e-9)
     assert np.all(np.isnan(mvs.prior_inverse_depth(uv, inv_z, rows, cols, max_edge=1.0)))
+    with pytest.raises(ValueError, match="an odd window"):
+        mvs.DensifyOptions(window=4)  # the window is centred on its lattice point
     # the compiled rasterisation gives the same values, also off the plane
     bumpy = inv_z + rng.normal(0, 0.01, len(uv))
     np.testing.assert_array_equal(

@@ -4,6 +4,7 @@ either SIFT extractor."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -273,3 +274,42 @@ def test_guided_and_colmap_matchers_rebuild_the_same_face(
         images, intr, tmp_path / "one", ReconOptions(matcher="colmap", dense="off", num_threads=1)
     )
     assert fallback.points == one.points and fallback.verified_pairs == one.verified_pairs
+
+
+def test_guided_matching_refuses_bad_arrays_and_non_finite_geometry() -> None:
+    a, b, pts = two_views()
+    xa, xb = project(a, pts), project(b, pts)
+    d = sift_like(np.random.default_rng(2), len(pts))
+    nan_pose = Pose(b.rotation, np.array([np.nan, 0.0, 0.0]))
+    bad_points = xa.copy()
+    bad_points[0, 0] = np.inf
+    cases = [
+        ((np.c_[xa, xa], d, xb, d, a, b, K, 2.0), "shape (N, 2)"),  # COLMAP's (N, 4) keypoints
+        ((xa, d.astype(np.float32), xb, d, a, b, K, 2.0), "uint8"),
+        ((xa, d[:-1], xb, d, a, b, K, 2.0), "uint8 descriptors of shape"),
+        ((bad_points, d, xb, d, a, b, K, 2.0), "finite"),
+        ((xa, d, xb, d, a, nan_pose, K, 2.0), "not finite"),
+        ((xa, d, xb, d, a, b, K, float("nan")), "bad epipolar band"),
+    ]
+    for args, words in cases:
+        with pytest.raises(ValueError, match=re.escape(words)):
+            guided.guided_matches(*args)
+
+
+def test_a_picture_without_features_and_a_damaged_pose(tmp_path: Path) -> None:
+    """A flat picture among textured ones is left out with a note (both matchers); a pose
+    that is not finite is one clear error."""
+    images, intr = face_pictures()
+    flat = ImageInput(
+        "flat.png", rgb=np.full_like(images[0].rgb, 128), pose=images[0].pose, face="+x", depth_m=2.8
+    )  # type: ignore[arg-type]
+    for matcher in ("guided", "colmap"):
+        res = reconstruct(
+            [*images, flat], intr, tmp_path / matcher, ReconOptions(matcher=matcher, dense="off")
+        )  # type: ignore[arg-type]
+        assert res.registered == len(images) and any("fewer than" in n for n in res.notes)
+    broken = ImageInput(
+        "nan.png", rgb=images[1].rgb, pose=Pose(np.eye(3), np.array([np.nan, 0, 0])), face="+x"
+    )
+    with pytest.raises(ReconstructionError, match="not finite"):
+        reconstruct([*images, broken], intr, tmp_path / "nan", ReconOptions(dense="off"))

@@ -152,7 +152,8 @@ _OUTER = [0]
 def own_threads_only() -> Iterator[None]:
     """OpenCV's own worker threads off while the caller runs OpenCV on threads of its own
     (both at once oversubscribe the cores: measured on 18 pictures' SIFT on 2 threads,
-    3.2 s wall and 6.2 s CPU instead of 4.2 s and 8.1 s). Nests; restores the setting."""
+    3.2 s wall and 6.2 s CPU instead of 4.2 s and 8.1 s). Nests; restores the setting. The
+    setting is the process's: OpenCV work on other threads meanwhile runs on one thread."""
     with _THREADS_LOCK:
         if _OUTER[0] == 0:
             _OUTER.append(cv2.getNumThreads())

@@ -123,7 +123,7 @@ def match(
                 xs3 = (band - n1 * y1 - n2) / n0
                 xlo = min(min(xs0, xs1), min(xs2, xs3))
                 xhi = max(max(xs0, xs1), max(xs2, xs3))
-                if xhi < ox or xlo > mx:
+                if not (xlo <= xhi) or xhi < ox or xlo > mx:  # also NaN: nothing to visit
                     continue
                 # clamped first: a nearly horizontal line gives x far beyond any integer
                 c0 = int((max(xlo, ox) - ox) // cell)

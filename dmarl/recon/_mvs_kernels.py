@@ -17,8 +17,8 @@ import numpy as np
 @numba.njit(cache=True, nogil=True)
 def _box_sum(src: Any, half: int, tmp: Any, out: Any) -> None:
     """Sum over the (2 half + 1)^2 window around each cell, edges repeated ("nearest"):
-    running sums along the rows, then down the columns (as scipy.ndimage's uniform filter
-    runs, so the two agree to rounding)."""
+    running sums along the rows, then down the columns (scipy.ndimage's uniform filter, which
+    the numpy path uses, also runs sums, columns first: the two agree to rounding)."""
     rows, cols = src.shape
     for y in range(rows):
         acc = 0.0

@@ -244,7 +244,8 @@ def read_features(database: Path) -> dict[str, tuple[npt.NDArray[np.float64], np
         out = {}
         for im in db.read_all_images():
             xy = np.asarray(db.read_keypoints(im.image_id), dtype=np.float64)[:, :2]
-            desc = np.asarray(db.read_descriptors(im.image_id).data, dtype=np.uint8).reshape(len(xy), -1)
+            raw = np.asarray(db.read_descriptors(im.image_id).data, dtype=np.uint8)
+            desc = raw.reshape(len(xy), -1) if len(xy) else np.zeros((0, 128), dtype=np.uint8)
             out[im.name] = (np.ascontiguousarray(xy), np.ascontiguousarray(desc))
         return out
     finally:

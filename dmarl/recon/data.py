@@ -161,9 +161,9 @@ class ReconOptions:
     keeping them raised completeness at 2 cm from 0.33 to 0.40 at the same precision)."""
     point_refinements: int = 0
     """Known poses: rounds of bundle adjustment of the triangulated points (the poses stay
-    fixed; COLMAP's ``ba_global_max_refinements``, 5 by default). 0 measured on paper-boxes:
-    the same F-score at 2 cm (0.839 against 0.836) for a third of the mapping time
-    (docs/reconstruct.md)."""
+    fixed; COLMAP's ``ba_global_max_refinements``, 5 by default; COLMAP's final filter of
+    points runs only inside those rounds). 0 measured on paper-boxes: the same F-score at
+    2 cm (0.839 against 0.836) for less than half the mapping time (docs/reconstruct.md)."""
     num_threads: int = -1
     """Threads for COLMAP (-1 = all cores)."""
     densify_stride: int = 4

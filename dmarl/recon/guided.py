@@ -149,18 +149,26 @@ def guided_matches(
     ``max_distance`` and below ``max_ratio`` times the second best's (a lone candidate is
     compared against a dot of 0, as COLMAP does), and when the same holds from b's side
     (cross-check). Ties fail the ratio test. Rows in increasing index of a. Releases the
-    GIL: pairs can be matched on worker threads.
+    GIL: pairs can be matched on worker threads. The same answer as the definition computed
+    over every pair (tested), up to rounding for a point within about 1e-13 px of the band's
+    edge or at an epipole. Raises ValueError for arrays of the wrong shape or type and for
+    non-finite keypoints, poses or band.
     """
-    if not _KERNEL:
-        _KERNEL.append(importlib.import_module("dmarl.recon._guided_kernels").match)
-    pa = np.ascontiguousarray(np.asarray(xa, dtype=np.float64).reshape(-1, 2))
-    pb = np.ascontiguousarray(np.asarray(xb, dtype=np.float64).reshape(-1, 2))
-    if len(pa) == 0 or len(pb) == 0:
-        return np.zeros((0, 2), dtype=np.int64)
-    ua = np.ascontiguousarray(np.asarray(da, dtype=np.uint8).reshape(len(pa), -1))
-    ub = np.ascontiguousarray(np.asarray(db, dtype=np.uint8).reshape(len(pb), -1))
+    pa = _points(xa, "xa")
+    pb = _points(xb, "xb")
+    ua = _descriptors(da, len(pa), "da")
+    ub = _descriptors(db, len(pb), "db")
     if ua.shape[1] != ub.shape[1]:
         raise ValueError(f"descriptors of different lengths: {ua.shape[1]} and {ub.shape[1]}")
+    if not (np.isfinite(band_px) and band_px >= 0):
+        raise ValueError(f"bad epipolar band {band_px}: expected a finite distance >= 0 in pixels")
+    for name, pose in (("a", a), ("b", b)):
+        if not (np.isfinite(pose.rotation).all() and np.isfinite(pose.translation).all()):
+            raise ValueError(f"the pose of picture {name} is not finite")
+    if len(pa) == 0 or len(pb) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    if not _KERNEL:
+        _KERNEL.append(importlib.import_module("dmarl.recon._guided_kernels").match)
     k_inv = np.linalg.inv(k)
     ra = np.ascontiguousarray(_homogeneous(pa) @ k_inv.T @ a.rotation.T)
     rb = np.ascontiguousarray(_homogeneous(pb) @ k_inv.T @ b.rotation.T)
@@ -174,6 +182,26 @@ def guided_matches(
     )
     result: I64 = out[:n].copy()
     return result
+
+
+def _points(x: npt.ArrayLike, name: str) -> F64:
+    p = np.asarray(x, dtype=np.float64)
+    if p.size == 0:
+        return np.zeros((0, 2))
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"{name}: expected keypoint positions of shape (N, 2), got {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError(f"{name}: keypoint positions must be finite")
+    return np.ascontiguousarray(p)
+
+
+def _descriptors(d: npt.ArrayLike, n: int, name: str) -> npt.NDArray[np.uint8]:
+    u = np.asarray(d)
+    if u.size == 0 and n == 0:
+        return np.zeros((0, u.shape[-1] if u.ndim == 2 else 128), dtype=np.uint8)
+    if u.dtype != np.uint8 or u.ndim != 2 or len(u) != n:
+        raise ValueError(f"{name}: expected uint8 descriptors of shape ({n}, D), got {u.dtype} {u.shape}")
+    return np.ascontiguousarray(u)
 
 
 def view_overlap(

@@ -68,6 +68,13 @@ class DensifyOptions:
     voxel_m: float = 0.008
     """Merge grid of the output points."""
 
+    def __post_init__(self) -> None:
+        if self.stride < 1 or self.window < 1 or self.window % 2 == 0 or self.half_range < 1:
+            raise ValueError(
+                f"bad densifier settings: stride {self.stride}, window {self.window}, half_range "
+                f"{self.half_range} (expected stride >= 1, an odd window, half_range >= 1)"
+            )
+
 
 def neighbours(poses: Sequence[Pose], opts: DensifyOptions) -> list[list[int]]:
     """For each picture, the nearest pictures that look the same way with some baseline."""

@@ -75,6 +75,13 @@ def _check_inputs(images: Sequence[ImageInput], intrinsics: Intrinsics) -> None:
     for im in images:
         if "/" in im.name or "\\" in im.name or im.name.startswith("."):
             raise ReconstructionError(f"bad picture name {im.name!r}: expected a plain file name")
+        if im.pose is not None and not (
+            np.isfinite(im.pose.rotation).all() and np.isfinite(im.pose.translation).all()
+        ):
+            raise ReconstructionError(
+                f"picture {im.name} has a recorded pose that is not finite: the recording is "
+                "damaged (dmarl doctor lists its problems)"
+            )
         if im.rgb is not None and im.rgb.shape[:2] != (intrinsics.height, intrinsics.width):
             raise ReconstructionError(
                 f"picture {im.name} is {im.rgb.shape[1]}x{im.rgb.shape[0]}, expected "
