@@ -145,7 +145,8 @@ def extract_sift(image_rgb: U8, max_features: int = 0, contrast_threshold: float
 
 
 _THREADS_LOCK = threading.Lock()
-_OUTER = [0]
+_THREADS_STATE = {"sections": 0, "saved": 0}
+"""Open ``own_threads_only`` sections, and OpenCV's thread count before the first."""
 
 
 @contextlib.contextmanager
@@ -155,17 +156,17 @@ def own_threads_only() -> Iterator[None]:
     3.2 s wall and 6.2 s CPU instead of 4.2 s and 8.1 s). Nests; restores the setting. The
     setting is the process's: OpenCV work on other threads meanwhile runs on one thread."""
     with _THREADS_LOCK:
-        if _OUTER[0] == 0:
-            _OUTER.append(cv2.getNumThreads())
+        if _THREADS_STATE["sections"] == 0:
+            _THREADS_STATE["saved"] = cv2.getNumThreads()
             cv2.setNumThreads(1)
-        _OUTER[0] += 1
+        _THREADS_STATE["sections"] += 1
     try:
         yield
     finally:
         with _THREADS_LOCK:
-            _OUTER[0] -= 1
-            if _OUTER[0] == 0:
-                cv2.setNumThreads(_OUTER.pop())
+            _THREADS_STATE["sections"] -= 1
+            if _THREADS_STATE["sections"] == 0:
+                cv2.setNumThreads(_THREADS_STATE["saved"])
 
 
 def _check_n_features(n_features: int) -> int:
