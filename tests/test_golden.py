@@ -72,7 +72,7 @@ def test_golden_flies_again_event_for_event(name: str) -> None:
     episodes = sum(e["type"] == "EpisodeStart" for e in dump["events"])
     events, metadata, checkpoint = golden.fly_config(cfg, meta["policy"], episodes)
     got = golden.without_versions([ev.event_to_dict(e) for e in events])
-    diff = golden.first_difference(golden.without_versions(dump["events"]), got)
+    diff = golden.first_difference(golden.without_versions(dump["events"]), got, golden.FLOWN_AGAIN_TOLERANCE)
     assert diff is None, f"{name} no longer flies the same: {diff}; {REGEN}"
     assert {k: v for k, v in metadata.items() if k != "dmarl_version"} == {
         k: v for k, v in meta.items() if k not in ("dmarl_version", "created_utc")
@@ -227,3 +227,87 @@ def test_verify_judges_novelty_through_the_known_views_and_still_catches_a_chang
 
     first = _verify_fails(rewrite(src, tmp_path / "mask.mcap", change))
     assert (first["episode"], first["step"], first["drone"], first["field"]) == (0, 2, "drone_0", "new_mask")
+
+
+def _nudged_pose(by: float, where: tuple[int, int, str]) -> Callable[[ev.Event], ev.Event]:
+    def change(e: ev.Event) -> ev.Event:
+        if isinstance(e, ev.Capture) and (e.episode, e.step, e.drone) == where:
+            t = np.array(e.pose.translation, dtype=np.float64)
+            t[0] += by
+            return dataclasses.replace(e, pose=dataclasses.replace(e.pose, translation=t))
+        return e
+
+    return change
+
+
+def _nudged_probs(by: float, where: tuple[int, int, str]) -> Callable[[ev.Event], ev.Event]:
+    def change(e: ev.Event) -> ev.Event:
+        if isinstance(e, ev.Step) and (e.episode, e.step, e.drone) == where:
+            p = list(e.action_probs)
+            p[0] += by
+            p[1] -= by
+            return dataclasses.replace(e, action_probs=tuple(p))
+        return e
+
+    return change
+
+
+def test_verify_absorbs_another_cpus_last_bits_and_nothing_more(tmp_path: Path) -> None:
+    """Another CPU's float32 kernels and BLAS round the last bits differently (8e-9 in a
+    probability, 1 ulp in a pose, measured between two machines of this project): such a
+    recording still verifies; a difference a thousand times larger is a divergence."""
+    sweep, untrained = golden_path("tiny_sweep_s1"), golden_path("tiny_untrained_s3")
+    last_bits = rewrite(sweep, tmp_path / "pose_ulp.mcap", _nudged_pose(4e-16, (0, 2, "drone_0")))
+    assert runner.invoke(app, ["replay", str(last_bits), "--verify"]).exit_code == 0
+    moved = rewrite(sweep, tmp_path / "pose_um.mcap", _nudged_pose(1e-6, (0, 2, "drone_0")))
+    first = _verify_fails(moved)
+    assert (first["episode"], first["step"], first["drone"], first["field"]) == (0, 2, "drone_0", "pose")
+    other_cpu = rewrite(untrained, tmp_path / "probs_ulp.mcap", _nudged_probs(8e-9, (0, 3, "drone_0")))
+    assert runner.invoke(app, ["replay", str(other_cpu), "--verify"]).exit_code == 0
+    altered = rewrite(untrained, tmp_path / "probs_1e-5.mcap", _nudged_probs(1e-5, (0, 3, "drone_0")))
+    first = _verify_fails(altered)
+    assert (first["episode"], first["step"], first["drone"], first["field"]) == (
+        0,
+        3,
+        "drone_0",
+        "action_probs",
+    )
+
+
+def test_a_golden_flown_again_compares_the_network_and_poses_to_the_last_bits_only() -> None:
+    step = {
+        "type": "Step",
+        "episode": 0,
+        "step": 3,
+        "drone": "drone_1",
+        "reward": 1.0,
+        "action_probs": [0.25, 0.75],
+    }
+    cap = {
+        "type": "Capture",
+        "episode": 0,
+        "step": 3,
+        "pose": {"rotation": [[1.0, 0.0]], "translation": [2.0]},
+    }
+    tol = golden.FLOWN_AGAIN_TOLERANCE
+
+    def with_(e: dict[str, object], **kw: object) -> dict[str, object]:
+        return {**e, **kw}
+
+    assert (
+        golden.first_difference([step], [with_(step, action_probs=[0.25 + 8e-9, 0.75 - 8e-9])], tol) is None
+    )
+    assert (
+        golden.first_difference([step], [with_(step, action_probs=[0.25 + 8e-9, 0.75])]) is not None
+    )  # exact
+    far = golden.first_difference([step], [with_(step, action_probs=[0.26, 0.74])], tol)
+    assert far is not None and "action_probs expected" in far
+    assert golden.first_difference([step], [with_(step, action_probs=[0.25])], tol) is not None
+    # any other field, a float included, must be equal exactly
+    diff = golden.first_difference([step], [with_(step, reward=1.0 + 1e-12)], tol)
+    assert diff is not None and "reward expected" in diff
+    ulp = {"rotation": [[1.0, 2e-16]], "translation": [2.0 + 4e-16]}
+    assert golden.first_difference([cap], [with_(cap, pose=ulp)], tol) is None
+    moved = {"rotation": [[1.0, 0.0]], "translation": [2.0 + 1e-6]}
+    assert golden.first_difference([cap], [with_(cap, pose=moved)], tol) is not None
+    assert golden.first_difference([cap], [{k: v for k, v in cap.items() if k != "pose"}], tol) is not None

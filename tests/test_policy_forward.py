@@ -120,7 +120,7 @@ def test_verify_reproduces_either_forward_pass_and_catches_a_changed_probability
         for e in src.events():
             if isinstance(e, ev.Step) and not done:
                 p = list(e.action_probs)
-                p[0] += 1e-7
+                p[0] += 1e-5  # five times what another CPU's float32 rounding may move it
                 e = dataclasses.replace(e, action_probs=tuple(p))
                 done = True
             w.write(e)

@@ -233,7 +233,9 @@ def test_recordings_goldens_and_verification_are_the_same_with_the_store_cold_wa
         want = golden.load_dump(Path(__file__).parent.parent / "recordings" / "golden" / f"{spec.name}.json")
         got = golden.dump(open_recording(paths["warm"]))
         diff = golden.first_difference(
-            golden.without_versions(want["events"]), golden.without_versions(got["events"])
+            golden.without_versions(want["events"]),
+            golden.without_versions(got["events"]),
+            golden.FLOWN_AGAIN_TOLERANCE,
         )
         assert diff is None and len(want["events"]) == len(got["events"]), (spec.name, diff)
 

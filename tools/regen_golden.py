@@ -40,7 +40,9 @@ def main() -> int:
         if args.check:
             want = golden.load_dump(args.dir / f"{spec.name}.json")["events"]
             got = [golden.ev.event_to_dict(e) for e in golden.fly(spec)]
-            diff = golden.first_difference(golden.without_versions(want), golden.without_versions(got))
+            diff = golden.first_difference(
+                golden.without_versions(want), golden.without_versions(got), golden.FLOWN_AGAIN_TOLERANCE
+            )
             print(f"{spec.name}: {'same' if diff is None else 'DIFFERS: ' + diff}")
             failed += diff is not None
             continue

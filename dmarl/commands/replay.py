@@ -182,7 +182,7 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
     for why in v.skipped:
         con.print(f"[yellow]not checked[/]: {why}")
     if v.ok:
-        con.print(f"[green]verify: OK[/] - {checked} reproduce exactly")
+        con.print(f"[green]verify: OK[/] - {checked} reproduce")
     else:
         more = f" (+{len(v.divergences) - 1} more)" if len(v.divergences) > 1 else ""
         con.print(f"[red]verify: FAILED[/] - first divergence: {v.first}{more}")

@@ -6,8 +6,10 @@ recording format).
 writes ``<name>.mcap`` and ``<name>.json``; ``dump(rec)`` is the normalised form of a
 recording (metadata without its creation time, attachments by hash, every event as
 ``dmarl.log.events.event_to_dict``); ``first_difference`` names the first event and field
-where two event lists differ. ``tools/regen_golden.py`` regenerates the files; the tests read
-them with today's reader, fly them again and verify them.
+where two event lists differ (for a flight flown again, maybe on another CPU: the network's
+probabilities and the poses to their last bits, :data:`FLOWN_AGAIN_TOLERANCE`).
+``tools/regen_golden.py`` regenerates the files; the tests read them with today's reader,
+fly them again and verify them.
 
 Imports: stdlib, dmarl (the mission controller, the recorder).
 """
@@ -138,11 +140,43 @@ def without_versions(events: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return [{k: ("*" if k in VERSION_FIELDS else v) for k, v in e.items()} for e in events]
 
 
-def first_difference(expected: Sequence[dict[str, Any]], got: Sequence[dict[str, Any]]) -> str | None:
+FLOWN_AGAIN_TOLERANCE: dict[str, float] = {"action_probs": 2e-6, "logp": 2e-6, "pose": 1e-9}
+"""For a golden flown again, possibly on another CPU: the fields whose numbers may differ in
+the last bits there, and by how much (the same as ``dmarl replay --verify``'s
+``NETWORK_TOLERANCE`` and ``POSE_TOLERANCE``: float32 network kernels, BLAS and vectorised
+trigonometry round differently on another CPU). Everything else must be equal."""
+
+
+def _close(a: Any, b: Any, tol: float) -> bool:
+    """Equal structure, numbers within ``tol`` of each other (bools and other values equal)."""
+    if isinstance(a, bool) or isinstance(b, bool):
+        return bool(a == b)
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return abs(a - b) <= tol
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_close(x, y, tol) for x, y in zip(a, b, strict=True))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k], tol) for k in a)
+    return bool(a == b)
+
+
+def first_difference(
+    expected: Sequence[dict[str, Any]],
+    got: Sequence[dict[str, Any]],
+    tolerance: dict[str, float] | None = None,
+) -> str | None:
     """Where two event-dict lists first differ ("event 12 (Step, episode 0 step 3 drone_1): reward ..."),
-    None when they are equal."""
+    None when they are equal. ``tolerance``: fields whose numbers may differ by up to so much
+    (:data:`FLOWN_AGAIN_TOLERANCE` for a flight flown again); every other field exactly."""
+    tol = tolerance or {}
+
+    def same(a: dict[str, Any], b: dict[str, Any], k: str) -> bool:
+        if k in tol and k in a and k in b:
+            return _close(a[k], b[k], tol[k])
+        return bool(a.get(k) == b.get(k)) and (k in a) == (k in b)
+
     for i, (a, b) in enumerate(zip(expected, got, strict=False)):
-        if a == b:
+        if a == b or all(same(a, b, k) for k in set(a) | set(b)):
             continue
         where = f"event {i} ({a.get('type')}"
         if "episode" in a:
@@ -152,7 +186,7 @@ def first_difference(expected: Sequence[dict[str, Any]], got: Sequence[dict[str,
         if "drone" in a:
             where += f" {a['drone']}"
         where += ")"
-        keys = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        keys = [k for k in sorted(set(a) | set(b)) if not same(a, b, k)]
         k = keys[0]
         return f"{where}: {k} expected {str(a.get(k))[:80]}, got {str(b.get(k))[:80]}" + (
             f" (and {', '.join(keys[1:])})" if len(keys) > 1 else ""

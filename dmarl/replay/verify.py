@@ -12,8 +12,9 @@ logged descriptors. This module adds the checks that need more than the events:
   logged action is recomputed from those probabilities; for a deterministic policy the
   logged action must be the one it picks.
 - :class:`RenderOracle`: for a simulated drone, the picture is rendered again (or read back
-  from the view store) from the recorded face, cell and jitter variant, and its pose, JPEG
-  bytes, ORB keypoints and descriptors are compared exactly with the logged ones.
+  from the view store) from the recorded face, cell and jitter variant, and its JPEG bytes,
+  ORB keypoints and descriptors are compared exactly with the logged ones, its pose to
+  :data:`POSE_TOLERANCE`.
 
 Every check answers a list of :class:`~dmarl.replay.fold.Divergence`; none raises on a
 mismatch. Imports: numpy, dmarl (torch lazily through dmarl.learning for network policies,
@@ -42,11 +43,29 @@ if TYPE_CHECKING:
 
 POLICY_ATTACHMENT = "policy.safetensors"
 """Name of the attachment that holds the policy checkpoint."""
-NETWORK_TOLERANCE = 1e-9
+NETWORK_TOLERANCE = 2e-6
 """Largest difference allowed between a logged and a recomputed network probability (or
 log-probability). On the machine that flew the mission the two are bit-identical; another
-CPU's vectorised float kernels may differ in the last bits, which this absorbs."""
+CPU's vectorised float32 kernels round differently (measured: 8e-9 between the Intel and
+the AMD AVX-512 machines of this project on the goldens; a float32 pass is up to 6.4e-7 from
+the float64 one over 2,000 random observations of each shipped network, so two float32
+passes may differ by twice that), which this absorbs. A swapped pair of probabilities or
+another checkpoint differs by orders of magnitude more."""
+POSE_TOLERANCE = 1e-9
+"""Largest difference allowed between a logged and a recomputed pose's entries (metres for
+the position; the rotation matrix's entries): a nanometre, far below any physical meaning and
+far above the last-bit differences of another CPU's BLAS and vectorised trigonometry (a few
+1e-16)."""
 BUILTIN_POLICIES = ("random", "sweep", "greedy")
+
+
+def same_pose(a: Any, b: Any) -> bool:
+    """Whether two poses agree to :data:`POSE_TOLERANCE` in every entry (shapes equal)."""
+    ra, rb = np.asarray(a.rotation, dtype=np.float64), np.asarray(b.rotation, dtype=np.float64)
+    ta, tb = np.asarray(a.translation, dtype=np.float64), np.asarray(b.translation, dtype=np.float64)
+    if ra.shape != rb.shape or ta.shape != tb.shape:
+        return False
+    return bool(np.all(np.abs(ra - rb) <= POSE_TOLERANCE) and np.all(np.abs(ta - tb) <= POSE_TOLERANCE))
 
 
 def _div(e: ev.Step | ev.Capture, name: str, logged: Any, got: Any) -> Divergence:
@@ -226,10 +245,7 @@ class RenderOracle:
             out.append(_div(c, "variant", c.variant, str(e)))
             return out
         logged = self.views.logged_pose(face, (c.row, c.col), c.variant)
-        if not (
-            np.array_equal(c.pose.rotation, logged.rotation)
-            and np.array_equal(c.pose.translation, logged.translation)
-        ):
+        if not same_pose(c.pose, logged):
             out.append(_div(c, "pose", c.pose.translation, logged.translation))
         if c.jpeg != r.jpeg:
             out.append(_div(c, "jpeg", f"{len(c.jpeg)} bytes", f"{len(r.jpeg)} bytes, different"))
@@ -274,7 +290,7 @@ class SourceOracle:
         out: list[Divergence] = []
         if c.jpeg != t.jpeg:
             out.append(_div(c, "jpeg", f"{len(c.jpeg)} bytes", f"{len(t.jpeg)} bytes, different"))
-        if not (
+        if not (  # copied from the source, not recomputed: bit for bit
             np.array_equal(c.pose.rotation, t.pose.rotation)
             and np.array_equal(c.pose.translation, t.pose.translation)
         ):
