@@ -312,8 +312,9 @@ def _colour_jitter(img: F32, rng: np.random.Generator, grey_source: bool) -> F32
     return (img * gains.astype(np.float32) + np.float32(offset)).astype(np.float32)
 
 
-def _to_u8(img: F32) -> U8:
-    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+def _to_u8(img: npt.NDArray[np.floating[Any]]) -> U8:
+    out: U8 = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    return out
 
 
 def _is_grey(name: str) -> bool:

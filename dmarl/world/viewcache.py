@@ -263,7 +263,7 @@ class ViewCache:
             self.extractions += 1
             found = Shot(sid, pose, _readonly(kps), _immutable(desc), jpeg)
             if self.store is not None:
-                arrays = _pose_arrays(pose) | {
+                arrays: dict[str, npt.NDArray[Any]] = _pose_arrays(pose) | {
                     "keypoints": kps,
                     "descriptors": desc,
                     "jpeg": np.frombuffer(jpeg, dtype=np.uint8),
