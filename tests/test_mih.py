@@ -8,7 +8,7 @@ import numpy.typing as npt
 import pytest
 import skimage.data
 
-from dmarl.features import cv, mih
+from dmarl.features import cv, mih, novelty
 from dmarl.features.novelty import DescriptorDatabase
 
 U8 = npt.NDArray[np.uint8]
@@ -77,6 +77,24 @@ def test_every_plan_is_exact_by_the_pigeonhole_bound(n: int) -> None:
         assert p.substrings * p.key_bits <= 256
     assert mih.plan(40, 100_000) is not None  # the default threshold is hashed at scale
     assert mih.plan(200, 100_000) is None  # and a threshold this large is not
+
+
+def test_plans_follow_the_machines_costs() -> None:
+    """Where probes are dear or the scan is cheap the database scans; where the scan is dear
+    it hashes; either plan is exact."""
+    amd = mih.Costs(probe_ns=12.0, candidate_ns=6.0, scan_row_ns=0.3)  # measured on an AMD EPYC (AVX-512)
+    assert mih.plan(40, 100_000, amd) is None  # its popcount scan beats the index at 100k rows
+    assert mih.plan(40, 100_000, mih.Costs(probe_ns=500.0)) is None
+    fast_scan_big_db = mih.plan(40, 1_000_000, amd)
+    assert fast_scan_big_db is not None and fast_scan_big_db.substrings * (fast_scan_big_db.radius + 1) > 40
+    assert mih.plan(40, 20_000, mih.Costs(scan_row_ns=40.0)) is not None
+
+
+def test_the_measured_costs_are_positive_and_measured_once() -> None:
+    costs = novelty.machine_costs("numpy", 40)
+    assert costs is novelty.machine_costs("numpy", 40)  # cached for the process
+    for v in (costs.probe_ns, costs.candidate_ns, costs.scan_row_ns):
+        assert 0 < v < 1e6
 
 
 def test_a_plan_that_is_not_exact_is_refused() -> None:
@@ -159,9 +177,12 @@ def test_empty_queries_and_an_empty_index() -> None:
 # ----------------------------------------------------------------------------- the database
 
 
-def test_database_with_the_index_equals_brute_force_while_it_grows() -> None:
+def test_database_with_the_index_equals_brute_force_while_it_grows(monkeypatch: pytest.MonkeyPatch) -> None:
     """Pictures added one by one across index rebuilds (the rows since the last build are
     scanned), checked at every step with and without the index, against brute force."""
+    # priced as on the Xeon, where the index pays from 8192 rows (a machine whose scan is
+    # fast would scan everything here and leave the index untested)
+    monkeypatch.setattr(novelty, "machine_costs", lambda backend, threshold: mih.XEON)
     rng = np.random.default_rng(10)
     threshold = 40
     with_index = DescriptorDatabase(threshold)

@@ -57,6 +57,23 @@ _MIN_GAIN = 3.0
 
 
 @dataclass(frozen=True)
+class Costs:
+    """What a query costs on a machine, in ns: a probe into a table's offsets, a candidate
+    compared in full, and a stored row in a scan (per query). The defaults were measured on
+    this project's 2-core Xeon; another CPU can differ by 10x in the scan alone (an AMD EPYC
+    with AVX-512 popcount scans 10x faster, while the probes, cache misses, cost the same),
+    so a database measures its machine's (:func:`dmarl.features.novelty.machine_costs`)."""
+
+    probe_ns: float = _NS_PROBE
+    candidate_ns: float = _NS_CANDIDATE
+    scan_row_ns: float = _NS_SCAN_ROW
+
+
+XEON = Costs()
+"""The costs measured on the project's Xeon, where the plans were first tuned."""
+
+
+@dataclass(frozen=True)
 class Plan:
     """``substrings`` tables of ``key_bits`` bits each, probed within ``radius`` bits."""
 
@@ -82,15 +99,18 @@ class Plan:
         """Candidates per query among ``n`` stored rows of uniformly random bits."""
         return self.substrings * n * self.probes / (1 << self.key_bits)
 
-    def cost_ns(self, n: int) -> float:
+    def cost_ns(self, n: int, costs: Costs = XEON) -> float:
         """Predicted time of one query that finds nothing (the worst case)."""
-        return _NS_PROBE * self.substrings * self.probes + _NS_CANDIDATE * self.expected_candidates(n)
+        return costs.probe_ns * self.substrings * self.probes + costs.candidate_ns * self.expected_candidates(
+            n
+        )
 
 
-def plan(threshold: int, n: int) -> Plan | None:
+def plan(threshold: int, n: int, costs: Costs = XEON) -> Plan | None:
     """The cheapest exact plan for ``n`` stored rows, or None when hashing is not predicted to
-    beat a full scan by ``_MIN_GAIN`` (small databases; large thresholds, which need so many
-    short substrings that their buckets hold much of the database)."""
+    beat a full scan by ``_MIN_GAIN`` on a machine with these ``costs`` (small databases;
+    large thresholds, which need so many short substrings that their buckets hold much of the
+    database; a machine whose scan is fast)."""
     best: Plan | None = None
     for radius in range(_MAX_RADIUS + 1):
         m = -(-(threshold + 1) // (radius + 1))  # the fewest substrings with m (r + 1) > T
@@ -98,9 +118,9 @@ def plan(threshold: int, n: int) -> Plan | None:
         if b < _MIN_KEY_BITS:
             continue
         p = Plan(threshold, m, b, radius)
-        if best is None or p.cost_ns(n) < best.cost_ns(n):
+        if best is None or p.cost_ns(n, costs) < best.cost_ns(n, costs):
             best = p
-    if best is None or best.cost_ns(n) * _MIN_GAIN > _NS_SCAN_ROW * n:
+    if best is None or best.cost_ns(n, costs) * _MIN_GAIN > costs.scan_row_ns * n:
         return None
     return best
 

@@ -11,7 +11,10 @@ without approximation. Speed comes from five things that cannot change the answe
 
 1. a multi-index (:mod:`dmarl.features.mih`, compiled with numba): from 8192 stored
    descriptors on, where the threshold allows (40 bits: 14 tables of 18-bit substrings,
-   probed within 2 bits), a descriptor within the threshold must share a substring within
+   probed within 2 bits) and where it is predicted to beat the scan with this machine's
+   costs (:func:`machine_costs`, measured once a process: an AMD EPYC's AVX-512 popcount
+   scans 100k rows faster than the index probes them, a Xeon's does not), a descriptor
+   within the threshold must share a substring within
    the probe radius (the pigeonhole bound), so only the few rows in the probed buckets are
    compared, in full. Rows stored since the index was built (at most 1/8 of it) are scanned,
    and so is a query whose buckets hold more than a quarter of the database; the index is
@@ -478,8 +481,10 @@ class DescriptorDatabase:
         index = self._indexes.get(slot)
         if index is not None and n - index.size <= max(_INDEX_TAIL_MIN, index.size // _INDEX_TAIL_SHARE):
             return index
-        p = mih.plan(self._threshold, n)
-        if p is None or not mih.available():
+        if not mih.available():
+            return None
+        p = mih.plan(self._threshold, n, machine_costs(self.backend, self._threshold))
+        if p is None:
             return None
         index = self._indexes[slot] = mih.MultiIndex(buf[:n], p)
         return index
@@ -579,6 +584,65 @@ class DescriptorDatabase:
             seen[found] = True
             if hits is not None:
                 hits[i] += found.size
+
+
+_COSTS: dict[tuple[str, int], mih.Costs] = {}
+_COSTS_LOCK = threading.Lock()
+_CALIBRATION_ROWS = 65536
+_CALIBRATION_QUERIES = 64
+
+
+def machine_costs(backend: str, threshold: int) -> mih.Costs:
+    """This machine's costs of a scan and of the multi-index, measured once a process (on
+    first need: a database reaching ``_INDEX_MIN_ROWS``) on random descriptors, which find no
+    witness (the worst case the plans are priced for): the scan's ns per stored row and query
+    with ``backend``'s kernel, and the multi-index's probe and candidate costs scaled by how
+    its queries ran against the Xeon's prices (:data:`dmarl.features.mih.XEON`). Best of 5
+    runs each, on 65,536 rows and 64 queries: 60-80 ms on the AMD EPYC, about 150 ms on the
+    Xeon (estimated from its scan price). Only speed depends on it: every plan and the scan
+    give the same answers."""
+    key = (backend, threshold)
+    with _COSTS_LOCK:
+        if key not in _COSTS:
+            _COSTS[key] = _measure_costs(backend, threshold)
+        return _COSTS[key]
+
+
+def _measure_costs(backend: str, threshold: int) -> mih.Costs:
+    import time
+
+    rng = np.random.default_rng(0)
+    rows = rng.integers(0, 256, (_CALIBRATION_ROWS, DESCRIPTOR_BYTES), dtype=np.uint8)
+    q = rng.integers(0, 256, (_CALIBRATION_QUERIES, DESCRIPTOR_BYTES), dtype=np.uint8)
+    if backend == "faiss" and _faiss_ok():
+        step = _FAISS_BLOCK
+        scratch = np.empty(q.shape[0] * step, dtype=np.int32)
+
+        def scan() -> None:
+            for lo in range(0, rows.shape[0], step):
+                _faiss_min_distances(q, rows[lo : lo + step], scratch)
+    else:
+
+        def scan() -> None:
+            for lo in range(0, rows.shape[0], _NUMPY_BLOCK):
+                _numpy_min_distances(q, rows[lo : lo + _NUMPY_BLOCK])
+
+    def best_of_5(run: Callable[[], object]) -> float:
+        run()  # first-call costs (page faults, thread start) are not the kernel's
+        spent = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            run()
+            spent.append(time.perf_counter() - t0)
+        return min(spent) * 1e9
+
+    scan_row_ns = best_of_5(scan) / (q.shape[0] * rows.shape[0])
+    p = mih.plan(threshold, _INDEX_MAX_ROWS)  # the shape of plan a database would use
+    if p is None:
+        return mih.Costs(scan_row_ns=scan_row_ns)
+    index = mih.MultiIndex(rows, p)
+    scale = best_of_5(lambda: index.seen(q)) / (q.shape[0] * p.cost_ns(rows.shape[0]))
+    return mih.Costs(mih.XEON.probe_ns * scale, mih.XEON.candidate_ns * scale, scan_row_ns)
 
 
 def _grow(buf: U8, n: int, rows: U8, need: int = 0) -> U8:
