@@ -8,6 +8,7 @@ SIGTERM: 143).
 
 from __future__ import annotations
 
+import atexit
 import gc
 import sys
 
@@ -57,14 +58,14 @@ def main() -> None:
     ``Terminated`` (a KeyboardInterrupt) so every command cleans up as on Ctrl-C; a command
     that stops on one says so itself (``dmarl fly``), others get one line here.
     """
-    try:
-        _main()
-    finally:
-        # the command is over (its files written and closed); what is left is the heap, which
-        # the OS frees: spare the interpreter's final garbage collection over numba's and
-        # COLMAP's objects (0.3 s of `dmarl reconstruct`'s 4 s, measured). atexit handlers
-        # and weakref finalizers still run; only objects in reference cycles are not visited.
-        gc.freeze()
+    # Registered first, so run last at the interpreter's exit (after rerun's and the process
+    # pools' own atexit hooks), and only then: a caller of main() inside a longer-lived
+    # process (the tests) keeps its collector. By then every file is written and closed; what
+    # is left is the heap, which the OS frees: this spares the final garbage collection over
+    # numba's and COLMAP's objects (0.3-0.45 s of `dmarl reconstruct`, measured). Only
+    # objects in reference cycles are not visited any more.
+    atexit.register(gc.freeze)
+    _main()
 
 
 def _main() -> None:

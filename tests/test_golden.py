@@ -290,6 +290,13 @@ def test_a_golden_flown_again_compares_the_network_and_poses_to_the_last_bits_on
         "pose": {"rotation": [[1.0, 0.0]], "translation": [2.0]},
     }
     tol = golden.FLOWN_AGAIN_TOLERANCE
+    from dmarl.replay.verify import LOGP_TOLERANCE, NETWORK_TOLERANCE, POSE_TOLERANCE
+
+    # the tolerated fields are the ones the event dicts really have, at verify's tolerances
+    events = golden.load_dump(golden_path("tiny_untrained_s3").with_suffix(".json"))["events"]
+    keys = {k for e in events if e["type"] in ("Step", "Capture") for k in e}
+    assert set(tol) <= keys
+    assert tol == {"action_probs": NETWORK_TOLERANCE, "logp": LOGP_TOLERANCE, "pose": POSE_TOLERANCE}
 
     def with_(e: dict[str, object], **kw: object) -> dict[str, object]:
         return {**e, **kw}

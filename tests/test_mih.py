@@ -85,16 +85,17 @@ def test_plans_follow_the_machines_costs() -> None:
     amd = mih.Costs(probe_ns=12.0, candidate_ns=6.0, scan_row_ns=0.3)  # measured on an AMD EPYC (AVX-512)
     assert mih.plan(40, 100_000, amd) is None  # its popcount scan beats the index at 100k rows
     assert mih.plan(40, 100_000, mih.Costs(probe_ns=500.0)) is None
-    fast_scan_big_db = mih.plan(40, 1_000_000, amd)
-    assert fast_scan_big_db is not None and fast_scan_big_db.substrings * (fast_scan_big_db.radius + 1) > 40
+    assert mih.plan(40, 1_000_000, amd) is not None  # a million rows are hashed even there
     assert mih.plan(40, 20_000, mih.Costs(scan_row_ns=40.0)) is not None
 
 
 def test_the_measured_costs_are_positive_and_measured_once() -> None:
     costs = novelty.machine_costs("numpy", 40)
     assert costs is novelty.machine_costs("numpy", 40)  # cached for the process
+    assert costs.scan_row_ns == novelty.scan_row_ns("numpy")
     for v in (costs.probe_ns, costs.candidate_ns, costs.scan_row_ns):
         assert 0 < v < 1e6
+    assert novelty.machine_costs("numpy", 200).probe_ns == mih.XEON.probe_ns  # no plan hashes T = 200
 
 
 def test_a_plan_that_is_not_exact_is_refused() -> None:
@@ -177,12 +178,17 @@ def test_empty_queries_and_an_empty_index() -> None:
 # ----------------------------------------------------------------------------- the database
 
 
+def _xeon_prices(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(novelty, "scan_row_ns", lambda backend: mih.XEON.scan_row_ns)
+    monkeypatch.setattr(novelty, "machine_costs", lambda backend, threshold: mih.XEON)
+
+
 def test_database_with_the_index_equals_brute_force_while_it_grows(monkeypatch: pytest.MonkeyPatch) -> None:
     """Pictures added one by one across index rebuilds (the rows since the last build are
     scanned), checked at every step with and without the index, against brute force."""
     # priced as on the Xeon, where the index pays from 8192 rows (a machine whose scan is
     # fast would scan everything here and leave the index untested)
-    monkeypatch.setattr(novelty, "machine_costs", lambda backend, threshold: mih.XEON)
+    _xeon_prices(monkeypatch)
     rng = np.random.default_rng(10)
     threshold = 40
     with_index = DescriptorDatabase(threshold)
@@ -210,6 +216,7 @@ def test_database_with_the_index_equals_brute_force_while_it_grows(monkeypatch: 
 def test_without_numba_the_database_scans_and_gives_the_same_answers(monkeypatch: pytest.MonkeyPatch) -> None:
     import sys
 
+    _xeon_prices(monkeypatch)  # where the index would be used, were numba there
     monkeypatch.setitem(sys.modules, "numba", None)  # import numba now raises ImportError
     monkeypatch.setattr(mih, "_AVAILABLE", [])
     assert not mih.available()

@@ -202,3 +202,58 @@ def test_the_torch_pass_without_module_calls_is_the_module_bit_for_bit() -> None
     other = ck.load(path).network
     other.body.append(torch.nn.Tanh())
     assert _torch_layers(other) is None
+
+
+def _step(
+    names: list[str], i: int, obs: np.ndarray, legal: tuple[bool, ...], choice: object, cell: grid.Cell
+) -> ev.Step:
+    kw: dict[str, object] = {
+        "t_ns": 0,
+        "drone": "drone_0",
+        "episode": 0,
+        "step": i + 1,
+        "observation": tuple(float(x) for x in obs),
+        "action": choice.action,  # type: ignore[attr-defined]
+        "action_probs": choice.probs,  # type: ignore[attr-defined]
+        "logp": choice.logp,  # type: ignore[attr-defined]
+        "legal_mask": legal,
+        "cell_before": cell,
+        "cell_after": cell,
+        "reward_case": "x",
+    }
+    for k in names:
+        kw.setdefault(
+            k,
+            0.0 if k == "reward" else False if k in ("illegal", "picture", "terminated", "truncated") else 0,
+        )
+    return ev.Step(**{k: v for k, v in kw.items() if k in names})  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("name", ["policy_5x5.safetensors", "policy_patchy.safetensors"])
+def test_steps_flown_by_either_pass_verify_probabilities_and_log_probabilities(name: str) -> None:
+    """A float32 (torch) step's probabilities can lie within the tolerance of the float64 pass
+    while the log-probability of a small one does not: the oracle must then try the torch
+    pass instead of reporting a divergence (found on 5 of 6000 steps of these networks)."""
+    from dmarl.learning import checkpoint as ck
+    from dmarl.replay.verify import PolicyOracle
+
+    data = (Path(str(default_checkpoint_path(3, 3))).parent / name).read_bytes()
+    weights = read_weights(data, name)
+    rows, cols = weights.meta.grid
+    names = [f.name for f in dataclasses.fields(ev.Step)]
+    for flown_by in (NetworkPolicy(ck.from_bytes(data, name), "t"), NetworkPolicy(weights, "n")):
+        oracle = PolicyOracle(
+            NetworkPolicy(weights, "n"),
+            network=True,
+            alternatives=[lambda: NetworkPolicy(ck.from_bytes(data, name), "t")],
+        )
+        oracle.reset({})
+        rng = np.random.default_rng(2)
+        for i in range(3000):
+            cell = (int(rng.integers(rows)), int(rng.integers(cols)))
+            obs = grid.encode_observation(cell, rng.integers(0, 5, (rows, cols)).astype(np.int64), 3)
+            legal = grid.legal_mask(cell, rows, cols)
+            step = _step(names, i, obs, legal, flown_by.act("drone_0", obs, legal, rng), cell)
+            assert oracle.check(step) == [], (flown_by.engine, i)
+        altered = dataclasses.replace(step, logp=step.logp + 1e-4)
+        assert [d.field for d in oracle.check(altered)] == ["logp"]

@@ -12,8 +12,9 @@ without approximation. Speed comes from five things that cannot change the answe
 1. a multi-index (:mod:`dmarl.features.mih`, compiled with numba): from 8192 stored
    descriptors on, where the threshold allows (40 bits: 14 tables of 18-bit substrings,
    probed within 2 bits) and where it is predicted to beat the scan with this machine's
-   costs (:func:`machine_costs`, measured once a process: an AMD EPYC's AVX-512 popcount
-   scans 100k rows faster than the index probes them, a Xeon's does not), a descriptor
+   costs (:func:`scan_row_ns`, :func:`machine_costs`, measured once a process: an AMD
+   EPYC's AVX-512 popcount scans 100k rows faster than the index probes them, a Xeon's
+   does not), a descriptor
    within the threshold must share a substring within
    the probe radius (the pigeonhole bound), so only the few rows in the probed buckets are
    compared, in full. Rows stored since the index was built (at most 1/8 of it) are scanned,
@@ -483,6 +484,10 @@ class DescriptorDatabase:
             return index
         if not mih.available():
             return None
+        scan = scan_row_ns(self.backend)
+        hopeful = mih.Costs(mih.XEON.probe_ns * _HOPEFUL, mih.XEON.candidate_ns * _HOPEFUL, scan)
+        if mih.plan(self._threshold, n, hopeful) is None:  # no index could beat this scan
+            return None
         p = mih.plan(self._threshold, n, machine_costs(self.backend, self._threshold))
         if p is None:
             return None
@@ -587,33 +592,62 @@ class DescriptorDatabase:
 
 
 _COSTS: dict[tuple[str, int], mih.Costs] = {}
-_COSTS_LOCK = threading.Lock()
+_SCAN_NS: dict[str, float] = {}
+_COSTS_LOCK = threading.RLock()
 _CALIBRATION_ROWS = 65536
 _CALIBRATION_QUERIES = 64
+_HOPEFUL = 0.1
+"""The index's own price is measured only where even probes and candidates this much
+cheaper than the Xeon's could beat the machine's scan (measuring loads numba's kernels:
+about 0.4 s the first time in a process; prices measured so far: 0.25-1.5x the Xeon's)."""
+
+
+def scan_row_ns(backend: str) -> float:
+    """This machine's price of a scan: ns per stored row and query with ``backend``'s kernel,
+    on random descriptors (no witness, no early exit), best of 5; measured once a process
+    (10-40 ms on the AMD EPYC)."""
+    with _COSTS_LOCK:
+        if backend not in _SCAN_NS:
+            _SCAN_NS[backend] = _measure_scan(backend)
+        return _SCAN_NS[backend]
 
 
 def machine_costs(backend: str, threshold: int) -> mih.Costs:
-    """This machine's costs of a scan and of the multi-index, measured once a process (on
-    first need: a database reaching ``_INDEX_MIN_ROWS``) on random descriptors, which find no
-    witness (the worst case the plans are priced for): the scan's ns per stored row and query
-    with ``backend``'s kernel, and the multi-index's probe and candidate costs scaled by how
-    its queries ran against the Xeon's prices (:data:`dmarl.features.mih.XEON`). Best of 5
-    runs each, on 65,536 rows and 64 queries: 60-80 ms on the AMD EPYC, about 150 ms on the
-    Xeon (estimated from its scan price). Only speed depends on it: every plan and the scan
-    give the same answers."""
+    """This machine's costs of a scan and of the multi-index, measured once a process on
+    random descriptors, which find no witness (the worst case the plans are priced for): the
+    scan's (:func:`scan_row_ns`), and the multi-index's probe and candidate costs scaled by how
+    its queries ran against the Xeon's prices (:data:`dmarl.features.mih.XEON`), best of 5
+    on 65,536 rows and 64 queries (60-80 ms on the AMD EPYC once numba has loaded). Without
+    numba, or at a threshold no plan hashes, the index keeps the Xeon's prices. Only speed
+    depends on it: every plan and the scan give the same answers."""
     key = (backend, threshold)
     with _COSTS_LOCK:
         if key not in _COSTS:
-            _COSTS[key] = _measure_costs(backend, threshold)
+            _COSTS[key] = _measure_index(threshold, scan_row_ns(backend))
         return _COSTS[key]
 
 
-def _measure_costs(backend: str, threshold: int) -> mih.Costs:
+def _best_of_5_ns(run: Callable[[], object]) -> float:
     import time
 
+    run()  # first-call costs (page faults, thread start) are not the kernel's
+    spent = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        run()
+        spent.append(time.perf_counter() - t0)
+    return min(spent) * 1e9
+
+
+def _calibration_rows() -> tuple[U8, U8]:
     rng = np.random.default_rng(0)
     rows = rng.integers(0, 256, (_CALIBRATION_ROWS, DESCRIPTOR_BYTES), dtype=np.uint8)
     q = rng.integers(0, 256, (_CALIBRATION_QUERIES, DESCRIPTOR_BYTES), dtype=np.uint8)
+    return rows, q
+
+
+def _measure_scan(backend: str) -> float:
+    rows, q = _calibration_rows()
     if backend == "faiss" and _faiss_ok():
         step = _FAISS_BLOCK
         scratch = np.empty(q.shape[0] * step, dtype=np.int32)
@@ -627,22 +661,17 @@ def _measure_costs(backend: str, threshold: int) -> mih.Costs:
             for lo in range(0, rows.shape[0], _NUMPY_BLOCK):
                 _numpy_min_distances(q, rows[lo : lo + _NUMPY_BLOCK])
 
-    def best_of_5(run: Callable[[], object]) -> float:
-        run()  # first-call costs (page faults, thread start) are not the kernel's
-        spent = []
-        for _ in range(5):
-            t0 = time.perf_counter()
-            run()
-            spent.append(time.perf_counter() - t0)
-        return min(spent) * 1e9
+    return float(_best_of_5_ns(scan) / (q.shape[0] * rows.shape[0]))
 
-    scan_row_ns = best_of_5(scan) / (q.shape[0] * rows.shape[0])
+
+def _measure_index(threshold: int, scan_ns: float) -> mih.Costs:
     p = mih.plan(threshold, _INDEX_MAX_ROWS)  # the shape of plan a database would use
-    if p is None:
-        return mih.Costs(scan_row_ns=scan_row_ns)
+    if p is None or not mih.available():
+        return mih.Costs(scan_row_ns=scan_ns)
+    rows, q = _calibration_rows()
     index = mih.MultiIndex(rows, p)
-    scale = best_of_5(lambda: index.seen(q)) / (q.shape[0] * p.cost_ns(rows.shape[0]))
-    return mih.Costs(mih.XEON.probe_ns * scale, mih.XEON.candidate_ns * scale, scan_row_ns)
+    scale = float(_best_of_5_ns(lambda: index.seen(q)) / (q.shape[0] * p.cost_ns(rows.shape[0])))
+    return mih.Costs(mih.XEON.probe_ns * scale, mih.XEON.candidate_ns * scale, scan_ns)
 
 
 def _grow(buf: U8, n: int, rows: U8, need: int = 0) -> U8:

@@ -11,7 +11,7 @@ probabilities and the poses to their last bits, :data:`FLOWN_AGAIN_TOLERANCE`).
 ``tools/regen_golden.py`` regenerates the files; the tests read them with today's reader,
 fly them again and verify them.
 
-Imports: stdlib, dmarl (the mission controller, the recorder).
+Imports: stdlib, dmarl (the mission controller, the recorder, verify's tolerances).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from typing import Any
 
 from dmarl.config import MissionConfig, preset
 from dmarl.log import events as ev
+from dmarl.replay.verify import LOGP_TOLERANCE, NETWORK_TOLERANCE, POSE_TOLERANCE
 
 DUMP_FORMAT = "dmarl-golden-dump/1"
 VOLATILE_METADATA = ("created_utc",)
@@ -140,7 +141,11 @@ def without_versions(events: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return [{k: ("*" if k in VERSION_FIELDS else v) for k, v in e.items()} for e in events]
 
 
-FLOWN_AGAIN_TOLERANCE: dict[str, float] = {"action_probs": 2e-6, "logp": 2e-6, "pose": 1e-9}
+FLOWN_AGAIN_TOLERANCE: dict[str, float] = {
+    "action_probs": NETWORK_TOLERANCE,
+    "logp": LOGP_TOLERANCE,
+    "pose": POSE_TOLERANCE,
+}
 """For a golden flown again, possibly on another CPU: the fields whose numbers may differ in
 the last bits there, and by how much (the same as ``dmarl replay --verify``'s
 ``NETWORK_TOLERANCE`` and ``POSE_TOLERANCE``: float32 network kernels, BLAS and vectorised
@@ -152,7 +157,7 @@ def _close(a: Any, b: Any, tol: float) -> bool:
     if isinstance(a, bool) or isinstance(b, bool):
         return bool(a == b)
     if isinstance(a, (int, float)) and isinstance(b, (int, float)):
-        return abs(a - b) <= tol
+        return a == b or abs(a - b) <= tol
     if isinstance(a, list) and isinstance(b, list):
         return len(a) == len(b) and all(_close(x, y, tol) for x, y in zip(a, b, strict=True))
     if isinstance(a, dict) and isinstance(b, dict):

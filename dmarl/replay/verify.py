@@ -44,13 +44,18 @@ if TYPE_CHECKING:
 POLICY_ATTACHMENT = "policy.safetensors"
 """Name of the attachment that holds the policy checkpoint."""
 NETWORK_TOLERANCE = 2e-6
-"""Largest difference allowed between a logged and a recomputed network probability (or
-log-probability). On the machine that flew the mission the two are bit-identical; another
-CPU's vectorised float32 kernels round differently (measured: 8e-9 between the Intel and
-the AMD AVX-512 machines of this project on the goldens; a float32 pass is up to 6.4e-7 from
-the float64 one over 2,000 random observations of each shipped network, so two float32
-passes may differ by twice that), which this absorbs. A swapped pair of probabilities or
-another checkpoint differs by orders of magnitude more."""
+"""Largest difference allowed between a logged and a recomputed network probability. On the
+machine that flew the mission the two are bit-identical; another CPU's vectorised float32
+kernels round differently (measured: 8e-9 between the Intel and the AMD AVX-512 machines of
+this project on the goldens; a float32 pass is up to 8e-7 from the float64 one in a
+probability over random observations of each shipped network, so two float32 passes may
+differ by twice that), which this absorbs. Another checkpoint differs by orders of
+magnitude more."""
+LOGP_TOLERANCE = 2e-5
+"""The same for the logged action's log-probability: float32's error in a small
+probability is relative, up to 7.3e-6 in its log from the float64 pass on the shipped
+networks (measured), so two float32 passes may differ by twice that. A step counts as
+reproduced only when one pass matches both its probabilities and its log-probability."""
 POSE_TOLERANCE = 1e-9
 """Largest difference allowed between a logged and a recomputed pose's entries (metres for
 the position; the rotation matrix's entries): a nanometre, far below any physical meaning and
@@ -81,6 +86,7 @@ class PolicyOracle:
         self.policy = policy
         self.network = network
         self.tolerance = NETWORK_TOLERANCE if network else 0.0
+        self.logp_tolerance = LOGP_TOLERANCE if network else 0.0
         self._scratch = np.random.default_rng(0)  # only feeds act()'s sampling; its action is unused
         self._alternatives = list(alternatives)
         """Other implementations of the same policy, built on first need (a network's
@@ -142,17 +148,25 @@ class PolicyOracle:
         for p in self._candidates:
             p.reset(starts)
 
-    def _reproduces(self, s: ev.Step, probs: tuple[float, ...]) -> bool:
+    def _same_probs(self, s: ev.Step, probs: tuple[float, ...]) -> bool:
         return len(s.action_probs) == len(probs) and all(
             abs(a - b) <= self.tolerance for a, b in zip(s.action_probs, probs, strict=False)
         )
 
+    def _same_logp(self, s: ev.Step, probs: tuple[float, ...]) -> bool:
+        logp = _logp(s, probs)
+        return logp is None or abs(s.logp - logp) <= self.logp_tolerance
+
     def check(self, s: ev.Step) -> list[Divergence]:
         """Divergences of one logged step. The implementation that reproduced the last step
-        is tried first; another (built when first needed) only when it does not reproduce it."""
+        is tried first; another (built when first needed) only when it does not reproduce
+        it: both the probabilities and the logged action's log-probability (the float64
+        pass can be within the tolerance of a float32 recording's probabilities while its
+        log-probability of a small one is not)."""
         obs = np.asarray(s.observation, dtype=np.float32)
         legal = tuple(s.legal_mask)
         first = None
+        probs_only = None  # the first implementation whose probabilities (not log-probability) agree
         choice = None
         for k in range(len(self._candidates) + len(self._alternatives)):
             if k == len(self._candidates):
@@ -164,23 +178,29 @@ class PolicyOracle:
             except (DmarlError, ValueError, RuntimeError) as e:  # a network giving no probabilities
                 return [_div(s, "action_probs", s.action_probs, f"no probabilities: {type(e).__name__}: {e}")]
             first = first if first is not None else got
-            if self._reproduces(s, got.probs):
-                choice = got
-                self._candidates.insert(0, self._candidates.pop(k))
-                break
+            if self._same_probs(s, got.probs):
+                if self._same_logp(s, got.probs):
+                    choice = got
+                    self._candidates.insert(0, self._candidates.pop(k))
+                    break
+                probs_only = probs_only if probs_only is not None else got
         out: list[Divergence] = []
         if choice is None:
+            if probs_only is not None:
+                return [_div(s, "logp", s.logp, _logp(s, probs_only.probs))]
             assert first is not None
             out.append(_div(s, "action_probs", s.action_probs, first.probs))
             return out
-        probs = choice.probs
-        if 0 <= s.action < len(probs):
-            logp = math.log(max(probs[s.action], 1e-300))
-            if abs(s.logp - logp) > self.tolerance:
-                out.append(_div(s, "logp", s.logp, logp))
-        if max(probs) == 1.0 and s.action != choice.action:
+        if max(choice.probs) == 1.0 and s.action != choice.action:
             out.append(_div(s, "action", s.action, choice.action))
         return out
+
+
+def _logp(s: ev.Step, probs: tuple[float, ...]) -> float | None:
+    """The log-probability of the logged action under ``probs`` (None for an action out of range)."""
+    if 0 <= s.action < len(probs):
+        return math.log(max(probs[s.action], 1e-300))
+    return None
 
 
 @dataclass
