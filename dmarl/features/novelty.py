@@ -605,7 +605,7 @@ about 0.4 s the first time in a process; prices measured so far: 0.25-1.5x the X
 def scan_row_ns(backend: str) -> float:
     """This machine's price of a scan: ns per stored row and query with ``backend``'s kernel,
     on random descriptors (no witness, no early exit), best of 5; measured once a process
-    (10-40 ms on the AMD EPYC)."""
+    (15-60 ms on the AMD EPYC, faiss's first call included)."""
     with _COSTS_LOCK:
         if backend not in _SCAN_NS:
             _SCAN_NS[backend] = _measure_scan(backend)
@@ -617,7 +617,7 @@ def machine_costs(backend: str, threshold: int) -> mih.Costs:
     random descriptors, which find no witness (the worst case the plans are priced for): the
     scan's (:func:`scan_row_ns`), and the multi-index's probe and candidate costs scaled by how
     its queries ran against the Xeon's prices (:data:`dmarl.features.mih.XEON`), best of 5
-    on 65,536 rows and 64 queries (60-80 ms on the AMD EPYC once numba has loaded). Without
+    on 65,536 rows and 64 queries (70-190 ms on the AMD EPYC once numba has loaded). Without
     numba, or at a threshold no plan hashes, the index keeps the Xeon's prices. Only speed
     depends on it: every plan and the scan give the same answers."""
     key = (backend, threshold)
