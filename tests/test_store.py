@@ -303,3 +303,25 @@ def test_training_and_evaluation_of_a_stored_scene_render_and_extract_nothing(
     monkeypatch.setattr(cv, "extract_orb", _forbidden)
     assert both() == first
     rollouts._ENVS.clear()
+
+
+def test_library_versions_in_the_fingerprint_are_the_ones_importlib_reads(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The fingerprint reads versions from dist-info folders itself (importing
+    importlib.metadata would cost every command 15 ms): the same answers, first folder on
+    sys.path first, and importlib's where no dist-info folder says."""
+    from importlib import metadata
+
+    from dmarl.world import store
+
+    for names in (*store._DISTRIBUTIONS, ("faiss-cpu",), ("typing_extensions",)):
+        assert store._dist_info_version(names[0]) is not None, names
+        assert store._version(names) == metadata.version(names[0])
+    assert store._version(("no-such-distribution-here",)) == "absent"
+    # a shadowing folder earlier on sys.path wins, as it does for importlib.metadata
+    shadow = tmp_path / "Scikit_Image-0.1.dist-info"
+    shadow.mkdir()
+    (shadow / "METADATA").write_text("Metadata-Version: 2.1\nName: scikit-image\nVersion: 0.1rc2\n\nbody\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert store._version(("scikit-image",)) == metadata.version("scikit-image") == "0.1rc2"

@@ -545,3 +545,21 @@ def test_surface_kinds_do_not_change_the_photo_faces_of_a_scene() -> None:
         else:
             assert b.faces[key].origin == "plain painted wall"
     assert np.array_equal(a.ground.image, b.ground.image)
+
+
+def test_sorted_unique_is_numpys_unique_bit_for_bit() -> None:
+    """The scene and the renderer use it instead of np.unique (whose first call imports
+    numpy.ma): the same values, the same dtype, -0.0 and 0.0 kept as np.unique keeps them."""
+    from dmarl.world.scene import sorted_unique
+
+    rng = np.random.default_rng(3)
+    pool = np.array([-0.0, 0.0, 1.5, 2.25, -3.0, 1e-9, 7.0, np.inf, -np.inf])
+    for _ in range(500):
+        n = int(rng.integers(0, 40))
+        for x in (rng.choice(pool, n), rng.integers(-5, 5, n).astype(np.int32), rng.normal(size=n)):
+            want, got = np.unique(x), sorted_unique(x)
+            assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
+    grid = rng.choice(pool, (4, 5))
+    before = grid.copy()
+    assert sorted_unique(grid).tobytes() == np.unique(grid).tobytes()
+    assert grid.tobytes() == before.tobytes()  # the input is not sorted in place

@@ -35,7 +35,7 @@ import numpy.typing as npt
 from dmarl.config import CameraConfig
 from dmarl.core.geometry import Pose
 from dmarl.errors import ConfigError
-from dmarl.world.scene import Scene, surface_axes
+from dmarl.world.scene import Scene, sorted_unique, surface_axes
 from dmarl.world.textures import BOX_FACES, FLAT_GREY
 
 F64 = npt.NDArray[np.float64]
@@ -273,7 +273,7 @@ class Renderer:
     ) -> npt.NDArray[np.float32]:
         """Bilinear texture colour (shaded) of each hit, surface by surface."""
         out = np.empty((len(sid), 3), dtype=np.float32)
-        for s_id in np.unique(sid):
+        for s_id in sorted_unique(sid):
             surf = self._surfaces[int(s_id)]
             m = np.nonzero(sid == s_id)[0]
             tm = t[m]

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -267,12 +268,24 @@ def _box_gap2_boxes(a_lo: F64, a_hi: F64, lo: F64, hi: F64) -> F64:
     return out
 
 
+def sorted_unique(values: npt.ArrayLike) -> npt.NDArray[Any]:
+    """``np.unique(values)`` (sorted, each value once), computed the way numpy does (an
+    in-place sort, then a neighbour comparison) but without its first-call import of
+    ``numpy.ma`` (10 ms of every command's start-up in numpy 2.4)."""
+    out = np.array(values).ravel()
+    out.sort()
+    keep = np.empty(out.shape, dtype=bool)
+    keep[:1] = True
+    np.not_equal(out[1:], out[:-1], out=keep[1:])
+    return out[keep]
+
+
 def _exposed_rects(
     lo: F64, hi: F64, ground_half: float
 ) -> tuple[F64, F64, npt.NDArray[np.int64], npt.NDArray[np.str_]]:
     """Split every box face (and the ground) along all box boundaries and keep the pieces
     whose outward side is free; inside one piece coverage is constant."""
-    cuts = [np.unique(np.concatenate([lo[:, a], hi[:, a]])) for a in range(3)]
+    cuts = [sorted_unique(np.concatenate([lo[:, a], hi[:, a]])) for a in range(3)]
     rlo: list[F64] = []
     rhi: list[F64] = []
     raxis: list[int] = []
@@ -281,8 +294,10 @@ def _exposed_rects(
 
     def add(k: int, coord: float, flo: F64, fhi: F64, normal_sign: float, label: str) -> None:
         a, b = [x for x in range(3) if x != k]
-        ca = np.unique(np.concatenate([[flo[a], fhi[a]], cuts[a][(cuts[a] > flo[a]) & (cuts[a] < fhi[a])]]))
-        cb = np.unique(np.concatenate([[flo[b], fhi[b]], cuts[b][(cuts[b] > flo[b]) & (cuts[b] < fhi[b])]]))
+        inner_a = cuts[a][(cuts[a] > flo[a]) & (cuts[a] < fhi[a])]
+        ca = sorted_unique(np.concatenate([[flo[a], fhi[a]], inner_a]))
+        inner_b = cuts[b][(cuts[b] > flo[b]) & (cuts[b] < fhi[b])]
+        cb = sorted_unique(np.concatenate([[flo[b], fhi[b]], inner_b]))
         for a0, a1 in itertools.pairwise(ca):
             for b0, b1 in itertools.pairwise(cb):
                 probe = np.zeros(3)

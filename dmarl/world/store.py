@@ -28,7 +28,8 @@ concurrent processes only ever see whole entries (two processes computing one en
 the same bytes; the last rename wins). An unusable folder raises
 :class:`~dmarl.errors.CacheError` naming the fix.
 
-Imports: numpy, stdlib (hashlib, json, os, zlib, importlib.metadata), dmarl.errors.
+Imports: numpy, stdlib (hashlib, json, os, zlib; importlib.metadata only where a version is not
+in a dist-info folder), dmarl.errors.
 """
 
 from __future__ import annotations
@@ -37,12 +38,13 @@ import contextlib
 import hashlib
 import json
 import os
+import re
+import sys
 import tempfile
 import time
 import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -114,12 +116,50 @@ def code_fingerprint() -> str:
 
 
 def _version(names: tuple[str, ...]) -> str:
+    """The installed version of the first of ``names`` that is installed, as
+    ``importlib.metadata.version`` gives it; "absent" if none is."""
     for name in names:
-        try:
-            return metadata.version(name)
-        except metadata.PackageNotFoundError:
-            continue
+        version = _dist_info_version(name)
+        if version is None:  # not a plain dist-info folder (an egg, a zip): ask importlib
+            from importlib import metadata
+
+            try:
+                version = metadata.version(name)
+            except metadata.PackageNotFoundError:
+                continue
+        return version
     return "absent"
+
+
+def _dist_info_version(name: str) -> str | None:
+    """``Version`` of the first ``<name>-<version>.dist-info`` folder on ``sys.path`` (the one
+    ``importlib.metadata`` reads), or None. Importing importlib.metadata costs 15 ms of every
+    command that opens the view store; this looks up only what it would."""
+    want = _normalized(name)
+    for entry in sys.path:
+        try:
+            with os.scandir(entry or ".") as it:
+                names = [d.name for d in it if d.name.endswith(".dist-info")]
+        except OSError:
+            continue
+        for folder in sorted(names):
+            if _normalized(folder[: -len(".dist-info")].split("-")[0]) != want:
+                continue
+            try:
+                with open(os.path.join(entry or ".", folder, "METADATA"), encoding="utf-8") as f:
+                    for line in f:
+                        if line.startswith("Version:"):
+                            return line.split(":", 1)[1].strip()
+                        if not line.strip():  # end of the headers
+                            break
+            except OSError:
+                pass
+            return None  # found but unreadable here: importlib decides
+    return None
+
+
+def _normalized(name: str) -> str:
+    return re.sub(r"[-_.]+", "_", name).lower()
 
 
 def default_root() -> Path:
