@@ -9,6 +9,7 @@ SIGTERM: 143).
 from __future__ import annotations
 
 import atexit
+import copy
 import gc
 import sys
 
@@ -49,6 +50,44 @@ for _module in (fly, serve, pretrain, train, evaluate, replay, recon, cache, emu
     _module.register(app)
 
 
+def app_for(args: list[str]) -> typer.Typer:
+    """The app that runs ``args``: when they start with the name of one command (or command
+    group), a copy of the app holding only that one, else the whole app.
+
+    Typer builds the click tree of every command it holds on each call (signatures,
+    annotations, help: 25-30 ms of every command's start, measured); the one command's tree
+    is all a run of it uses. Its help, usage errors and exit codes are the whole app's
+    (tests/test_cli.py compares them). ``dmarl --help``, ``--version`` and an unknown
+    name get the whole app.
+    """
+    if not args or args[0].startswith("-"):
+        return app
+    name = args[0]
+    commands = [c for c in app.registered_commands if _command_name(c) == name]
+    groups = [g for g in app.registered_groups if _group_name(g) == name]
+    if len(commands) + len(groups) != 1:
+        return app
+    one = copy.copy(app)
+    one.registered_commands = commands
+    one.registered_groups = groups
+    return one
+
+
+def _command_name(info: typer.models.CommandInfo) -> str | None:
+    from typer.main import get_command_name
+
+    if info.name:
+        return info.name
+    return get_command_name(info.callback.__name__) if info.callback is not None else None
+
+
+def _group_name(info: typer.models.TyperInfo) -> str | None:
+    for name in (info.name, info.typer_instance.info.name if info.typer_instance is not None else None):
+        if isinstance(name, str):  # not unset, nor typer's placeholder of a default
+            return name
+    return None
+
+
 def main() -> None:
     """Console entry point: DmarlError or OSError -> one line, exit 1; Ctrl-C -> exit 130;
     SIGTERM -> 143.
@@ -73,7 +112,7 @@ def _main() -> None:
 
     try:
         with sigterm_raises():
-            app()
+            app_for(sys.argv[1:])()
     except DmarlError as e:
         typer.echo(f"error: {e}", err=True)
         sys.exit(1)

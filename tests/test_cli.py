@@ -379,3 +379,70 @@ def test_a_bad_progress_interval_is_refused_before_anything_starts(tmp_path: Pat
         f"error: bad DMARL_PROGRESS_EVERY_S={value!r}: expected a positive number of seconds"
     ]
     assert not out.exists()
+
+
+def _every_command_name() -> list[str]:
+    from dmarl import cli
+
+    names = [cli._command_name(c) for c in cli.app.registered_commands]
+    names += [cli._group_name(g) for g in cli.app.registered_groups]
+    assert None not in names
+    return [n for n in names if n is not None]
+
+
+@pytest.mark.parametrize("tail", [["--help"], ["--no-such-option"], []])
+def test_a_command_run_alone_behaves_as_in_the_whole_app(tail: list[str]) -> None:
+    """``main`` hands typer only the command named (a faster start): its help, its usage
+    errors and their exit codes must be the whole app's."""
+    from typer.testing import CliRunner
+
+    from dmarl import cli
+
+    names = _every_command_name()
+    assert {"fly", "replay", "train-from-log", "cache"} <= set(names)
+    runner = CliRunner()
+    for name in names:
+        args = [name, *tail]
+        one = cli.app_for(args)
+        assert one is not cli.app
+        assert len(one.registered_commands) + len(one.registered_groups) == 1
+        if tail == [] and name not in ("cache",):
+            continue  # a command without its arguments would start work (or need a file)
+        whole = runner.invoke(cli.app, args, env={"COLUMNS": "100"})
+        alone = runner.invoke(one, args, env={"COLUMNS": "100"})
+        assert (alone.exit_code, alone.output) == (whole.exit_code, whole.output), name
+    for sub in (["cache", "info", "--help"], ["cache", "clear", "--help"], ["cache", "nope"]):
+        whole = runner.invoke(cli.app, sub, env={"COLUMNS": "100"})
+        alone = runner.invoke(cli.app_for(sub), sub, env={"COLUMNS": "100"})
+        assert (alone.exit_code, alone.output) == (whole.exit_code, whole.output), sub
+
+
+def test_the_whole_app_answers_what_names_no_one_command() -> None:
+    from dmarl import cli
+
+    for args in ([], ["--help"], ["--version"], ["no-such-command"], ["--version", "fly"]):
+        assert cli.app_for(args) is cli.app
+    assert "No such command" in dmarl("no-such-command", check=False).stderr
+    help_text = dmarl("replay", "--help").stdout
+    assert "Usage:" in help_text and "replay" in help_text and "--no-render" in help_text
+
+
+def test_verifying_a_recording_loads_only_what_reading_needs(tmp_path: Path) -> None:
+    """`dmarl replay --verify` starts in a fraction of a second: it does not load the
+    recorder (mcap's writer reads package metadata on import), importlib.metadata, numpy.ma
+    (np.unique's first call), faiss, torch or OpenCV for a simulated recording whose views
+    are in the view store."""
+    rec = tmp_path / "r.mcap"
+    dmarl("fly", "--preset", "tiny", "--out", str(rec))
+    code = (
+        "import sys; sys.argv = ['dmarl', 'replay', sys.argv[1], '--verify', '--json']\n"
+        "import dmarl.cli\n"
+        "try:\n    dmarl.cli._main()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+        "mods = ('mcap.writer', 'importlib.metadata', 'numpy.ma', 'faiss', 'torch', 'cv2',"
+        " 'dmarl.log.recover')\n"
+        "print('loaded:', [m for m in mods if m in sys.modules], file=sys.stderr)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code, str(rec)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert '"ok": true' in proc.stdout
+    assert "loaded: []" in proc.stderr, proc.stderr

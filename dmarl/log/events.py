@@ -35,6 +35,23 @@ from dmarl.log.fields import (
     fields_of,
 )
 
+METADATA_NAME = "dmarl"
+"""Name of the metadata record every dmarl recording starts with."""
+RECOVERY_METADATA_NAME = "dmarl.recovery"
+"""Metadata record ``recover`` adds (source, bytes lost, events dropped)."""
+METADATA_KEYS = (
+    "schema_version",
+    "dmarl_version",
+    "preset",
+    "seed",
+    "config_json",
+    "policy",
+    "policy_sha256",
+    "agents",
+    "created_utc",
+)
+"""Keys of the ``dmarl`` metadata record written by ``metadata_for``."""
+
 SCHEMA_VERSION = 2
 """Version of the event schema written by this dmarl; bump it on any change of the events
 (see docs/recording.md, "Schema versions"). 2: ``EpisodeEnd.reason``; the MissionEnd statuses

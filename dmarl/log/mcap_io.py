@@ -9,32 +9,64 @@ split the way mcap's own package is):
 - ``dmarl.log.recover``: a complete recording from a crashed, stopped or damaged one;
 - ``dmarl.log.summary``: what ``dmarl inspect`` shows.
 
-Only these modules of dmarl import ``mcap`` and ``mcap_protobuf``.
-Imports: dmarl.log.
+Only these modules of dmarl import ``mcap`` and ``mcap_protobuf``; this one imports each
+of them when one of its names is first used.
+Imports: dmarl.log (lazily).
 """
 
 from __future__ import annotations
 
-from dmarl.log.reader import (
-    CorruptRecording,
-    NotDmarlRecording,
-    NotMcapFile,
-    Recording,
-    RecordingNotFound,
-    TruncatedRecording,
-    UnsupportedSchemaVersion,
-    open_recording,
-)
-from dmarl.log.recover import NothingToRecover, RecoverReport, recover
-from dmarl.log.stream_reader import MAGIC
-from dmarl.log.summary import summarize
-from dmarl.log.writer import (
-    METADATA_KEYS,
-    METADATA_NAME,
-    RECOVERY_METADATA_NAME,
-    RecordingWriter,
-    metadata_for,
-)
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from dmarl.log.events import METADATA_KEYS, METADATA_NAME, RECOVERY_METADATA_NAME
+
+if TYPE_CHECKING:
+    from dmarl.log.reader import (
+        CorruptRecording,
+        NotDmarlRecording,
+        NotMcapFile,
+        Recording,
+        RecordingNotFound,
+        TruncatedRecording,
+        UnsupportedSchemaVersion,
+        open_recording,
+    )
+    from dmarl.log.recover import NothingToRecover, RecoverReport, recover
+    from dmarl.log.stream_reader import MAGIC
+    from dmarl.log.summary import summarize
+    from dmarl.log.writer import RecordingWriter, metadata_for
+
+_HOME = {
+    "CorruptRecording": "reader",
+    "NotDmarlRecording": "reader",
+    "NotMcapFile": "reader",
+    "Recording": "reader",
+    "RecordingNotFound": "reader",
+    "TruncatedRecording": "reader",
+    "UnsupportedSchemaVersion": "reader",
+    "open_recording": "reader",
+    "NothingToRecover": "recover",
+    "RecoverReport": "recover",
+    "recover": "recover",
+    "MAGIC": "stream_reader",
+    "summarize": "summary",
+    "RecordingWriter": "writer",
+    "metadata_for": "writer",
+}
+"""Name -> the module of dmarl.log it lives in, imported on first use: a command that only
+reads a recording does not load the writer (mcap's writer reads its package metadata on
+import: 20 ms of `dmarl replay --verify`), nor recover and summary."""
+
+
+def __getattr__(name: str) -> Any:
+    home = _HOME.get(name)
+    if home is None:
+        raise AttributeError(f"module 'dmarl.log.mcap_io' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"dmarl.log.{home}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "MAGIC",

@@ -15,7 +15,7 @@ its VisitGrid is there.
 A file that is not a dmarl recording at all raises a ``RecordingError`` subclass naming the
 file, what was found and what to do.
 
-Imports: dmarl.log.stream_reader, dmarl.log.schema, dmarl.log.events, dmarl.log.writer
+Imports: dmarl.log.stream_reader, dmarl.log.schema, dmarl.log.events
 (names of the metadata records), dmarl.errors.
 """
 
@@ -30,9 +30,8 @@ from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 
 from dmarl.errors import RecordingError
 from dmarl.log import schema as wire
-from dmarl.log.events import READABLE_SCHEMA_VERSIONS, Capture, Event, Step, VisitGrid
+from dmarl.log.events import METADATA_NAME, READABLE_SCHEMA_VERSIONS, Capture, Event, Step, VisitGrid
 from dmarl.log.stream_reader import MAGIC, FileStream, Verdict, read_magic
-from dmarl.log.writer import METADATA_NAME
 
 FIRST_DATA_CRC_VERSION = 2
 """Schema version from which every recording carries a data-section CRC."""

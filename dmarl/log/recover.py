@@ -31,9 +31,18 @@ from pathlib import Path
 
 from dmarl.errors import RecordingError
 from dmarl.log.closing import Tally
-from dmarl.log.events import SCHEMA_VERSION, Capture, EpisodeEnd, Event, MissionEnd, MissionStart, Step
+from dmarl.log.events import (
+    RECOVERY_METADATA_NAME,
+    SCHEMA_VERSION,
+    Capture,
+    EpisodeEnd,
+    Event,
+    MissionEnd,
+    MissionStart,
+    Step,
+)
 from dmarl.log.reader import EventStream, Recording, open_recording
-from dmarl.log.writer import RECOVERY_METADATA_NAME, RecordingWriter, fsync_folder, metadata_for, utc_now
+from dmarl.log.writer import RecordingWriter, fsync_folder, metadata_for, utc_now
 
 KILLED = "killed"
 """Status and episode reason of a mission whose writer stopped without closing the file."""

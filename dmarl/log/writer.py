@@ -35,27 +35,19 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from dmarl.errors import RecordingError
 from dmarl.log import schema as wire
-from dmarl.log.events import SCHEMA_VERSION, Capture, Event, MissionStart, Step, VisitGrid
+from dmarl.log.events import (  # the metadata names live with the events (the reader needs no writer)
+    METADATA_NAME,
+    SCHEMA_VERSION,
+    Capture,
+    Event,
+    MissionStart,
+    Step,
+    VisitGrid,
+)
 
 if not hasattr(Writer, "flush"):  # pragma: no cover - guards an old install
     raise ImportError("dmarl needs mcap >= 1.6 (Writer.flush finishes a chunk on demand)")
 
-METADATA_NAME = "dmarl"
-"""Name of the metadata record every dmarl recording starts with."""
-RECOVERY_METADATA_NAME = "dmarl.recovery"
-"""Metadata record ``recover`` adds (source, bytes lost, events dropped)."""
-METADATA_KEYS = (
-    "schema_version",
-    "dmarl_version",
-    "preset",
-    "seed",
-    "config_json",
-    "policy",
-    "policy_sha256",
-    "agents",
-    "created_utc",
-)
-"""Keys of the ``dmarl`` metadata record written by ``metadata_for``."""
 DEFAULT_CHUNK_LIMIT = 64 * 1024 * 1024
 _DRONE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
