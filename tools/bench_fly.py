@@ -14,7 +14,9 @@ each next to its baseline, and the novelty check against cv2.BFMatcher.
   --repeats; Python's bytecode cache on, as an installed dmarl runs), next to a run with the
   view store off (``DMARL_CACHE=off``: every picture rendered and described, as before the
   store). The same for `dmarl evaluate --episodes 50`
-  and `dmarl replay --verify` of the flown recording.
+  and `dmarl replay --verify` of the flown recording. ``verify_vs_cold_fly_no_store``:
+  medians of --repeats cold flights (store off) and verifications, run alternately so that
+  both see the same spells of the machine's load.
 The load average is printed with the figures (the machine is shared), and a fixed Python
 loop's time as a yardstick for comparing machines. ``warm_steps_per_s`` is the median of
 --repeats runs.
@@ -149,21 +151,25 @@ def commands(preset_name: str, repeats: int, tmp: Path) -> dict[str, float]:
     rec = tmp / "cold_0.mcap"
     command_s([*fly, "--out", str(tmp / "first.mcap")])  # fills the view store
     cold = [command_s([*fly, "--out", str(tmp / f"cold_{i}.mcap")]) for i in range(repeats)]
-    cold_off = command_s([*fly, "--out", str(tmp / "off.mcap")], off)
     ev = ["evaluate", "--preset", preset_name, "--episodes", "50", "--json", "--heatmap", str(tmp / "h.png")]
     command_s(ev)
     evaluate = [command_s(ev) for _ in range(repeats)]
     evaluate_off = command_s(ev, off)
-    verify = [command_s(["replay", str(rec), "--verify", "--json"]) for _ in range(repeats)]
+    # verify and the cold flight it is compared with alternate, so that both medians see the
+    # same spells of the shared machine's load (it moves 2x within minutes)
+    verify, cold_off = [], []
+    for i in range(repeats):
+        cold_off.append(command_s([*fly, "--out", str(tmp / f"off_{i}.mcap")], off))
+        verify.append(command_s(["replay", str(rec), "--verify", "--json"]))
     verify_off = command_s(["replay", str(rec), "--verify", "--json"], off)
     return {
         "cold_fly_s": round(statistics.median(cold), 3),
-        "cold_fly_s_no_store": round(cold_off, 3),
+        "cold_fly_s_no_store": round(statistics.median(cold_off), 3),
         "evaluate_50_s": round(statistics.median(evaluate), 3),
         "evaluate_50_s_no_store": round(evaluate_off, 3),
         "verify_s": round(statistics.median(verify), 3),
         "verify_s_no_store": round(verify_off, 3),
-        "verify_vs_cold_fly_no_store": round(cold_off / statistics.median(verify), 1),
+        "verify_vs_cold_fly_no_store": round(statistics.median(cold_off) / statistics.median(verify), 1),
     }
 
 
