@@ -309,19 +309,50 @@ def test_library_versions_in_the_fingerprint_are_the_ones_importlib_reads(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The fingerprint reads versions from dist-info folders itself (importing
-    importlib.metadata would cost every command 15 ms): the same answers, first folder on
-    sys.path first, and importlib's where no dist-info folder says."""
+    importlib.metadata would cost every command 15 ms): the same answers as importlib, first
+    place on sys.path first, each folder in listdir order, and importlib's own answer
+    wherever it would read something the fast path does not (a zip, an egg-info)."""
+    import zipfile
     from importlib import metadata
 
     from dmarl.world import store
 
+    def same(name: str) -> str:
+        want = metadata.version(name)
+        assert store._version((name,)) == want, name
+        return want
+
     for names in (*store._DISTRIBUTIONS, ("faiss-cpu",), ("typing_extensions",)):
-        assert store._dist_info_version(names[0]) is not None, names
-        assert store._version(names) == metadata.version(names[0])
+        assert isinstance(store._dist_info_version(names[0]), str), names
+        same(names[0])
     assert store._version(("no-such-distribution-here",)) == "absent"
-    # a shadowing folder earlier on sys.path wins, as it does for importlib.metadata
-    shadow = tmp_path / "Scikit_Image-0.1.dist-info"
-    shadow.mkdir()
-    (shadow / "METADATA").write_text("Metadata-Version: 2.1\nName: scikit-image\nVersion: 0.1rc2\n\nbody\n")
-    monkeypatch.syspath_prepend(str(tmp_path))
-    assert store._version(("scikit-image",)) == metadata.version("scikit-image") == "0.1rc2"
+    assert store._dist_info_version("no-such-distribution-here") is store._NOT_INSTALLED
+
+    def shadow(where: Path, folder: str, version: str, file: str = "METADATA") -> None:
+        (where / folder).mkdir(parents=True)
+        (where / folder / file).write_text(f"Metadata-Version: 2.1\nName: x\nversion: {version}\n\nbody\n")
+
+    # a dist-info folder earlier on sys.path wins (any case of the suffix and of the name)
+    first = tmp_path / "first"
+    shadow(first, "Scikit_Image-0.1.DIST-INFO", "0.1rc2")
+    monkeypatch.syspath_prepend(str(first))
+    assert same("scikit-image") == "0.1rc2"
+    # an egg-info earlier still: importlib reads it, so the fingerprint asks importlib
+    egg = tmp_path / "egg"
+    shadow(egg, "scikit_image-0.0.5-py3.11.egg-info", "0.0.5", "PKG-INFO")
+    monkeypatch.syspath_prepend(str(egg))
+    assert store._dist_info_version("scikit-image") is None
+    assert same("scikit-image") == "0.0.5"
+    # a zip on sys.path: importlib reads inside it
+    archive = tmp_path / "lib.zip"
+    with zipfile.ZipFile(archive, "w") as z:
+        z.writestr("scikit_image-0.0.1.dist-info/METADATA", "Name: scikit-image\nVersion: 0.0.1\n")
+    monkeypatch.syspath_prepend(str(archive))
+    assert store._dist_info_version("scikit-image") is None
+    assert same("scikit-image") == "0.0.1"
+    # two dist-info folders of one name in one place: the first in listdir order, as importlib
+    both = tmp_path / "both"
+    shadow(both, "faiss_cpu-1.9.dist-info", "1.9")
+    shadow(both, "faiss_cpu-1.10.dist-info", "1.10")
+    monkeypatch.syspath_prepend(str(both))
+    assert same("faiss-cpu") in ("1.9", "1.10")

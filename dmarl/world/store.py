@@ -119,42 +119,79 @@ def _version(names: tuple[str, ...]) -> str:
     """The installed version of the first of ``names`` that is installed, as
     ``importlib.metadata.version`` gives it; "absent" if none is."""
     for name in names:
-        version = _dist_info_version(name)
-        if version is None:  # not a plain dist-info folder (an egg, a zip): ask importlib
+        found = _dist_info_version(name)
+        if found is _NOT_INSTALLED:
+            continue
+        if found is None:  # a place only importlib reads (a zip, an egg, a custom finder)
             from importlib import metadata
 
             try:
-                version = metadata.version(name)
+                found = metadata.version(name)
             except metadata.PackageNotFoundError:
                 continue
-        return version
+        return str(found)
     return "absent"
 
 
-def _dist_info_version(name: str) -> str | None:
-    """``Version`` of the first ``<name>-<version>.dist-info`` folder on ``sys.path`` (the one
-    ``importlib.metadata`` reads), or None. Importing importlib.metadata costs 15 ms of every
-    command that opens the view store; this looks up only what it would."""
+_NOT_INSTALLED = object()
+"""Every place on sys.path was read and none holds the distribution."""
+
+
+def _dist_info_version(name: str) -> str | object | None:
+    """The version ``importlib.metadata.version(name)`` gives, found the way it finds it (the
+    first matching ``*.dist-info`` or ``*.egg-info`` entry along ``sys.path``, each folder in
+    ``os.listdir`` order), read from that folder's METADATA; ``_NOT_INSTALLED`` when every
+    folder on ``sys.path`` was read and holds none; None wherever importlib would look at
+    something this does not read (a zip, an egg, an egg-info, another finder of
+    distributions on ``sys.meta_path``, metadata it cannot parse): the caller then asks
+    importlib. Importing importlib.metadata costs 15 ms of every command that opens the view
+    store; this reads only what it would."""
+    if any(hasattr(f, "find_distributions") and not _is_path_finder(f) for f in sys.meta_path):
+        return None
     want = _normalized(name)
     for entry in sys.path:
+        root = entry or "."
         try:
-            with os.scandir(entry or ".") as it:
-                names = [d.name for d in it if d.name.endswith(".dist-info")]
+            children = os.listdir(root)
         except OSError:
+            if os.path.exists(root):  # a zip file on sys.path: importlib reads inside it
+                return None
             continue
-        for folder in sorted(names):
-            if _normalized(folder[: -len(".dist-info")].split("-")[0]) != want:
+        if os.path.basename(root).lower().endswith(".egg"):
+            return None
+        for child in children:
+            low = child.lower()
+            if not low.endswith((".dist-info", ".egg-info")):
                 continue
-            try:
-                with open(os.path.join(entry or ".", folder, "METADATA"), encoding="utf-8") as f:
-                    for line in f:
-                        if line.startswith("Version:"):
-                            return line.split(":", 1)[1].strip()
-                        if not line.strip():  # end of the headers
-                            break
-            except OSError:
-                pass
-            return None  # found but unreadable here: importlib decides
+            if _normalized(low.rpartition(".")[0].partition("-")[0]) != want:
+                continue
+            if low.endswith(".egg-info"):
+                return None
+            return _metadata_version(os.path.join(root, child))
+    return _NOT_INSTALLED
+
+
+def _is_path_finder(finder: object) -> bool:
+    from importlib.machinery import PathFinder
+
+    return finder is PathFinder
+
+
+def _metadata_version(folder: str) -> str | None:
+    """The ``Version`` header of a dist-info folder's METADATA (PKG-INFO if it has none)."""
+    for file in ("METADATA", "PKG-INFO"):
+        try:
+            with open(os.path.join(folder, file), encoding="utf-8") as f:
+                for line in f:
+                    if line.lower().startswith("version:"):
+                        return line.split(":", 1)[1].strip()
+                    if not line.strip():  # the end of the headers
+                        break
+            return None
+        except FileNotFoundError:
+            continue
+        except (OSError, UnicodeDecodeError):
+            return None
     return None
 
 
