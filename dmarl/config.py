@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import tomllib
 import types
 import typing
@@ -145,6 +146,11 @@ class SceneConfig:
     def validate(self) -> None:
         _check(len(self.boxes) >= 1, "scene.boxes", "at least one box")
         for i, b in enumerate(self.boxes):
+            _check(
+                all(math.isfinite(v) for v in (*b.center, *b.size)),
+                f"scene.boxes[{i}]",
+                "a finite centre and size (numbers, not nan or inf)",
+            )
             _check(all(s > 0 for s in b.size), f"scene.boxes[{i}].size", "positive sizes")
             _check(b.texture in get_args(SurfaceTexture), f"scene.boxes[{i}].texture", "photo, plain, bricks")
             _check(
@@ -152,7 +158,7 @@ class SceneConfig:
                 f"scene.boxes[{i}]",
                 "a box on or above the ground (z >= 0)",
             )
-        _check(self.ground_size_m > 0, "scene.ground_size_m", "a positive number")
+        _check(0 < self.ground_size_m < math.inf, "scene.ground_size_m", "a positive number")
         _check(self.texture_px_per_m > 0, "scene.texture_px_per_m", "a positive number")
         _check(self.pose_jitter_m >= 0 and self.pose_jitter_deg >= 0, "scene.pose_jitter_*", ">= 0")
         _check(self.jitter_variants >= 1, "scene.jitter_variants", "an integer >= 1")

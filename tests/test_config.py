@@ -74,6 +74,15 @@ def test_unknown_key_is_rejected_naming_the_key_and_allowed_ones() -> None:
         ({"camera": {"tilt_deg": 95}}, "camera.tilt_deg"),
         ({"drones": [{"name": "a", "face": "top"}]}, r"drones\[a\]\.face.*\+x, -x, \+y, -y"),
         ({"preset": "castle"}, "unknown preset 'castle'.*paper-boxes, patchy, house, tiny"),
+        (
+            {"scene": {"boxes": [{"center": [float("nan"), 0.0, 0.5], "size": [1.0, 1.0, 1.0]}]}},
+            r"scene\.boxes\[0\].*finite",
+        ),
+        (
+            {"scene": {"boxes": [{"center": [0.0, float("-inf"), 0.5], "size": [1.0, 1.0, 1.0]}]}},
+            r"scene\.boxes\[0\].*finite",
+        ),
+        ({"scene": {"ground_size_m": float("inf")}}, "scene.ground_size_m"),
     ],
 )
 def test_bad_values_are_rejected_with_the_allowed_values(data: dict[str, object], needle: str) -> None:

@@ -271,7 +271,9 @@ def _box_gap2_boxes(a_lo: F64, a_hi: F64, lo: F64, hi: F64) -> F64:
 def sorted_unique(values: npt.ArrayLike) -> npt.NDArray[Any]:
     """``np.unique(values)`` (sorted, each value once), computed the way numpy does (an
     in-place sort, then a neighbour comparison) but without its first-call import of
-    ``numpy.ma`` (10 ms of every command's start-up in numpy 2.4)."""
+    ``numpy.ma`` (10 ms of every command's start-up in numpy 2.4). The same bits for finite
+    values; np.unique would merge NaNs into one, this keeps each (the scene's coordinates are
+    finite: ``SceneConfig.validate`` refuses others)."""
     out = np.array(values).ravel()
     out.sort()
     keep = np.empty(out.shape, dtype=bool)
