@@ -219,6 +219,19 @@ def test_verify_of_a_recording_cut_before_any_step_is_not_reported_ok(tmp_path: 
     proc = dmarl("replay", str(cut), "--verify", check=False)
     assert proc.returncode == 1 and proc.stderr.startswith(f"error: {cut} is incomplete")
     assert "verify: OK" not in proc.stdout and len(proc.stderr.strip().splitlines()) == 1
+    # the advice matches what recover can do: nothing here, so it says to fly again
+    assert "has nothing to save: fly the mission again" in proc.stderr
+    assert "writes a complete, closed copy" not in proc.stderr
+    assert (
+        "nothing to recover"
+        in dmarl("recover", str(cut), "--out", str(tmp_path / "x.mcap"), check=False).stderr
+    )
+    later = tmp_path / "later.mcap"
+    later.write_bytes(golden.read_bytes()[: golden.stat().st_size * 3 // 4])  # whole steps survive
+    proc = dmarl("replay", str(later), "--verify", check=False)
+    assert proc.returncode == 1 and "`dmarl recover` writes a complete, closed copy" in proc.stderr
+    assert "more problem" in proc.stderr or "(and" not in proc.stderr
+    assert dmarl("recover", str(later), "--out", str(tmp_path / "fixed.mcap")).returncode == 0
     # a sound recording of a mission that never flew a step: nothing to verify, never "OK"
     rec = open_recording(golden)
     start = next(iter(rec.events()))

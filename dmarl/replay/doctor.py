@@ -61,6 +61,15 @@ REPAIR = {
     "damaged": "`dmarl recover` writes a complete, closed copy of everything before the damage",
 }
 """What to do about a file, by its state."""
+NOTHING_TO_RECOVER = {
+    "complete": "",
+    "incomplete": "no step or picture was written before the cut, so `dmarl recover` has nothing "
+    "to save: fly the mission again",
+    "damaged": "no step or picture is readable before the damage, so `dmarl recover` has nothing "
+    "to save: fly the mission again",
+}
+"""What to do about a file in which nothing could be recovered (``dmarl recover`` would say
+"nothing to recover"), by its state."""
 CHECKS = ("file", "metadata", "schemas", "time", "steps", "pictures", "visits", "episodes")
 
 
@@ -176,14 +185,19 @@ def diagnose(recording: Path | Recording, decode_pictures: bool = True) -> Docto
     else:
         rec = recording
         report = DoctorReport(rec.path)
-    for i, problem in enumerate(rec.problems):
-        report.add("file", problem + (f": {REPAIR[rec.state]}" if i == len(rec.problems) - 1 else ""))
+    for problem in rec.problems:
+        report.add("file", problem)
+    # the last of the file's problems gets the advice, once the events tell which one applies
+    advice_at = len(report.problems) - 1 if rec.problems else None
     agents, rows, cols, _ = _check_metadata(report, rec)
     _check_schemas(report, rec)
     checker = EventChecker(report, agents, rows, cols, decode_pictures)
     meta = rec.metadata
+    started = worked = False
     try:
         for e in rec.events():
+            started = started or isinstance(e, ev.MissionStart)
+            worked = worked or isinstance(e, ev.Step | ev.Capture)
             if isinstance(e, ev.MissionStart):
                 for name, got in (
                     ("config_json", e.config_json),
@@ -199,6 +213,12 @@ def diagnose(recording: Path | Recording, decode_pictures: bool = True) -> Docto
     except DmarlError as exc:
         report.add("file", f"reading stopped: {exc}")
     checker.finish(rec.complete)
+    if advice_at is not None:
+        last = report.problems[advice_at]
+        advice = REPAIR[rec.state] if started and worked else NOTHING_TO_RECOVER[rec.state]
+        report.problems[advice_at] = Problem(
+            last.check, f"{last.message}: {advice}" if advice else last.message
+        )
     report.counts["channels"] = len(rec.channels)
     report.counts["size_bytes"] = rec.size_bytes
     return report
@@ -214,7 +234,8 @@ def require_sound(path: Path) -> Recording:
     if report.ok:
         return rec
     first = report.problems[0]
-    more = f" (and {len(report.problems) - 1} more)" if len(report.problems) > 1 else ""
+    n_more = len(report.problems) - 1
+    more = f" (and {n_more} more problem{'s' if n_more > 1 else ''})" if n_more else ""
     fix = "" if "`dmarl recover`" in first.message else "; `dmarl recover` writes a sound copy when it can"
     what = {"incomplete": "incomplete", "damaged": "damaged"}.get(rec.state, "not a sound recording")
     raise RecordingError(f"{path} is {what}: {first}{more}{fix}; `dmarl doctor {path}` lists every problem")
