@@ -81,9 +81,11 @@ def reconstruct(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", help="Show COLMAP's own log.")] = False,
 ) -> None:
-    """Rebuild a COLMAP model (and PLY) from a recording; score it against the true scene
-    for simulated recordings. Outputs go beside the recording: <stem>.colmap/, <stem>.ply,
-    <stem>.recon.json."""
+    """Rebuild a COLMAP model (and PLY) from a recording; score it if the flight was simulated.
+
+    A simulated recording is scored against the true scene. Outputs go beside the recording:
+    <stem>.colmap/, <stem>.ply, <stem>.recon.json.
+    """
     from dmarl.recon.data import (
         DENSE_MODES,
         EXTRACTORS,

@@ -65,8 +65,11 @@ def serve(
     port_file: Annotated[Path | None, typer.Option(help="Write the port listened on here.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Hold the policy, the descriptor database and the recorder; fly the mission's drones
-    through their agents (`dmarl agent`), and record it as `dmarl fly` would."""
+    """Fly the mission's drones through their agents (`dmarl agent`) and record it.
+
+    The server holds the policy, the descriptor database and the recorder, and records the
+    mission as `dmarl fly` would.
+    """
     import json
 
     from rich.console import Console
@@ -200,8 +203,11 @@ def agent(
         float, typer.Option(help="Stop after the server has been out of reach this long.")
     ] = 30.0,
 ) -> None:
-    """Fly one drone for `dmarl serve`: pictures and state to the server, each move back,
-    through the local safety layer; lands the drone when the server stops answering."""
+    """Fly one drone for `dmarl serve`, through the local safety layer.
+
+    Pictures and state go to the server and each move comes back; the drone lands when the
+    server stops answering.
+    """
     import json
 
     from dmarl import config as cfgmod

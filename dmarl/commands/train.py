@@ -189,8 +189,10 @@ def train_from_log_cmd(
     record: Record = None,
     threads: Threads = 1,
 ) -> None:
-    """Learn from recorded flights (simulated or real), flown again inside them where they
-    allow it, re-weighted where not, with fresh simulated rollouts mixed in.
+    """Learn from recorded flights (simulated or real), with fresh simulated rollouts mixed in.
+
+    Logged episodes are flown again inside their recordings where they allow it, re-weighted
+    where not.
 
     The task (reward, episode limits, picture budget) follows --preset/--config, else the first
     recording; rewards of logged episodes are recomputed under it.
