@@ -356,3 +356,21 @@ def test_library_versions_in_the_fingerprint_are_the_ones_importlib_reads(
     shadow(both, "faiss_cpu-1.10.dist-info", "1.10")
     monkeypatch.syspath_prepend(str(both))
     assert same("faiss-cpu") in ("1.9", "1.10")
+
+
+def test_the_fingerprint_keeps_machine_classes_apart(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A store folder shared between an AVX2 machine and one whose OpenCV runs other
+    kernels (no AVX2, or some switched off) must not hand one's ORB descriptors to the
+    other: the machine class is part of every key."""
+    from dmarl.world import store
+
+    monkeypatch.delenv("OPENCV_CPU_DISABLE", raising=False)
+    usual = store.machine_class()
+    assert usual.split()[0] == os.uname().machine.lower()
+    monkeypatch.setenv("OPENCV_CPU_DISABLE", "AVX2")
+    assert store.machine_class() == usual + " opencv-without:AVX2"
+    monkeypatch.setattr(store, "_FINGERPRINT", [])
+    without = store.code_fingerprint()
+    monkeypatch.delenv("OPENCV_CPU_DISABLE")
+    monkeypatch.setattr(store, "_FINGERPRINT", [])
+    assert store.code_fingerprint() != without

@@ -5,8 +5,9 @@ views are pure functions of their inputs (scene config with its resolved seed, c
 grid, face, cell, jitter variant, feature settings). :class:`ViewStore` keeps each result
 in one file named by the SHA-256 of a canonical JSON of exactly those inputs plus a code
 fingerprint (:func:`code_fingerprint`: this format's version, the source of every module the
-results run through, and the versions of numpy, scikit-image and OpenCV), so any change of
-input or code addresses a different entry and nothing stale is ever read.
+results run through, the versions of numpy, scikit-image and OpenCV, and the machine class,
+:func:`machine_class`), so any change of input or code addresses a different entry and
+nothing stale is ever read.
 
 Where and how much (docs/world.md, "View store"):
 - folder: ``$DMARL_CACHE_DIR``, else ``$XDG_CACHE_HOME/dmarl``, else ``~/.cache/dmarl``;
@@ -111,8 +112,34 @@ def code_fingerprint() -> str:
             h.update(path.read_bytes() if path.is_file() else b"(missing)")
         for names in _DISTRIBUTIONS:
             h.update(f"\n{names[0]} {_version(names)}".encode())
+        h.update(f"\nmachine {machine_class()}".encode())
         _FINGERPRINT.append(h.hexdigest())
     return _FINGERPRINT[0]
+
+
+def machine_class() -> str:
+    """What of the machine the stored bits depend on: the architecture and, on x86-64,
+    whether OpenCV's AVX2 kernels run (built with fused multiply-adds, they round an ORB
+    sample position differently from its SSE ones once in ten thousand descriptors; the
+    rest of the pixel path gives the same bits on every CPU: docs/world.md, "The same
+    pictures on every CPU"), with any vector levels switched off by ``OPENCV_CPU_DISABLE``.
+    A store folder shared between machines of different classes keeps their entries apart."""
+    uname = getattr(os, "uname", None)
+    arch = uname().machine if uname is not None else sys.platform
+    parts = [arch.lower()]
+    import importlib
+
+    features: Mapping[str, bool] = {}
+    for where in ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"):  # numpy 2, 1.x
+        with contextlib.suppress(ImportError, AttributeError):
+            features = importlib.import_module(where).__cpu_features__
+            break
+    if features.get("AVX2") and features.get("FMA3"):
+        parts.append("avx2+fma")
+    disabled = os.environ.get("OPENCV_CPU_DISABLE", "").strip()
+    if disabled:
+        parts.append(f"opencv-without:{disabled}")
+    return " ".join(parts)
 
 
 def _version(names: tuple[str, ...]) -> str:

@@ -25,6 +25,7 @@ Imports: numpy, skimage.data (photos only), dmarl.config, dmarl.errors.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -236,7 +237,7 @@ def _pieces(sources: tuple[PhotoSource, ...]) -> list[_Piece]:
 
         def cost(g: tuple[int, int], h: int = h, w: int = w, target: float = target) -> float:
             aspect = (w / g[1]) / (h / g[0])
-            return abs(float(np.log(aspect / PIECE_ASPECT))) + 0.5 * abs(float(np.log(g[0] * g[1] / target)))
+            return abs(math.log(aspect / PIECE_ASPECT)) + 0.5 * abs(math.log(g[0] * g[1] / target))
 
         nr, nc = min(((r, c) for r in range(1, 5) for c in range(1, 5)), key=cost)
         re = np.linspace(0, h, nr + 1).round().astype(int)
@@ -400,7 +401,12 @@ def _mosaic_seeds(rng: np.random.Generator, k: int, r0: float, res: int = 128, i
     gy, gx = np.meshgrid(g, g, indexing="ij")
     pts = np.stack([gy.ravel(), gx.ravel()], axis=1)
     r2 = ((pts - 0.5) ** 2).sum(axis=1) / np.float32(r0 * r0)
-    dens = (1.0 / (1.0 + r2) ** 1.5).astype(np.float32)
+    # q^1.5 correctly rounded to float32, from q * sqrt(q) in float64: only exactly rounded
+    # operations, so every CPU gets the same bits (numpy's float32 power is AVX-512 code on
+    # some CPUs and libm's powf on others, and their last bits differ: docs/world.md, "The
+    # same pictures on every CPU")
+    q = (np.float32(1.0) + r2).astype(np.float64)
+    dens = np.float32(1.0) / (q * np.sqrt(q)).astype(np.float32)
     seeds = pts[rng.choice(len(pts), size=k, replace=False, p=dens / dens.sum())].copy()
     seeds += rng.uniform(-0.5 / res, 0.5 / res, size=seeds.shape).astype(np.float32)
     for _ in range(iterations):
@@ -465,10 +471,10 @@ def _ground_texture(
         radius = float(dist[rr, cc].max()) + 1.0
         scale = (min(ph, pw) / 2 - 1.5) / radius  # source pixels per ground pixel
         theta = rng.uniform(0, 2 * np.pi)
-        c, s = np.cos(theta), np.sin(theta)
+        cos_t, sin_t = math.cos(theta), math.sin(theta)  # libm, not numpy's CPU-specific kernels
         dy, dx = rr + 0.5 - seeds[j, 0], cc + 0.5 - seeds[j, 1]
-        sy = (ph / 2 - 0.5) + scale * (c * dy - s * dx)
-        sx = (pw / 2 - 0.5) + scale * (s * dy + c * dx)
+        sy = (ph / 2 - 0.5) + scale * (cos_t * dy - sin_t * dx)
+        sx = (pw / 2 - 0.5) + scale * (sin_t * dy + cos_t * dx)
         if scale > 1.5:  # shrinking the piece: prefilter against aliasing
             kk = int(scale)
             src = _box_blur(src, kk, kk)

@@ -17,6 +17,8 @@ Imports: numpy, dmarl.config, dmarl.core.geometry, dmarl.errors, dmarl.world.sce
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import numpy.typing as npt
 
@@ -49,14 +51,14 @@ def grid_center_altitude(cfg: MissionConfig, scene: Scene) -> float:
     """Altitude of the grid's centre (the same on every face; see the module doc)."""
     lo, hi = scene.bbox_lo, scene.bbox_hi
     mid = float(lo[2] + hi[2]) / 2
-    z = mid + cfg.camera.standoff_m * float(np.tan(np.radians(cfg.camera.tilt_deg)))
+    z = mid + cfg.camera.standoff_m * math.tan(math.radians(cfg.camera.tilt_deg))
     bottom = z - (cfg.grid.rows - 1) / 2 * cfg.grid.cell_m
     return z + max(0.0, MIN_ALTITUDE_M - bottom)
 
 
 def _forward(normal: F64, tilt_deg: float) -> F64:
-    t = np.radians(tilt_deg)
-    return np.asarray(-np.cos(t) * normal + np.array([0.0, 0.0, -np.sin(t)]))
+    t = math.radians(tilt_deg)
+    return np.asarray(-math.cos(t) * normal + np.array([0.0, 0.0, -math.sin(t)]))
 
 
 def viewpoint_pose(cfg: MissionConfig, scene: Scene, face: str, cell: tuple[int, int]) -> Pose:
@@ -124,8 +126,8 @@ def corner_transition_poses(cfg: MissionConfig, scene: Scene, face_a: str, face_
     fractions = np.linspace(0.0, 1.0, n) if n > 1 else np.array([0.5])
     poses: list[Pose] = []
     for f in fractions:
-        ang = f * np.pi / 2
-        direction = np.cos(ang) * na + np.sin(ang) * nb
+        ang = float(f) * math.pi / 2
+        direction = math.cos(ang) * na + math.sin(ang) * nb
         pos = edge + cfg.camera.standoff_m * direction
         pos[2] = altitude
         poses.append(Pose(look_rotation(edge - pos), pos))
