@@ -166,6 +166,35 @@ def test_altered_descriptors_fail_naming_their_picture(tmp_path: Path) -> None:
     assert first["field"] in ("descriptors", "new_mask")
 
 
+def test_a_recording_whose_pictures_alone_differ_gets_a_hint(tmp_path: Path) -> None:
+    """Pictures rendered elsewhere (another dmarl, another kind of CPU) fail verify on the
+    pictures only; the report says what that usually means and how to check the rest."""
+    from dmarl.features import cv
+
+    def change(e: ev.Event) -> ev.Event:
+        if isinstance(e, ev.Capture) and (e.episode, e.step, e.drone) == (0, 1, "drone_1"):
+            return dataclasses.replace(e, jpeg=cv.encode_jpeg(cv.decode_jpeg(e.jpeg), 60))
+        return e
+
+    path = rewrite(golden_path("tiny_sweep_s1"), tmp_path / "elsewhere.mcap", change)
+    res = runner.invoke(app, ["replay", str(path), "--verify", "--json"])
+    assert res.exit_code == 1, res.output
+    report = json.loads(res.output)["verify"]
+    assert [(d["event"], d["field"]) for d in report["all_divergences"]] == [("Capture", "jpeg")]
+    assert "--no-render" in report["hint"]
+    text = runner.invoke(app, ["replay", str(path), "--verify"])
+    assert text.exit_code == 1 and "hint: only pictures" in " ".join(text.output.split())
+    assert runner.invoke(app, ["replay", str(path), "--verify", "--no-render"]).exit_code == 0
+
+    # a changed reward is no picture matter: no hint
+    def more_reward(e: ev.Event) -> ev.Event:
+        return dataclasses.replace(e, reward=e.reward + 1) if isinstance(e, ev.Step) and e.step == 2 else e
+
+    altered = rewrite(golden_path("tiny_sweep_s1"), tmp_path / "reward.mcap", more_reward)
+    res = runner.invoke(app, ["replay", str(altered), "--verify", "--json"])
+    assert res.exit_code == 1 and json.loads(res.output)["verify"]["hint"] is None
+
+
 def test_altered_action_probabilities_fail_against_the_attached_checkpoint(tmp_path: Path) -> None:
     def change(e: ev.Event) -> ev.Event:
         if isinstance(e, ev.Step) and (e.episode, e.step, e.drone) == (0, 3, "drone_0"):

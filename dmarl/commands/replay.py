@@ -177,7 +177,7 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
     c = v.checked
     checked = (
         f"{c['steps']} steps and rewards, {c['probabilities']} action probabilities, "
-        f"{c['pictures']} pictures ({c['renders']} views re-rendered)"
+        f"{c['pictures']} pictures ({c['renders']} views rendered again or read back from the view store)"
     )
     for why in v.skipped:
         con.print(f"[yellow]not checked[/]: {why}")
@@ -186,6 +186,8 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
     else:
         more = f" (+{len(v.divergences) - 1} more)" if len(v.divergences) > 1 else ""
         con.print(f"[red]verify: FAILED[/] - first divergence: {v.first}{more}")
+        if v.hint:
+            con.print(f"[yellow]hint[/]: {v.hint}")
 
 
 def view(

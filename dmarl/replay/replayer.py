@@ -105,6 +105,21 @@ class VerifyReport:
     def first(self) -> Divergence | None:
         return self.divergences[0] if self.divergences else None
 
+    @property
+    def hint(self) -> str | None:
+        """What a failure that only the rendered pictures show usually means, or None."""
+        pictures = {"jpeg", "keypoints", "descriptors"}
+        if not self.divergences or self.checked["renders"] == 0 or self.checked["source_pictures"]:
+            return None
+        if not all(d.event == "Capture" and d.field in pictures for d in self.divergences):
+            return None
+        return (
+            "only pictures or their features differ from this machine's renders, everything else "
+            "reproduces: a recording made by another dmarl version, or on a machine whose OpenCV "
+            "rounds ORB differently (an x86 CPU without AVX2, ARM), gives this; --no-render checks "
+            "the rest alone (docs/world.md, 'The same pictures on every CPU')"
+        )
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "ok": self.ok,
@@ -113,6 +128,7 @@ class VerifyReport:
             "divergences": len(self.divergences),
             "first_divergence": None if self.first is None else self.first.to_dict(),
             "all_divergences": [d.to_dict() for d in self.divergences[:100]],
+            "hint": self.hint,
         }
 
 
