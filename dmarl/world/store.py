@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib
 import json
 import os
 import re
@@ -127,8 +128,6 @@ def machine_class() -> str:
     uname = getattr(os, "uname", None)
     arch = uname().machine if uname is not None else sys.platform
     parts = [arch.lower()]
-    import importlib
-
     features: Mapping[str, bool] = {}
     for where in ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"):  # numpy 2, 1.x
         with contextlib.suppress(ImportError, AttributeError):

@@ -401,7 +401,7 @@ def _mosaic_seeds(rng: np.random.Generator, k: int, r0: float, res: int = 128, i
     gy, gx = np.meshgrid(g, g, indexing="ij")
     pts = np.stack([gy.ravel(), gx.ravel()], axis=1)
     r2 = ((pts - 0.5) ** 2).sum(axis=1) / np.float32(r0 * r0)
-    # q^1.5 correctly rounded to float32, from q * sqrt(q) in float64: only exactly rounded
+    # q^1.5 as q * sqrt(q) in float64, rounded once to float32: only exactly rounded
     # operations, so every CPU gets the same bits (numpy's float32 power is AVX-512 code on
     # some CPUs and libm's powf on others, and their last bits differ: docs/world.md, "The
     # same pictures on every CPU")
