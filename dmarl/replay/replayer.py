@@ -116,7 +116,7 @@ class VerifyReport:
         return (
             "only pictures or their features differ from this machine's renders, everything else "
             "reproduces: a recording made by another dmarl version, or on a machine whose OpenCV "
-            "rounds ORB differently (an x86 CPU without AVX2, ARM), gives this; --no-render checks "
+            "rounds ORB differently (an x86 CPU without AVX2, possibly ARM), gives this; --no-render checks "
             "the rest alone (docs/world.md, 'The same pictures on every CPU')"
         )
 

@@ -120,13 +120,20 @@ def code_fingerprint() -> str:
 
 def machine_class() -> str:
     """What of the machine the stored bits depend on: the architecture and, on x86-64,
-    whether OpenCV's AVX2 kernels run (built with fused multiply-adds, they round an ORB
-    sample position differently from its SSE ones once in ten thousand descriptors; the
-    rest of the pixel path gives the same bits on every CPU: docs/world.md, "The same
-    pictures on every CPU"), with any vector levels switched off by ``OPENCV_CPU_DISABLE``.
-    A store folder shared between machines of different classes keeps their entries apart."""
+    whether the CPU has AVX2 and FMA (OpenCV's AVX2 ORB, built with fused multiply-adds,
+    rounds a sample position differently from its SSE one once in ten thousand descriptors,
+    and glibc's libm takes FMA variants; the rest of the pixel path gives the same bits on
+    every CPU: docs/world.md, "The same pictures on every CPU"), with any vector levels
+    switched off by ``OPENCV_CPU_DISABLE``. A store folder shared between machines of
+    different classes keeps their entries apart. Read from numpy's CPU table (OpenCV is not
+    imported for it): an OpenCV built without AVX2 on an AVX2 CPU is not told apart."""
     uname = getattr(os, "uname", None)
-    arch = uname().machine if uname is not None else sys.platform
+    if uname is not None:
+        arch = uname().machine
+    else:  # Windows
+        import platform
+
+        arch = platform.machine()
     parts = [arch.lower()]
     features: Mapping[str, bool] = {}
     for where in ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"):  # numpy 2, 1.x
