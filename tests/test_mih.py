@@ -166,6 +166,61 @@ def test_crowded_buckets_stop_early_and_are_left_unsettled() -> None:
     np.testing.assert_array_equal(seen[1:], brute_seen(q[1:], stored, 40))
 
 
+def reference_seen(
+    q: U8, stored: U8, p: mih.Plan, max_candidates: int
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    """The index's contract, written out plainly: the probed buckets in order (table by table,
+    flip masks by number of ones), every row of each bucket compared in full, stopping after
+    a witness or after the bucket that takes the rows compared over ``max_candidates``."""
+
+    def key(row: U8, h: int) -> int:
+        return int.from_bytes(row.tobytes(), "big") >> (256 - (h + 1) * p.key_bits) & ((1 << p.key_bits) - 1)
+
+    buckets: list[dict[int, list[int]]] = [{} for _ in range(p.substrings)]
+    for i, row in enumerate(stored):
+        for h in range(p.substrings):
+            buckets[h].setdefault(key(row, h), []).append(i)
+    dist = np.unpackbits(q[:, None, :] ^ stored[None, :, :], axis=2).sum(axis=2)
+    seen = np.zeros(len(q), bool)
+    settled = np.ones(len(q), bool)
+    for i, row in enumerate(q):
+        total = 0
+        done = False
+        for h in range(p.substrings):
+            for mask in mih.flip_masks(p.key_bits, p.radius):
+                rows = buckets[h].get(key(row, h) ^ int(mask), [])
+                total += len(rows)
+                if (dist[i, rows] <= p.threshold).any():
+                    seen[i] = done = True
+                elif total > max_candidates:
+                    settled[i] = False
+                    done = True
+                if done:
+                    break
+            if done:
+                break
+    return seen, settled
+
+
+@pytest.mark.parametrize("max_candidates", [1, 40, 300, 5000])
+def test_seen_and_settled_are_the_plain_probe_order_on_a_skewed_database(max_candidates: int) -> None:
+    """The kernel gathers a table's occupied buckets and their offsets before comparing any
+    candidate: the answers, ``settled`` among them, are those of one plain pass in order."""
+    rng = np.random.default_rng(21)
+    p = mih.Plan(40, 14, 18, 2)
+    base = random_desc(rng, 3)
+    crowd = np.repeat(base, 300, axis=0)  # three crowds, each sharing its first 150 bits
+    crowd[:, 19:] = rng.integers(0, 256, (900, 13), dtype=np.uint8)
+    stored = np.concatenate([crowd, random_desc(rng, 1500)])
+    near = flip(stored[rng.integers(0, stored.shape[0], 20)], spread_flips(p, 30, rng))
+    q = np.concatenate([near, flip(base, np.arange(150, 190)), random_desc(rng, 10)])
+    seen, settled = mih.MultiIndex(stored, p).seen(q, max_candidates=max_candidates)
+    ref_seen, ref_settled = reference_seen(q, stored, p, max_candidates)
+    np.testing.assert_array_equal(seen, ref_seen)
+    np.testing.assert_array_equal(settled, ref_settled)
+    assert (~settled).any() == (max_candidates <= 300)  # not vacuous: the crowds stop the small bounds
+
+
 def test_empty_queries_and_an_empty_index() -> None:
     p = mih.Plan(40, 14, 18, 2)
     rng = np.random.default_rng(9)

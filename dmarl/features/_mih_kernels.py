@@ -104,23 +104,35 @@ def query(
 ) -> None:
     nb = 1 << b
     nf = masks.shape[0]
+    keys = np.empty(nf, np.int64)
+    los = np.empty(nf, np.int64)
+    his = np.empty(nf, np.int64)
     for i in range(qrows.shape[0]):
         q0, q1, q2, q3 = qrows[i, 0], qrows[i, 1], qrows[i, 2], qrows[i, 3]
         found = False
         total = 0
-        # table by table; a bucket's bit (the bit sets of all tables fit a core's L2 cache)
-        # is read before its offsets (which do not), and most probed buckets are empty
+        # table by table, in three passes over the query's buckets (the candidates are then
+        # compared in the same order as one pass would, so the answer is the same): first the
+        # buckets' bits (the bit sets of all tables fit a core's L2 cache; most probed buckets
+        # are empty), gathered without a branch; then the offsets of the occupied ones (which
+        # do not fit the cache) in a loop of independent loads, so that the CPU has many cache
+        # misses in flight instead of one at a time; then the candidates. 1.7x faster than one
+        # pass on an AVX2 EPYC (docs/features.md, eighth round).
         for h in range(m):
             base = h * (nb + 1)
             wbase = h * (nb >> 6)
             qk = qkeys[i, h]
+            c = np.int64(0)
             for f in range(nf):
                 kk = qk ^ masks[f]
-                if (occupied[wbase + (kk >> 6)] >> np.uint64(kk & 63)) & np.uint64(1) == 0:
-                    continue
-                k = base + kk
-                lo = offsets[k]
-                hi = offsets[k + 1]
+                keys[c] = base + kk
+                c += np.int64((occupied[wbase + (kk >> 6)] >> np.uint64(kk & 63)) & np.uint64(1))
+            for t in range(c):
+                los[t] = offsets[keys[t]]
+                his[t] = offsets[keys[t] + 1]
+            for t in range(c):
+                lo = los[t]
+                hi = his[t]
                 total += hi - lo
                 for j in range(lo, hi):
                     d = (
