@@ -168,10 +168,11 @@ def test_crowded_buckets_stop_early_and_are_left_unsettled() -> None:
 
 def reference_seen(
     q: U8, stored: U8, p: mih.Plan, max_candidates: int
-) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_], npt.NDArray[np.int64]]:
     """The index's contract, written out plainly: the probed buckets in order (table by table,
     flip masks by number of ones), every row of each bucket compared in full, stopping after
-    a witness or after the bucket that takes the rows compared over ``max_candidates``."""
+    a witness or after the bucket that takes the rows compared over ``max_candidates``.
+    Also returns the rows each query compared."""
 
     def key(row: U8, h: int) -> int:
         return int.from_bytes(row.tobytes(), "big") >> (256 - (h + 1) * p.key_bits) & ((1 << p.key_bits) - 1)
@@ -183,6 +184,7 @@ def reference_seen(
     dist = np.unpackbits(q[:, None, :] ^ stored[None, :, :], axis=2).sum(axis=2)
     seen = np.zeros(len(q), bool)
     settled = np.ones(len(q), bool)
+    totals = np.zeros(len(q), np.int64)
     for i, row in enumerate(q):
         total = 0
         done = False
@@ -199,7 +201,8 @@ def reference_seen(
                     break
             if done:
                 break
-    return seen, settled
+        totals[i] = total
+    return seen, settled, totals
 
 
 @pytest.mark.parametrize("max_candidates", [1, 40, 300, 5000])
@@ -209,16 +212,37 @@ def test_seen_and_settled_are_the_plain_probe_order_on_a_skewed_database(max_can
     rng = np.random.default_rng(21)
     p = mih.Plan(40, 14, 18, 2)
     base = random_desc(rng, 3)
-    crowd = np.repeat(base, 300, axis=0)  # three crowds, each sharing its first 150 bits
+    crowd = np.repeat(base, 300, axis=0)  # three crowds, each sharing its first 152 bits
     crowd[:, 19:] = rng.integers(0, 256, (900, 13), dtype=np.uint8)
     stored = np.concatenate([crowd, random_desc(rng, 1500)])
     near = flip(stored[rng.integers(0, stored.shape[0], 20)], spread_flips(p, 30, rng))
     q = np.concatenate([near, flip(base, np.arange(150, 190)), random_desc(rng, 10)])
     seen, settled = mih.MultiIndex(stored, p).seen(q, max_candidates=max_candidates)
-    ref_seen, ref_settled = reference_seen(q, stored, p, max_candidates)
+    ref_seen, ref_settled, _ = reference_seen(q, stored, p, max_candidates)
     np.testing.assert_array_equal(seen, ref_seen)
     np.testing.assert_array_equal(settled, ref_settled)
     assert (~settled).any() == (max_candidates <= 300)  # not vacuous: the crowds stop the small bounds
+
+
+def test_a_query_that_compares_exactly_the_bound_is_settled() -> None:
+    """``max_candidates`` is the most rows a query may compare: one that compares exactly that
+    many without a witness is settled, one row fewer leaves it unsettled."""
+    rng = np.random.default_rng(22)
+    p = mih.Plan(40, 14, 18, 2)
+    base = random_desc(rng, 1)
+    crowd = np.repeat(base, 200, axis=0)
+    crowd[:, 19:] = rng.integers(0, 256, (200, 13), dtype=np.uint8)
+    stored = np.concatenate([crowd, random_desc(rng, 2000)])
+    q = np.concatenate([flip(base, np.arange(150, 190)), random_desc(rng, 6)])
+    index = mih.MultiIndex(stored, p)
+    seen, _, totals = reference_seen(q, stored, p, 10**9)
+    lonely = [i for i in range(len(q)) if not seen[i] and totals[i] > 0]
+    assert len(lonely) >= 3
+    for i in lonely:
+        s, st = index.seen(q[i : i + 1], max_candidates=int(totals[i]))
+        assert st[0] and not s[0]
+        s, st = index.seen(q[i : i + 1], max_candidates=int(totals[i]) - 1)
+        assert not st[0] and not s[0]
 
 
 def test_empty_queries_and_an_empty_index() -> None:

@@ -192,7 +192,10 @@ class MultiIndex:
         """(seen, settled) per query (uint8 (N, 32)): ``seen`` when a stored descriptor is
         within the threshold; ``settled`` False where the query's buckets held more than
         ``max_candidates`` rows before a witness was found (its ``seen`` is then False and the
-        caller must scan it). Releases the GIL: threads may query one index at once."""
+        caller must scan it; ``max_candidates`` >= 0). Releases the GIL: threads may query one
+        index at once."""
+        if max_candidates is not None and max_candidates < 0:
+            raise ValueError(f"max_candidates must be >= 0, got {max_candidates}")
         nq = q.shape[0]
         seen = np.zeros(nq, dtype=bool)
         settled = np.ones(nq, dtype=bool)
