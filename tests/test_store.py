@@ -240,6 +240,32 @@ def test_recordings_goldens_and_verification_are_the_same_with_the_store_cold_wa
         assert diff is None and len(want["events"]) == len(got["events"]), (spec.name, diff)
 
 
+def test_a_verification_keeps_the_views_match_tables_for_the_next(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A recording verified where nothing flew its scene before (a colleague's, a golden,
+    or after an upgrade): the first verification stores the views and their match tables,
+    and the next one reads them back instead of comparing descriptors again."""
+    from dmarl.features import views
+
+    rec = tmp_path / "r.mcap"
+    monkeypatch.setenv("DMARL_CACHE", "off")
+    _fly(rec, "sweep", 0, 1)
+    monkeypatch.delenv("DMARL_CACHE")
+    monkeypatch.setenv("DMARL_CACHE_DIR", str(tmp_path / "store"))
+    first = replay(open_recording(rec), verify=True)
+    assert first.verify is not None and first.verify.ok, first.verify.first
+    store = ViewStore.from_env()
+    assert store is not None
+    kinds = store.info().entries
+    assert set(kinds) == {"view", "shot", "blocks"}, kinds
+    monkeypatch.setattr(views, "hamming_pairs", _forbidden)
+    monkeypatch.setattr(render.Renderer, "render", _forbidden)
+    second = replay(open_recording(rec), verify=True)
+    assert second.verify is not None and second.verify.ok
+    assert second.verify.to_dict() == first.verify.to_dict()
+
+
 def _forbidden(*args: object, **kwargs: object) -> None:
     raise AssertionError("rendered or extracted although the view store holds the view")
 

@@ -219,6 +219,8 @@ def replay(
     for o in fold.finish():
         if sel.covers(o.step.drone, o.step.step):
             steps.append(o)
+    if render is not None:  # the views' match tables, computed once, for the next verify
+        render.views.flush()
     if report is not None:
         report.divergences.extend(d for d in fold.divergences[seen:] if sel.covers(d.drone, d.step))
         if render is not None:
