@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -588,6 +587,8 @@ def read_toml(path: Path, what: str = "config file") -> dict[str, Any]:
         raise ConfigError(f"{what} {path} not found") from None
     except OSError as e:
         raise ConfigError(f"cannot read {what} {path}: {e.strerror}") from None
+    import tomllib  # here, not at the top: a command that reads no TOML does not load it
+
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

@@ -444,7 +444,8 @@ def test_verifying_a_recording_loads_only_what_reading_needs(tmp_path: Path) -> 
     """`dmarl replay --verify` starts in a fraction of a second: it does not load the
     recorder (mcap's writer reads package metadata on import), importlib.metadata, numpy.ma
     (np.unique's first call), faiss, torch or OpenCV for a simulated recording whose views
-    are in the view store."""
+    are in the view store, nor the standard library's modules that only other commands use
+    (tomllib, socket, importlib.resources, concurrent.futures: 26 ms together here)."""
     rec = tmp_path / "r.mcap"
     dmarl("fly", "--preset", "tiny", "--out", str(rec))
     code = (
@@ -452,7 +453,7 @@ def test_verifying_a_recording_loads_only_what_reading_needs(tmp_path: Path) -> 
         "import dmarl.cli\n"
         "try:\n    dmarl.cli._main()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
         "mods = ('mcap.writer', 'importlib.metadata', 'numpy.ma', 'faiss', 'torch', 'cv2',"
-        " 'dmarl.log.recover')\n"
+        " 'dmarl.log.recover', 'tomllib', 'socket', 'importlib.resources', 'concurrent.futures')\n"
         "print('loaded:', [m for m in mods if m in sys.modules], file=sys.stderr)\n"
     )
     proc = subprocess.run([sys.executable, "-c", code, str(rec)], capture_output=True, text=True, timeout=300)

@@ -13,7 +13,6 @@ agent: its drone landed).
 from __future__ import annotations
 
 import os
-import socket
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -209,6 +208,7 @@ def agent(
     server stops answering.
     """
     import json
+    import socket
 
     from dmarl import config as cfgmod
     from dmarl.features import cv

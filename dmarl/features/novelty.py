@@ -47,7 +47,6 @@ import importlib
 import os
 import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -57,6 +56,8 @@ from dmarl.errors import ConfigError
 from dmarl.features import mih
 
 if TYPE_CHECKING:
+    from concurrent.futures import ThreadPoolExecutor
+
     from dmarl.features.views import ViewIndex
 
 _faiss: Any = None
@@ -209,6 +210,8 @@ if hasattr(os, "register_at_fork"):  # a forked child has none of the parent's t
 
 def _pool(workers: int) -> ThreadPoolExecutor:
     """A process-wide pool of worker threads (a cache of threads, no state that affects results)."""
+    from concurrent.futures import ThreadPoolExecutor  # here: a process without a pool never loads it
+
     with _POOLS_LOCK:
         if workers not in _POOLS:
             _POOLS[workers] = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="dmarl-novelty")

@@ -10,7 +10,6 @@ Imports: numpy, safetensors (numpy API); torch lazily (the untrained network and
 from __future__ import annotations
 
 import math
-from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -227,6 +226,8 @@ def sample(p: npt.NDArray[np.float64], rng: np.random.Generator) -> int:
 def default_checkpoint_path(rows: int, cols: int, preset: str | None = None) -> Path | None:
     """The trained checkpoint shipped in the package for this preset (a policy learns the
     object it was trained on), else for this grid size, if any."""
+    from importlib import resources
+
     data = resources.files("dmarl") / "data"
     names = ([f"policy_{preset}.safetensors"] if preset else []) + [f"policy_{rows}x{cols}.safetensors"]
     for name in names:
