@@ -2,7 +2,7 @@
 
 Every field has a default and a docstring. A config is written whole into every recording
 (``to_dict``) and read back with ``from_dict``, which rejects unknown keys and bad values,
-naming the key and what is allowed. Imports: standard library only (tomllib).
+naming the key and what is allowed. Imports: standard library only (tomllib, on first use).
 
 Conventions (used everywhere in dmarl):
 - World frame: right-handed, metres, Z up, the ground is the plane z = 0.

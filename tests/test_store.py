@@ -244,26 +244,38 @@ def test_a_verification_keeps_the_views_match_tables_for_the_next(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A recording verified where nothing flew its scene before (a colleague's, a golden,
-    or after an upgrade): the first verification stores the views and their match tables,
-    and the next one reads them back instead of comparing descriptors again."""
+    or after an upgrade): a verification stores the views and their match tables, and the
+    next one reads them back instead of comparing descriptors again. A store that cannot
+    take the tables (a full disk) does not change the verification's answer."""
     from dmarl.features import views
+    from dmarl.features.novelty import DescriptorDatabase
+    from dmarl.world import viewcache
 
     rec = tmp_path / "r.mcap"
     monkeypatch.setenv("DMARL_CACHE", "off")
     _fly(rec, "sweep", 0, 1)
     monkeypatch.delenv("DMARL_CACHE")
     monkeypatch.setenv("DMARL_CACHE_DIR", str(tmp_path / "store"))
-    first = replay(open_recording(rec), verify=True)
-    assert first.verify is not None and first.verify.ok, first.verify.first
     store = ViewStore.from_env()
     assert store is not None
-    kinds = store.info().entries
-    assert set(kinds) == {"view", "shot", "blocks"}, kinds
+
+    def disk_full(*args: object, **kwargs: object) -> None:
+        raise CacheError("cannot write the view store: no space left on device")
+
+    with monkeypatch.context() as m:
+        m.setattr(viewcache._StoreBlocks, "save_blocks", disk_full)
+        full = replay(open_recording(rec), verify=True)
+    assert full.verify is not None and full.verify.ok, full.verify.first
+    assert set(store.info().entries) == {"view", "shot"}
+    first = replay(open_recording(rec), verify=True)
+    assert first.verify is not None and first.verify.ok, first.verify.first
+    assert set(store.info().entries) == {"view", "shot", "blocks"}
     monkeypatch.setattr(views, "hamming_pairs", _forbidden)
     monkeypatch.setattr(render.Renderer, "render", _forbidden)
+    monkeypatch.setattr(DescriptorDatabase, "_scan_rows", _forbidden)  # the tables, not a scan, answer
     second = replay(open_recording(rec), verify=True)
     assert second.verify is not None and second.verify.ok
-    assert second.verify.to_dict() == first.verify.to_dict()
+    assert second.verify.to_dict() == first.verify.to_dict() == full.verify.to_dict()
 
 
 def _forbidden(*args: object, **kwargs: object) -> None:

@@ -253,6 +253,33 @@ def test_stored_tables_are_reused_and_bad_ones_ignored() -> None:
     assert third.computed > 0
 
 
+def test_a_flush_keeps_the_stored_tables_of_partners_not_met() -> None:
+    """An index that meets only some of a mission's views (a verification of part of it)
+    and computes a new table for one of them writes that view's entry back with the tables
+    it was loaded with for the partners it never met."""
+    rng = np.random.default_rng(4)
+    views = adversarial_views(40, rng)[:4]
+    keys = [f"v{i}" for i in range(4)]
+    store = MemoryBlocks()
+    mission = ViewIndex(40, store)
+    ids = [mission.register(k, d) for k, d in zip(keys[:3], views[:3], strict=True)]
+    for vid in ids:
+        mission.ensure(vid, [p for p in ids if p != vid])
+    mission.flush()
+    assert set(store.kept[("v1", 40)]) == {"v0", "v2"}
+    part = ViewIndex(40, store)
+    b = part.register("v1", views[1])
+    d = part.register("v3", views[3])
+    part.ensure(b, [d])
+    assert part.flush() == 2
+    assert set(store.kept[("v1", 40)]) == {"v0", "v2", "v3"}
+    for partner in ("v0", "v2"):  # the unmet partners' tables as the mission stored them
+        r, c = store.kept[("v1", 40)][partner]
+        want = mission.descriptors(int(partner[1]))
+        got = np.nonzero(distances(views[1], want) <= 40)
+        assert sorted(zip(r.tolist(), c.tolist(), strict=True)) == sorted(zip(*got, strict=True))
+
+
 def test_tables_survive_the_view_store_across_processes(tmp_path: Path) -> None:
     cfg = preset("tiny")
     t = cfg.reward.hamming_threshold

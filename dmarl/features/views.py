@@ -198,13 +198,19 @@ class ViewIndex:
 
     def flush(self) -> int:
         """Hand the blocks of every view that gained computed blocks to the store; returns
-        how many views were written (0 without a store)."""
+        how many views were written (0 without a store). A view's entry keeps the blocks it
+        was loaded with for partners this index never met (a verification that meets some of
+        a mission's views does not shrink what the mission stored)."""
         if self.store is None or not self._dirty:
             self._dirty.clear()
             return 0
+        unmet: dict[int, dict[str, Block]] = {}
+        for partner, loaded in self._waiting.items():
+            for vid, block in loaded:
+                unmet.setdefault(vid, {})[partner] = block
         dirty = sorted(self._dirty)
         for vid in dirty:
-            blocks = {self._keys[p]: b for p, b in self._blocks[vid].items()}
+            blocks = {**unmet.get(vid, {}), **{self._keys[p]: b for p, b in self._blocks[vid].items()}}
             self.store.save_blocks(self._keys[vid], self.threshold, blocks)
         self._dirty.clear()
         return len(dirty)

@@ -11,6 +11,7 @@ Imports: stdlib, numpy, dmarl (the verify oracles import torch / the renderer la
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections.abc import Callable
@@ -18,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from dmarl.config import MissionConfig, RewardConfig, from_recorded_dict
-from dmarl.errors import ConfigError, DmarlError, RecordingError
+from dmarl.errors import CacheError, ConfigError, DmarlError, RecordingError
 from dmarl.log import events as ev
 from dmarl.log.mcap_io import Recording
 from dmarl.replay.fold import Divergence, EpisodeTotals, MissionFold, StepOutcome
@@ -219,8 +220,6 @@ def replay(
     for o in fold.finish():
         if sel.covers(o.step.drone, o.step.step):
             steps.append(o)
-    if render is not None:  # the views' match tables, computed once, for the next verify
-        render.views.flush()
     if report is not None:
         report.divergences.extend(d for d in fold.divergences[seen:] if sel.covers(d.drone, d.step))
         if render is not None:
@@ -231,6 +230,11 @@ def replay(
     if alt is not None:
         alt.finish()
         whatif = [r for r in what_if_rows(alt.episodes) if sel.drone is None or r.drone == sel.drone]
+    if render is not None:
+        # the views' match tables, computed once, kept for the next verification; a store
+        # that cannot take them (a full disk) costs the next one time, not this one its answer
+        with contextlib.suppress(CacheError):
+            render.views.flush()
     return ReplayResult(
         cfg=cfg,
         links=links,
