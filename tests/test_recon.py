@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -261,6 +262,125 @@ def test_all_runs_on_a_local_ray_instance(
     from dmarl.parallel import ray_shutdown
 
     ray_shutdown()
+
+
+# ----------------------------------------------------------------------------- SIFT kept
+
+
+def _cloud_and_model(summary: dict[str, Any]) -> tuple[bytes, dict[str, Any]]:
+    """The point cloud's bytes and the summary without what differs between rebuilds of the
+    same pictures into other folders (paths, timings, where SIFT came from)."""
+    skip = {"seconds", "cpu_seconds", "ply", "project", "model_dir", "sift_from_store"}
+    return Path(summary["ply"]).read_bytes(), {k: v for k, v in summary.items() if k not in skip}
+
+
+def test_a_second_rebuild_reads_the_pictures_sift_back_and_builds_the_same_model(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dmarl.features import cv
+    from dmarl.world.store import ViewStore
+
+    rec, _ = tiny_rec
+    store = ViewStore(tmp_path / "store")
+    opts = ReconOptions()
+    off = rebuild_recording(rec, tmp_path / "off", opts, TINY_TAU_M, store=None)
+    first = rebuild_recording(rec, tmp_path / "first", opts, TINY_TAU_M, store=store)
+    assert off["sift_from_store"] == first["sift_from_store"] == 0
+    assert store.info().entries == {"sift": 12}
+
+    def no_sift(*args: object, **kwargs: object) -> None:
+        raise AssertionError("SIFT extracted although every picture's is stored")
+
+    with monkeypatch.context() as m:
+        m.setattr(cv, "extract_sift", no_sift)
+        second = rebuild_recording(rec, tmp_path / "second", opts, TINY_TAU_M, store=store)
+    assert second["sift_from_store"] == 12
+    assert _cloud_and_model(second) == _cloud_and_model(first) == _cloud_and_model(off)
+    # other settings are other pictures' SIFT: described afresh, kept beside
+    fewer = rebuild_recording(
+        rec, tmp_path / "fewer", replace(opts, max_features=300), TINY_TAU_M, store=store
+    )
+    assert fewer["sift_from_store"] == 0 and store.info().entries == {"sift": 24}
+
+
+def test_a_damaged_or_foreign_sift_entry_is_described_again(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    from dmarl.recon import known
+    from dmarl.recon.recording import load_pictures
+    from dmarl.world.store import ViewStore
+
+    rec, _ = tiny_rec
+    store = ViewStore(tmp_path / "store")
+    opts = ReconOptions()
+    images = load_pictures(rec).images
+    want, n = known.opencv_sift(images, opts, None)
+    assert n == 0
+    assert known.opencv_sift(images, opts, store)[1] == 0
+    keys = [known.sift_key(im, opts) for im in images]
+    # a cut entry fails its checksum; an entry of another layout passes it but is not SIFT
+    path = store.path("sift", keys[0])
+    path.write_bytes(path.read_bytes()[:-9])
+    store.put("sift", keys[1], {"keypoints": np.zeros((5, 3), np.float32), "descriptors": np.zeros((5, 128))})
+    got, n = known.opencv_sift(images, opts, store)
+    assert n == len(images) - 2
+    for (kw, dw), (kg, dg) in zip(want, got, strict=True):
+        assert kg.dtype == dg.dtype == np.float32
+        assert np.array_equal(kw, kg) and np.array_equal(dw, dg)
+    assert known.opencv_sift(images, opts, store)[1] == len(images)  # both replaced by good ones
+
+
+def test_sift_is_keyed_by_the_picture_bytes_and_the_settings(tiny_rec: tuple[Path, dict[str, Any]]) -> None:
+    from dmarl.features import cv
+    from dmarl.recon import known
+    from dmarl.recon.recording import load_pictures
+
+    im = load_pictures(tiny_rec[0]).images[0]
+    assert im.jpeg is not None
+    opts = ReconOptions()
+    key = known.sift_key(im, opts)
+    assert key == known.sift_key(replace(im, name="other.jpg", face="", pose=None), opts)  # only the bytes
+    rgb = cv.decode_jpeg(im.jpeg)
+    others = {
+        known.sift_key(replace(im, jpeg=im.jpeg[:-1] + bytes([im.jpeg[-1] ^ 1])), opts),
+        known.sift_key(replace(im, jpeg=None, rgb=rgb), opts),
+        known.sift_key(replace(im, jpeg=None, rgb=np.ascontiguousarray(rgb[:, :-1])), opts),
+        known.sift_key(im, replace(opts, sift_contrast=0.04)),
+        known.sift_key(im, replace(opts, max_features=100)),
+    }
+    assert key not in others and len(others) == 5
+
+
+def test_a_rebuild_goes_on_without_a_usable_store(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dmarl.errors import CacheError
+    from dmarl.recon import known
+    from dmarl.recon.recording import load_pictures
+    from dmarl.world.store import ViewStore
+
+    rec, _ = tiny_rec
+    blocked = tmp_path / "a-file"
+    blocked.write_text("not a folder")
+    monkeypatch.setenv("DMARL_CACHE_DIR", str(blocked))
+    result = runner.invoke(
+        app, ["reconstruct", str(rec), "--out", str(tmp_path / "m"), "--tau", str(TINY_TAU_M)]
+    )
+    assert result.exit_code == 0, result.output
+    assert "note: SIFT not kept between rebuilds: view store folder" in result.output
+    assert "Traceback" not in result.output
+    # a store that fails its writes (a full disk): the same features, nothing kept
+    store = ViewStore(tmp_path / "store")
+
+    def full(*args: object) -> None:
+        raise CacheError("disk full")
+
+    monkeypatch.setattr(store, "put", full)
+    images = load_pictures(rec).images
+    got, n = known.opencv_sift(images, ReconOptions(), store)
+    want, _ = known.opencv_sift(images, ReconOptions(), None)
+    assert n == 0 and all(np.array_equal(a[1], b[1]) for a, b in zip(got, want, strict=True))
+    assert store.info().entries == {}
 
 
 def test_featureless_scene_gives_a_clear_error(tmp_path: Path) -> None:

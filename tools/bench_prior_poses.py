@@ -77,7 +77,7 @@ def row(s: dict[str, Any], cpu: float, wall: float) -> dict[str, Any]:
 
 def rebuild(path: Path, out: Path, opts: ReconOptions, tau: float) -> dict[str, Any]:
     c0, t0 = cpu_s(), time.perf_counter()
-    s = rebuild_recording(path, out, opts, tau)
+    s = rebuild_recording(path, out, opts, tau, store=None)  # SIFT extracted in every row
     return row(s, cpu_s() - c0, time.perf_counter() - t0)
 
 
@@ -90,7 +90,7 @@ def rebuild_with_true_poses(path: Path, out: Path, tau: float) -> dict[str, Any]
     pics.images = [
         dataclasses.replace(im, pose=p, pose_is_prior=False) for im, p in zip(pics.images, true, strict=True)
     ]
-    res = reconstruct(pics.images, pics.intrinsics, out, ReconOptions(poses="known"))
+    res = reconstruct(pics.images, pics.intrinsics, out, ReconOptions(poses="known"), store=None)
     s = {**res.summary(), **score_result(pics, res, tau)}
     return row(s, cpu_s() - c0, time.perf_counter() - t0)
 

@@ -19,6 +19,9 @@ On one simulated scene (same config and seed for every run):
    rebuilt and scored, next to the baseline (the pipeline as it was: COLMAP's SIFT, every
    pair, RANSAC verification, densifier stride 3), medians of ``--repeats``; and
    (``choices``) the default with one option changed at a time (docs/reconstruct.md).
+   Every rebuild runs with the view store off (SIFT extracted each time), but the
+   ``warm`` rows: the default once more with the pictures' SIFT already in a store of the
+   benchmark's own (a second rebuild of the same recording), in process and as a command.
 
 Recordings go through the real writer and reader. Run:
 ``.venv/bin/python tools/bench_recon.py [--preset paper-boxes] [--out bench.json]``.
@@ -28,6 +31,7 @@ Timings are wall-clock on whatever the machine is doing; user CPU seconds are pr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -36,6 +40,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +56,7 @@ from dmarl.recon.pipeline import reconstruct
 from dmarl.recon.recording import load_pictures, rebuild_recording, score_result
 from dmarl.world.render import Renderer
 from dmarl.world.scene import build_scene
+from dmarl.world.store import ViewStore
 from dmarl.world.viewpoints import corner_transition_poses
 
 
@@ -90,6 +96,7 @@ def row(summary: dict[str, Any]) -> dict[str, Any]:
         pairs_matched=summary["pairs_matched"],
         seconds=summary["seconds"],
         cpu_seconds=summary.get("cpu_seconds"),
+        sift_from_store=summary.get("sift_from_store"),
         center_error=summary.get("camera_center_error"),
     )
     return out
@@ -106,7 +113,7 @@ def bench_policies(cfg: MissionConfig, tmp: Path, tau: float) -> tuple[dict[str,
         path = tmp / f"{policy}.mcap"
         name = fly(cfg, policy, path)
         t0 = time.perf_counter()
-        s = rebuild_recording(path, tmp / "models", ReconOptions(poses="known"), tau)
+        s = rebuild_recording(path, tmp / "models", ReconOptions(poses="known"), tau, store=None)
         out[policy] = {"policy": name, **row(s), "wall_s": round(time.perf_counter() - t0, 2)}
         log(f"policy {policy:8s} ({name}): {json.dumps(out[policy])}")
     return out, sweep_path
@@ -121,7 +128,7 @@ def bench_poses(sweep: Path, tmp: Path, tau: float) -> dict[str, Any]:
         ("free-global", ReconOptions(poses="free", mapper="global", dense="off")),
     ):
         c0, t0 = cpu_s(), time.perf_counter()
-        s = rebuild_recording(sweep, tmp / f"poses-{label}", opts, tau)
+        s = rebuild_recording(sweep, tmp / f"poses-{label}", opts, tau, store=None)
         out[label] = {**row(s), "wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(cpu_s() - c0, 2)}
         log(f"poses {label:17s}: {json.dumps(out[label])}")
     return out
@@ -148,10 +155,44 @@ CHOICES: tuple[tuple[str, dict[str, Any]], ...] = (
 """One change at a time from the default (docs/reconstruct.md's table)."""
 
 
-def timed_rebuild(path: Path, out: Path, opts: ReconOptions, tau: float) -> dict[str, Any]:
+@contextlib.contextmanager
+def view_store(folder: Path | None) -> Iterator[dict[str, str]]:
+    """The view store for the rebuilds inside: ``folder``, or off (None); yields the
+    environment for a command run meanwhile."""
+    names = ("DMARL_CACHE", "DMARL_CACHE_DIR")
+    saved = {k: os.environ.get(k) for k in names}
+    if folder is None:
+        os.environ["DMARL_CACHE"] = "off"
+    else:
+        os.environ["DMARL_CACHE"], os.environ["DMARL_CACHE_DIR"] = "on", str(folder)
+    try:
+        yield {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def timed_rebuild(
+    path: Path, out: Path, opts: ReconOptions, tau: float, store: Path | None = None
+) -> dict[str, Any]:
+    """One rebuild, with the view store in ``store`` (None: off, SIFT extracted)."""
     c0, t0 = cpu_s(), time.perf_counter()
-    s = rebuild_recording(path, out, opts, tau)
+    s = rebuild_recording(path, out, opts, tau, store=None if store is None else ViewStore(store))
     return {**row(s), "wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(cpu_s() - c0, 2)}
+
+
+def timed_command(sweep: Path, out: Path, env: dict[str, str], repeats: int) -> list[float]:
+    """`dmarl reconstruct --poses known` as a user runs it: a new process each time."""
+    cmd = [sys.executable, "-m", "dmarl", "reconstruct", str(sweep), "--poses", "known"]
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        subprocess.run([*cmd, "--out", str(out), "--json"], check=True, capture_output=True, env=env)
+        times.append(time.perf_counter() - t0)
+    return times
 
 
 def bench_known(sweep: Path, tmp: Path, tau: float, repeats: int) -> dict[str, Any]:
@@ -162,13 +203,20 @@ def bench_known(sweep: Path, tmp: Path, tau: float, repeats: int) -> dict[str, A
     ]
     base = [timed_rebuild(sweep, tmp / "known-base", BASELINE, tau) for _ in range(repeats)]
     # the command as a user runs it: a new process (imports, numba's cached kernels loaded)
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
-    cmd = [sys.executable, "-m", "dmarl", "reconstruct", str(sweep), "--poses", "known"]
-    command = []
+    with view_store(None) as env:
+        command = timed_command(sweep, tmp / "cmd", env, repeats)
+    # a second rebuild of the same recording: its pictures' SIFT already in the view store
+    store = tmp / "store"
+    first = timed_rebuild(sweep, tmp / "known-first", ReconOptions(poses="known"), tau, store)
+    warm = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        subprocess.run([*cmd, "--out", str(tmp / "cmd"), "--json"], check=True, capture_output=True, env=env)
-        command.append(time.perf_counter() - t0)
+        warm.append(timed_rebuild(sweep, tmp / "known-warm", ReconOptions(poses="known"), tau, store))
+    with view_store(store) as env:
+        warm_command = timed_command(sweep, tmp / "cmd-warm", env, repeats)
+    same = all(
+        (tmp / a / "sweep.ply").read_bytes() == (tmp / "known-ours" / "sweep.ply").read_bytes()
+        for a in ("known-first", "known-warm", "cmd", "cmd-warm")
+    )
 
     def med(rows: list[dict[str, Any]], key: str) -> float:
         return round(statistics.median(float(r[key]) for r in rows), 2)
@@ -179,6 +227,12 @@ def bench_known(sweep: Path, tmp: Path, tau: float, repeats: int) -> dict[str, A
         "known_pose_cpu_s": med(ours, "cpu_s"),
         "known_pose_fscore": ours[0]["fscore"],
         "known_pose_command_s": round(statistics.median(command), 2),
+        "known_pose_warm_s": med(warm, "wall_s"),
+        "known_pose_warm_cpu_s": med(warm, "cpu_s"),
+        "known_pose_warm_command_s": round(statistics.median(warm_command), 2),
+        "warm_sift_from_store": warm[0]["sift_from_store"],
+        "first_sift_from_store": first["sift_from_store"],
+        "same_cloud_warm_and_cold": same,
         "baseline_s": med(base, "wall_s"),
         "baseline_cpu_s": med(base, "cpu_s"),
         "baseline_fscore": base[0]["fscore"],
@@ -214,7 +268,7 @@ def bench_transitions(cfg: MissionConfig, sweep: Path, tmp: Path, tau: float, n:
     pics.images = pics.images + extra
     t0 = time.perf_counter()
     res = reconstruct(
-        pics.images, pics.intrinsics, tmp / "transitions", ReconOptions(poses="free", dense="off")
+        pics.images, pics.intrinsics, tmp / "transitions", ReconOptions(poses="free", dense="off"), store=None
     )
     scored = score_result(pics, res, tau)
     out = {
@@ -242,7 +296,9 @@ def bench_pairing(preset_name: str, tmp: Path, tau: float, seed: int) -> dict[st
     modes: tuple[PairMode, ...] = ("spatial", "exhaustive")
     for mode in modes:
         c0, t0 = cpu_s(), time.perf_counter()
-        s = rebuild_recording(path, tmp / f"pairs-{mode}", ReconOptions(poses="known", pairs=mode), tau)
+        s = rebuild_recording(
+            path, tmp / f"pairs-{mode}", ReconOptions(poses="known", pairs=mode), tau, store=None
+        )
         out[mode] = {**row(s), "wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(cpu_s() - c0, 2)}
         log(f"{preset_name} pairs {mode:10s}: {json.dumps(out[mode])}")
     ex, sp = out["exhaustive"]["seconds"]["match"], out["spatial"]["seconds"]["match"]
@@ -324,6 +380,13 @@ def main() -> None:
         f"baseline {k['baseline_s']:.2f} s (CPU {k['baseline_cpu_s']:.2f} s), F {k['baseline_fscore']:.4f}: "
         f"{k['speedup']}x (target <= 5 s, F >= 0.83); the command as a new process "
         f"{k['known_pose_command_s']:.2f} s"
+    )
+    print(
+        f"second rebuild of the same recording (SIFT of {k['warm_sift_from_store']} of {k['pictures']} "
+        f"pictures from the view store): {k['known_pose_warm_s']:.2f} s "
+        f"(CPU {k['known_pose_warm_cpu_s']:.2f} s), "
+        f"the command {k['known_pose_warm_command_s']:.2f} s; the same point cloud, byte for byte, "
+        f"as the cold rebuilds: {k['same_cloud_warm_and_cold']}"
     )
 
 

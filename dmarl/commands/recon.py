@@ -192,6 +192,11 @@ def _print_summary(s: dict[str, Any]) -> None:
             f"rotation mean {_fmt(pe['rotation_mean_deg'], 3)} deg (the logged poses: "
             f"{_mm(le['position_mean_m'])}, {_fmt(le['rotation_mean_deg'], 3)} deg)"
         )
+    if s.get("sift_from_store"):
+        con.print(
+            f"  SIFT of {s['sift_from_store']} of {s['pictures']} pictures read back from the view store "
+            "(described by an earlier rebuild; dmarl cache info)"
+        )
     secs = ", ".join(f"{k} {v:.1f}" for k, v in s["seconds"].items())
     con.print(f"  seconds: {secs}")
     cpu = ", ".join(f"{k} {v:.1f}" for k, v in (s.get("cpu_seconds") or {}).items())

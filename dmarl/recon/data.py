@@ -248,6 +248,8 @@ class ReconResult:
     """Camera centres of the registered pictures, in the frame of ``xyz``."""
     aligned: bool = True
     """Whether ``xyz`` is in the world frame (always for known poses)."""
+    sift_from_store: int = 0
+    """Pictures whose SIFT was read back from the view store instead of extracted."""
     cpu_seconds: dict[str, float] = field(default_factory=dict)
     """Process CPU seconds per stage (all threads; wall ``seconds`` suffer on a busy machine)."""
     center_errors: list[dict[str, Any]] = field(default_factory=list)
@@ -282,6 +284,7 @@ class ReconResult:
             "center_error": self.center_errors,
             "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
             "cpu_seconds": {k: round(v, 3) for k, v in self.cpu_seconds.items()},
+            "sift_from_store": self.sift_from_store,
             "dense": self.dense,
             "dense_points": self.dense_points,
             "cloud_points": self.cloud_points,

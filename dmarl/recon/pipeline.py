@@ -3,8 +3,9 @@
 Stages, each timed (``ReconResult.seconds``) and announced through ``on_stage``:
 
 1. ``write``: pictures into ``<out>/images/`` (recorded JPEG bytes as they are);
-2. ``extract``: SIFT (OpenCV's by default, :mod:`dmarl.recon.known`; or COLMAP's) with the
-   recorded intrinsics (one shared PINHOLE camera, fixed);
+2. ``extract``: SIFT (OpenCV's by default, :mod:`dmarl.recon.known`, each picture's kept in
+   the view store and read back by later rebuilds; or COLMAP's) with the recorded
+   intrinsics (one shared PINHOLE camera, fixed);
 3. ``match``: the pairs :mod:`dmarl.recon.plan` selects, matched; with known poses the
    matches are verified by the poses (epipolar band, cheirality) instead of RANSAC;
 4. ``map``: known poses -> COLMAP's point triangulator (one metric model, poses fixed);
@@ -34,7 +35,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -53,6 +54,9 @@ from dmarl.recon.data import (
 from dmarl.recon.plan import choose_modes, select_pairs
 from dmarl.recon.ply import write_ply
 from dmarl.recon.scoring import Similarity, align_to_priors, center_error, residual_error
+
+if TYPE_CHECKING:
+    from dmarl.world.store import ViewStore
 
 STAGES: tuple[str, ...] = ("write", "extract", "match", "map", "export", "dense", "densify")
 
@@ -121,12 +125,16 @@ def reconstruct(
     options: ReconOptions | None = None,
     ply_path: Path | None = None,
     on_stage: StageCallback | None = None,
+    store: ViewStore | Literal["env"] | None = "env",
 ) -> ReconResult:
     """Rebuild a sparse (and, with CUDA, dense) model from pictures; see the module doc.
 
     ``out_dir`` is emptied of a previous model and becomes a COLMAP project; the PLY goes to
     ``ply_path`` (default ``out_dir / "points.ply"``). Raises ReconstructionError when the
     pictures cannot make a model (too few, no features, no matches), naming what was found.
+    ``store``: where OpenCV SIFT is kept between rebuilds (``"env"``: the view store the
+    environment names, ``ViewStore.from_env``; None: none); the model is the same bit for
+    bit either way.
     """
     opts = options or ReconOptions()
     _check_inputs(images, intrinsics)
@@ -147,12 +155,12 @@ def reconstruct(
                 else:
                     assert im.rgb is not None
                     colmap.write_rgb(im.rgb, image_dir / im.name)
+        sift_from_store = 0
         with timer.stage("extract"):
             names = [im.name for im in images]
             if opts.extractor == "opencv":
-                keypoints = colmap.write_features(
-                    database, image_dir, names, intrinsics, known.opencv_sift(images, opts)
-                )
+                sift, sift_from_store = known.opencv_sift(images, opts, _open_store(store, notes))
+                keypoints = colmap.write_features(database, image_dir, names, intrinsics, sift)
             else:
                 keypoints = colmap.extract_features(
                     database,
@@ -262,7 +270,23 @@ def reconstruct(
         center_errors=result.center_errors,
         rotations=result.rotations,
         camera_index=result.camera_index,
+        sift_from_store=sift_from_store,
     )
+
+
+def _open_store(store: ViewStore | Literal["env"] | None, notes: list[str]) -> ViewStore | None:
+    """The store to keep SIFT in; an unusable one is a note, not an error (a rebuild does
+    not need it)."""
+    if store != "env":
+        return store
+    from dmarl.errors import CacheError
+    from dmarl.world.store import ViewStore
+
+    try:
+        return ViewStore.from_env()
+    except CacheError as e:
+        notes.append(f"SIFT not kept between rebuilds: {e}")
+        return None
 
 
 def _dense(

@@ -26,12 +26,15 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from dmarl import __version__
 from dmarl.config import MissionConfig, from_recorded_dict
 from dmarl.errors import ConfigError, ReconstructionError
 from dmarl.recon.data import ImageInput, Intrinsics, ReconOptions, ReconResult
+
+if TYPE_CHECKING:
+    from dmarl.world.store import ViewStore
 
 DEFAULT_TAU_M = 0.02
 """Distance threshold of the F-score, metres (2 cm)."""
@@ -182,8 +185,10 @@ def rebuild_recording(
     options: ReconOptions | None = None,
     tau_m: float = DEFAULT_TAU_M,
     on_stage: Callable[[str], None] | None = None,
+    store: ViewStore | Literal["env"] | None = "env",
 ) -> dict[str, Any]:
-    """Rebuild a recording's model beside it (or in ``out_dir``); the summary as written."""
+    """Rebuild a recording's model beside it (or in ``out_dir``); the summary as written.
+    ``store``: where the pictures' SIFT is kept between rebuilds (``reconstruct``'s)."""
     opts = options or ReconOptions()
     if not tau_m > 0:
         raise ReconstructionError(f"bad --tau {tau_m}: expected a positive distance in metres")
@@ -195,7 +200,7 @@ def rebuild_recording(
     pics = load_pictures(path)
     read_s = time.perf_counter() - t0
     outputs = Outputs.beside(path, out_dir)
-    result = _run(pics, outputs, opts, on_stage)
+    result = _run(pics, outputs, opts, on_stage, store)
     result.seconds = {"read": read_s, **result.seconds}
     summary: dict[str, Any] = {
         "summary_version": SUMMARY_VERSION,
@@ -233,11 +238,18 @@ def _run(
     outputs: Outputs,
     opts: ReconOptions,
     on_stage: Callable[[str], None] | None,
+    store: ViewStore | Literal["env"] | None = "env",
 ) -> ReconResult:
     from dmarl.recon.pipeline import reconstruct
 
     return reconstruct(
-        pics.images, pics.intrinsics, outputs.project, opts, ply_path=outputs.ply, on_stage=on_stage
+        pics.images,
+        pics.intrinsics,
+        outputs.project,
+        opts,
+        ply_path=outputs.ply,
+        on_stage=on_stage,
+        store=store,
     )
 
 

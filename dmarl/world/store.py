@@ -1,8 +1,9 @@
 """The view store: an on-disk cache of pure results (renders, features, match tables).
 
-Role: a rendered picture, its ORB features and JPEG bytes, and the match tables between
-views are pure functions of their inputs (scene config with its resolved seed, camera,
-grid, face, cell, jitter variant, feature settings). :class:`ViewStore` keeps each result
+Role: a rendered picture, its ORB features and JPEG bytes, the match tables between views
+and a rebuild's SIFT of a picture (``dmarl.recon.known``) are pure functions of their
+inputs (scene config with its resolved seed, camera, grid, face, cell, jitter variant,
+feature settings; a picture's bytes). :class:`ViewStore` keeps each result
 in one file named by the SHA-256 of a canonical JSON of exactly those inputs plus a code
 fingerprint (:func:`code_fingerprint`: this format's version, the source of every module the
 results run through, the versions of numpy, scikit-image and OpenCV, and the machine class,
@@ -11,7 +12,7 @@ nothing stale is ever read.
 
 Where and how much (docs/world.md, "View store"):
 - folder: ``$DMARL_CACHE_DIR``, else ``$XDG_CACHE_HOME/dmarl``, else ``~/.cache/dmarl``;
-  entries live under ``<folder>/v1/<kind>/<digest>.bin``;
+  entries live under ``<folder>/v<FORMAT>/<kind>/<digest>.bin`` (``v2`` today);
 - size bound ``$DMARL_CACHE_MAX_MB`` (default 2048): when the entries outgrow it, the
   least recently used (oldest modification time; a read refreshes it) are deleted until
   they take 80 % of the bound;
