@@ -282,7 +282,7 @@ def test_a_second_rebuild_reads_the_pictures_sift_back_and_builds_the_same_model
 
     rec, _ = tiny_rec
     store = ViewStore(tmp_path / "store")
-    opts = ReconOptions()
+    opts = ReconOptions(num_threads=1)  # COLMAP's model is reproducible bit for bit on one thread
     off = rebuild_recording(rec, tmp_path / "off", opts, TINY_TAU_M, store=None)
     first = rebuild_recording(rec, tmp_path / "first", opts, TINY_TAU_M, store=store)
     assert off["sift_from_store"] == first["sift_from_store"] == 0
