@@ -167,7 +167,8 @@ class SceneConfig:
             "scene.log_commanded_pose",
             "false, or true with jitter_variants >= 2 and pose_jitter_m or pose_jitter_deg > 0",
         )
-        _check(self.seed is None or self.seed >= 0, "scene.seed", "an integer >= 0 (or absent)")
+        ok = self.seed is None or 0 <= self.seed <= MAX_SEED
+        _check(ok, "scene.seed", f"an integer 0 .. {MAX_SEED} (or absent)")
 
 
 @dataclass(frozen=True)
@@ -319,6 +320,8 @@ class MissionConfig:
     """Episode limits and feature extraction."""
 
     def validate(self) -> MissionConfig:
+        # a recording holds the seed as an int64; numpy's generators take no negative seed
+        _check(0 <= self.seed <= MAX_SEED, "seed", f"an integer 0 .. {MAX_SEED}")
         _check(len(self.drones) >= 1, "drones", "at least one drone")
         names = [d.name for d in self.drones]
         _check(len(set(names)) == len(names), "drones[].name", "distinct names")
@@ -356,6 +359,10 @@ def parse_host_port(address: str) -> tuple[str, int] | None:
     if not host or any(c.isspace() for c in host) or ("[" in host or "]" in host):
         return None
     return host, int(port)
+
+
+MAX_SEED = 2**63 - 1
+"""The largest seed: a recording stores it as an int64."""
 
 
 def _check(ok: bool, key: str, allowed: str) -> None:
@@ -584,7 +591,9 @@ def read_toml(path: Path, what: str = "config file") -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError(f"{what} {path} not found") from None
+        raise ConfigError(f"{what} {path} not found: check the path") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{what} {path} is not a text file (not UTF-8): expected a TOML file") from None
     except OSError as e:
         raise ConfigError(f"cannot read {what} {path}: {e.strerror}") from None
     import tomllib  # here, not at the top: a command that reads no TOML does not load it

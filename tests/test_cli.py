@@ -80,6 +80,33 @@ def test_bad_input_gives_one_clear_line_and_exit_1(tmp_path: Path, args: list[st
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
+def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> None:
+    (tmp_path / "picture.toml").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)))
+    (tmp_path / "negative.toml").write_text('preset = "tiny"\nseed = -5\n')
+    victim = tmp_path / "victim.mcap"
+    victim.write_bytes(b"a recording that must survive")
+    cases = [
+        (["fly", "--config", "picture.toml"], "picture.toml is not a text file (not UTF-8)"),
+        (
+            ["fly", "--config", "negative.toml"],
+            "bad value for seed: expected an integer 0 .. 9223372036854775807",
+        ),
+        (["fly", "--preset", "tiny", "--seed", str(2**64)], "bad value for seed"),
+        (["evaluate", "--preset", "tiny", "--heatmap", "victim.mcap"], "victim.mcap does not end in .png"),
+        (["pretrain", "--grid", "300x300", "--episodes", "10"], "GB per update"),
+    ]
+    for args, needle in cases:
+        proc = dmarl(*args, cwd=tmp_path, check=False)
+        assert proc.returncode == 1, (args, proc.stderr)
+        assert needle in proc.stderr and "Traceback" not in proc.stderr, (args, proc.stderr)
+        assert len(proc.stderr.strip().splitlines()) == 1, (args, proc.stderr)
+    assert victim.read_bytes() == b"a recording that must survive"
+    assert not (tmp_path / "recordings").exists()  # no flight started, nothing half-written
+    for args in (["pretrain", "--seed", "-1"], ["evaluate", "--seed", "-1"], ["evaluate", "--threads", "0"]):
+        proc = dmarl(*args, cwd=tmp_path, check=False)
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr, (args, proc.stderr)
+
+
 def test_bad_config_value_names_key_and_allowed_values(tmp_path: Path) -> None:
     (tmp_path / "m.toml").write_text('preset = "tiny"\n[reward]\nexisting = "all"\n')
     proc = dmarl("fly", "--config", "m.toml", cwd=tmp_path, check=False)

@@ -187,3 +187,21 @@ def test_pretraining_does_not_import_torch_dynamo() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_an_evaluation_keeps_no_observations_and_draws_the_same_episodes() -> None:
+    from dmarl.learning.pretrain import PretrainConfig, update_bytes
+
+    world = GridWorldConfig(rows=4, cols=5)
+    net = PolicyNetwork(world.obs_dim, generator=torch.Generator().manual_seed(0))
+    kept, stats = rollout(net, VecGridWorld(world, 64), torch.Generator().manual_seed(5))
+    lean, lean_stats = rollout(net, VecGridWorld(world, 64), torch.Generator().manual_seed(5), keep_obs=False)
+    assert lean.obs.shape == (64, 0, world.obs_dim) and kept.obs.shape[1] > 0
+    for a, b in ((kept.actions, lean.actions), (kept.rewards, lean.rewards), (kept.mask, lean.mask)):
+        assert torch.equal(a, b)
+    assert np.array_equal(stats.coverage, lean_stats.coverage)
+    # the memory estimate of an update covers what a rollout really holds (observations in
+    # the list and stacked), and by less than twice
+    cfg = PretrainConfig(episodes=64, world=world)
+    held = 2 * kept.obs.numel() * 4 * world.max_steps / kept.obs.shape[1]
+    assert held <= update_bytes(cfg) <= 2 * held + 4 * 64 * world.max_steps * (2 * 64 + 10)

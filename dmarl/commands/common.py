@@ -233,20 +233,39 @@ def print_table(title: str, rows: list[tuple[str, str]]) -> None:
 
 
 Episodes = Annotated[int, typer.Option("--episodes", help="Episodes in total.")]
-Seed = Annotated[int, typer.Option("--seed", help="Seed of initialisation, sampling and start cells.")]
+Seed = Annotated[
+    int,
+    typer.Option("--seed", min=0, max=2**63 - 1, help="Seed of initialisation, sampling and start cells."),
+]
 Lr = Annotated[float, typer.Option("--lr", help="Adam learning rate.")]
 Gamma = Annotated[float, typer.Option("--gamma", help="Discount factor.")]
 BaselineOpt = Annotated[str, typer.Option("--baseline", help="Return baseline: none (paper), mean, whiten.")]
 Entropy = Annotated[float, typer.Option("--entropy-coef", help="Entropy bonus weight (0 = paper).")]
 Clip = Annotated[float, typer.Option("--grad-clip", help="Clip the gradient norm (0 = off).")]
 Threads = Annotated[
-    int, typer.Option("--threads", help="torch intra-op threads (tiny networks run best on 1).")
+    int, typer.Option("--threads", min=1, help="torch intra-op threads (tiny networks run best on 1).")
 ]
 
 
-def writable_file(path: Path, what: str) -> Path:
+def available_memory_bytes() -> int | None:
+    """The memory the system can still give (Linux's MemAvailable), None where unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def writable_file(path: Path, what: str, suffix: str | None = None) -> Path:
     """``path`` when a file can be written there (its folder created); a ConfigError naming
-    the problem otherwise. Commands call it before the work whose result goes there."""
+    the problem otherwise. Commands call it before the work whose result goes there. With
+    ``suffix``, a path with another ending is refused (``--heatmap run.mcap`` would
+    otherwise overwrite a recording with a picture)."""
+    if suffix is not None and path.suffix.lower() != suffix:
+        raise ConfigError(f"{what} {path} does not end in {suffix}: give a {suffix} file name")
     if path.is_dir():
         raise ConfigError(f"{what} {path} is a folder: give a file name")
     try:
@@ -318,7 +337,7 @@ def parse_world(text: str) -> Any:
     if text.startswith("replay:") and len(text) > len("replay:"):
         path = Path(text[len("replay:") :])
         if not path.is_file():
-            raise ConfigError(f"--link {text}: recording {path} not found")
+            raise ConfigError(f"--link {text}: recording {path} not found: check the path")
         sound_recording(path)  # a world is built from a sound recording only, as train-from-log's
         return World("replay", str(path))
     raise ConfigError(f"bad --link {text!r}: expected sim or replay:FILE.mcap")

@@ -72,7 +72,7 @@ def evaluate_cmd(
             heatmap = p.with_name(f"{p.stem}.coverage_{where}.png")
         else:
             heatmap = Path("runs") / f"evaluate_{policy}.coverage_{where}.png"
-    writable_file(heatmap, "heatmap")  # before the episodes are flown, not after
+    writable_file(heatmap, "heatmap", ".png")  # before the episodes are flown, not after
     with progress_bar(f"evaluating {name}", episodes) as advance:
         report = evaluate(
             cfg, name, data, episodes, seed, world=world, engine=eng, workers=workers, on_episode=advance

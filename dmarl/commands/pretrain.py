@@ -20,6 +20,7 @@ from dmarl.commands.common import (
     Lr,
     Seed,
     Threads,
+    available_memory_bytes,
     default_max_steps,
     parse_cell,
     parse_grid,
@@ -69,10 +70,11 @@ def pretrain_cmd(
 
     import torch
 
+    from dmarl.errors import ConfigError
     from dmarl.learning import checkpoint as ck
     from dmarl.learning.artifacts import save_run
     from dmarl.learning.gridworld import GridWorldConfig
-    from dmarl.learning.pretrain import PretrainConfig, evaluate_gridworld, pretrain
+    from dmarl.learning.pretrain import PretrainConfig, evaluate_gridworld, pretrain, update_bytes
     from dmarl.learning.reinforce import ReinforceConfig
 
     torch.set_num_threads(max(1, threads))
@@ -95,6 +97,14 @@ def pretrain_cmd(
     )
     cfg = PretrainConfig(episodes=episodes, world=world, reinforce=rl, hidden=hidden_sizes, seed=seed)
     cfg.validate()
+    need, free = update_bytes(cfg), available_memory_bytes()
+    if free is not None and need > free // 2:  # refused before it fills the memory, not after
+        raise ConfigError(
+            f"pretraining a {rows}x{cols} grid holds about {need / 2**30:.1f} GB per update "
+            f"({min(batch_episodes, episodes)} episodes x {world.max_steps} moves x {world.obs_dim} "
+            f"observation values), more than half of the {free / 2**30:.1f} GB this machine has "
+            "free: use a smaller --grid, fewer --batch-episodes or a lower --max-steps"
+        )
     net = None
     if init is not None:
         start_ck = ck.load(init)

@@ -149,6 +149,12 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
                 str(o.database_size),
             )  # fmt: skip
         show_table(steps)
+    elif with_steps:
+        longest = max((t.steps for e in res.episodes for t in e.drones.values()), default=0)
+        con.print(
+            f"  no step lies in the selection: the recording's drone episodes have at most {longest} "
+            f"steps, numbered 1..{longest} within each episode"
+        )
     what_if = {(r.episode, r.drone): r for r in res.what_if or []}
     cols = ["episode", "drone", "steps", "pictures", "new features", "coverage", "return"]
     if res.what_if is not None:

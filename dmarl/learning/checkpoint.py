@@ -86,7 +86,7 @@ def load(path: Path) -> Checkpoint:
     try:
         data = path.read_bytes()
     except FileNotFoundError:
-        raise CheckpointError(f"checkpoint {path} not found") from None
+        raise CheckpointError(f"checkpoint {path} not found: check the path") from None
     except OSError as e:
         raise CheckpointError(f"cannot read checkpoint {path}: {e.strerror}") from None
     return from_bytes(data, str(path))

@@ -40,7 +40,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from dmarl.config import MissionConfig, RewardConfig
+from dmarl.config import MAX_SEED, MissionConfig, RewardConfig
 from dmarl.core import grid
 from dmarl.errors import ConfigError, RecordingError
 from dmarl.learning.curves import Curves
@@ -105,7 +105,7 @@ def expand_paths(paths: Iterable[Path]) -> list[Path]:
                 raise RecordingError(f"{p} holds no .mcap recordings")
             out.extend(found)
         elif not p.exists():
-            raise RecordingError(f"recording {p} not found")
+            raise RecordingError(f"recording {p} not found: check the path")
         else:
             out.append(p)
     if not out:
@@ -354,6 +354,8 @@ class OfflineConfig:
     def validate(self) -> OfflineConfig:
         if self.updates < 1:
             raise ConfigError(f"bad value for updates: {self.updates}; expected an integer >= 1")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"bad value for seed: {self.seed}; expected an integer 0 .. {MAX_SEED}")
         if self.logged_per_update < 0 or self.fresh_rollouts < 0 or self.replay_rollouts < 0:
             raise ConfigError("replay rollouts, logged episodes and fresh rollouts per update must be >= 0")
         self.reinforce.validate()

@@ -270,7 +270,7 @@ def load_policy(spec: str, cfg: MissionConfig, seed: int = 0) -> Policy:
     path = Path(spec)
     if not path.exists():
         if path.suffix == ".safetensors" or "/" in spec or "\\" in spec:
-            raise CheckpointError(f"checkpoint {spec} not found")
+            raise CheckpointError(f"checkpoint {spec} not found: check the path")
         raise CheckpointError(
             f"unknown policy {spec!r}: expected one of {', '.join(POLICY_NAMES)} or a checkpoint file"
         )

@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from dmarl.config import MAX_SEED
 from dmarl.learning.adam import Adam
 from dmarl.learning.curves import Curves
 from dmarl.learning.gridworld import GridWorld, GridWorldConfig, VecGridWorld
@@ -55,6 +56,8 @@ class PretrainConfig:
             raise ConfigError(f"bad value for episodes: {self.episodes}; expected an integer >= 1")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ConfigError(f"bad value for hidden: {self.hidden}; expected widths >= 1")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"bad value for seed: {self.seed}; expected an integer 0 .. {MAX_SEED}")
         self.world.validate()
         self.reinforce.validate()
         return self
@@ -107,14 +110,19 @@ def _layers(net: PolicyNetwork) -> list[tuple[npt.NDArray[np.float32], npt.NDArr
 
 
 def rollout(
-    net: PolicyNetwork, env: VecGridWorld, generator: torch.Generator | np.random.Generator
+    net: PolicyNetwork,
+    env: VecGridWorld,
+    generator: torch.Generator | np.random.Generator,
+    keep_obs: bool = True,
 ) -> tuple[EpisodeBatch, RolloutStats]:
     """Run ``env.n`` whole episodes at once with actions sampled from ``net``'s softmax.
 
     The network's forward pass runs in float32 numpy on its own parameters and each action
     is drawn by inverting the cumulative probabilities with one uniform number: an exact
     sample of the network's policy, without torch's per-call overhead in the inner loop
-    (the REINFORCE update recomputes every log-probability with torch)."""
+    (the REINFORCE update recomputes every log-probability with torch). ``keep_obs`` False
+    (an evaluation: no update follows) keeps no observations, the batch's ``obs`` is empty
+    (B, 0, D), and the memory is that of one step's (the draws are the same)."""
     rng = numpy_rng(generator)
     layers = _layers(net)
     obs = env.reset(rng)
@@ -132,7 +140,8 @@ def rollout(
         u = rng.random((env.n, 1)) * cdf[:, -1:]
         actions = (cdf <= u).sum(axis=1)
         out = env.step(actions)
-        obs_l.append(obs)
+        if keep_obs:
+            obs_l.append(obs)
         act_l.append(actions)
         rew_l.append(out.reward)
         mask_l.append(alive)
@@ -142,7 +151,9 @@ def rollout(
         if not env.active.any():
             break
     batch = EpisodeBatch(
-        obs=torch.from_numpy(np.stack(obs_l, axis=1)),
+        obs=torch.from_numpy(
+            np.stack(obs_l, axis=1) if obs_l else np.zeros((env.n, 0, obs.shape[1]), dtype=obs.dtype)
+        ),
         actions=torch.from_numpy(np.stack(act_l, axis=1).astype(np.int64)),
         rewards=torch.from_numpy(np.stack(rew_l, axis=1)),
         mask=torch.from_numpy(np.stack(mask_l, axis=1)),
@@ -150,6 +161,16 @@ def rollout(
     )
     cov = env.coverage()
     return batch, RolloutStats(coverage=cov, clean_full=(cov >= 1.0) & ~any_illegal)
+
+
+def update_bytes(cfg: PretrainConfig) -> int:
+    """About the memory one update holds: every observation of a batch (float32, in the
+    rollout's list and stacked: twice) and the network's activations over them, kept for
+    the gradient. It grows with the square of the cells (moves and observation size both
+    grow with them): a 10x10 grid takes about 0.03 GB, a 100x100 one about 320 GB."""
+    b = min(cfg.reinforce.batch_episodes, cfg.episodes)
+    steps, dim = cfg.world.max_steps, cfg.world.obs_dim
+    return 4 * b * steps * (2 * dim + 2 * sum(cfg.hidden) + 2 * 5)
 
 
 def new_network(cfg: PretrainConfig, generator: torch.Generator) -> PolicyNetwork:
@@ -285,7 +306,7 @@ def evaluate_gridworld(
 ) -> GridEvaluation:
     """Run ``episodes`` sampled episodes at once and summarise them."""
     env = VecGridWorld(world, episodes)
-    batch, rs = rollout(net, env, generator)
+    batch, rs = rollout(net, env, generator, keep_obs=False)
     m = batch.mask
     assert batch.illegal is not None
     return GridEvaluation(

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dmarl.config import MissionConfig
+from dmarl.config import MAX_SEED, MissionConfig
 from dmarl.core import grid
 from dmarl.errors import CheckpointError, ConfigError
 from dmarl.learning import checkpoint as ck
@@ -90,6 +90,8 @@ class SimTrainConfig:
     def validate(self) -> SimTrainConfig:
         if self.updates < 1:
             raise ConfigError(f"bad value for updates: {self.updates}; expected an integer >= 1")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"bad value for seed: {self.seed}; expected an integer 0 .. {MAX_SEED}")
         self.reinforce.validate()
         return self
 

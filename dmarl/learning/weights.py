@@ -58,9 +58,17 @@ def header_metadata(data: bytes) -> dict[str, str]:
 def parse_metadata(data: bytes, source: str) -> CheckpointMeta:
     """The network shape, grid and training config a checkpoint's metadata describes."""
     meta = header_metadata(data)
-    if meta.get("dmarl_checkpoint") != FORMAT_VERSION:
+    found = meta.get("dmarl_checkpoint")
+    if found != FORMAT_VERSION:
+        what = (
+            "written by another version of dmarl's checkpoint format "
+            f"({found}; this dmarl reads {FORMAT_VERSION})"
+            if found is not None
+            else "without dmarl's checkpoint metadata"
+        )
         raise CheckpointError(
-            f"{source} is a safetensors file but not a dmarl policy checkpoint (format {FORMAT_VERSION})"
+            f"{source} is a safetensors file but not a dmarl policy checkpoint ({what}): give a "
+            "checkpoint that dmarl pretrain, train or train-from-log wrote"
         )
     try:
         obs_dim = int(meta["obs_dim"])
@@ -102,7 +110,8 @@ def load_checked(
         tensors = load(data)
     except (SafetensorError, ValueError, RuntimeError) as e:
         raise CheckpointError(
-            f"{source} is not a dmarl policy checkpoint (not a safetensors file: {e})"
+            f"{source} is not a dmarl policy checkpoint (not a safetensors file: {e}): give a "
+            "checkpoint that dmarl pretrain, train or train-from-log wrote"
         ) from None
     return tensors, parse_metadata(data, source)
 
