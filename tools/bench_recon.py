@@ -233,6 +233,12 @@ def bench_known(sweep: Path, tmp: Path, tau: float, repeats: int) -> dict[str, A
         "warm_sift_from_store": warm[0]["sift_from_store"],
         "first_sift_from_store": first["sift_from_store"],
         "same_cloud_warm_and_cold": same,
+        "runs_s": {
+            "cold": [r["wall_s"] for r in ours],
+            "cold_command": [round(t, 2) for t in command],
+            "warm": [r["wall_s"] for r in warm],
+            "warm_command": [round(t, 2) for t in warm_command],
+        },
         "baseline_s": med(base, "wall_s"),
         "baseline_cpu_s": med(base, "cpu_s"),
         "baseline_fscore": base[0]["fscore"],
