@@ -264,10 +264,10 @@ def writable_file(path: Path, what: str, suffix: str | None = None) -> Path:
     the problem otherwise. Commands call it before the work whose result goes there. With
     ``suffix``, a path with another ending is refused (``--heatmap run.mcap`` would
     otherwise overwrite a recording with a picture)."""
-    if suffix is not None and path.suffix.lower() != suffix:
-        raise ConfigError(f"{what} {path} does not end in {suffix}: give a {suffix} file name")
     if path.is_dir():
         raise ConfigError(f"{what} {path} is a folder: give a file name")
+    if suffix is not None and path.suffix.lower() != suffix:
+        raise ConfigError(f"{what} {path} does not end in {suffix}: give a {suffix} file name")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
