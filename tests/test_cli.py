@@ -18,9 +18,25 @@ from dmarl.log import events as ev
 from dmarl.log.mcap_io import RecordingWriter, open_recording
 
 
-def dmarl(*args: str, cwd: Path | None = None, check: bool = True) -> subprocess.CompletedProcess[str]:
+def dmarl(
+    *args: str, cwd: Path | None = None, check: bool = True, max_memory: int | None = None
+) -> subprocess.CompletedProcess[str]:
+    """``python -m dmarl ARGS``; ``max_memory`` bounds its address space (a command that
+    should refuse a huge job fails fast instead of filling a shared machine if it does not)."""
+
+    def bound() -> None:
+        import resource
+
+        assert max_memory is not None
+        resource.setrlimit(resource.RLIMIT_AS, (max_memory, max_memory))
+
     proc = subprocess.run(
-        [sys.executable, "-m", "dmarl", *args], capture_output=True, text=True, cwd=cwd, timeout=300
+        [sys.executable, "-m", "dmarl", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+        preexec_fn=bound if max_memory is not None else None,
     )
     if check:
         assert proc.returncode == 0, proc.stderr
@@ -93,10 +109,13 @@ def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> N
         ),
         (["fly", "--preset", "tiny", "--seed", str(2**64)], "bad value for seed"),
         (["evaluate", "--preset", "tiny", "--heatmap", "victim.mcap"], "victim.mcap does not end in .png"),
-        (["pretrain", "--grid", "300x300", "--episodes", "10"], "GB per update"),
     ]
+    from dmarl.commands.common import available_memory_bytes
+
+    if available_memory_bytes() is not None:  # where the free memory is known (Linux)
+        cases.append((["pretrain", "--grid", "300x300", "--episodes", "10"], "GB per update"))
     for args, needle in cases:
-        proc = dmarl(*args, cwd=tmp_path, check=False)
+        proc = dmarl(*args, cwd=tmp_path, check=False, max_memory=8 * 2**30)
         assert proc.returncode == 1, (args, proc.stderr)
         assert needle in proc.stderr and "Traceback" not in proc.stderr, (args, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1, (args, proc.stderr)

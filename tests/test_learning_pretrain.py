@@ -189,7 +189,9 @@ def test_pretraining_does_not_import_torch_dynamo() -> None:
     assert out.stdout.strip() == "False"
 
 
-def test_an_evaluation_keeps_no_observations_and_draws_the_same_episodes() -> None:
+def test_an_evaluation_keeps_no_observations_and_draws_the_same_episodes(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     from dmarl.learning.pretrain import PretrainConfig, update_bytes
 
     world = GridWorldConfig(rows=4, cols=5)
@@ -200,8 +202,24 @@ def test_an_evaluation_keeps_no_observations_and_draws_the_same_episodes() -> No
     for a, b in ((kept.actions, lean.actions), (kept.rewards, lean.rewards), (kept.mask, lean.mask)):
         assert torch.equal(a, b)
     assert np.array_equal(stats.coverage, lean_stats.coverage)
+    # the evaluation after pretraining is such a rollout
+    from dmarl.learning import pretrain as pretrain_module
+
+    seen: list[bool] = []
+
+    def spy(*args: object, keep_obs: bool = True) -> object:
+        seen.append(keep_obs)
+        return rollout(*args, keep_obs=keep_obs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(pretrain_module, "rollout", spy)
+    pretrain_module.evaluate_gridworld(net, world, 8, torch.Generator().manual_seed(1))
+    assert seen == [False]
     # the memory estimate of an update covers what a rollout really holds (observations in
-    # the list and stacked), and by less than twice
-    cfg = PretrainConfig(episodes=64, world=world)
-    held = 2 * kept.obs.numel() * 4 * world.max_steps / kept.obs.shape[1]
-    assert held <= update_bytes(cfg) <= 2 * held + 4 * 64 * world.max_steps * (2 * 64 + 10)
+    # the list and stacked) on a grid where the observations dominate, and not by much more
+    big = GridWorldConfig(rows=12, cols=12, max_steps=40)
+    wide = PolicyNetwork(big.obs_dim, generator=torch.Generator().manual_seed(0))
+    full, _ = rollout(wide, VecGridWorld(big, 16), torch.Generator().manual_seed(2))
+    held = 2 * 4 * 16 * big.max_steps * big.obs_dim  # the whole episode length, both copies
+    assert full.obs.shape[1] <= big.max_steps and full.obs.dtype == torch.float32
+    estimate = update_bytes(PretrainConfig(episodes=16, world=big))
+    assert held <= estimate <= 1.5 * held

@@ -322,8 +322,9 @@ def test_a_damaged_or_foreign_sift_entry_is_described_again(
     path = store.path("sift", keys[0])
     path.write_bytes(path.read_bytes()[:-9])
     store.put("sift", keys[1], {"keypoints": np.zeros((5, 3), np.float32), "descriptors": np.zeros((5, 128))})
+    store.put("sift", keys[2], {"keypoints": np.zeros((5, 4), np.float32)})
     got, n = known.opencv_sift(images, opts, store)
-    assert n == len(images) - 2
+    assert n == len(images) - 3
     for (kw, dw), (kg, dg) in zip(want, got, strict=True):
         assert kg.dtype == dg.dtype == np.float32
         assert np.array_equal(kw, kg) and np.array_equal(dw, dg)
@@ -349,6 +350,21 @@ def test_sift_is_keyed_by_the_picture_bytes_and_the_settings(tiny_rec: tuple[Pat
         known.sift_key(im, replace(opts, max_features=100)),
     }
     assert key not in others and len(others) == 5
+    # OpenCV's SSE, AVX2 and AVX-512 SIFT differ in their bits: levels switched off are
+    # another machine's SIFT
+    from dmarl.world import store
+
+    assert known._SOURCE
+    saved = list(known._SOURCE)
+    try:
+        known._SOURCE.clear()
+        os.environ["OPENCV_CPU_DISABLE"] = "AVX2"
+        assert "opencv-without:AVX2" in store.dispatch_levels()
+        assert known.sift_key(im, opts) != key
+    finally:
+        os.environ.pop("OPENCV_CPU_DISABLE", None)
+        known._SOURCE[:] = saved
+    assert known.sift_key(im, opts) == key
 
 
 def test_a_rebuild_goes_on_without_a_usable_store(
@@ -377,10 +393,19 @@ def test_a_rebuild_goes_on_without_a_usable_store(
 
     monkeypatch.setattr(store, "put", full)
     images = load_pictures(rec).images
-    got, n = known.opencv_sift(images, ReconOptions(), store)
+    notes: list[str] = []
+    got, n = known.opencv_sift(images, ReconOptions(), store, notes)
     want, _ = known.opencv_sift(images, ReconOptions(), None)
     assert n == 0 and all(np.array_equal(a[1], b[1]) for a, b in zip(got, want, strict=True))
-    assert store.info().entries == {}
+    assert store.info().entries == {} and notes == ["SIFT not kept between rebuilds: disk full"]
+    # a store that fails its reads (an unreadable folder): every picture described again
+    kept = ViewStore(tmp_path / "kept")
+    known.opencv_sift(images, ReconOptions(), kept)
+    monkeypatch.setattr(kept, "get", full)
+    notes.clear()
+    got, n = known.opencv_sift(images, ReconOptions(), kept, notes)
+    assert n == 0 and notes[0] == "SIFT not read from the view store: disk full"
+    assert all(np.array_equal(a[1], b[1]) for a, b in zip(got, want, strict=True))
 
 
 def test_featureless_scene_gives_a_clear_error(tmp_path: Path) -> None:

@@ -412,3 +412,39 @@ def test_the_fingerprint_keeps_machine_classes_apart(monkeypatch: pytest.MonkeyP
     monkeypatch.delenv("OPENCV_CPU_DISABLE")
     monkeypatch.setattr(store, "_FINGERPRINT", [])
     assert store.code_fingerprint() != without
+
+
+def test_folders_not_ours_to_list_or_delete_are_passed_over(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A shared store folder may hold another user's kinds and entries: eviction, info and
+    clear leave them alone instead of failing (a rebuild or a flight must not end on them)."""
+    import os as _os
+
+    store = ViewStore(tmp_path, max_bytes=10_000)
+    for i in range(3):
+        store.put("view", f"{i:064x}", {"a": np.zeros(1000, np.uint8)})
+    theirs = store.base / "shot"
+    theirs.mkdir()
+    real_scandir, real_unlink = _os.scandir, Path.unlink
+
+    def scandir(path: object) -> object:
+        if Path(str(path)) == theirs:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_scandir(path)  # type: ignore[arg-type]
+
+    def unlink(self: Path, missing_ok: bool = False) -> None:
+        if self.name.startswith(f"{0:064x}"):
+            raise PermissionError(13, "Permission denied", str(self))
+        real_unlink(self, missing_ok=missing_ok)
+
+    monkeypatch.setattr(_os, "scandir", scandir)
+    monkeypatch.setattr(Path, "unlink", unlink)
+    assert store.info().entries == {"view": 3}
+    for i in range(3, 12):  # past the bound: evicts what it may
+        store.put("view", f"{i:064x}", {"a": np.zeros(1000, np.uint8)})
+    assert store.get("view", f"{0:064x}") is not None  # not ours to delete: still there
+    before = store.info().entries["view"]
+    assert store.stats.evicted > 0 and before < 12
+    assert store.clear() == before - 1
+    assert store.info().entries == {"view": 1}

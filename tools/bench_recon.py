@@ -51,6 +51,7 @@ from dmarl.config import MissionConfig, preset
 from dmarl.learning.policies import load_policy
 from dmarl.log.mcap_io import RecordingWriter
 from dmarl.mission import Mission, recording_metadata
+from dmarl.recon import known
 from dmarl.recon.data import ImageInput, PairMode, ReconOptions
 from dmarl.recon.pipeline import reconstruct
 from dmarl.recon.recording import load_pictures, rebuild_recording, score_result
@@ -213,6 +214,15 @@ def bench_known(sweep: Path, tmp: Path, tau: float, repeats: int) -> dict[str, A
         warm.append(timed_rebuild(sweep, tmp / "known-warm", ReconOptions(poses="known"), tau, store))
     with view_store(store) as env:
         warm_command = timed_command(sweep, tmp / "cmd-warm", env, repeats)
+    # what the store changes is where SIFT comes from: the same arrays, bit for bit; the
+    # clouds are compared too (COLMAP on several threads may move a point in either case)
+    images = load_pictures(sweep).images
+    cold_sift, _ = known.opencv_sift(images, ReconOptions(), None)
+    warm_sift, from_store = known.opencv_sift(images, ReconOptions(), ViewStore(store))
+    same_sift = from_store == len(images) and all(
+        a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes()
+        for a, b in zip(cold_sift, warm_sift, strict=True)
+    )
     same = all(
         (tmp / a / "sweep.ply").read_bytes() == (tmp / "known-ours" / "sweep.ply").read_bytes()
         for a in ("known-first", "known-warm", "cmd", "cmd-warm")
@@ -232,6 +242,7 @@ def bench_known(sweep: Path, tmp: Path, tau: float, repeats: int) -> dict[str, A
         "known_pose_warm_command_s": round(statistics.median(warm_command), 2),
         "warm_sift_from_store": warm[0]["sift_from_store"],
         "first_sift_from_store": first["sift_from_store"],
+        "same_sift_warm_and_cold": same_sift,
         "same_cloud_warm_and_cold": same,
         "runs_s": {
             "cold": [r["wall_s"] for r in ours],
@@ -391,8 +402,9 @@ def main() -> None:
         f"second rebuild of the same recording (SIFT of {k['warm_sift_from_store']} of {k['pictures']} "
         f"pictures from the view store): {k['known_pose_warm_s']:.2f} s "
         f"(CPU {k['known_pose_warm_cpu_s']:.2f} s), "
-        f"the command {k['known_pose_warm_command_s']:.2f} s; the same point cloud, byte for byte, "
-        f"as the cold rebuilds: {k['same_cloud_warm_and_cold']}"
+        f"the command {k['known_pose_warm_command_s']:.2f} s; the same SIFT, bit for bit, as extracted: "
+        f"{k['same_sift_warm_and_cold']}; the same point cloud, byte for byte, as the cold rebuilds: "
+        f"{k['same_cloud_warm_and_cold']} (COLMAP on several threads may move a point either way)"
     )
 
 

@@ -247,16 +247,35 @@ Threads = Annotated[
 ]
 
 
+def _read_int(path: str) -> int | None:
+    try:
+        with open(path, encoding="ascii") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):  # absent, or "max" (no limit)
+        return None
+
+
 def available_memory_bytes() -> int | None:
-    """The memory the system can still give (Linux's MemAvailable), None where unknown."""
+    """The memory this process can still get: Linux's MemAvailable, or less where a
+    control group (a container, a batch job) sets a lower limit; None where unknown."""
+    free: int | None = None
     try:
         with open("/proc/meminfo", encoding="ascii") as f:
             for line in f:
                 if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
+                    free = int(line.split()[1]) * 1024
+                    break
     except (OSError, ValueError, IndexError):
-        return None
-    return None
+        free = None
+    for limit_file, used_file in (
+        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),  # cgroup v2
+        ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes"),
+    ):
+        limit, used = _read_int(limit_file), _read_int(used_file)
+        if limit is not None and used is not None and limit < 2**60:  # v1 writes "no limit" as ~2^63
+            left = max(0, limit - used)
+            free = left if free is None else min(free, left)
+    return free
 
 
 def writable_file(path: Path, what: str, suffix: str | None = None) -> Path:

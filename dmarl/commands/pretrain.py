@@ -98,12 +98,12 @@ def pretrain_cmd(
     cfg = PretrainConfig(episodes=episodes, world=world, reinforce=rl, hidden=hidden_sizes, seed=seed)
     cfg.validate()
     need, free = update_bytes(cfg), available_memory_bytes()
-    if free is not None and need > free // 2:  # refused before it fills the memory, not after
+    if free is not None and need > 0.8 * free:  # refused before it fills the memory, not after
         raise ConfigError(
-            f"pretraining a {rows}x{cols} grid holds about {need / 2**30:.1f} GB per update "
+            f"pretraining a {rows}x{cols} grid holds about {need / 1e9:.1f} GB per update "
             f"({min(batch_episodes, episodes)} episodes x {world.max_steps} moves x {world.obs_dim} "
-            f"observation values), more than half of the {free / 2**30:.1f} GB this machine has "
-            "free: use a smaller --grid, fewer --batch-episodes or a lower --max-steps"
+            f"observation values), more than the {free / 1e9:.1f} GB free here can take: use a "
+            "smaller --grid, fewer --batch-episodes or a lower --max-steps"
         )
     net = None
     if init is not None:

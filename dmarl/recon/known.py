@@ -47,11 +47,17 @@ def sift_key(im: ImageInput, opts: ReconOptions) -> str:
     """The view store address of a picture's SIFT: the SHA-256 of its bytes (the JPEG as
     recorded, or the raw pixels with their shape), the SIFT settings, the code fingerprint
     (which covers ``dmarl/features/cv.py``, OpenCV's version and the machine class:
-    :func:`dmarl.world.store.code_fingerprint`) and this module's source."""
-    from dmarl.world.store import code_fingerprint, digest
+    :func:`dmarl.world.store.code_fingerprint`), this module's source and every vector
+    level OpenCV may dispatch on (its SSE, AVX2 and AVX-512 SIFT give different bits, so a
+    store shared by such machines keeps their SIFT apart: :func:`dispatch_levels`)."""
+    from dmarl.world.store import code_fingerprint, digest, dispatch_levels
 
     if not _SOURCE:
-        _SOURCE.append(hashlib.sha256(Path(__file__).read_bytes()).hexdigest())
+        try:
+            _SOURCE.append(hashlib.sha256(Path(__file__).read_bytes()).hexdigest())
+        except OSError:  # run from an archive: the code fingerprint still names the version
+            _SOURCE.append("(source unreadable)")
+        _SOURCE.append(dispatch_levels())
 
     if im.jpeg is not None:
         source, data = "jpeg", im.jpeg
@@ -64,6 +70,7 @@ def sift_key(im: ImageInput, opts: ReconOptions) -> str:
             "kind": "sift",
             "code": code_fingerprint(),
             "module": _SOURCE[0],
+            "cpu": _SOURCE[1],
             "method": "opencv",
             "source": source,
             "picture": hashlib.sha256(data).hexdigest(),
@@ -94,16 +101,27 @@ def _store_sift(store: ViewStore, key: str, sift: Sift) -> None:
     # OpenCV's SIFT descriptors are whole numbers in 0..255 (it rounds them): a quarter of
     # the bytes as uint8, read back bit for bit; anything else is kept as it is
     small = desc.astype(np.uint8)
-    exact = bool(desc.size == 0 or (desc.min() >= 0 and desc.max() <= 255 and np.array_equal(small, desc)))
+    exact = bool(
+        desc.size == 0
+        or (
+            desc.min() >= 0
+            and desc.max() <= 255
+            and np.array_equal(small.astype(np.float32).view(np.uint32), desc.view(np.uint32))
+        )
+    )
     store.put("sift", key, {"keypoints": kps, "descriptors": small if exact else desc})
 
 
 def opencv_sift(
-    images: Sequence[ImageInput], opts: ReconOptions, store: ViewStore | None = None
+    images: Sequence[ImageInput],
+    opts: ReconOptions,
+    store: ViewStore | None = None,
+    notes: list[str] | None = None,
 ) -> tuple[list[Sift], int]:
     """OpenCV SIFT of every picture, on worker threads (OpenCV releases the GIL), and how
-    many of them came from ``store`` (each picture described there once; a store that
-    cannot be written to is not an error: the rebuild goes on without keeping them)."""
+    many of them came from ``store`` (each picture described there once). A store that
+    cannot be read or written is not an error: the rebuild goes on without it, and says
+    so in ``notes``."""
     from dmarl.errors import CacheError
     from dmarl.features import cv
 
@@ -113,8 +131,10 @@ def opencv_sift(
         for k, key in enumerate(keys):
             try:
                 found[k] = _stored_sift(store, key)
-            except CacheError:
+            except CacheError as e:
                 store = None  # unreadable folder: describe everything, keep nothing
+                if notes is not None:
+                    notes.append(f"SIFT not read from the view store: {e}")
                 break
     todo = [k for k, f in enumerate(found) if f is None]
 
@@ -131,8 +151,10 @@ def opencv_sift(
                 if store is not None:
                     try:
                         _store_sift(store, keys[k], sift)
-                    except CacheError:
+                    except CacheError as e:
                         store = None  # a full or read-only disk: the rebuild does not need it
+                        if notes is not None:
+                            notes.append(f"SIFT not kept between rebuilds: {e}")
     out = [f for f in found if f is not None]
     assert len(out) == len(images)
     return out, len(images) - len(todo)

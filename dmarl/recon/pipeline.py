@@ -159,7 +159,7 @@ def reconstruct(
         with timer.stage("extract"):
             names = [im.name for im in images]
             if opts.extractor == "opencv":
-                sift, sift_from_store = known.opencv_sift(images, opts, _open_store(store, notes))
+                sift, sift_from_store = known.opencv_sift(images, opts, _open_store(store, notes), notes)
                 keypoints = colmap.write_features(database, image_dir, names, intrinsics, sift)
             else:
                 keypoints = colmap.extract_features(

@@ -136,17 +136,52 @@ def machine_class() -> str:
 
         arch = platform.machine()
     parts = [arch.lower()]
-    features: Mapping[str, bool] = {}
-    for where in ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"):  # numpy 2, 1.x
-        with contextlib.suppress(ImportError, AttributeError):
-            features = importlib.import_module(where).__cpu_features__
-            break
+    features = _cpu_features()
     if features.get("AVX2") and features.get("FMA3"):
         parts.append("avx2+fma")
     disabled = os.environ.get("OPENCV_CPU_DISABLE", "").strip()
     if disabled:
         parts.append(f"opencv-without:{disabled}")
     return " ".join(parts)
+
+
+def _cpu_features() -> Mapping[str, bool]:
+    """numpy's table of the CPU's vector extensions ({} where numpy has none)."""
+    for where in ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"):  # numpy 2, 1.x
+        with contextlib.suppress(ImportError, AttributeError):
+            found: Mapping[str, bool] = importlib.import_module(where).__cpu_features__
+            return found
+    return {}
+
+
+_DISPATCH_LEVELS = (
+    "SSE41",
+    "SSE42",
+    "AVX",
+    "FMA3",
+    "AVX2",
+    "AVX512F",
+    "AVX512_SKX",
+    "AVX512_CLX",
+    "AVX512_CNL",
+    "AVX512_ICL",
+    "AVX512_SPR",
+    "NEON",
+    "ASIMD",
+    "ASIMDHP",
+    "SVE",
+)
+
+
+def dispatch_levels() -> str:
+    """Every vector level the CPU offers that OpenCV's kernels may dispatch on, with any
+    switched off by ``OPENCV_CPU_DISABLE``: finer than :func:`machine_class`, for results
+    (a rebuild's SIFT) whose bits differ between OpenCV's SSE, AVX2 and AVX-512 paths
+    (measured: ``OPENCV_CPU_DISABLE=AVX2`` changes SIFT's descriptors here)."""
+    features = _cpu_features()
+    levels = [name.lower() for name in _DISPATCH_LEVELS if features.get(name)]
+    disabled = os.environ.get("OPENCV_CPU_DISABLE", "").strip()
+    return " ".join([*levels, *([f"opencv-without:{disabled}"] if disabled else [])])
 
 
 def _version(names: tuple[str, ...]) -> str:
@@ -387,14 +422,14 @@ class ViewStore:
     # ------------------------------------------------------------------ housekeeping
 
     def _files(self) -> Iterator[tuple[str, os.DirEntry[str]]]:
-        if not self.root.is_dir():
-            return
-        for version in os.scandir(self.root):
+        """Every entry file; a folder this process may not list (another user's, in a
+        shared store) is passed over: its entries are not this process's to count or evict."""
+        for version in _listing(self.root):
             if not version.is_dir() or not version.name.startswith("v"):
                 continue
-            for kind in os.scandir(version.path):
+            for kind in _listing(version.path):
                 if kind.is_dir():
-                    for entry in os.scandir(kind.path):
+                    for entry in _listing(kind.path):
                         if entry.is_file():
                             yield kind.name, entry
 
@@ -412,7 +447,8 @@ class ViewStore:
                 continue
             if entry.name.startswith(".tmp-"):
                 if now - st.st_mtime > STALE_TMP_S:
-                    Path(entry.path).unlink(missing_ok=True)
+                    with contextlib.suppress(OSError):  # not ours to delete: left alone
+                        Path(entry.path).unlink(missing_ok=True)
                 continue
             files.append((st.st_mtime, st.st_size, entry.path))
             total += st.st_size
@@ -422,7 +458,10 @@ class ViewStore:
             for _, size, p in files:
                 if total <= EVICT_TO * self.max_bytes:
                     break
-                Path(p).unlink(missing_ok=True)
+                try:
+                    Path(p).unlink(missing_ok=True)
+                except OSError:  # another user's entry in a shared folder: left alone
+                    continue
                 total -= size
                 gone += 1
         self.stats.evicted += gone
@@ -436,21 +475,36 @@ class ViewStore:
         for kind, entry in self._files():
             if entry.name.startswith(".tmp-"):
                 continue
+            try:  # an entry another process evicts meanwhile is not counted
+                size = entry.stat().st_size
+                data = Path(entry.path).read_bytes() if verify else b""
+            except OSError:
+                continue
             entries[kind] = entries.get(kind, 0) + 1
-            sizes[kind] = sizes.get(kind, 0) + entry.stat().st_size
-            if verify:
-                key = entry.name.removesuffix(".bin")
-                if decode(Path(entry.path).read_bytes(), kind, key) is None:
-                    corrupt += 1
+            sizes[kind] = sizes.get(kind, 0) + size
+            if verify and decode(data, kind, entry.name.removesuffix(".bin")) is None:
+                corrupt += 1
         return StoreInfo(str(self.root), self.max_bytes, entries, sizes, corrupt if verify else None)
 
     def clear(self) -> int:
-        """Delete every entry (of every format version); returns how many."""
+        """Delete every entry (of every format version) this process may delete; returns
+        how many (another user's entries in a shared folder stay)."""
         n = 0
         for _, entry in list(self._files()):
-            Path(entry.path).unlink(missing_ok=True)
+            try:
+                Path(entry.path).unlink(missing_ok=True)
+            except OSError:
+                continue
             n += 0 if entry.name.startswith(".tmp-") else 1
         return n
+
+
+def _listing(folder: str | Path) -> list[os.DirEntry[str]]:
+    try:
+        with os.scandir(folder) as it:
+            return list(it)
+    except OSError:  # gone meanwhile, or not ours to read
+        return []
 
 
 # ----------------------------------------------------------------------------- format
