@@ -506,3 +506,16 @@ def test_verifying_a_recording_loads_only_what_reading_needs(tmp_path: Path) -> 
     assert proc.returncode == 0, proc.stderr
     assert '"ok": true' in proc.stdout
     assert "loaded: []" in proc.stderr, proc.stderr
+
+
+def test_an_empty_config_file_flies_with_a_note(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from dmarl import config as cfgmod
+    from dmarl.commands.fly import load_config
+
+    empty = tmp_path / "empty.toml"
+    empty.write_text("# nothing set yet\n")
+    assert load_config(None, empty, None) == cfgmod.preset("paper-boxes")
+    assert "empty.toml sets nothing; using the defaults of preset paper-boxes" in capsys.readouterr().err
+    (tmp_path / "tiny.toml").write_text('preset = "tiny"\n')
+    assert load_config(None, tmp_path / "tiny.toml", None) == cfgmod.preset("tiny")
+    assert capsys.readouterr().err == ""

@@ -25,7 +25,13 @@ def load_config(
 
     if config is not None and preset_name is not None:
         raise ConfigError("give --preset or --config, not both (a TOML file names its preset itself)")
-    cfg = cfgmod.load_toml(config) if config is not None else cfgmod.preset(preset_name or "paper-boxes")
+    if config is not None:
+        raw = cfgmod.read_toml(config)
+        if not raw:  # valid TOML, but most likely the wrong or a truncated file: say so, then go on
+            typer.echo(f"note: {config} sets nothing; using the defaults of preset paper-boxes", err=True)
+        cfg = cfgmod.from_dict(raw)
+    else:
+        cfg = cfgmod.preset(preset_name or "paper-boxes")
     if seed is not None:
         cfg = cfg.replace(seed=seed)
     return cfg
