@@ -141,6 +141,33 @@ def test_vectorised_advantages_equal_the_naive_loops(baseline: str, off_policy: 
         assert float(w.max()) <= clip + 1e-12
 
 
+@pytest.mark.parametrize("baseline", ["none", "mean", "whiten"])
+@pytest.mark.parametrize("clip", [0.0, 0.5, 1.0, 3.0])
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+def test_on_policy_rows_take_a_shortcut_with_the_same_bits(baseline: str, clip: float, gamma: float) -> None:
+    """Without groups, order or weights (pretraining), advantages skip the products by 1 and
+    the identity gathers: the answer must be the general path's bit for bit (a pool given
+    explicitly takes the general path) and the naive loops' (every row its own group)."""
+    b = random_batch(5, n=11, t=8)
+    rewards = (b.rewards * 4).round() / 4  # zeros, among them -0.0 where a negative rounds to 0
+    rewards[~b.mask] = -1.0  # padding that must not count
+    rewards[1, 0] = -0.0
+    fast, w_fast = advantages(rewards, b.mask, gamma, baseline, is_clip=clip)  # type: ignore[arg-type]
+    general, w_general = advantages(
+        rewards,
+        b.mask,
+        gamma,
+        baseline,
+        is_clip=clip,
+        pools=torch.zeros(11, dtype=torch.int64),  # type: ignore[arg-type]
+    )
+    for got, want in ((fast, general), (w_fast, w_general)):
+        assert got.dtype == want.dtype == torch.float64
+        assert torch.equal(got.view(torch.int64), want.view(torch.int64))  # the same bits, signed zeros too
+    want = naive_advantages(rewards, b.mask, gamma, baseline, None, list(range(11)), [0] * 11, clip)
+    assert torch.allclose(fast, torch.tensor(want, dtype=torch.float64), atol=1e-9)
+
+
 def test_whitened_advantages_have_unit_std_over_steps() -> None:
     b = random_batch(3)
     adv, _ = advantages(b.rewards, b.mask, 0.9, "whiten")

@@ -44,6 +44,7 @@ Imports: torch.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
@@ -152,12 +153,16 @@ def discounted_returns(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) 
     One matrix product with the (T, T) upper-triangular discount matrix; 0 where masked.
     """
     r = (rewards * mask).to(torch.float64)
-    t = rewards.shape[-1]
+    out = (r @ _discount_matrix(rewards.shape[-1], gamma)).to(rewards.dtype)
+    return out * mask
+
+
+@functools.lru_cache(maxsize=64)
+def _discount_matrix(t: int, gamma: float) -> torch.Tensor:
+    """disc[k, t] = gamma^(k - t) for k >= t, else 0 (float64 (T, T); read only)."""
     idx = torch.arange(t)
     lag = idx[:, None] - idx[None, :]  # lag[k, t] = k - t
-    disc = torch.where(lag >= 0, torch.tensor(gamma, dtype=torch.float64) ** lag.clamp(min=0), 0.0)
-    out = (r @ disc).to(rewards.dtype)
-    return out * mask
+    return torch.where(lag >= 0, torch.tensor(gamma, dtype=torch.float64) ** lag.clamp(min=0), 0.0)
 
 
 def _scatter_rows(values: torch.Tensor, groups: torch.Tensor, n_groups: int) -> torch.Tensor:
@@ -186,6 +191,8 @@ def advantages(
     many independent batches in one call). Float64 throughout; 0 where masked.
     """
     n_rows, t_len = mask.shape
+    if groups is None and order is None and pools is None and n_rows and unit_weights(log_ratio, is_clip):
+        return _advantages_rows_on_policy(rewards, mask, gamma, baseline)
     m = mask.to(torch.float64)
     grp = groups if groups is not None else torch.arange(n_rows)
     n_groups = int(grp.max()) + 1 if n_rows else 0
@@ -227,6 +234,36 @@ def advantages(
         std = vals.std(unbiased=False) if vals.numel() > 1 else torch.tensor(1.0, dtype=torch.float64)
         adv = adv / (std + 1e-8)
     return adv, w[grp] * m + (1 - m)
+
+
+def unit_weights(log_ratio: torch.Tensor | None, is_clip: float) -> bool:
+    """Whether every weight W is exactly 1: an on-policy batch, and no truncation below 1."""
+    return log_ratio is None and not 0 < is_clip < 1
+
+
+def _advantages_rows_on_policy(
+    rewards: torch.Tensor, mask: torch.Tensor, gamma: float, baseline: Baseline
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``advantages`` where every row is its own group, on-policy (W = 1) and in one pool:
+    the same arithmetic with the multiplications by W = 1, the additions of zeros and the
+    identity gathers left out, so the same bits (tested against the general path), in a
+    third of the time (pretraining's update)."""
+    m = mask.to(torch.float64)
+    team = rewards.to(torch.float64) * m + 0.0  # + 0.0 as the general path's scatter into zeros
+    credit = discounted_returns(team, torch.ones_like(team, dtype=torch.bool), gamma).to(torch.float64)
+    if baseline != "none":
+        v = torch.where(mask, credit, 0.0)
+        key = torch.zeros(mask.shape[0], dtype=torch.int64)
+        key_sum = torch.zeros((1, mask.shape[1]), dtype=torch.float64).index_add_(0, key, v)
+        key_cnt = torch.zeros((1, mask.shape[1]), dtype=torch.float64).index_add_(0, key, m)
+        others = key_cnt - m
+        credit = credit - torch.where(others > 0, (key_sum - v) / others.clamp(min=1), 0.0)
+    adv = credit * m
+    if baseline == "whiten":
+        vals = adv[mask]
+        std = vals.std(unbiased=False) if vals.numel() > 1 else torch.tensor(1.0, dtype=torch.float64)
+        adv = adv / (std + 1e-8)
+    return adv, torch.ones_like(m)
 
 
 def reinforce_loss(
@@ -287,12 +324,13 @@ def batch_loss(
     entropy = -(logp_all.exp() * logp_all).sum(-1)
     team = cfg.credit == "team" and batch.groups is not None
     groups = batch.groups if team else None
+    log_ratio = batch_log_ratio(logp, batch)
     adv, w = advantages(
         batch.rewards,
         batch.mask,
         cfg.gamma,
         cfg.baseline,
-        log_ratio=batch_log_ratio(logp, batch),
+        log_ratio=log_ratio,
         groups=groups,
         order=batch.order if team else None,
         is_clip=cfg.is_clip,
@@ -307,9 +345,13 @@ def batch_loss(
         "length_mean": float(m.sum(-1).to(torch.float32).mean()),
         "entropy": float((entropy.detach() * m).sum()) / n_steps,
         "illegal_rate": float((batch.illegal & m).sum()) / n_steps if batch.illegal is not None else math.nan,
-        "weight_mean": float(w[m].mean()) if bool(m.any()) else 1.0,
-        "weighted_return_mean": float((rewards * w).sum(-1).mean()),
     }
+    if unit_weights(log_ratio, cfg.is_clip):  # the same numbers, without the products by 1
+        stats["weight_mean"] = 1.0
+        stats["weighted_return_mean"] = stats["return_mean"]
+    else:
+        stats["weight_mean"] = float(w[m].mean()) if bool(m.any()) else 1.0
+        stats["weighted_return_mean"] = float((rewards * w).sum(-1).mean())
     return loss, stats
 
 
