@@ -153,16 +153,22 @@ def discounted_returns(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) 
     One matrix product with the (T, T) upper-triangular discount matrix; 0 where masked.
     """
     r = (rewards * mask).to(torch.float64)
-    out = (r @ _discount_matrix(rewards.shape[-1], gamma)).to(rewards.dtype)
+    t = rewards.shape[-1]
+    disc = _cached_discount_matrix(t, gamma) if t <= 512 else _discount_matrix(t, gamma)
+    out = (r @ disc).to(rewards.dtype)
     return out * mask
 
 
-@functools.lru_cache(maxsize=64)
 def _discount_matrix(t: int, gamma: float) -> torch.Tensor:
-    """disc[k, t] = gamma^(k - t) for k >= t, else 0 (float64 (T, T); read only)."""
+    """disc[k, t] = gamma^(k - t) for k >= t, else 0 (float64 (T, T))."""
     idx = torch.arange(t)
     lag = idx[:, None] - idx[None, :]  # lag[k, t] = k - t
     return torch.where(lag >= 0, torch.tensor(gamma, dtype=torch.float64) ** lag.clamp(min=0), 0.0)
+
+
+_cached_discount_matrix = functools.lru_cache(maxsize=16)(_discount_matrix)
+"""The matrices of short episodes, kept (read only; at most 16 of 2 MB): a batch's length
+varies from update to update, and building one cost a fifth of pretraining's estimator."""
 
 
 def _scatter_rows(values: torch.Tensor, groups: torch.Tensor, n_groups: int) -> torch.Tensor:
