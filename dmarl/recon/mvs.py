@@ -18,7 +18,7 @@ each reference picture:
 Points from every reference are merged on a voxel grid (``voxel_m``). Pure numpy/scipy,
 no I/O: pictures come in as arrays. The search of step 2 runs in a numba kernel
 (``_mvs_kernels.py``, compiled on first use) where numba imports, else in numpy; the two
-agree to rounding (tested). Imports: numpy, scipy (spatial; ndimage for the numpy search only), dmarl.core.geometry;
+agree to rounding (tested). Imports: numpy, scipy (ndimage, spatial), dmarl.core.geometry;
 numba through ``_mvs_kernels`` (on first use).
 """
 
@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy import ndimage
 from scipy.spatial import Delaunay, QhullError
 
 from dmarl.core.geometry import Pose
@@ -195,9 +196,6 @@ def _bilinear(img: F32, x: F64, y: F64) -> F64:
 
 
 def _box(a: F64, w: int) -> F64:
-    # imported here: only the numpy path needs it, and it is 0.3-0.4 s of every rebuild's start
-    from scipy import ndimage
-
     out: F64 = ndimage.uniform_filter(a, size=w, mode="nearest")
     return out
 
