@@ -144,28 +144,50 @@ def test_vectorised_advantages_equal_the_naive_loops(baseline: str, off_policy: 
 @pytest.mark.parametrize("baseline", ["none", "mean", "whiten"])
 @pytest.mark.parametrize("clip", [0.0, 0.5, 1.0, 3.0])
 @pytest.mark.parametrize("gamma", [1.0, 0.9])
-def test_on_policy_rows_take_a_shortcut_with_the_same_bits(baseline: str, clip: float, gamma: float) -> None:
+@pytest.mark.parametrize("layout", ["rows", "time-major"])
+def test_on_policy_rows_take_a_shortcut_with_the_same_bits(
+    baseline: str, clip: float, gamma: float, layout: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Without groups, order or weights (pretraining), advantages skip the products by 1 and
     the identity gathers: the answer must be the general path's bit for bit (a pool given
-    explicitly takes the general path) and the naive loops' (every row its own group)."""
-    b = random_batch(5, n=11, t=8)
-    rewards = (b.rewards * 4).round() / 4  # zeros, among them -0.0 where a negative rounds to 0
-    rewards[~b.mask] = -1.0  # padding that must not count
+    explicitly takes the general path), in any memory layout, and the naive loops' (every
+    row its own group). A truncation below 1 (clip 0.5) makes weights and takes no shortcut."""
+    from dmarl.learning import reinforce
+
+    taken: list[int] = []
+    shortcut = reinforce._advantages_rows_on_policy
+    monkeypatch.setattr(reinforce, "_advantages_rows_on_policy", lambda *a: taken.append(1) or shortcut(*a))
+    b = random_batch(5, n=10, t=13)  # a shape whose time-major product sums in another order
+    rewards, mask = b.rewards.clone(), b.mask
+    rewards[~mask] = -1.0  # padding that must not count
     rewards[1, 0] = -0.0
-    fast, w_fast = advantages(rewards, b.mask, gamma, baseline, is_clip=clip)  # type: ignore[arg-type]
+    if layout == "time-major":  # the same values stored column by column
+        rewards, mask = rewards.T.contiguous().T, mask.T.contiguous().T
+    fast, w_fast = advantages(rewards, mask, gamma, baseline, is_clip=clip)  # type: ignore[arg-type]
+    assert taken == ([] if clip == 0.5 else [1])
     general, w_general = advantages(
         rewards,
-        b.mask,
+        mask,
         gamma,
         baseline,
         is_clip=clip,
-        pools=torch.zeros(11, dtype=torch.int64),  # type: ignore[arg-type]
+        pools=torch.zeros(10, dtype=torch.int64),  # type: ignore[arg-type]
     )
+    assert len(taken) <= 1
     for got, want in ((fast, general), (w_fast, w_general)):
         assert got.dtype == want.dtype == torch.float64
         assert torch.equal(got.view(torch.int64), want.view(torch.int64))  # the same bits, signed zeros too
-    want = naive_advantages(rewards, b.mask, gamma, baseline, None, list(range(11)), [0] * 11, clip)
+    want = naive_advantages(rewards, mask, gamma, baseline, None, list(range(10)), [0] * 10, clip)
     assert torch.allclose(fast, torch.tensor(want, dtype=torch.float64), atol=1e-9)
+
+
+def test_a_kept_discount_matrix_serves_gradients_after_inference_mode() -> None:
+    rewards = torch.rand(3, 37)
+    with torch.inference_mode():
+        discounted_returns(rewards, torch.ones(3, 37, dtype=torch.bool), 0.77)
+    x = rewards.clone().requires_grad_()
+    discounted_returns(x, torch.ones(3, 37, dtype=torch.bool), 0.77).sum().backward()  # type: ignore[no-untyped-call]
+    assert x.grad is not None and x.grad.shape == (3, 37)
 
 
 def test_whitened_advantages_have_unit_std_over_steps() -> None:

@@ -160,10 +160,12 @@ def discounted_returns(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) 
 
 
 def _discount_matrix(t: int, gamma: float) -> torch.Tensor:
-    """disc[k, t] = gamma^(k - t) for k >= t, else 0 (float64 (T, T))."""
-    idx = torch.arange(t)
-    lag = idx[:, None] - idx[None, :]  # lag[k, t] = k - t
-    return torch.where(lag >= 0, torch.tensor(gamma, dtype=torch.float64) ** lag.clamp(min=0), 0.0)
+    """disc[k, t] = gamma^(k - t) for k >= t, else 0 (float64 (T, T)); a normal tensor even
+    under ``torch.inference_mode`` (a kept one must serve later calls that need gradients)."""
+    with torch.inference_mode(False):
+        idx = torch.arange(t)
+        lag = idx[:, None] - idx[None, :]  # lag[k, t] = k - t
+        return torch.where(lag >= 0, torch.tensor(gamma, dtype=torch.float64) ** lag.clamp(min=0), 0.0)
 
 
 _cached_discount_matrix = functools.lru_cache(maxsize=16)(_discount_matrix)
@@ -252,10 +254,12 @@ def _advantages_rows_on_policy(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``advantages`` where every row is its own group, on-policy (W = 1) and in one pool:
     the same arithmetic with the multiplications by W = 1, the additions of zeros and the
-    identity gathers left out, so the same bits (tested against the general path), in a
-    third of the time (pretraining's update)."""
+    identity gathers left out, so the same bits (tested against the general path, inputs in
+    any memory layout), in a third of the time (pretraining's update)."""
     m = mask.to(torch.float64)
-    team = rewards.to(torch.float64) * m + 0.0  # + 0.0 as the general path's scatter into zeros
+    # row-major and + 0.0, as the general path's scatter into fresh zeros makes it: the
+    # product below sums in another order on a transposed operand
+    team = (rewards.to(torch.float64) * m).contiguous() + 0.0
     credit = discounted_returns(team, torch.ones_like(team, dtype=torch.bool), gamma).to(torch.float64)
     if baseline != "none":
         v = torch.where(mask, credit, 0.0)
