@@ -313,3 +313,46 @@ def test_a_picture_without_features_and_a_damaged_pose(tmp_path: Path) -> None:
     )
     with pytest.raises(ReconstructionError, match="not finite"):
         reconstruct([*images, broken], intr, tmp_path / "nan", ReconOptions(dense="off"))
+
+
+def test_the_warm_up_loads_the_kernel_a_rebuild_then_calls() -> None:
+    """In a new process, the warm-up thread loads the matcher's kernel for the very types a
+    rebuild passes (float32 keypoints as COLMAP stores them, uint8 SIFT): the first real
+    match then loads nothing more."""
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from dmarl.core.geometry import Pose\n"
+        "from dmarl.recon import guided\n"
+        "guided.warm_up().join(120)\n"
+        "k = guided._KERNEL[0]\n"
+        "before = list(k.signatures)\n"
+        "rng = np.random.default_rng(0)\n"
+        "x = rng.uniform(0, 600, (300, 2)).astype(np.float32)\n"
+        "d = rng.integers(0, 120, (300, 128), dtype=np.uint8)\n"
+        "a = Pose(np.eye(3), np.zeros(3))\n"
+        "b = Pose(np.eye(3), np.array([0.3, 0.0, 0.0]))\n"
+        "kk = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])\n"
+        "guided.guided_matches(x, d, x + np.float32(1), d, a, b, kk, 2.0)\n"
+        "print(len(before), list(k.signatures) == before)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True
+    )
+    assert out.stdout.split() == ["1", "True"], out.stdout + out.stderr
+
+
+def test_a_failing_warm_up_is_silent(monkeypatch: pytest.MonkeyPatch) -> None:
+    import threading
+
+    raised: list[object] = []
+    monkeypatch.setattr(threading, "excepthook", raised.append)
+
+    def broken(*a: object, **k: object) -> None:
+        raise RuntimeError("no kernel")
+
+    monkeypatch.setattr(guided, "guided_matches", broken)
+    guided.warm_up().join(60)
+    assert raised == []

@@ -27,6 +27,7 @@ matrix shared by all pictures. Imports: numpy, dmarl.core.geometry; numba throug
 from __future__ import annotations
 
 import importlib
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -127,6 +128,29 @@ def guided_available() -> bool:
 
 
 _KERNEL: list[Any] = []
+
+
+def warm_up() -> threading.Thread:
+    """Load the matcher's compiled kernel now, on a daemon thread, so that it is ready when
+    the first pair is matched: numba's first call in a process costs about 0.6 s even from
+    its on-disk cache (numba sets up its typing and numpy support), and the rebuild's SIFT
+    extraction, in OpenCV with the GIL released, leaves a core for it. Nothing is computed
+    that the answer depends on; a failure here is left to the real call to report."""
+
+    def run() -> None:
+        try:
+            if guided_available():
+                x = np.array([[10.5, 10.5], [20.5, 20.5]])
+                d = np.full((2, 128), 45, dtype=np.uint8)
+                pose = Pose(np.eye(3), np.zeros(3))
+                other = Pose(np.eye(3), np.array([0.1, 0.0, 0.0]))
+                guided_matches(x, d, x, d, pose, other, np.eye(3), 2.0)
+        except Exception:  # a warm-up only: the real call raises what is wrong
+            pass
+
+    thread = threading.Thread(target=run, name="dmarl-numba-warm-up", daemon=True)
+    thread.start()
+    return thread
 
 
 def guided_matches(

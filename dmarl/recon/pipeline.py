@@ -42,7 +42,7 @@ import numpy.typing as npt
 
 from dmarl.core.geometry import Pose, intrinsics_matrix
 from dmarl.errors import ReconstructionError
-from dmarl.recon import colmap, known, mvs
+from dmarl.recon import colmap, guided, known, mvs
 from dmarl.recon.data import (
     ImageInput,
     Intrinsics,
@@ -140,6 +140,8 @@ def reconstruct(
     _check_inputs(images, intrinsics)
     poses, pair_mode, reason = choose_modes(images, opts)
     opts = replace(opts, poses=poses, pairs=pair_mode)
+    if poses == "known" and opts.verify == "poses" and opts.matcher == "guided":
+        guided.warm_up()  # numba's first call, on a core SIFT leaves free
     out_dir = Path(out_dir)
     ply = Path(ply_path) if ply_path is not None else out_dir / "points.ply"
     timer = _Timer(on_stage)
