@@ -279,6 +279,9 @@ def test_database_with_the_index_equals_brute_force_while_it_grows(monkeypatch: 
             pic[:200] = flip(
                 stored[rng.choice(len(stored), 200)], rng.choice(256, 35 + step % 10, replace=False)
             )
+            # exact duplicates (a re-render): of rows anywhere, and of the latest (the index's tail)
+            pic[200:230] = stored[rng.choice(len(stored), 30)]
+            pic[230:240] = stored[-10:]
         ref = ~brute_seen(pic, stored, threshold) if len(stored) else np.ones(len(pic), bool)
         a, b = with_index.check_and_add(pic), without.check_and_add(pic)
         np.testing.assert_array_equal(a, ref, err_msg=f"picture {step}")

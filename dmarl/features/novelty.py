@@ -390,11 +390,17 @@ class DescriptorDatabase:
         if q.shape[0] == 0 or self._n == 0:
             return new
         self._settle()
-        if self._exact_n < self._n:
-            self._exact.update(row.tobytes() for row in self._buf[self._exact_n : self._n])
-            self._exact_n = self._n
-        # exact duplicates are witnesses at distance 0, found without a scan
-        seen = np.fromiter((row.tobytes() in self._exact for row in q), dtype=bool, count=q.shape[0])
+        if self._index("stored", self._buf, self._n) is not None:
+            # the multi-index's first probe holds an exact duplicate (a witness at distance
+            # 0), and the scan of its tail finds one there: a set of the stored rows would
+            # only add its lookups (1.14-1.19x slower checks at 10k rows, 1.03-1.07x at 100k)
+            seen = np.zeros(q.shape[0], dtype=bool)
+        else:
+            if self._exact_n < self._n:
+                self._exact.update(row.tobytes() for row in self._buf[self._exact_n : self._n])
+                self._exact_n = self._n
+            # exact duplicates are witnesses at distance 0, found without a scan
+            seen = np.fromiter((row.tobytes() in self._exact for row in q), dtype=bool, count=q.shape[0])
         self._scan(q, seen, self._buf, self._n, "stored")
         new &= ~seen
         return new
