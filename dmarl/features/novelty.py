@@ -28,8 +28,9 @@ without approximation. Speed comes from five things that cannot change the answe
 4. block order: blocks are scanned newest first, and a probe of 32 queries, settled first,
    counts which blocks hold their witnesses; the rest of the picture visits those blocks
    first (a picture's witnesses lie in the few earlier pictures that overlap it);
-5. an exact-duplicate index (a hash set of the stored 32-byte strings): a revisit that
-   renders the very same picture finds those witnesses without any scan.
+5. an exact-duplicate index (a hash set of the stored 32-byte strings) where the scan runs:
+   a revisit that renders the very same picture finds those witnesses without any scan (the
+   multi-index finds them in its first probe).
 
 A query is only called "seen" with a concrete stored descriptor within the threshold, and
 only called "new" after it was compared with every stored descriptor, so the answer does not
