@@ -170,7 +170,7 @@ def _discount_matrix(t: int, gamma: float) -> torch.Tensor:
 
 _cached_discount_matrix = functools.lru_cache(maxsize=16)(_discount_matrix)
 """The matrices of short episodes, kept (read only; at most 16 of 2 MB): a batch's length
-varies from update to update, and building one cost a fifth of pretraining's estimator."""
+varies from update to update, and building one cost a sixth of pretraining's estimator."""
 
 
 def _scatter_rows(values: torch.Tensor, groups: torch.Tensor, n_groups: int) -> torch.Tensor:
@@ -255,7 +255,7 @@ def _advantages_rows_on_policy(
     """``advantages`` where every row is its own group, on-policy (W = 1) and in one pool:
     the same arithmetic with the multiplications by W = 1, the additions of zeros and the
     identity gathers left out, so the same bits (tested against the general path, inputs in
-    any memory layout), in a third of the time (pretraining's update)."""
+    any memory layout), in half the time (pretraining's update)."""
     m = mask.to(torch.float64)
     # row-major and + 0.0, as the general path's scatter into fresh zeros makes it: the
     # product below sums in another order on a transposed operand
