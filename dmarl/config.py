@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -201,6 +202,16 @@ class DroneConfig:
     cells only."""
 
     def validate(self, grid: GridConfig) -> None:
+        if not (
+            isinstance(self.name, str)
+            and DRONE_NAME.fullmatch(self.name) is not None
+            and self.name != RESERVED_DRONE_NAME
+        ):
+            raise ConfigError(
+                f"bad value for drones[].name: {self.name!r}; expected letters, digits, '_', '-' or '.'"
+                f" (not starting with '-' or '.'), and not {RESERVED_DRONE_NAME!r}: it prefixes the"
+                " drone's topics in the recording"
+            )
         _check(self.face in FACES, f"drones[{self.name}].face", ", ".join(FACES))
         _check(self.link in LINKS, f"drones[{self.name}].link", ", ".join(LINKS))
         if self.address:
@@ -363,6 +374,13 @@ def parse_host_port(address: str) -> tuple[str, int] | None:
 
 MAX_SEED = 2**63 - 1
 """The largest seed: a recording stores it as an int64."""
+
+
+DRONE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+"""A drone's name prefixes its topics in a recording (``<name>/step``): letters, digits,
+'_', '-' and '.', not starting with '-' or '.'; the recorder also refuses ``dmarl``, the
+mission's own topic prefix."""
+RESERVED_DRONE_NAME = "dmarl"
 
 
 def _check(ok: bool, key: str, allowed: str) -> None:

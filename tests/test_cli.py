@@ -519,3 +519,15 @@ def test_an_empty_config_file_flies_with_a_note(tmp_path: Path, capsys: pytest.C
     (tmp_path / "tiny.toml").write_text('preset = "tiny"\n')
     assert load_config(None, tmp_path / "tiny.toml", None) == cfgmod.preset("tiny")
     assert capsys.readouterr().err == ""
+
+
+def test_a_bad_drone_name_is_one_line_and_leaves_no_recording(tmp_path: Path) -> None:
+    (tmp_path / "m.toml").write_text('preset = "tiny"\n[[drones]]\nname = "a/b"\nface = "+x"\n')
+    out = tmp_path / "x.mcap"
+    proc = dmarl("fly", "--config", str(tmp_path / "m.toml"), "--out", str(out), check=False)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        "error: bad value for drones[].name: 'a/b'; expected letters, digits, '_', '-' or '.' (not starting"
+        " with '-' or '.'), and not 'dmarl': it prefixes the drone's topics in the recording"
+    ]
+    assert not out.exists()

@@ -90,6 +90,18 @@ def test_bad_values_are_rejected_with_the_allowed_values(data: dict[str, object]
         c.from_dict(data)
 
 
+@pytest.mark.parametrize("name", ["dmarl", "a/b", "bad name", "", "-lead", ".hidden", "drone\n0"])
+def test_a_drone_name_that_cannot_prefix_a_topic_is_refused_when_the_config_loads(name: str) -> None:
+    """Not at the recording's first write, after take-off (it left a 0-step recording)."""
+    with pytest.raises(ConfigError, match=r"drones\[\]\.name: .*letters, digits"):
+        c.from_dict({"drones": [{"name": name, "face": "+x"}]})
+
+
+@pytest.mark.parametrize("name", ["d", "drone_0", "Bebop-2.left", "_x", "0"])
+def test_drone_names_the_recorder_takes_are_accepted(name: str) -> None:
+    assert c.from_dict({"drones": [{"name": name, "face": "+x"}]}).agents == (name,)
+
+
 def test_toml_loading(tmp_path: Path) -> None:
     p = tmp_path / "m.toml"
     p.write_text('preset = "tiny"\nseed = 7\n[grid]\nrows = 3\n[[drones]]\nname = "a"\nface = "-x"\n')

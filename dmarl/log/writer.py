@@ -17,14 +17,14 @@ Every part of the file is covered by a CRC: each chunk and attachment by its own
 header, metadata and message indexes by the data-section CRC, the summary by the summary
 CRC. The reader (``dmarl.log.stream_reader``) checks all of them.
 
-Imports: mcap (writer), mcap_protobuf (schemas), dmarl.log.events, dmarl.log.schema, dmarl.errors.
+Imports: mcap (writer), mcap_protobuf (schemas), dmarl.log.events, dmarl.log.schema, dmarl.config,
+dmarl.errors.
 """
 
 from __future__ import annotations
 
 import datetime
 import os
-import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, BinaryIO, Literal
@@ -33,6 +33,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
+from dmarl.config import DRONE_NAME  # the one rule, also checked when a config is loaded
 from dmarl.errors import RecordingError
 from dmarl.log import schema as wire
 from dmarl.log.events import (  # the metadata names live with the events (the reader needs no writer)
@@ -49,7 +50,6 @@ if not hasattr(Writer, "flush"):  # pragma: no cover - guards an old install
     raise ImportError("dmarl needs mcap >= 1.6 (Writer.flush finishes a chunk on demand)")
 
 DEFAULT_CHUNK_LIMIT = 64 * 1024 * 1024
-_DRONE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
 
@@ -176,7 +176,7 @@ class RecordingWriter:
                 f" (t_ns={self._last_t}): events must be written in log-time order"
             )
         if isinstance(event, Capture | Step | VisitGrid) and event.drone not in self._drones:
-            if not _DRONE_NAME.fullmatch(event.drone) or event.drone == wire.PACKAGE:
+            if not DRONE_NAME.fullmatch(event.drone) or event.drone == wire.PACKAGE:
                 raise RecordingError(
                     f"drone name {event.drone!r} cannot prefix a topic: use letters, digits, '_', '-', '.'"
                     f" (and not {wire.PACKAGE!r})"
