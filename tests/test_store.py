@@ -150,6 +150,37 @@ def test_the_store_stays_within_its_bound_oldest_first(tmp_path: Path) -> None:
     assert store.clear() == len(kept) and store.info().entries == {}
 
 
+def test_a_store_in_a_folder_of_other_files_never_counts_or_deletes_them(tmp_path: Path) -> None:
+    """DMARL_CACHE_DIR pointed at a home folder: its venv, videos and notes are not the
+    store's, even where their folder names look like its (a v-folder, a kind folder)."""
+    foreign = [
+        tmp_path / "venv" / "bin" / "python",
+        tmp_path / "videos" / "trip" / "clip.mp4",
+        tmp_path / "v2" / "notes" / "todo.txt",
+        tmp_path / "v2" / "view" / "holiday.bin",
+        tmp_path / "v2" / "view" / ("ab" * 32 + ".bin.bak"),
+        tmp_path / "v2" / "my-photos" / ("cd" * 32 + ".bin"),
+        tmp_path / "v2x" / "view" / ("ef" * 32 + ".bin"),
+    ]
+    for f in foreign:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_bytes(b"x" * 4000)
+        os.utime(f, (time.time() - 10**8, time.time() - 10**8))  # the oldest files, and over the bound
+    store = ViewStore(tmp_path, max_bytes=3000)
+    store.put("view", digest({"n": 1}), {"x": np.zeros(100, np.uint8)})
+    store.evict()
+    assert store.info().entries == {"view": 1}
+    assert store.clear() == 1
+    assert all(f.exists() and f.stat().st_size == 4000 for f in foreign)
+
+
+def test_looking_at_a_store_that_does_not_exist_makes_no_folder(tmp_path: Path) -> None:
+    missing = tmp_path / "typo" / "deeper"
+    store = ViewStore(missing, create=False)  # as `dmarl cache info` and `clear` open it
+    assert store.info(verify=True).entries == {} and store.clear() == 0
+    assert not (tmp_path / "typo").exists()
+
+
 def test_stale_temporary_files_go_and_concurrent_writers_leave_whole_entries(tmp_path: Path) -> None:
     store = ViewStore(tmp_path)
     stale = tmp_path / "v1" / "view" / ".tmp-dead"

@@ -27,7 +27,7 @@ cache_app = typer.Typer(
 def _store() -> ViewStore:
     from dmarl.world.store import ViewStore, default_root, max_bytes_from_env
 
-    return ViewStore(default_root(), max_bytes_from_env())
+    return ViewStore(default_root(), max_bytes_from_env(), create=False)  # looking makes no folder
 
 
 def _mb(n: int) -> str:

@@ -339,7 +339,9 @@ class StoreInfo:
 class ViewStore:
     """Checksummed entries of named arrays in a folder, addressed by ``(kind, digest)``."""
 
-    def __init__(self, root: Path, max_bytes: int = DEFAULT_MAX_MB * 2**20) -> None:
+    def __init__(self, root: Path, max_bytes: int = DEFAULT_MAX_MB * 2**20, create: bool = True) -> None:
+        """``create`` False (``dmarl cache info`` and ``clear``): a folder that does not exist
+        yet is not made, and reads as an empty store."""
         if max_bytes < 1:
             raise CacheError(f"bad store bound {max_bytes} bytes: expected >= 1")
         self.root = Path(root)
@@ -349,6 +351,8 @@ class ViewStore:
         self._written_since_scan = 0
         self._scanned = False
         self._touched: set[Path] = set()
+        if not create and not os.path.lexists(self.root):
+            return
         try:
             self.base.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -423,16 +427,20 @@ class ViewStore:
     # ------------------------------------------------------------------ housekeeping
 
     def _files(self) -> Iterator[tuple[str, os.DirEntry[str]]]:
-        """Every entry file; a folder this process may not list (another user's, in a
-        shared store) is passed over: its entries are not this process's to count or evict."""
+        """Every entry file (and temporary file) of the store: ``v<N>/<kind>/<64 hex>.bin``
+        and ``v<N>/<kind>/.tmp-*``, nothing else, so that a store pointed at a folder that
+        holds other files (a home folder, a project) never counts or deletes them. A folder
+        this process may not list (another user's, in a shared store) is passed over: its
+        entries are not this process's to count or evict."""
         for version in _listing(self.root):
-            if not version.is_dir() or not version.name.startswith("v"):
+            if not _VERSION_DIR.fullmatch(version.name) or not version.is_dir(follow_symlinks=False):
                 continue
             for kind in _listing(version.path):
-                if kind.is_dir():
-                    for entry in _listing(kind.path):
-                        if entry.is_file():
-                            yield kind.name, entry
+                if not kind.name.isidentifier() or not kind.is_dir(follow_symlinks=False):
+                    continue
+                for entry in _listing(kind.path):
+                    if _ENTRY_FILE.fullmatch(entry.name) and entry.is_file(follow_symlinks=False):
+                        yield kind.name, entry
 
     def evict(self) -> int:
         """Delete the least recently used entries while the store exceeds its bound (and
@@ -498,6 +506,11 @@ class ViewStore:
                 continue
             n += 0 if entry.name.startswith(".tmp-") else 1
         return n
+
+
+_VERSION_DIR = re.compile(r"v[0-9]+")
+_ENTRY_FILE = re.compile(r"[0-9a-f]{64}\.bin|\.tmp-[A-Za-z0-9_]+")
+"""The names the store writes (``path`` and ``put``'s temporary files): all it ever touches."""
 
 
 def _listing(folder: str | Path) -> list[os.DirEntry[str]]:
