@@ -78,6 +78,21 @@ def test_a_corrupt_entry_is_recomputed_and_replaced(tmp_path: Path) -> None:
     assert third.store is not None and third.store.stats.corrupt == 0
 
 
+def test_a_corrupt_entry_is_deleted_by_the_read_that_finds_it(tmp_path: Path) -> None:
+    """Also one nothing computes again (a view's match tables that its partners' entries
+    hold): `cache info --verify` must not report it corrupt forever."""
+    store = ViewStore(tmp_path)
+    key = digest({"view": "a"})
+    store.put("blocks", key, {"rows": np.arange(10, dtype=np.int32)})
+    path = store.path("blocks", key)
+    raw = bytearray(path.read_bytes())
+    raw[30] ^= 0x55
+    path.write_bytes(bytes(raw))
+    assert store.info(verify=True).corrupt == 1
+    assert store.get("blocks", key) is None and store.stats.corrupt == 1
+    assert not path.exists() and store.info(verify=True).corrupt == 0
+
+
 def test_a_second_cache_renders_and_extracts_nothing_and_gives_the_same_values(tmp_path: Path) -> None:
     cfg = preset("tiny")
     a = ViewCache(cfg, store=ViewStore(tmp_path))

@@ -56,7 +56,7 @@ def info_cmd(
         lines.append(f"  {kind:8s} {info['entries'][kind]:6d} entries  {_mb(info['bytes'][kind]):>10s}")
     if verify:
         bad = info["corrupt"]
-        state = "all intact" if not bad else f"{bad} corrupt (recomputed when next used)"
+        state = "all intact" if not bad else f"{bad} corrupt (never used: deleted when next read)"
         lines.append(f"  checksums: {state}")
     typer.echo("\n".join(lines))
 

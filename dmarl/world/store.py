@@ -394,6 +394,10 @@ class ViewStore:
         if arrays is None:
             self.stats.corrupt += 1
             self.stats.misses += 1
+            # gone, so that it is written afresh where it is computed again (a view's match
+            # tables may come back from its partners' entries instead, and then never were)
+            with contextlib.suppress(OSError):
+                path.unlink(missing_ok=True)
             return None
         self.stats.hits += 1
         if path not in self._touched:  # least recently used = oldest mtime: a read refreshes it
