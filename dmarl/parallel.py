@@ -29,11 +29,12 @@ import atexit
 import contextlib
 import multiprocessing
 import os
+import socket
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Literal, TypeVar
 
-from dmarl.errors import ConfigError
+from dmarl.errors import ConfigError, DmarlError
 
 Engine = Literal["process", "ray"]
 LOCAL_IP = "127.0.0.1"
@@ -124,7 +125,15 @@ def ray_init(workers: int) -> None:
         return
     address = os.environ.get("RAY_ADDRESS")
     if address:
-        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+        _check_reachable(address)
+        try:
+            ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, configure_logging=False)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ConfigError(
+                f"cannot join the Ray cluster RAY_ADDRESS={address!r} names ({first}): start it "
+                "(ray start --head), or unset RAY_ADDRESS to run a local instance"
+            ) from None
         return
     with _loopback_only():
         ray.init(
@@ -135,6 +144,23 @@ def ray_init(workers: int) -> None:
             configure_logging=False,
             _node_ip_address=LOCAL_IP,
         )
+
+
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """A ``HOST:PORT`` (or ``ray://HOST:PORT``) address that takes no connection is one line
+    within ``timeout_s``, not ``ray.init`` retrying for minutes; ``auto`` is Ray's to resolve."""
+    hostport = address.removeprefix("ray://")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            pass
+    except OSError as e:
+        raise ConfigError(
+            f"no Ray cluster answers at RAY_ADDRESS={address!r} ({e.strerror or e}): start it "
+            "(ray start --head), or unset RAY_ADDRESS to run a local instance"
+        ) from None
 
 
 @contextlib.contextmanager
@@ -180,7 +206,20 @@ def _run_ray(
     refs = [remote.remote(fn, t) for t in tasks]
     results: list[R] = []
     for i, ref in enumerate(refs):
-        results.append(ray.get(ref))
+        try:
+            results.append(ray.get(ref))
+        except ray.exceptions.RayTaskError as e:
+            rest = refs[i + 1 :]  # they would only fail the same way, or be lost: stopped, and
+            for other in rest:  # fetched, so that Ray prints no "unhandled error" of them
+                with contextlib.suppress(Exception):
+                    ray.cancel(other, force=True)
+            for other in rest:
+                with contextlib.suppress(Exception):
+                    ray.get(other, timeout=30)
+            cause = getattr(e, "cause", None)
+            if isinstance(cause, DmarlError):  # the task's own one line, not Ray's trace of it
+                raise cause from None
+            raise
         if on_done is not None:
             on_done(i + 1, len(refs))
     return results

@@ -53,3 +53,24 @@ def test_training_is_the_same_on_ray_as_in_this_process(ray_instance: None) -> N
     on_ray = train_in_sim(cfg, tc, engine="ray", workers=2)
     assert here.curves.to_dict() == on_ray.curves.to_dict()
     assert all(torch.equal(p, q) for p, q in zip(here.net.parameters(), on_ray.net.parameters(), strict=True))
+
+
+def test_a_tasks_own_error_comes_back_as_its_one_line_on_ray(ray_instance: None) -> None:
+    """Not as Ray's wrapper, whose text is the worker's whole traceback (the CLI printed it)."""
+    with pytest.raises(ConfigError, match="unknown preset 'castle'") as info:
+        run_tasks(preset, ["tiny", "castle", "nowhere"], "ray", 2)
+    assert type(info.value) is ConfigError and "Traceback" not in str(info.value)
+
+
+def test_a_ray_address_that_takes_no_connection_is_refused_at_once() -> None:
+    import socket
+
+    from dmarl import parallel
+
+    with socket.socket() as s:  # a loopback port that was free a moment ago: closed
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for address in (f"127.0.0.1:{port}", f"ray://127.0.0.1:{port}"):
+        with pytest.raises(ConfigError, match="no Ray cluster answers at RAY_ADDRESS"):
+            parallel._check_reachable(address)
+    parallel._check_reachable("auto")  # Ray's to resolve
