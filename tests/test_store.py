@@ -494,3 +494,41 @@ def test_folders_not_ours_to_list_or_delete_are_passed_over(
     assert store.stats.evicted > 0 and before < 12
     assert store.clear() == before - 1
     assert store.info().entries == {"view": 1}
+
+
+def test_dmarl_fly_writes_the_same_bytes_with_the_store_off_cold_and_warm(tmp_path: Path) -> None:
+    """From the command line, as a user checks it: SOURCE_DATE_EPOCH pins the one field that
+    would differ (the creation time)."""
+    env = {**os.environ, "SOURCE_DATE_EPOCH": "1700000000", "DMARL_CACHE_DIR": str(tmp_path / "store")}
+    runs = {"off": {"DMARL_CACHE": "off"}, "cold": {}, "warm": {}}
+    for name, extra in runs.items():
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "dmarl",
+                "fly",
+                "--preset",
+                "tiny",
+                "--seed",
+                "3",
+                "--out",
+                str(tmp_path / f"{name}.mcap"),
+            ],
+            env={**env, **extra},
+            check=True,
+            capture_output=True,
+            timeout=300,
+        )
+    data = {name: (tmp_path / f"{name}.mcap").read_bytes() for name in runs}
+    assert data["off"] == data["cold"] == data["warm"]
+    assert open_recording(tmp_path / "off.mcap").metadata["created_utc"] == "2023-11-14T22:13:20Z"
+    bad = subprocess.run(
+        [sys.executable, "-m", "dmarl", "fly", "--preset", "tiny", "--out", str(tmp_path / "bad.mcap")],
+        env={**env, "SOURCE_DATE_EPOCH": "yesterday"},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert bad.returncode == 1 and bad.stderr.startswith("error: bad SOURCE_DATE_EPOCH='yesterday'")
+    assert not (tmp_path / "bad.mcap").exists()

@@ -69,8 +69,20 @@ def metadata_for(start: MissionStart, created_utc: str | None = None) -> dict[st
 
 
 def utc_now() -> str:
-    """The current time as ISO 8601 UTC with a Z, to the second."""
-    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
+    """The current time as ISO 8601 UTC with a Z, to the second; ``SOURCE_DATE_EPOCH``
+    (seconds since 1970, the reproducible-builds convention) stands in for the clock, so
+    that two runs of the same mission write the same bytes."""
+    raw = os.environ.get("SOURCE_DATE_EPOCH")
+    if raw is None:
+        when = datetime.datetime.now(datetime.UTC)
+    else:
+        try:
+            when = datetime.datetime.fromtimestamp(int(raw), datetime.UTC)
+        except (ValueError, OverflowError, OSError):
+            raise RecordingError(
+                f"bad SOURCE_DATE_EPOCH={raw!r}: expected whole seconds since 1970-01-01 UTC (or unset it)"
+            ) from None
+    return when.isoformat(timespec="seconds").replace("+00:00", "Z")
 
 
 def fsync_folder(path: Path) -> None:
