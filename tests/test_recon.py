@@ -455,6 +455,9 @@ def test_folder_without_all_and_bad_mode_are_refused(tmp_path: Path) -> None:
     for opt, value in (("--matcher", "fastest"), ("--threads", "0"), ("--jobs", "0")):
         r = runner.invoke(app, ["reconstruct", str(tmp_path), "--all", opt, value])
         assert isinstance(r.exception, ReconstructionError) and f"bad {opt}" in str(r.exception)
+    for opt, value in (("--engine", "ray"), ("--jobs", "2")):  # --all's options, given without it
+        r = runner.invoke(app, ["reconstruct", str(tmp_path / "x.mcap"), opt, value])
+        assert isinstance(r.exception, ReconstructionError) and "add --all" in str(r.exception)
 
 
 def test_free_poses_align_to_the_recorded_centres(tmp_path: Path) -> None:

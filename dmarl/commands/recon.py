@@ -130,6 +130,11 @@ def reconstruct(
     if all_:
         _reconstruct_all(path, out, options, tau, jobs, force, engine, as_json)
         return
+    if engine != "process" or jobs is not None:
+        raise ReconstructionError(
+            "--engine and --jobs share out the rebuilds of --all (a folder of recordings): "
+            "add --all, or drop them for one recording (--threads sets its cores)"
+        )
     if path.is_dir():
         raise ReconstructionError(
             f"{path} is a folder: give a recording, or add --all to rebuild every one in it"
@@ -288,10 +293,10 @@ def _reconstruct_all(
         for r in rows:
             if r.status == "failed":
                 con.print(f"  {Path(r.recording).name}: {r.message}", markup=False)
-        if options.dense == "auto" and not colmap.has_cuda():
+        if options.dense == "auto" and not colmap.has_cuda() and any(r.status == "built" for r in rows):
             con.print(
-                "pycolmap has no CUDA here: models in the world frame were densified on the CPU, "
-                "the others are sparse only"
+                "pycolmap has no CUDA here: models in the world frame (known or prior poses) are "
+                "densified on the CPU, free-pose ones stay sparse"
             )
     if any(r.status == "failed" for r in rows):
         raise typer.Exit(code=1)
