@@ -202,6 +202,18 @@ def test_all_skips_up_to_date_models(tiny_rec: tuple[Path, dict[str, Any]]) -> N
     assert "up-to-date" in result.output and "tiny.mcap" in result.output
 
 
+def test_all_shows_each_rebuilds_notes_in_its_table(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rec, _ = tiny_rec
+    shutil.copy(rec, tmp_path / "t.mcap")
+    (tmp_path / "not-a-folder").write_text("")
+    monkeypatch.setenv("DMARL_CACHE_DIR", str(tmp_path / "not-a-folder"))  # an unusable store: a note
+    result = runner.invoke(app, ["reconstruct", str(tmp_path), "--all", "--tau", str(TINY_TAU_M)])
+    assert result.exit_code == 0, result.output
+    assert "t.mcap: SIFT not kept between rebuilds" in " ".join(result.output.split())
+
+
 @pytest.mark.slow
 def test_all_builds_in_parallel_worker_processes(
     tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path

@@ -293,6 +293,9 @@ def _reconstruct_all(
         for r in rows:
             if r.status == "failed":
                 con.print(f"  {Path(r.recording).name}: {r.message}", markup=False)
+            for note in r.notes if r.status == "built" else ():
+                if not note.startswith("pycolmap has no CUDA"):  # said once, below
+                    con.print(f"  {Path(r.recording).name}: {note}", markup=False)
         if options.dense == "auto" and not colmap.has_cuda() and any(r.status == "built" for r in rows):
             con.print(
                 "pycolmap has no CUDA here: models in the world frame (known or prior poses) are "

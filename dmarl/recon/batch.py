@@ -41,6 +41,8 @@ class BatchRow:
     fscore: float | None = None
     seconds: float | None = None
     message: str = ""
+    notes: tuple[str, ...] = ()
+    """The rebuild's notes (an unusable view store, pictures with too few features, ...)."""
 
 
 def find_recordings(folder: Path) -> list[Path]:
@@ -80,6 +82,7 @@ def _row(summary: dict[str, Any], path: Path, status: str) -> BatchRow:
         points=summary.get("points"),
         fscore=summary.get("fscore"),
         seconds=(summary.get("seconds") or {}).get("total"),
+        notes=tuple(str(n) for n in summary.get("notes") or ()),
     )
 
 
