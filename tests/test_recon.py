@@ -202,6 +202,39 @@ def test_all_skips_up_to_date_models(tiny_rec: tuple[Path, dict[str, Any]]) -> N
     assert "up-to-date" in result.output and "tiny.mcap" in result.output
 
 
+def test_a_stopped_rebuild_is_never_up_to_date_and_two_at_once_are_refused(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import fcntl
+
+    from dmarl.recon import recording
+    from dmarl.recon.batch import rebuild_all
+
+    rec = Path(shutil.copy(tiny_rec[0], tmp_path / "t.mcap"))
+    opts = ReconOptions()
+    rebuild_recording(rec, options=opts, tau_m=TINY_TAU_M)
+    outputs = recording.Outputs.beside(rec, None)
+    assert outputs.summary.is_file()
+
+    def stopped(*a: Any, **k: Any) -> None:
+        raise KeyboardInterrupt  # Ctrl-C in the middle: the old model half torn down
+
+    monkeypatch.setattr(recording, "_run", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        rebuild_recording(rec, options=opts, tau_m=TINY_TAU_M)
+    monkeypatch.undo()
+    assert not outputs.summary.exists()  # so --all rebuilds it instead of trusting it
+    assert [r.status for r in rebuild_all(tmp_path, options=opts, tau_m=TINY_TAU_M)] == ["built"]
+    fd = os.open(outputs.project, os.O_RDONLY)  # another rebuild holds the folder
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(ReconstructionError, match="another dmarl reconstruct is writing"):
+            rebuild_recording(rec, options=opts, tau_m=TINY_TAU_M)
+    finally:
+        os.close(fd)
+    assert outputs.summary.is_file()  # the refused one touched nothing
+
+
 def test_all_shows_each_rebuilds_notes_in_its_table(
     tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

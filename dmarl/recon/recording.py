@@ -18,12 +18,14 @@ Imports: numpy, dmarl (config, log reader, world, recon).
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -200,6 +202,47 @@ def rebuild_recording(
     pics = load_pictures(path)
     read_s = time.perf_counter() - t0
     outputs = Outputs.beside(path, out_dir)
+    with _only_writer(outputs):
+        return _rebuild(path, pics, outputs, opts, tau_m, on_stage, store, source, t0, read_s)
+
+
+@contextlib.contextmanager
+def _only_writer(outputs: Outputs) -> Iterator[None]:
+    """Hold the model's folder for this rebuild alone (an advisory lock on the folder itself:
+    two rebuilds into one place broke each other's database), and take its summary away
+    first: a rebuild stopped midway leaves no summary, so ``--all`` never calls a half-rebuilt
+    model up to date."""
+    try:
+        outputs.project.mkdir(parents=True, exist_ok=True)
+        fd = os.open(outputs.project, os.O_RDONLY)
+    except OSError as e:
+        raise ReconstructionError(f"cannot write the model folder {outputs.project}: {e.strerror}") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ReconstructionError(
+                f"another dmarl reconstruct is writing {outputs.project}: wait for it to finish, "
+                "or give --out another folder"
+            ) from None
+        outputs.summary.unlink(missing_ok=True)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _rebuild(
+    path: Path,
+    pics: RecordingPictures,
+    outputs: Outputs,
+    opts: ReconOptions,
+    tau_m: float,
+    on_stage: Callable[[str], None] | None,
+    store: ViewStore | Literal["env"] | None,
+    source: dict[str, Any] | None,
+    t0: float,
+    read_s: float,
+) -> dict[str, Any]:
     result = _run(pics, outputs, opts, on_stage, store)
     result.seconds = {"read": read_s, **result.seconds}
     summary: dict[str, Any] = {
