@@ -90,3 +90,21 @@ __all__ = [
     "sigterm_raises",
     "stop_reason",
 ]
+
+
+@contextmanager
+def handlers_kept() -> Iterator[None]:
+    """Put back the Python handlers of Ctrl-C and SIGTERM after the block: importing pycolmap
+    installs glog's failure handler over SIGTERM at the C level, so a ``kill`` of a rebuild
+    printed a native stack trace and died, instead of running the command's cleanup and
+    saying "terminated" (exit 143)."""
+    if not _main_thread():
+        yield
+        return
+    saved = {s: signal.getsignal(s) for s in _SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in saved.items():
+            if handler is not None:  # None: not set from Python, nothing to put back
+                signal.signal(s, handler)

@@ -286,3 +286,23 @@ def test_an_unreachable_bebop_is_one_clear_line_and_a_fault_in_the_recording(
     assert dmarl("doctor", "real.mcap", cwd=tmp_path).returncode == 0
     faults = [e for e in open_recording(tmp_path / "real.mcap").events() if isinstance(e, ev.Fault)]
     assert [(f.drone, f.kind) for f in faults] == [("drone_1", "link_lost")]
+
+
+def test_sigterm_still_stops_a_rebuild_cleanly_after_pycolmap_is_imported() -> None:
+    """pycolmap's import installs glog's failure handler over SIGTERM (a native stack trace,
+    no cleanup); the command's own handler must be the one that runs."""
+    code = (
+        "import os, signal, sys, time\n"
+        "from dmarl.stopping import Terminated, sigterm_raises\n"
+        "with sigterm_raises():\n"
+        "    import dmarl.recon.colmap\n"
+        "    try:\n"
+        "        os.kill(os.getpid(), signal.SIGTERM)\n"
+        "        time.sleep(30)\n"
+        "    except Terminated:\n"
+        "        print('terminated')\n"
+        "        sys.exit(143)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert (out.returncode, out.stdout.strip()) == (143, "terminated"), out.stderr
+    assert "SIGTERM" not in out.stderr

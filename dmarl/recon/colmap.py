@@ -28,10 +28,13 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import pycolmap
 
 from dmarl.errors import ReconstructionError
 from dmarl.recon.data import Intrinsics, Mapper, ModelStats, SparseModel
+from dmarl.stopping import handlers_kept
+
+with handlers_kept():  # pycolmap's import puts glog's handler over SIGTERM's
+    import pycolmap
 
 MIN_INLIERS = 15
 """Inlier matches for a verified pair (COLMAP's default ``min_num_inliers``)."""
