@@ -29,6 +29,7 @@ import atexit
 import contextlib
 import multiprocessing
 import os
+import signal
 import socket
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -92,11 +93,24 @@ def _pool(workers: int) -> ProcessPoolExecutor:
     between updates (starting a spawned worker costs about a second)."""
     pool = _POOLS.get(workers)
     if pool is None:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+        pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=quiet_worker
+        )
         _POOLS[workers] = pool
         if len(_POOLS) == 1:
             atexit.register(shutdown_pools)
     return pool
+
+
+def quiet_worker() -> None:
+    """A worker process's start: Ctrl-C at a terminal reaches the whole process group, and
+    the command (the parent) is the one to say "interrupted"; a worker just ends, without
+    the traceback of whatever it was doing (8 of them for `evaluate --workers 2`)."""
+    signal.signal(signal.SIGINT, _end_quietly)
+
+
+def _end_quietly(signum: int, frame: object) -> None:
+    os._exit(128 + signum)
 
 
 def shutdown_pools() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -74,3 +75,30 @@ def test_a_ray_address_that_takes_no_connection_is_refused_at_once() -> None:
         with pytest.raises(ConfigError, match="no Ray cluster answers at RAY_ADDRESS"):
             parallel._check_reachable(address)
     parallel._check_reachable("auto")  # Ray's to resolve
+
+
+def test_a_worker_stopped_by_ctrl_c_ends_without_a_traceback(tmp_path: Path) -> None:
+    """Ctrl-C at a terminal reaches every process of the group: the workers end quietly and
+    the command alone says "interrupted" (evaluate --workers 2 printed 36-47 lines)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "stop.py"
+    script.write_text(
+        "import multiprocessing, os, signal, time\n"
+        "from concurrent.futures import ProcessPoolExecutor\n"
+        "from dmarl.parallel import quiet_worker\n"
+        "def task(_):\n"
+        "    os.kill(os.getpid(), signal.SIGINT)\n"
+        "    time.sleep(30)\n"
+        "if __name__ == '__main__':\n"
+        "    ctx = multiprocessing.get_context('spawn')\n"
+        "    with ProcessPoolExecutor(1, mp_context=ctx, initializer=quiet_worker) as pool:\n"
+        "        try:\n"
+        "            pool.submit(task, 0).result(timeout=120)\n"
+        "        except Exception as e:\n"
+        "            print(type(e).__name__)\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert out.stdout.strip() == "BrokenProcessPool", out.stderr
+    assert "Traceback" not in out.stderr and "KeyboardInterrupt" not in out.stderr

@@ -5,7 +5,7 @@ modification time, or failing that the same SHA-256: a copied or touched file is
 rebuilt) and the same options, and its PLY and COLMAP project exist. Models run in worker
 processes (``concurrent.futures`` with the ``spawn`` start method; COLMAP's threads are split
 between them), or on a Ray cluster with ``engine="ray"`` when Ray is installed (the
-optional scale-out engine). Imports: dmarl.recon, dmarl.errors (ray lazily).
+optional scale-out engine). Imports: dmarl.recon, dmarl.errors, dmarl.parallel (ray lazily, through it).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from dmarl.errors import DmarlError, ReconstructionError
+from dmarl.parallel import quiet_worker
 from dmarl.recon.data import ReconOptions
 from dmarl.recon.recording import Outputs, fingerprint, options_key, rebuild_recording
 
@@ -135,7 +136,7 @@ def rebuild_all(
                 on_done(rows[rec])
     elif todo:
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx) as pool:
+        with ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx, initializer=quiet_worker) as pool:
             futures = {pool.submit(rebuild_one, rec, out_dir, job_opts, tau_m): rec for rec in todo}
             for fut in as_completed(futures):
                 rec = futures[fut]
