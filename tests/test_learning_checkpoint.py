@@ -110,3 +110,27 @@ def test_untrained_policy_is_seeded() -> None:
     b = load_policy("untrained", preset("tiny"), seed=5)
     c = load_policy("untrained", preset("tiny"), seed=6)
     assert a.checkpoint == b.checkpoint != c.checkpoint
+
+
+def test_a_run_stopped_while_saving_leaves_the_previous_files_whole(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dmarl.learning import artifacts
+    from dmarl.learning.network import PolicyNetwork
+
+    net = PolicyNetwork(18, (8,), generator=torch.Generator().manual_seed(0))
+    curves = {"return_mean": [1.0, 2.0], "length_mean": [5.0, 4.0]}
+    files = artifacts.save_run(tmp_path / "p.safetensors", net, (3, 3), {"tool": "test"}, curves, "first")
+    before = {p: p.read_bytes() for p in (files.checkpoint, files.curves, files.plot)}
+    assert all(before.values())
+
+    def stopped(*a: object, **k: object) -> None:
+        raise KeyboardInterrupt  # Ctrl-C while the picture is drawn
+
+    monkeypatch.setattr(artifacts, "plot_curves", stopped)
+    with torch.no_grad():
+        next(net.parameters()).add_(1.0)
+    with pytest.raises(KeyboardInterrupt):
+        artifacts.save_run(tmp_path / "p.safetensors", net, (3, 3), {"tool": "test"}, curves, "second")
+    assert {p: p.read_bytes() for p in before} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.curves.json", "p.png", "p.safetensors"]

@@ -2,12 +2,13 @@
 
 ``save_run`` writes ``NAME.safetensors`` with ``NAME.curves.json`` and ``NAME.png``
 beside it (the PNG next to the checkpoint, as the CLI promises). ``load_curves`` reads the
-JSON back for comparison plots. Imports: json, dmarl.learning.
+JSON back for comparison plots. Imports: json, os, dmarl.learning, dmarl.stopping.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ from dmarl.errors import CheckpointError
 from dmarl.learning import checkpoint as ck
 from dmarl.learning.network import PolicyNetwork
 from dmarl.learning.plots import plot_curves
+from dmarl.stopping import signals_held
 
 
 @dataclass(frozen=True)
@@ -42,13 +44,28 @@ def save_run(
     curves: Mapping[str, Sequence[float] | Sequence[int]],
     title: str,
 ) -> RunFiles:
-    """Write the checkpoint, its curves and their picture; the paths."""
+    """Write the checkpoint, its curves and their picture; the paths. The three replace a
+    previous run's as a set: each is written to a temporary file first, and the three are
+    renamed into place with Ctrl-C and SIGTERM held, so a run stopped while saving leaves
+    the previous set whole (a stop used to leave a truncated PNG, or a new checkpoint beside
+    an old picture)."""
     if out.suffix != ".safetensors":
         out = out.with_name(out.name + ".safetensors")
-    ck.save(out, net, grid, dict(train_config))
-    cp = curves_path(out)
-    cp.write_text(json.dumps({"title": title, **curves}, indent=1, default=float) + "\n", encoding="utf-8")
-    png = plot_curves({k: [float(x) for x in v] for k, v in curves.items()}, plot_path(out), title)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cp, png = curves_path(out), plot_path(out)
+    moves = [(out.with_name(out.name + ".tmp"), out), (cp.with_name(cp.name + ".tmp"), cp)]
+    moves.append((png.with_name(png.stem + ".tmp.png"), png))  # savefig reads the format from the suffix
+    try:
+        moves[0][0].write_bytes(ck.to_bytes(net, grid, dict(train_config)))
+        text = json.dumps({"title": title, **curves}, indent=1, default=float) + "\n"
+        moves[1][0].write_text(text, encoding="utf-8")
+        plot_curves({k: [float(x) for x in v] for k, v in curves.items()}, moves[2][0], title)
+        with signals_held():
+            for tmp, final in moves:
+                os.replace(tmp, final)
+    finally:
+        for tmp, _ in moves:
+            tmp.unlink(missing_ok=True)
     return RunFiles(out, cp, png)
 
 
