@@ -15,6 +15,7 @@ from dmarl.learning.gridworld import GridWorld, GridWorldConfig, VecGridWorld, p
 from dmarl.learning.network import PolicyNetwork
 from dmarl.learning.pretrain import (
     PretrainConfig,
+    _Forward,
     evaluate_gridworld,
     new_network,
     pretrain,
@@ -96,6 +97,38 @@ def test_a_rollout_is_the_same_episodes_replayed_in_the_plain_world() -> None:
             assert float(batch.rewards[i, t]) == pytest.approx(r) and bool(batch.illegal[i, t]) == illegal
             assert done == (t == k - 1)
         assert float(stats.coverage[i]) == pytest.approx(grid.coverage(p.visits))
+
+
+def _plain_cumulative(net: PolicyNetwork, obs: np.ndarray) -> np.ndarray:
+    """The rollout's forward pass written plainly, a fresh array per operation."""
+    layers = [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in net.body if hasattr(m, "weight")]
+    x = obs
+    for k, (w, b) in enumerate(layers):
+        x = x @ w.T + b
+        if k < len(layers) - 1:
+            x = np.tanh(x)
+    return np.cumsum(np.exp(x - x.max(axis=1, keepdims=True)), axis=1)
+
+
+@pytest.mark.parametrize("hidden", [(64,), (32, 16)])
+def test_the_rollouts_forward_pass_is_the_plain_one_bit_for_bit(hidden: tuple[int, ...]) -> None:
+    # the rollout's buffers and cheaper reductions must not change a bit: every draw, every
+    # pretrained network and every pretraining figure in the docs depend on them
+    world = GridWorldConfig(rows=3, cols=4, max_steps=25)
+    net = PolicyNetwork(world.obs_dim, hidden, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        for m in net.body:  # large logits too, where exp and the maximum matter
+            if isinstance(m, torch.nn.Linear):
+                m.weight.mul_(6.0)
+    env = VecGridWorld(world, 200)
+    forward = _Forward(net, 200)
+    obs = env.reset(np.random.default_rng(3))
+    for _ in range(world.max_steps):  # observations of every kind a rollout meets
+        got = forward.cumulative(obs)
+        assert got.dtype == np.float32
+        assert np.array_equal(got.view(np.uint32), _plain_cumulative(net, obs).view(np.uint32))
+        actions = np.random.default_rng(int(obs.sum() * 1000)).integers(0, 4, 200)
+        obs = env.step(actions).obs
 
 
 def short_config(seed: int = 0, episodes: int = 3000) -> PretrainConfig:

@@ -188,13 +188,14 @@ class VecGridWorld:
                 legal[i, a] = ok
                 nxt[i, a] = m[0] * cols + m[1] if ok else i
         self._next, self._legal = nxt.ravel(), legal.ravel()
-        # reward of a legal move by the target's visits before it (clipped at max_visit + 1)
-        self._reward = np.array(
-            [pretrain_reward(cfg, v, True) for v in range(cfg.max_visit + 2)], dtype=np.float32
-        )
+        # a cell's count never exceeds 1 + max_steps: tables indexed by every count it can reach,
+        # so that a step looks them up without clipping the count first
+        counts = np.arange(max(cfg.max_visit + 2, cfg.max_steps + 2))
+        # reward of a legal move by the target's visits before it
+        self._reward = np.array([pretrain_reward(cfg, int(v), True) for v in counts], dtype=np.float32)
         scale = cfg.max_visit + 1
         # the observation's count entries, exactly as grid.encode_observation computes them
-        self._count = (np.minimum(np.arange(scale + 1), scale) / scale).astype(np.float32)
+        self._count = (np.minimum(counts, scale) / scale).astype(np.float32)
         self._offset = np.arange(n) * cells
         self.cell = np.zeros(n, dtype=np.int64)
         self.visits = np.zeros((n, cells), dtype=np.int64)
@@ -225,7 +226,7 @@ class VecGridWorld:
         cells = self.cfg.cells
         obs = np.zeros((self.n, 2 * cells), dtype=np.float32)
         obs.ravel()[self._offset * 2 + self.cell] = 1.0
-        obs[:, cells:] = self._count[np.minimum(self.visits, self.cfg.max_visit + 1)]
+        obs[:, cells:] = self._count[self.visits]
         return obs
 
     def observation(self) -> npt.NDArray[np.float32]:
@@ -238,7 +239,6 @@ class VecGridWorld:
 
     def step(self, actions: npt.ArrayLike) -> VecStep:
         cfg = self.cfg
-        cells = cfg.cells
         act = self.active
         k = self.cell * grid.N_ACTIONS + np.asarray(actions, dtype=np.int64)
         legal = self._legal[k]
@@ -246,8 +246,7 @@ class VecGridWorld:
         flat = self.visits.ravel()
         at = self._offset + nxt
         before = flat[at]
-        clipped = np.minimum(before, cfg.max_visit + 1)
-        reward = np.where(legal, self._reward[clipped], np.float32(cfg.illegal))
+        reward = np.where(legal, self._reward[before], np.float32(cfg.illegal))
         reward = np.where(act, reward, np.float32(0.0))
         moved = legal & act
         flat[at] = before + moved
@@ -256,18 +255,20 @@ class VecGridWorld:
         obs = self._obs.ravel()
         row = self._offset * 2
         obs[row + self.cell] = 0.0
-        obs[row + target] = 1.0
-        obs[row + cells + target] = self._count[np.minimum(flat[self._offset + target], cfg.max_visit + 1)]
+        at_obs = row + target
+        obs[at_obs] = 1.0
+        obs[at_obs + cfg.cells] = self._count[flat[self._offset + target]]
         self.cell = target
         self.t += 1
-        done = np.full(self.n, self.t >= cfg.max_steps)
-        if cfg.end_when_covered:
-            done |= self._visited == cells
-        if cfg.illegal_rule == "terminate":
-            done |= ~legal
-        done &= act
+        if self.t >= cfg.max_steps:
+            done = act.copy()
+        else:
+            done = self._visited == cfg.cells if cfg.end_when_covered else np.zeros(self.n, dtype=bool)
+            if cfg.illegal_rule == "terminate":
+                done |= ~legal
+            done &= act
         self.active = act & ~done
-        return VecStep(self._obs.copy(), reward.astype(np.float32, copy=False), done, ~legal & act)
+        return VecStep(self._obs.copy(), reward, done, ~legal & act)
 
     def coverage(self) -> npt.NDArray[np.float64]:
         """Share of cells visited per episode (n,)."""

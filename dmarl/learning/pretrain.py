@@ -109,6 +109,36 @@ def _layers(net: PolicyNetwork) -> list[tuple[npt.NDArray[np.float32], npt.NDArr
     return [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in linear]
 
 
+class _Forward:
+    """The network's unnormalised cumulative action probabilities, float32 numpy: for each
+    row, ``cumsum(exp(z - max z))`` of the logits ``z`` (linear layers with tanh between).
+
+    Each layer writes into a buffer of its own, reused every step: the same operations as
+    ``x @ w.T + b``, tanh, ``x.max`` and ``np.cumsum`` on fresh arrays, so the same bits
+    (tested), without an allocation per operation in the rollout's inner loop."""
+
+    def __init__(self, net: PolicyNetwork, rows: int) -> None:
+        self.layers = [(w.T, b) for w, b in _layers(net)]
+        self.buffers = [np.empty((rows, wt.shape[1]), dtype=np.float32) for wt, _ in self.layers]
+        self.n_actions = self.layers[-1][0].shape[1]
+
+    def cumulative(self, obs: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        x = obs
+        last = len(self.layers) - 1
+        for k, (wt, b) in enumerate(self.layers):
+            y = self.buffers[k]
+            np.matmul(x, wt, out=y)
+            np.add(y, b, out=y)
+            if k < last:
+                np.tanh(y, out=y)
+            x = y
+        top = x[:, :1]
+        for j in range(1, self.n_actions):  # the row maxima, column by column (exact, as x.max)
+            top = np.maximum(top, x[:, j : j + 1])
+        out: npt.NDArray[np.float32] = np.add.accumulate(np.exp(x - top), axis=1)  # = np.cumsum
+        return out
+
+
 def rollout(
     net: PolicyNetwork,
     env: VecGridWorld,
@@ -124,21 +154,16 @@ def rollout(
     (an evaluation: no update follows) keeps no observations, the batch's ``obs`` is empty
     (B, 0, D), and the memory is that of one step's (the draws are the same)."""
     rng = numpy_rng(generator)
-    layers = _layers(net)
+    forward = _Forward(net, env.n)
+    ones = np.ones(forward.n_actions, dtype=np.int64)
     obs = env.reset(rng)
     obs_l, act_l, rew_l, mask_l, ill_l = [], [], [], [], []
     any_illegal = np.zeros(env.n, dtype=bool)
     for _ in range(env.cfg.max_steps):
         alive = env.active
-        x = obs
-        for k, (w, b) in enumerate(layers):
-            x = x @ w.T + b
-            if k < len(layers) - 1:
-                x = np.tanh(x)
-        e = np.exp(x - x.max(axis=1, keepdims=True))
-        cdf = np.cumsum(e, axis=1)
+        cdf = forward.cumulative(obs)
         u = rng.random((env.n, 1)) * cdf[:, -1:]
-        actions = (cdf <= u).sum(axis=1)
+        actions = (cdf <= u) @ ones  # the count of cumulative probabilities <= u
         out = env.step(actions)
         if keep_obs:
             obs_l.append(obs)
