@@ -104,24 +104,32 @@ def query(
 ) -> None:
     nb = 1 << b
     nf = masks.shape[0]
+    nq = qrows.shape[0]
     keys = np.empty(nf, np.int64)
     los = np.empty(nf, np.int64)
     his = np.empty(nf, np.int64)
-    for i in range(qrows.shape[0]):
-        q0, q1, q2, q3 = qrows[i, 0], qrows[i, 1], qrows[i, 2], qrows[i, 3]
-        found = False
-        total = 0
-        # table by table, in three passes over the query's buckets (the candidates are then
-        # compared in the same order as one pass would, so the answer is the same): first the
-        # buckets' bits (the bit sets of all tables fit a core's L2 cache; most probed buckets
-        # are empty), gathered without a branch; then the offsets of the occupied ones (which
-        # do not fit the cache) in a loop of independent loads, so that the CPU has many cache
-        # misses in flight instead of one at a time; then the candidates. 1.7x faster than one
-        # pass on an AVX2 EPYC (docs/features.md, eighth round).
-        for h in range(m):
-            base = h * (nb + 1)
-            wbase = h * (nb >> 6)
+    total = np.zeros(nq, np.int64)
+    live = np.arange(nq)  # the queries neither seen nor over the limit yet
+    n_live = nq
+    for i in range(nq):
+        seen[i] = False
+    # Table by table over all the queries still open (table-major: one table's bit set,
+    # offsets and rows at a time, a twelfth of the index, instead of every table for each
+    # query; 1.06-1.10x here, docs/features.md). Each query still meets its candidates in the
+    # one-pass order (tables in order, then its probed buckets in order), so `seen`, `settled`
+    # and the count behind them are those of a query answered alone. Within a table, three
+    # passes over the query's buckets: their bits (gathered without a branch), the offsets
+    # of the occupied ones (independent loads: many cache misses in flight), the candidates.
+    for h in range(m):
+        base = h * (nb + 1)
+        wbase = h * (nb >> 6)
+        kept = 0
+        for s in range(n_live):
+            i = live[s]
+            q0, q1, q2, q3 = qrows[i, 0], qrows[i, 1], qrows[i, 2], qrows[i, 3]
             qk = qkeys[i, h]
+            count = total[i]
+            found = False
             c = np.int64(0)
             for f in range(nf):
                 kk = qk ^ masks[f]
@@ -133,7 +141,7 @@ def query(
             for t in range(c):
                 lo = los[t]
                 hi = his[t]
-                total += hi - lo
+                count += hi - lo
                 for j in range(lo, hi):
                     d = (
                         popcount(q0 ^ table[j, 0])
@@ -144,9 +152,14 @@ def query(
                     if d <= threshold:
                         found = True
                         break
-                if found or total > limit:
+                if found or count > limit:
                     break
-            if found or total > limit:
-                break
-        seen[i] = found
-        settled[i] = found or total <= limit
+            total[i] = count
+            if found:
+                seen[i] = True
+            elif count <= limit:
+                live[kept] = i
+                kept += 1
+        n_live = kept
+    for i in range(nq):
+        settled[i] = seen[i] or total[i] <= limit
