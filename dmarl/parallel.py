@@ -27,10 +27,14 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import ctypes
 import multiprocessing
 import os
 import signal
 import socket
+import sys
+import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Literal, TypeVar
@@ -94,7 +98,10 @@ def _pool(workers: int) -> ProcessPoolExecutor:
     pool = _POOLS.get(workers)
     if pool is None:
         pool = ProcessPoolExecutor(
-            max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=quiet_worker
+            max_workers=workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=quiet_worker,
+            initargs=(on_main_thread(),),
         )
         _POOLS[workers] = pool
         if len(_POOLS) == 1:
@@ -102,11 +109,44 @@ def _pool(workers: int) -> ProcessPoolExecutor:
     return pool
 
 
-def quiet_worker() -> None:
-    """A worker process's start: Ctrl-C at a terminal reaches the whole process group, and
-    the command (the parent) is the one to say "interrupted"; a worker just ends, without
-    the traceback of whatever it was doing (8 of them for `evaluate --workers 2`)."""
+def quiet_worker(death_signal: bool = False) -> None:
+    """A worker process's start (a pool's ``initializer``).
+
+    - Ctrl-C at a terminal reaches the whole process group, and the command (the parent) is
+      the one to say "interrupted"; a worker just ends, without the traceback of whatever it
+      was doing (8 of them for `evaluate --workers 2`).
+    - A worker ends with the command. A command killed outright (SIGKILL, the OOM killer)
+      left its workers behind, each holding its scene and views, blocked for good on the
+      pool's queue once their task was done. Now a thread polls the parent (the worker ends
+      within half a second of being orphaned, once the interpreter is free to run it), and
+      on Linux ``death_signal`` also asks the kernel to kill the worker when the thread that
+      started it ends: pass True only from a pool used by the main thread alone.
+    """
     signal.signal(signal.SIGINT, _end_quietly)
+    parent = multiprocessing.parent_process()
+    ppid = parent.pid if parent is not None and parent.pid is not None else os.getppid()
+    if death_signal and sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != ppid:  # the command died before the request took effect
+        os._exit(_ORPHANED)
+    threading.Thread(target=_watch_parent, args=(ppid,), name="dmarl-parent", daemon=True).start()
+
+
+_PR_SET_PDEATHSIG = 1
+_ORPHANED = 128 + signal.SIGHUP
+_PARENT_POLL_S = 0.5
+
+
+def _watch_parent(ppid: int) -> None:
+    while os.getppid() == ppid:
+        time.sleep(_PARENT_POLL_S)
+    os._exit(_ORPHANED)
+
+
+def on_main_thread() -> bool:
+    """Whether the caller is the main thread (workers it starts may take ``death_signal``)."""
+    return threading.current_thread() is threading.main_thread()
 
 
 def _end_quietly(signum: int, frame: object) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Iterator
 from pathlib import Path
@@ -102,3 +103,63 @@ def test_a_worker_stopped_by_ctrl_c_ends_without_a_traceback(tmp_path: Path) -> 
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
     assert out.stdout.strip() == "BrokenProcessPool", out.stderr
     assert "Traceback" not in out.stderr and "KeyboardInterrupt" not in out.stderr
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie nobody reaped counts as ended)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rpartition(")")[2].split()[0] != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc (Linux)")
+@pytest.mark.parametrize("death_signal", [True, False], ids=["kernel", "watch-thread"])
+def test_workers_end_with_a_command_killed_outright(tmp_path: Path, death_signal: bool) -> None:
+    """A command killed with SIGKILL left its workers running, then blocked on the pool's
+    queue for good; they now end with it, by the kernel's death signal or the watch thread."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "killed.py"
+    script.write_text(
+        "import multiprocessing, sys, time\n"
+        "from concurrent.futures import ProcessPoolExecutor\n"
+        "from dmarl.parallel import quiet_worker\n"
+        "def task(path):\n"
+        "    open(path, 'w').close()\n"
+        "    time.sleep(120)\n"
+        "if __name__ == '__main__':\n"
+        "    ctx = multiprocessing.get_context('spawn')\n"
+        "    flag = sys.argv[1] == 'True'\n"
+        "    pool = ProcessPoolExecutor(2, mp_context=ctx, initializer=quiet_worker, initargs=(flag,))\n"
+        "    futures = [pool.submit(task, f'{sys.argv[2]}/{i}') for i in range(2)]\n"
+        "    print(' '.join(str(p) for p in sorted(pool._processes)), flush=True)\n"
+        "    time.sleep(120)\n"
+    )
+    workers: list[int] = []
+    args = [sys.executable, str(script), str(death_signal), str(tmp_path)]
+    with subprocess.Popen(args, stdout=subprocess.PIPE, text=True) as proc:
+        try:
+            assert proc.stdout is not None
+            line = proc.stdout.readline()
+            workers = [int(p) for p in line.split()]
+            deadline = time.monotonic() + 120
+            while not all((tmp_path / str(i)).exists() for i in range(2)) and time.monotonic() < deadline:
+                time.sleep(0.1)  # until both workers run their task
+            assert len(workers) == 2 and all(_alive(p) for p in workers), line
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
+            deadline = time.monotonic() + 20
+            while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert not any(_alive(p) for p in workers), "workers outlived the killed command"
+        finally:
+            proc.kill()
+            for p in workers:
+                with contextlib.suppress(OSError):
+                    os.kill(p, signal.SIGKILL)
