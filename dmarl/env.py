@@ -119,6 +119,8 @@ class MissionEnv(ParallelEnv[str, F32, int]):  # type: ignore[misc]  # pettingzo
         self.rng = np.random.default_rng(cfg.seed)
         self.views, self._indexed = _view_index(self.links, cfg.reward.hamming_threshold)
         self.database = DescriptorDatabase(cfg.reward.hamming_threshold, views=self.views)
+        if self._indexed != set(self.possible_agents):  # pictures no known view answers for:
+            self.database.warm_up()  # their scans' prices and kernels ready before the 8192nd row
         self.visits: dict[str, npt.NDArray[np.int64]] = {}
         self.cells: dict[str, Cell] = {}
         self.steps: dict[str, int] = {}

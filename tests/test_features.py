@@ -340,3 +340,66 @@ def test_own_threads_only_turns_opencv_threads_off_and_restores_them() -> None:
             assert cv2.getNumThreads() == 1
         assert cv2.getNumThreads() == 1  # the outer section still runs
     assert cv2.getNumThreads() == before
+
+
+_WARM_UP = """
+import numpy as np
+from dmarl.features import mih, novelty
+db = novelty.DescriptorDatabase(40)
+db.warm_up().join(300)
+assert (db.backend, 40) in novelty._COSTS and mih._KERNELS, "nothing measured or loaded"
+def measured_again(*a, **k):
+    raise AssertionError("the database measured its machine again")
+novelty._measure_index = novelty._measure_scan = measured_again
+rng = np.random.default_rng(0)
+rows = rng.integers(0, 256, (9000, 32), dtype=np.uint8)
+db.add(rows)
+q = np.concatenate([rows[:5], rng.integers(0, 256, (5, 32), dtype=np.uint8)])
+print(db.is_new(q).tolist())
+assert db._indexes, "no multi-index past 8192 rows"
+"""
+
+
+def test_the_warm_up_measures_and_loads_what_the_8192nd_row_needs() -> None:
+    """A flight of real drones warms the database up before take-off: the picture that takes
+    it past 8192 rows then measures nothing and loads nothing (about 0.5 s it spent there)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _WARM_UP], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == str([False] * 5 + [True] * 5)
+
+
+def test_a_failing_warm_up_is_silent(
+    monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]
+) -> None:
+    from dmarl.features import novelty
+
+    def broken(*args: object) -> float:
+        raise RuntimeError("no calibration here")
+
+    monkeypatch.setattr(novelty, "scan_row_ns", broken)
+    thread = DescriptorDatabase(40).warm_up()
+    assert thread is not None
+    thread.join(60)
+    assert not thread.is_alive() and capfd.readouterr().err == ""
+    assert DescriptorDatabase(40, multi_index=False).warm_up() is None  # nothing to load
+
+
+def test_a_mission_warms_the_database_up_only_for_pictures_no_known_view_answers(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from dmarl.config import preset
+    from dmarl.env import MissionEnv, sim_links
+
+    started: list[int] = []
+    monkeypatch.setattr(DescriptorDatabase, "warm_up", lambda self: started.append(1))
+    cfg = preset("tiny")
+    MissionEnv(cfg)  # the simulator: every picture is a known view, looked up in its match tables
+    assert started == []
+    links = sim_links(cfg)
+    for link in links:  # links that know no views, as a real drone's
+        link.novelty_index = lambda threshold: None  # type: ignore[attr-defined, method-assign]
+    MissionEnv(cfg, links=links)
+    assert started == [1]

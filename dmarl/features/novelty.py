@@ -484,6 +484,31 @@ class DescriptorDatabase:
         if n > index.size:  # rows stored since the index was built
             self._scan_rows(q, seen, ~seen & ~heavy, buf, index.size, n)
 
+    def warm_up(self) -> threading.Thread | None:
+        """Measure this machine's prices (:func:`scan_row_ns`, :func:`machine_costs`) and load
+        the multi-index's compiled kernels now, on a daemon thread, as :meth:`_index` would
+        the first time the database passes 8192 rows: about 1 s once a process (numba's
+        import and first call, the calibration), which a flight would otherwise spend at
+        that picture while its drones hover. A mission of real drones starts it before
+        take-off. Only speed depends on it; the same locks keep the real call from measuring
+        twice, and a failure is left to the real call (None: nothing to do)."""
+        if not self._multi:
+            return None
+
+        def run() -> None:
+            try:
+                backend = self.backend
+                scan = scan_row_ns(backend)
+                hopeful = mih.Costs(mih.XEON.probe_ns * _HOPEFUL, mih.XEON.candidate_ns * _HOPEFUL, scan)
+                if mih.available() and mih.plan(self._threshold, _INDEX_MAX_ROWS, hopeful) is not None:
+                    machine_costs(backend, self._threshold)
+            except Exception:  # a warm-up only: the real call raises what is wrong
+                pass
+
+        thread = threading.Thread(target=run, name="dmarl-novelty-warm-up", daemon=True)
+        thread.start()
+        return thread
+
     def _index(self, slot: str, buf: U8, n: int) -> mih.MultiIndex | None:
         """The multi-index of ``slot``, rebuilt when the rows stored since are too many; None
         where the scan is as fast (few rows, a large threshold, no numba, or turned off)."""
