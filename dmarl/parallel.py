@@ -29,12 +29,12 @@ import atexit
 import contextlib
 import ctypes
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import socket
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Literal, TypeVar
@@ -100,8 +100,7 @@ def _pool(workers: int) -> ProcessPoolExecutor:
         pool = ProcessPoolExecutor(
             max_workers=workers,
             mp_context=multiprocessing.get_context("spawn"),
-            initializer=quiet_worker,
-            initargs=(on_main_thread(),),
+            initializer=quiet_worker,  # no kernel death signal: calls from any thread may start workers
         )
         _POOLS[workers] = pool
         if len(_POOLS) == 1:
@@ -117,30 +116,31 @@ def quiet_worker(death_signal: bool = False) -> None:
       was doing (8 of them for `evaluate --workers 2`).
     - A worker ends with the command. A command killed outright (SIGKILL, the OOM killer)
       left its workers behind, each holding its scene and views, blocked for good on the
-      pool's queue once their task was done. Now a thread polls the parent (the worker ends
-      within half a second of being orphaned, once the interpreter is free to run it), and
-      on Linux ``death_signal`` also asks the kernel to kill the worker when the thread that
-      started it ends: pass True only from a pool used by the main thread alone.
+      pool's queue once their task was done. Now a thread waits on the parent's sentinel
+      (the pipe multiprocessing keeps to every child: it reads end-of-file when the parent
+      dies, under every start method) and ends the worker as soon as the interpreter lets
+      it run. On Linux ``death_signal`` also asks the kernel to kill the worker when the
+      thread that started it ends, which reaches a worker stuck in a long native call too:
+      pass it only for a pool whose every task is submitted by the thread that creates it
+      (a pool starts its workers in the thread of a ``submit``).
     """
     signal.signal(signal.SIGINT, _end_quietly)
-    parent = multiprocessing.parent_process()
-    ppid = parent.pid if parent is not None and parent.pid is not None else os.getppid()
     if death_signal and sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    if os.getppid() != ppid:  # the command died before the request took effect
-        os._exit(_ORPHANED)
-    threading.Thread(target=_watch_parent, args=(ppid,), name="dmarl-parent", daemon=True).start()
+    parent = multiprocessing.parent_process()
+    if parent is None or parent.sentinel is None:  # not a multiprocessing worker
+        return
+    threading.Thread(target=_watch_parent, args=(parent.sentinel,), name="dmarl-parent", daemon=True).start()
 
 
 _PR_SET_PDEATHSIG = 1
-_ORPHANED = 128 + signal.SIGHUP
-_PARENT_POLL_S = 0.5
+_ORPHANED = 129
+"""A worker's exit status once its parent died (128 + SIGHUP's number, as a hang-up)."""
 
 
-def _watch_parent(ppid: int) -> None:
-    while os.getppid() == ppid:
-        time.sleep(_PARENT_POLL_S)
+def _watch_parent(sentinel: int) -> None:
+    multiprocessing.connection.wait([sentinel])  # ready once the parent has died
     os._exit(_ORPHANED)
 
 

@@ -118,7 +118,9 @@ def _alive(pid: int) -> bool:
 @pytest.mark.parametrize("death_signal", [True, False], ids=["kernel", "watch-thread"])
 def test_workers_end_with_a_command_killed_outright(tmp_path: Path, death_signal: bool) -> None:
     """A command killed with SIGKILL left its workers running, then blocked on the pool's
-    queue for good; they now end with it, by the kernel's death signal or the watch thread."""
+    queue for good; they now end with it: by the watch thread, and by the kernel's death
+    signal where the pool asks for it (tested on workers that hold the GIL, which the watch
+    thread alone could not end)."""
     import os
     import signal
     import subprocess
@@ -130,14 +132,18 @@ def test_workers_end_with_a_command_killed_outright(tmp_path: Path, death_signal
         "import multiprocessing, sys, time\n"
         "from concurrent.futures import ProcessPoolExecutor\n"
         "from dmarl.parallel import quiet_worker\n"
-        "def task(path):\n"
+        "def task(path, hold):\n"
         "    open(path, 'w').close()\n"
+        "    if hold:  # as a long native call holding the GIL: the watch thread cannot run\n"
+        "        sys.setswitchinterval(1e6)\n"
+        "        while True:\n"
+        "            pass\n"
         "    time.sleep(120)\n"
         "if __name__ == '__main__':\n"
         "    ctx = multiprocessing.get_context('spawn')\n"
         "    flag = sys.argv[1] == 'True'\n"
         "    pool = ProcessPoolExecutor(2, mp_context=ctx, initializer=quiet_worker, initargs=(flag,))\n"
-        "    futures = [pool.submit(task, f'{sys.argv[2]}/{i}') for i in range(2)]\n"
+        "    futures = [pool.submit(task, f'{sys.argv[2]}/{i}', flag) for i in range(2)]\n"
         "    print(' '.join(str(p) for p in sorted(pool._processes)), flush=True)\n"
         "    time.sleep(120)\n"
     )
