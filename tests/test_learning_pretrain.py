@@ -43,6 +43,21 @@ def test_pretrain_reward_cases() -> None:
     ],
 )
 def test_vectorised_world_equals_the_plain_python_world(world: GridWorldConfig) -> None:
+    _check_vectorised_world(world)
+
+
+def test_vectorised_world_equals_the_plain_one_where_it_clips_counts(monkeypatch: pytest.MonkeyPatch) -> None:
+    # episodes too long for count tables over every reachable count: the tables stop at
+    # max_visit + 1 and counts are clipped (here from 3 entries on, with many revisits)
+    from dmarl.learning import gridworld
+
+    monkeypatch.setattr(gridworld, "_MAX_COUNT_TABLE", 3)
+    world = GridWorldConfig(rows=2, cols=2, max_steps=40, max_visit=1, end_when_covered=False)
+    assert VecGridWorld(world, 1)._clip
+    _check_vectorised_world(world)
+
+
+def _check_vectorised_world(world: GridWorldConfig) -> None:
     n = 64
     rng = np.random.default_rng(0)
     actions = rng.integers(0, 4, size=(world.max_steps, n))

@@ -164,6 +164,10 @@ class VecStep:
     """True where the move was illegal (n,)."""
 
 
+_MAX_COUNT_TABLE = 4096
+"""The longest count tables a ``VecGridWorld`` builds (episodes of up to about 8,000 moves)."""
+
+
 class VecGridWorld:
     """``n`` episodes of the grid world stepping at once (numpy arrays).
 
@@ -188,9 +192,13 @@ class VecGridWorld:
                 legal[i, a] = ok
                 nxt[i, a] = m[0] * cols + m[1] if ok else i
         self._next, self._legal = nxt.ravel(), legal.ravel()
-        # a cell's count never exceeds 1 + max_steps: tables indexed by every count it can reach,
-        # so that a step looks them up without clipping the count first
-        counts = np.arange(max(cfg.max_visit + 2, cfg.max_steps + 2))
+        # A cell's count never exceeds 1 + ceil(max_steps / 2) (each entry needs a move in, and
+        # a move out before the next): tables indexed by every count it can reach let a step
+        # look them up without clipping the count first; past _MAX_COUNT_TABLE entries, the
+        # tables stop at max_visit + 1 (beyond it the values are the same) and counts are clipped.
+        reach = 2 + (cfg.max_steps + 1) // 2
+        self._clip = reach > _MAX_COUNT_TABLE
+        counts = np.arange(max(cfg.max_visit + 2, 0 if self._clip else reach))
         # reward of a legal move by the target's visits before it
         self._reward = np.array([pretrain_reward(cfg, int(v), True) for v in counts], dtype=np.float32)
         scale = cfg.max_visit + 1
@@ -226,7 +234,7 @@ class VecGridWorld:
         cells = self.cfg.cells
         obs = np.zeros((self.n, 2 * cells), dtype=np.float32)
         obs.ravel()[self._offset * 2 + self.cell] = 1.0
-        obs[:, cells:] = self._count[self.visits]
+        obs[:, cells:] = self._count[self._counted(self.visits)]
         return obs
 
     def observation(self) -> npt.NDArray[np.float32]:
@@ -237,6 +245,10 @@ class VecGridWorld:
         """Legal actions of each episode's current cell (n, 4)."""
         return self._legal.reshape(-1, grid.N_ACTIONS)[self.cell]
 
+    def _counted(self, count: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+        """``count`` as an index into the count tables."""
+        return np.minimum(count, self.cfg.max_visit + 1) if self._clip else count
+
     def step(self, actions: npt.ArrayLike) -> VecStep:
         cfg = self.cfg
         act = self.active
@@ -246,7 +258,7 @@ class VecGridWorld:
         flat = self.visits.ravel()
         at = self._offset + nxt
         before = flat[at]
-        reward = np.where(legal, self._reward[before], np.float32(cfg.illegal))
+        reward = np.where(legal, self._reward[self._counted(before)], np.float32(cfg.illegal))
         reward = np.where(act, reward, np.float32(0.0))
         moved = legal & act
         flat[at] = before + moved
@@ -257,7 +269,7 @@ class VecGridWorld:
         obs[row + self.cell] = 0.0
         at_obs = row + target
         obs[at_obs] = 1.0
-        obs[at_obs + cfg.cells] = self._count[flat[self._offset + target]]
+        obs[at_obs + cfg.cells] = self._count[self._counted(flat[self._offset + target])]
         self.cell = target
         self.t += 1
         if self.t >= cfg.max_steps:
