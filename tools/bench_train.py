@@ -5,7 +5,9 @@ same network, reward, batch size, optimiser arithmetic and update) for the same 
 episodes, side by side; each is then checked with the same sampled evaluation, so the
 speed-up is not bought with worse learning. Their times exclude one-time costs (a
 one-update warm-up runs first); ``pretrain_fresh_process_s`` is ``pretrain`` in a new
-process, as `dmarl pretrain` reports it ("in X s"), first-use costs included.
+process, as `dmarl pretrain` reports it ("in X s"), first-use costs included: the median of
+``--fresh-repeats`` new processes (one process is one draw of a shared machine's speed; all
+of them are in ``pretrain_fresh_process_s_all``).
 
     python tools/bench_train.py                 # 10,000 episodes on 3x3
     python tools/bench_train.py --grid 5x5 --episodes 30000 --naive-episodes 3000 --json
@@ -19,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -70,6 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch-episodes", type=int, default=100)
     ap.add_argument("--lr", type=float, default=1e-2)
     ap.add_argument("--repeats", type=int, default=3, help="vectorised runs; the fastest is reported")
+    ap.add_argument(
+        "--fresh-repeats", type=int, default=5, help="new processes timed; the median is reported"
+    )
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
@@ -83,7 +89,11 @@ def main(argv: list[str] | None = None) -> int:
     def config(episodes: int) -> PretrainConfig:
         return PretrainConfig(episodes=episodes, world=world, reinforce=rl, seed=args.seed)
 
-    fresh = fresh_process_s(args.grid, args.episodes, args.batch_episodes, args.lr, args.seed, args.threads)
+    fresh_all = [
+        fresh_process_s(args.grid, args.episodes, args.batch_episodes, args.lr, args.seed, args.threads)
+        for _ in range(max(1, args.fresh_repeats))
+    ]
+    fresh = statistics.median(fresh_all)
     pretrain(config(args.batch_episodes))  # warm-up: imports and first-call allocations
     vec_times = []
     for _ in range(max(1, args.repeats)):
@@ -108,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": args.threads,
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "pretrain_fresh_process_s": round(fresh, 3),
+        "pretrain_fresh_process_s_all": [round(t, 3) for t in fresh_all],
         "vectorised_s": round(vec_s, 3),
         "vectorised_s_all": [round(t, 3) for t in vec_times],
         "vectorised_episodes_per_s": round(args.episodes / vec_s),
@@ -139,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"  speed-up {report['speedup']}x (vectorised runs: {', '.join(f'{t:.2f}' for t in vec_times)} s)")
     print(
-        f"  pretrain() in a fresh process, as `dmarl pretrain` reports it: {fresh:.2f} s (target <= 0.5 s); "
+        f"  pretrain() in a fresh process, as `dmarl pretrain` reports it: {fresh:.2f} s, median of "
+        f"{len(fresh_all)} ({min(fresh_all):.2f}-{max(fresh_all):.2f}) (target <= 0.5 s); "
         f"load average {report['load_average'][0]}"
     )
     return 0
