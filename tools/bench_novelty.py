@@ -126,7 +126,11 @@ def mission_database(
                 break
             dr, dc = [(0, 1), (0, -1), (1, 0), (-1, 0)][int(rng.integers(4))]
             cell = (min(1, max(-1, cell[0] + dr)), min(1, max(-1, cell[1] + dc)))
-    print(f"# M={target} T={threshold}: {len(flown)} pictures of {len(scenes)} faces", flush=True)
+    print(
+        f"# M={target} T={threshold}: {len(flown)} pictures of {len(scenes)} faces",
+        file=sys.stderr,
+        flush=True,
+    )
     stored = db.descriptors()[:target].copy()
     queries = {
         "revisit, recent cell": [view(rng, scenes[s], c) for s, c, _ in flown[-3:]],
@@ -261,16 +265,19 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--presets", nargs="*", default=["paper-boxes", "house"], help="known-view missions")
-    ap.add_argument("--json", action="store_true", help="print every figure as JSON at the end")
+    ap.add_argument(
+        "--json", action="store_true", help="print every figure as JSON (the progress lines go to stderr)"
+    )
     ap.add_argument("--max-wait", type=float, default=30.0, help="seconds to wait for idle CPUs per timing")
     args = ap.parse_args()
     MAX_WAIT_S[0] = args.max_wait
+    text = sys.stderr if args.json else sys.stdout  # stdout holds the JSON alone
     rng = np.random.default_rng(args.seed)
     results: dict[str, Any] = {"load_average": os.getloadavg(), "tables": [], "known_views": []}
     for name in args.presets:
         kv = known_views(name, args.seed)
         results["known_views"].append(kv)
-        print(f"\nknown views, {name}: {kv['pictures']} pictures of {kv['views']} views, exact")
+        print(f"\nknown views, {name}: {kv['pictures']} pictures of {kv['views']} views, exact", file=text)
         for phase in ("first pass", "tables ready"):
             r = kv[phase]
             print(
@@ -278,6 +285,7 @@ def main() -> None:
                 f"  known-view {r['known_view_ms_median']:7.3f} ms"
                 f"  general {r['general_ms_median']:7.2f} ms  BFMatcher {r['bfmatcher_ms_median']:7.2f} ms"
                 f"  ({r['speedup_vs_bf_median']}x vs BFMatcher, medians per picture)",
+                file=text,
                 flush=True,
             )
     for m in args.sizes:
@@ -292,7 +300,7 @@ def main() -> None:
             ms = methods(db, t)
             p = mih.plan(t, len(db))
             build = ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in BUILD_S.items())
-            print(f"\nM={m} {name}: multi-index {p} (first query, which builds it: {build})")
+            print(f"\nM={m} {name}: multi-index {p} (first query, which builds it: {build})", file=text)
             for qs in qsets.values():
                 for q in qs:
                     ref = bf_min_distances(q, db) > t
@@ -301,7 +309,9 @@ def main() -> None:
                             assert np.array_equal(np.asarray(f(q)), ref), k
             for qname, qs in qsets.items():
                 new = np.mean([np.mean(bf_min_distances(q, db) > t) for q in qs])
-                print(f"\nM={m} {name}, queries: {qname} ({len(qs)} pictures, new share {new:.2f})")
+                print(
+                    f"\nM={m} {name}, queries: {qname} ({len(qs)} pictures, new share {new:.2f})", file=text
+                )
                 row: dict[str, Any] = {
                     "M": m,
                     "database": name,
@@ -312,7 +322,7 @@ def main() -> None:
                     reps = 2 if "numpy" in k else args.reps
                     ms_per = np.mean([best_ms(lambda f=f, q=q: f(q), reps) for q in qs])
                     row[k] = round(float(ms_per), 3)
-                    print(f"  {k:50s} {ms_per:8.2f} ms", flush=True)
+                    print(f"  {k:50s} {ms_per:8.2f} ms", file=text, flush=True)
                 results["tables"].append(row)
     if args.json:
         print(json.dumps(results, indent=1))
