@@ -144,11 +144,6 @@ def _watch_parent(sentinel: int) -> None:
     os._exit(_ORPHANED)
 
 
-def on_main_thread() -> bool:
-    """Whether the caller is the main thread (workers it starts may take ``death_signal``)."""
-    return threading.current_thread() is threading.main_thread()
-
-
 def _end_quietly(signum: int, frame: object) -> None:
     os._exit(128 + signum)
 

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from dmarl.errors import DmarlError, ReconstructionError
-from dmarl.parallel import on_main_thread, quiet_worker
+from dmarl.parallel import quiet_worker
 from dmarl.recon.data import ReconOptions
 from dmarl.recon.recording import Outputs, fingerprint, options_key, rebuild_recording
 
@@ -136,8 +136,10 @@ def rebuild_all(
                 on_done(rows[rec])
     elif todo:
         ctx = multiprocessing.get_context("spawn")
+        # the kernel's death signal too: this thread submits every task and ends the pool
+        # before it returns, so the workers it starts never outlive it
         with ProcessPoolExecutor(
-            max_workers=n_jobs, mp_context=ctx, initializer=quiet_worker, initargs=(on_main_thread(),)
+            max_workers=n_jobs, mp_context=ctx, initializer=quiet_worker, initargs=(True,)
         ) as pool:
             futures = {pool.submit(rebuild_one, rec, out_dir, job_opts, tau_m): rec for rec in todo}
             for fut in as_completed(futures):
