@@ -276,6 +276,33 @@ def test_all_builds_in_parallel_worker_processes(
     assert (tmp_path / "a.ply").is_file() and (tmp_path / "b.colmap" / "sparse" / "0").is_dir()
 
 
+def test_a_stopped_batch_stops_its_running_rebuilds(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    """Ctrl-C or SIGTERM at the command alone used to wait, at the pool's shutdown, for every
+    rebuild still running or queued to finish; they are now stopped with it, and a stopped
+    rebuild leaves no summary, so the next --all rebuilds it."""
+    import multiprocessing
+
+    from dmarl.recon.batch import rebuild_all
+
+    rec, _ = tiny_rec
+    names = ("a.mcap", "b.mcap", "c.mcap")  # two workers: c waits for the first to finish
+    for name in names:
+        (tmp_path / name).write_bytes(rec.read_bytes())
+    done: list[str] = []
+
+    def stop(row: Any) -> None:  # the stop arrives as the first model is done
+        done.append(Path(row.recording).name)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        rebuild_all(tmp_path, options=ReconOptions(num_threads=1), tau_m=TINY_TAU_M, jobs=2, on_done=stop)
+    assert multiprocessing.active_children() == []  # the workers are gone
+    summaries = [name for name in names if Outputs.beside(tmp_path / name).summary.exists()]
+    assert summaries == done  # only the model that was done before the stop
+
+
 @pytest.mark.slow
 def test_all_runs_on_a_local_ray_instance(
     tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch

@@ -10,6 +10,7 @@ optional scale-out engine). Imports: dmarl.recon, dmarl.errors, dmarl.parallel (
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
@@ -138,16 +139,37 @@ def rebuild_all(
         ctx = multiprocessing.get_context("spawn")
         # the kernel's death signal too: this thread submits every task and ends the pool
         # before it returns, so the workers it starts never outlive it
-        with ProcessPoolExecutor(
+        pool = ProcessPoolExecutor(
             max_workers=n_jobs, mp_context=ctx, initializer=quiet_worker, initargs=(True,)
-        ) as pool:
+        )
+        try:
             futures = {pool.submit(rebuild_one, rec, out_dir, job_opts, tau_m): rec for rec in todo}
             for fut in as_completed(futures):
                 rec = futures[fut]
                 rows[rec] = fut.result()
                 if on_done is not None:
                     on_done(rows[rec])
+        except BaseException:
+            _stop_now(pool)
+            raise
+        pool.shutdown(wait=True)
     return [rows[p] for p in sorted(rows)]
+
+
+def _stop_now(pool: ProcessPoolExecutor) -> None:
+    """End a batch's running rebuilds with it: a batch stopped (Ctrl-C at the command alone,
+    SIGTERM) or failing used to wait, at the pool's shutdown, for every rebuild still
+    running to finish (tens of seconds for a large model) before it said so. A killed
+    rebuild's model is left without its summary, so it is rebuilt next time, and its folder's
+    lock goes with the process."""
+    workers = list(getattr(pool, "_processes", {}).values())  # the pool's only handle on them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in workers:
+        with contextlib.suppress(Exception):
+            proc.kill()
+    for proc in workers:
+        with contextlib.suppress(Exception):
+            proc.join(timeout=10)
 
 
 def _rebuild_task(task: tuple[Path, Path | None, ReconOptions, float]) -> BatchRow:
