@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -296,9 +297,22 @@ def test_a_stopped_batch_stops_its_running_rebuilds(
         done.append(Path(row.recording).name)
         raise KeyboardInterrupt
 
+    def workers() -> set[int]:  # pids of this process's worker processes (other tests' pools too)
+        return {p.pid for p in multiprocessing.active_children() if p.pid is not None}
+
+    def running(pid: int) -> bool:  # a process that ended, reaped or not, is not running
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
+        except OSError:
+            return False
+
+    before = workers()
     with pytest.raises(KeyboardInterrupt):
         rebuild_all(tmp_path, options=ReconOptions(num_threads=1), tau_m=TINY_TAU_M, jobs=2, on_done=stop)
-    assert multiprocessing.active_children() == []  # the workers are gone
+    deadline = time.monotonic() + 20  # killed at once; allowing for the kernel on a loaded machine
+    while any(running(pid) for pid in workers() - before) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(running(pid) for pid in workers() - before)  # the batch's workers are gone
     summaries = [name for name in names if Outputs.beside(tmp_path / name).summary.exists()]
     assert summaries == done  # only the model that was done before the stop
 
