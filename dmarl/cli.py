@@ -108,7 +108,7 @@ def main() -> None:
 
 
 def _main() -> None:
-    from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, sigterm_raises
+    from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, as_stop, sigterm_raises
 
     try:
         with sigterm_raises():
@@ -128,7 +128,10 @@ def _main() -> None:
             typer.echo("terminated" if terminated else "interrupted", err=True)
             sys.exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)
         raise
-    except KeyboardInterrupt as e:
-        terminated = isinstance(e, Terminated)
+    except (KeyboardInterrupt, RuntimeError) as e:
+        stop = as_stop(e)  # a RuntimeError: Python 3.11's wrapper of a stop inside a class body
+        if stop is None:
+            raise
+        terminated = isinstance(stop, Terminated)
         typer.echo("terminated" if terminated else "interrupted", err=True)
         sys.exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)

@@ -36,7 +36,7 @@ from dmarl.env import CaptureInfo, MissionEnv
 from dmarl.errors import LinkError, SafetyViolation
 from dmarl.log import events as ev
 from dmarl.log.closing import Tally
-from dmarl.stopping import signals_held, sigterm_raises, stop_reason
+from dmarl.stopping import as_stop, signals_held, sigterm_raises, stop_reason
 
 STEP_NS = 2_000_000_000
 """Simulated duration of one mission step (every drone moves once), nanoseconds."""
@@ -451,7 +451,10 @@ class Mission:
                 else:
                     status = "completed"
             except BaseException as exc:
-                status = self._stopped_by(exc)
+                stop = as_stop(exc)
+                status = self._stopped_by(stop if stop is not None else exc)
+                if stop is not None and stop is not exc:
+                    raise stop from None  # a stop Python wrapped: the caller sees the stop itself
                 raise
             finally:
                 self.sink.discard()

@@ -37,6 +37,21 @@ def stop_reason(exc: BaseException) -> str:
     return "terminated" if isinstance(exc, Terminated) else "interrupted"
 
 
+def as_stop(exc: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C or SIGTERM behind ``exc``, or None for anything else: ``exc`` itself, or the
+    KeyboardInterrupt that Python 3.11 wraps in a RuntimeError ("Error calling __set_name__
+    on ...", the stop as its direct cause) when a stop lands inside a class body, which is
+    where an import that runs then often is (a lazily imported module in the middle of a
+    flight: skimage.io's tifffile, found by a SIGTERM test)."""
+    for _ in range(8):
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        if not isinstance(exc, RuntimeError) or exc.__cause__ is None:
+            return None
+        exc = exc.__cause__
+    return None
+
+
 def _raise_terminated(signum: int, frame: FrameType | None) -> None:
     raise Terminated()
 

@@ -306,3 +306,75 @@ def test_sigterm_still_stops_a_rebuild_cleanly_after_pycolmap_is_imported() -> N
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert (out.returncode, out.stdout.strip()) == (143, "terminated"), out.stderr
     assert "SIGTERM" not in out.stderr
+
+
+class _StopsInClassBody:
+    """A descriptor whose ``__set_name__`` is where a SIGTERM lands (an import that runs then)."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        raise Terminated()
+
+
+def _class_body_stop() -> BaseException:
+    """What a SIGTERM inside a class body raises: on Python 3.11 a RuntimeError with the stop
+    as its cause ("Error calling __set_name__"), from 3.12 on the stop itself."""
+    try:
+        type("Imported", (), {"attr": _StopsInClassBody()})
+    except BaseException as e:  # whatever this Python raises there
+        return e
+    raise AssertionError("the class body did not raise")
+
+
+def test_a_stop_python_wraps_is_still_the_stop() -> None:
+    from dmarl.stopping import as_stop
+
+    wrapped = _class_body_stop()
+    assert isinstance(as_stop(wrapped), Terminated)
+    assert isinstance(as_stop(KeyboardInterrupt()), KeyboardInterrupt)
+    assert as_stop(RuntimeError("no stop")) is None
+    try:
+        raise RuntimeError("an error from another") from ValueError("x")
+    except RuntimeError as e:
+        assert as_stop(e) is None
+    assert as_stop(ValueError("x")) is None
+
+
+class StopsInAClassBody(RandomPolicy):
+    """The random policy; its ``at``-th action meets a SIGTERM inside a class body."""
+
+    def __init__(self, at: int) -> None:
+        super().__init__()
+        self.at, self.calls = at, 0
+
+    def act(self, agent: str, obs: Any, legal: tuple[bool, ...], rng: np.random.Generator) -> ActionChoice:
+        self.calls += 1
+        if self.calls == self.at:
+            type("Imported", (), {"attr": _StopsInClassBody()})
+        return super().act(agent, obs, legal, rng)
+
+
+def test_a_sigterm_inside_a_class_body_stops_the_mission_as_a_sigterm(tmp_path: Path) -> None:
+    """Python 3.11 wraps it in a RuntimeError: the mission recorded a failure with a Fault and
+    `dmarl fly` printed a traceback and exited 1 (found by the SIGTERM test of `fly`, whose
+    signal once landed in skimage.io's import of tifffile); it is the operator's stop."""
+    cfg = preset("tiny").replace(seed=4)
+    path = tmp_path / "stopped.mcap"
+    with pytest.raises(Terminated):
+        _fly(path, cfg, StopsInAClassBody(7))
+    events, _ = _sound_and_verified(path)
+    assert not any(isinstance(e, ev.Fault) for e in events)
+    end = events[-1]
+    assert isinstance(end, ev.MissionEnd) and end.status == "terminated"
+
+
+def test_the_command_line_says_terminated_for_a_wrapped_sigterm(monkeypatch: pytest.MonkeyPatch) -> None:
+    import dmarl.cli
+
+    def command() -> None:
+        raise _class_body_stop()
+
+    monkeypatch.setattr(dmarl.cli, "app_for", lambda args: command)
+    monkeypatch.setattr(sys, "argv", ["dmarl", "fly"])
+    with pytest.raises(SystemExit) as exit_info:
+        dmarl.cli._main()
+    assert exit_info.value.code == 143
