@@ -215,7 +215,7 @@ def agent(
     from dmarl.net.grpc_io import run_agent
     from dmarl.net.messages import Command, Reply
     from dmarl.net.protocol import AgentCore
-    from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, stop_reason
+    from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, as_stop, stop_reason
 
     token = _token(token_file)
     ca = _read(ca_cert, "CA certificate") if ca_cert is not None else None
@@ -249,9 +249,12 @@ def agent(
             give_up_s=give_up_s,
             say=say,
         )
-    except KeyboardInterrupt as e:
-        say(f"{stop_reason(e)}: drone landed")
-        raise typer.Exit(EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED) from None
+    except (KeyboardInterrupt, RuntimeError) as e:
+        stop = as_stop(e)  # a RuntimeError: Python 3.11's wrapper of a stop inside a class body
+        if stop is None:
+            raise
+        say(f"{stop_reason(stop)}: drone landed")
+        raise typer.Exit(EXIT_TERMINATED if isinstance(stop, Terminated) else EXIT_INTERRUPTED) from None
     finally:
         if "link" in built:
             built["link"].close()
