@@ -317,6 +317,26 @@ def test_a_stopped_batch_stops_its_running_rebuilds(
     assert summaries == done  # only the model that was done before the stop
 
 
+def test_an_error_in_a_batch_lets_the_other_rebuilds_finish(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    """Only a stop ends the running rebuilds: after an unexpected error (a full disk, say) the
+    others still finish and write their models, so the next --all skips them."""
+    from dmarl.recon.batch import rebuild_all
+
+    rec, _ = tiny_rec
+    names = ("a.mcap", "b.mcap", "c.mcap")
+    for name in names:
+        (tmp_path / name).write_bytes(rec.read_bytes())
+
+    def fail(row: Any) -> None:
+        raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError, match="No space"):
+        rebuild_all(tmp_path, options=ReconOptions(num_threads=1), tau_m=TINY_TAU_M, jobs=2, on_done=fail)
+    assert all(Outputs.beside(tmp_path / name).summary.exists() for name in names)
+
+
 @pytest.mark.slow
 def test_all_runs_on_a_local_ray_instance(
     tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch

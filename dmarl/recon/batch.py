@@ -25,6 +25,7 @@ from dmarl.errors import DmarlError, ReconstructionError
 from dmarl.parallel import quiet_worker
 from dmarl.recon.data import ReconOptions
 from dmarl.recon.recording import Outputs, fingerprint, options_key, rebuild_recording
+from dmarl.stopping import as_stop, signals_held
 
 Engine = Literal["process", "ray"]
 THREADS_PER_JOB = 2
@@ -149,27 +150,30 @@ def rebuild_all(
                 rows[rec] = fut.result()
                 if on_done is not None:
                     on_done(rows[rec])
-        except BaseException:
-            _stop_now(pool)
-            raise
-        pool.shutdown(wait=True)
+        except BaseException as e:
+            if as_stop(e) is not None:  # Ctrl-C or SIGTERM: the rebuilds stop with the batch
+                _stop_now(pool)
+            raise  # another error: the running and queued rebuilds finish first, as before
+        finally:
+            pool.shutdown(wait=True)
     return [rows[p] for p in sorted(rows)]
 
 
 def _stop_now(pool: ProcessPoolExecutor) -> None:
-    """End a batch's running rebuilds with it: a batch stopped (Ctrl-C at the command alone,
-    SIGTERM) or failing used to wait, at the pool's shutdown, for every rebuild still
-    running to finish (tens of seconds for a large model) before it said so. A killed
-    rebuild's model is left without its summary, so it is rebuilt next time, and its folder's
-    lock goes with the process."""
+    """End a stopped batch's rebuilds with it: a batch stopped by Ctrl-C at the command alone
+    or SIGTERM used to wait, at the pool's shutdown, for every rebuild still running or queued
+    to finish (tens of seconds for a large model) before it said so. A killed rebuild's model
+    is left without its summary, so it is rebuilt next time, and its folder's lock goes with
+    the process. A second Ctrl-C meanwhile is held until every worker is killed."""
     workers = list(getattr(pool, "_processes", {}).values())  # the pool's only handle on them
-    pool.shutdown(wait=False, cancel_futures=True)
-    for proc in workers:
-        with contextlib.suppress(Exception):
-            proc.kill()
-    for proc in workers:
-        with contextlib.suppress(Exception):
-            proc.join(timeout=10)
+    with signals_held():
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in workers:
+            with contextlib.suppress(Exception):
+                proc.kill()
+        for proc in workers:
+            with contextlib.suppress(Exception):
+                proc.join(timeout=10)
 
 
 def _rebuild_task(task: tuple[Path, Path | None, ReconOptions, float]) -> BatchRow:
