@@ -128,8 +128,8 @@ def _main() -> None:
             typer.echo("terminated" if terminated else "interrupted", err=True)
             sys.exit(EXIT_TERMINATED if terminated else EXIT_INTERRUPTED)
         raise
-    except (KeyboardInterrupt, RuntimeError) as e:
-        stop = as_stop(e)  # a RuntimeError: Python 3.11's wrapper of a stop inside a class body
+    except (KeyboardInterrupt, RuntimeError, ImportError) as e:
+        stop = as_stop(e)  # a RuntimeError or ImportError: a stop an import wrapped
         if stop is None:
             raise
         terminated = isinstance(stop, Terminated)

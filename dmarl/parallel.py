@@ -79,7 +79,8 @@ def run_tasks(
                 on_done(i + 1, n)
         return out
     pool = _pool(workers)
-    futures = [pool.submit(fn, t) for t in tasks]
+    with workers_start_masked():  # submit() starts the workers
+        futures = [pool.submit(fn, t) for t in tasks]
     results = []
     for i, f in enumerate(futures):
         results.append(f.result())
@@ -125,6 +126,8 @@ def quiet_worker(death_signal: bool = False) -> None:
       (a pool starts its workers in the thread of a ``submit``).
     """
     signal.signal(signal.SIGINT, _end_quietly)
+    if hasattr(signal, "pthread_sigmask"):  # what reached it while it started now ends it quietly
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _MASKED)
     if death_signal and sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
@@ -132,6 +135,36 @@ def quiet_worker(death_signal: bool = False) -> None:
     if parent is None or parent.sentinel is None:  # not a multiprocessing worker
         return
     threading.Thread(target=_watch_parent, args=(parent.sentinel,), name="dmarl-parent", daemon=True).start()
+
+
+_MASKED = {signal.SIGINT, signal.SIGTERM}
+
+
+@contextlib.contextmanager
+def workers_start_masked() -> Iterator[None]:
+    """Ctrl-C and SIGTERM held while pool workers start, in this process and in them.
+
+    - In the worker: the signals are blocked in this thread while it starts them, as
+      multiprocessing does for its resource tracker. A child starts with its parent's mask,
+      so a Ctrl-C that reaches the whole process group while a worker starts waits in it
+      until :func:`quiet_worker` has set its handler and unblocks it, instead of breaking its
+      start with a partial traceback (2 runs in 13 of a review's, Ctrl-C in the first 0.3 s).
+    - In this process: held (``signals_held``) and delivered once every worker has its start-up
+      data. Blocking them in this thread alone is not enough, since another thread may take
+      the signal and the interpreter then raises it here all the same. A stop between a
+      worker's start and its data left it reading a closed pipe (an EOFError traceback).
+    """
+    from dmarl.stopping import signals_held
+
+    with signals_held():
+        if not hasattr(signal, "pthread_sigmask"):
+            yield
+            return
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, _MASKED)
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 _PR_SET_PDEATHSIG = 1

@@ -38,15 +38,21 @@ def stop_reason(exc: BaseException) -> str:
 
 
 def as_stop(exc: BaseException) -> KeyboardInterrupt | None:
-    """The Ctrl-C or SIGTERM behind ``exc``, or None for anything else: ``exc`` itself, or the
-    KeyboardInterrupt that Python 3.11 wraps in a RuntimeError ("Error calling __set_name__
-    on ...", the stop as its direct cause) when a stop lands inside a class body, which is
-    where an import that runs then often is (a lazily imported module in the middle of a
-    flight: skimage.io's tifffile, found by a SIGTERM test)."""
+    """The Ctrl-C or SIGTERM behind ``exc``, or None for anything else: ``exc`` itself, or a
+    KeyboardInterrupt that an import wrapped, as the direct cause of a RuntimeError or an
+    ImportError, once or more:
+
+    - Python 3.11 wraps an exception raised inside a class body's ``__set_name__`` in a
+      RuntimeError ("Error calling __set_name__ on ..."), and a class body is where an import
+      that runs then often is (a lazily imported module in the middle of a flight:
+      skimage.io's tifffile, found by a SIGTERM test);
+    - pybind11 turns an exception in a module's initialisation into an ImportError, and
+      packages wrap that again (pycolmap: a RuntimeError, "Cannot import the C++ backend").
+    """
     for _ in range(8):
         if isinstance(exc, KeyboardInterrupt):
             return exc
-        if not isinstance(exc, RuntimeError) or exc.__cause__ is None:
+        if not isinstance(exc, RuntimeError | ImportError) or exc.__cause__ is None:
             return None
         exc = exc.__cause__
     return None

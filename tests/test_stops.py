@@ -337,6 +337,19 @@ def test_a_stop_python_wraps_is_still_the_stop() -> None:
     except RuntimeError as e:
         assert as_stop(e) is None
     assert as_stop(ValueError("x")) is None
+    # a stop in a C extension's initialisation: pybind11's ImportError, wrapped again by the
+    # package (pycolmap's "Cannot import the C++ backend")
+    try:
+        try:
+            raise ImportError("initialization failed") from KeyboardInterrupt()
+        except ImportError as e:
+            raise RuntimeError("Cannot import the C++ backend") from e
+    except RuntimeError as e:
+        assert isinstance(as_stop(e), KeyboardInterrupt)
+    try:
+        raise ImportError("no module named x") from ValueError("x")
+    except ImportError as e:
+        assert as_stop(e) is None
 
 
 class StopsInAClassBody(RandomPolicy):

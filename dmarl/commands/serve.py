@@ -249,8 +249,8 @@ def agent(
             give_up_s=give_up_s,
             say=say,
         )
-    except (KeyboardInterrupt, RuntimeError) as e:
-        stop = as_stop(e)  # a RuntimeError: Python 3.11's wrapper of a stop inside a class body
+    except (KeyboardInterrupt, RuntimeError, ImportError) as e:
+        stop = as_stop(e)  # a RuntimeError or ImportError: a stop an import wrapped
         if stop is None:
             raise
         say(f"{stop_reason(stop)}: drone landed")

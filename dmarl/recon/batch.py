@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from dmarl.errors import DmarlError, ReconstructionError
-from dmarl.parallel import quiet_worker
+from dmarl.parallel import quiet_worker, workers_start_masked
 from dmarl.recon.data import ReconOptions
 from dmarl.recon.recording import Outputs, fingerprint, options_key, rebuild_recording
 from dmarl.stopping import as_stop, signals_held
@@ -144,7 +144,8 @@ def rebuild_all(
             max_workers=n_jobs, mp_context=ctx, initializer=quiet_worker, initargs=(True,)
         )
         try:
-            futures = {pool.submit(rebuild_one, rec, out_dir, job_opts, tau_m): rec for rec in todo}
+            with workers_start_masked():  # submit() starts the workers
+                futures = {pool.submit(rebuild_one, rec, out_dir, job_opts, tau_m): rec for rec in todo}
             for fut in as_completed(futures):
                 rec = futures[fut]
                 rows[rec] = fut.result()

@@ -31,9 +31,11 @@ import numpy.typing as npt
 
 from dmarl.errors import ReconstructionError
 from dmarl.recon.data import Intrinsics, Mapper, ModelStats, SparseModel
-from dmarl.stopping import handlers_kept
+from dmarl.stopping import handlers_kept, signals_held
 
-with handlers_kept():  # pycolmap's import puts glog's handler over SIGTERM's
+# pycolmap's import puts glog's handler over SIGTERM's (kept back), and a Ctrl-C during it
+# came out as pycolmap's "Cannot import the C++ backend" (held until the import is done)
+with signals_held(), handlers_kept():
     import pycolmap
 
 MIN_INLIERS = 15
