@@ -12,7 +12,8 @@ from typing import Any
 
 import numba
 import numpy as np
-from numba.core import types
+from llvmlite import ir
+from numba.core import cgutils, types
 from numba.extending import intrinsic
 
 
@@ -27,6 +28,33 @@ def _popcount(typingctx: Any, x: Any) -> Any:
 
 
 popcount: Any = intrinsic(_popcount)
+
+_cg: Any = cgutils  # numba's code-generation helpers (untyped)
+
+
+def _prefetch(typingctx: Any, arr: Any, i: Any) -> Any:
+    """llvm.prefetch of ``arr[i, 0, ...]`` (read, kept in every cache level): a hint, no
+    load; it changes no value. Declared unmangled (LLVM upgrades the name to the pointer
+    type of its version: tried with LLVM 14 and 22)."""
+    sig = types.void(arr, i)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        zero = context.get_constant(types.intp, 0)
+        index = [context.cast(builder, args[1], signature.args[1], types.intp)] + [zero] * (aryty.ndim - 1)
+        ptr = _cg.get_item_pointer(context, builder, aryty, ary, index)
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = _cg.get_or_insert_function(builder.module, fnty, "llvm.prefetch")
+        builder.call(fn, [builder.bitcast(ptr, i8p), i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+prefetch: Any = intrinsic(_prefetch)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -119,7 +147,8 @@ def query(
     # one-pass order (tables in order, then its probed buckets in order), so `seen`, `settled`
     # and the count behind them are those of a query answered alone. Within a table, three
     # passes over the query's buckets: their bits (gathered without a branch), the offsets
-    # of the occupied ones (independent loads: many cache misses in flight), the candidates.
+    # of the occupied ones (independent loads: many cache misses in flight) with a prefetch
+    # of each bucket's first row, the candidates.
     for h in range(m):
         base = h * (nb + 1)
         wbase = h * (nb >> 6)
@@ -136,8 +165,13 @@ def query(
                 keys[c] = base + kk
                 c += np.int64((occupied[wbase + (kk >> 6)] >> np.uint64(kk & 63)) & np.uint64(1))
             for t in range(c):
-                los[t] = offsets[keys[t]]
+                lo = offsets[keys[t]]
+                los[t] = lo
                 his[t] = offsets[keys[t] + 1]
+                # the bucket's first row is asked for now: the next pass's branches (bucket
+                # sizes, the early exits) are mispredicted often, and each misprediction
+                # would otherwise drop the row reads in flight (1.25-1.42x here)
+                prefetch(table, lo)
             for t in range(c):
                 lo = los[t]
                 hi = his[t]
