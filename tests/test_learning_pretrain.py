@@ -18,11 +18,13 @@ from dmarl.learning.pretrain import (
     _Forward,
     evaluate_gridworld,
     new_network,
+    numpy_update,
     pretrain,
     pretrain_naive,
     rollout,
+    rollout_steps,
 )
-from dmarl.learning.reinforce import ReinforceConfig
+from dmarl.learning.reinforce import ReinforceConfig, batch_loss, update
 
 
 def test_pretrain_reward_cases() -> None:
@@ -271,3 +273,72 @@ def test_an_evaluation_keeps_no_observations_and_draws_the_same_episodes(
     assert full.obs.shape[1] <= big.max_steps and full.obs.dtype == torch.float32
     estimate = update_bytes(PretrainConfig(episodes=16, world=big))
     assert held <= estimate <= 1.5 * held
+
+
+class _NoStep:
+    """An optimiser that leaves the parameters alone (the gradients stay to be read)."""
+
+    def step(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize(
+    "hidden, cfg",
+    [
+        ((64,), ReinforceConfig(baseline="mean", grad_clip=0.0)),
+        ((32, 16), ReinforceConfig(baseline="whiten", entropy_coef=0.05, grad_clip=0.0)),
+        ((8,), ReinforceConfig(baseline="none", entropy_coef=0.01, gamma=1.0, grad_clip=0.0)),
+        ((16,), ReinforceConfig(baseline="mean", is_clip=0.5, grad_clip=0.0)),
+    ],
+)
+def test_the_numpy_update_has_autograds_gradient(hidden: tuple[int, ...], cfg: ReinforceConfig) -> None:
+    # pretraining's update writes the gradient out by hand from the rollout's activations:
+    # it must be the gradient torch's autograd takes of the same loss, on every layer
+    world = GridWorldConfig(rows=2, cols=3, max_steps=15)
+    net = PolicyNetwork(world.obs_dim, hidden, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():  # a sharper policy than a fresh one: unequal probabilities
+        for m in net.body:
+            if isinstance(m, torch.nn.Linear):
+                m.weight.mul_(3.0)
+    steps, _ = rollout_steps(net, VecGridWorld(world, 50), np.random.default_rng(0))
+    batch = steps.batch()
+    assert not bool(batch.mask.all()) and bool(batch.mask[:, -1].any())  # padded steps, which must not count
+    assert batch.illegal is not None and bool(batch.illegal.any())
+    loss, stats = batch_loss(net, batch, cfg)
+    net.zero_grad()
+    loss.backward()  # type: ignore[no-untyped-call]
+    want = [p.grad.clone() for p in net.parameters() if p.grad is not None]
+    got_stats = numpy_update(net, _NoStep(), steps, cfg)  # type: ignore[arg-type]
+    got = [p.grad for p in net.parameters()]
+    assert len(got) == len(want) == 2 * (len(hidden) + 1)
+    for w, g in zip(want, got, strict=True):
+        assert g is not None and g.shape == w.shape and g.dtype == torch.float32
+        assert float((g - w).abs().max()) <= 1e-5 * float(w.abs().max()) + 1e-9
+    assert got_stats.loss == pytest.approx(float(loss.detach()), rel=1e-5, abs=1e-7)
+    for key in ("return_mean", "length_mean", "illegal_rate", "weight_mean", "weighted_return_mean"):
+        assert getattr(got_stats, key) == pytest.approx(stats[key], rel=1e-12), key
+    assert got_stats.entropy == pytest.approx(stats["entropy"], rel=1e-6)
+
+
+def test_the_numpy_update_steps_as_torchs_update_does() -> None:
+    # clipping and Adam on top of the gradient: twenty updates from the same rollouts leave
+    # the same network up to float32 rounding
+    world = GridWorldConfig(rows=3, cols=3, max_steps=20)
+    cfg = ReinforceConfig(lr=1e-2, grad_clip=0.5, entropy_coef=0.01)
+    ours = PolicyNetwork(world.obs_dim, generator=torch.Generator().manual_seed(4))
+    theirs = PolicyNetwork(world.obs_dim, generator=torch.Generator().manual_seed(4))
+    from dmarl.learning.adam import Adam
+
+    opt_ours, opt_theirs = Adam(ours.parameters(), cfg.lr), Adam(theirs.parameters(), cfg.lr)
+    env, rng = VecGridWorld(world, 40), np.random.default_rng(1)
+    for _ in range(20):
+        steps, _ = rollout_steps(ours, env, rng)  # both learn from the episodes ours flew
+        a = numpy_update(ours, opt_ours, steps, cfg)  # type: ignore[arg-type]
+        b = update(theirs, opt_theirs, steps.batch(), cfg)  # type: ignore[arg-type]
+        assert a.grad_norm == pytest.approx(b.grad_norm, rel=1e-4)
+    for p, q in zip(ours.parameters(), theirs.parameters(), strict=True):
+        assert torch.allclose(p, q, rtol=1e-4, atol=1e-5)
+    assert not torch.equal(
+        ours.body[0].weight,
+        PolicyNetwork(world.obs_dim, generator=torch.Generator().manual_seed(4)).body[0].weight,
+    )

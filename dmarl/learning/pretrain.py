@@ -3,11 +3,13 @@
 Each update is one batch of ``batch_episodes`` episodes stepping at once in a
 ``VecGridWorld``; the network picks every episode's action in one forward pass (float32
 numpy on the network's own parameters), actions are sampled from its softmax with an
-explicit ``numpy.random.Generator`` seeded from the run's seed, and the update is
-``dmarl.learning.reinforce.update`` with :class:`dmarl.learning.adam.Adam` (torch.optim.Adam's
-arithmetic, without its second of imports). ``pretrain_naive`` is the
+explicit ``numpy.random.Generator`` seeded from the run's seed, and the update
+(``numpy_update``) is ``dmarl.learning.reinforce.update``'s (the same loss, advantages,
+clipping and :class:`dmarl.learning.adam.Adam` step: torch.optim.Adam's arithmetic, without
+its second of imports) with the gradient written out in numpy from the activations the
+rollout kept, instead of a second forward pass through torch and autograd. ``pretrain_naive`` is the
 same algorithm as a plain per-step Python loop (one episode, one step, one forward pass at
-a time), kept as the reference and the benchmark baseline (tools/bench_train.py).
+a time, torch's update), kept as the reference and the benchmark baseline (tools/bench_train.py).
 Pure: no I/O and no clock; progress is reported through a callback. Imports: torch,
 numpy, dmarl.core, dmarl.learning.
 """
@@ -28,7 +30,16 @@ from dmarl.learning.adam import Adam
 from dmarl.learning.curves import Curves
 from dmarl.learning.gridworld import GridWorld, GridWorldConfig, VecGridWorld
 from dmarl.learning.network import PolicyNetwork
-from dmarl.learning.reinforce import EpisodeBatch, ReinforceConfig, make_optimizer, update
+from dmarl.learning.reinforce import (
+    EpisodeBatch,
+    ReinforceConfig,
+    UpdateStats,
+    advantages,
+    make_optimizer,
+    step_with_gradients,
+    unit_weights,
+    update,
+)
 
 Progress = Callable[[int, int], None]
 """Called as progress(episodes_done, episodes_total) after each update."""
@@ -122,11 +133,15 @@ class _Forward:
         self.buffers = [np.empty((rows, wt.shape[1]), dtype=np.float32) for wt, _ in self.layers]
         self.n_actions = self.layers[-1][0].shape[1]
 
-    def cumulative(self, obs: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    def cumulative(
+        self, obs: npt.NDArray[np.float32], outs: list[npt.NDArray[np.float32]] | None = None
+    ) -> npt.NDArray[np.float32]:
+        """``outs``: where each layer writes its output (after tanh; the last one, the logits)
+        instead of the reused buffers (C-contiguous (rows, width) arrays; the same bits)."""
         x = obs
         last = len(self.layers) - 1
         for k, (wt, b) in enumerate(self.layers):
-            y = self.buffers[k]
+            y = self.buffers[k] if outs is None else outs[k]
             np.matmul(x, wt, out=y)
             np.add(y, b, out=y)
             if k < last:
@@ -139,6 +154,40 @@ class _Forward:
         return out
 
 
+@dataclass
+class Steps:
+    """A rollout's steps, time-major: step t of episode i at [t, i]. What a pretraining update
+    needs, the network's activations included, so that it runs no second forward pass."""
+
+    obs: npt.NDArray[np.float32]
+    """Observations before each move (T, n, D); (0, n, D) when not kept."""
+    actions: npt.NDArray[np.int64]
+    """(T, n)"""
+    rewards: npt.NDArray[np.float32]
+    """(T, n), 0 after an episode ended"""
+    mask: npt.NDArray[np.bool_]
+    """True where the step happened (T, n)."""
+    illegal: npt.NDArray[np.bool_]
+    """(T, n)"""
+    layers: list[npt.NDArray[np.float32]]
+    """Each layer's output at every step, (T, n, width): the hidden layers after tanh, then
+    the logits (empty when not kept)."""
+
+    def batch(self) -> EpisodeBatch:
+        """The steps as an ``EpisodeBatch`` (episode-major (n, T), contiguous)."""
+
+        def bt(a: npt.NDArray[Any]) -> torch.Tensor:
+            return torch.from_numpy(np.ascontiguousarray(a.swapaxes(0, 1)))
+
+        return EpisodeBatch(
+            obs=bt(self.obs),
+            actions=bt(self.actions),
+            rewards=bt(self.rewards),
+            mask=bt(self.mask),
+            illegal=bt(self.illegal),
+        )
+
+
 def rollout(
     net: PolicyNetwork,
     env: VecGridWorld,
@@ -149,23 +198,38 @@ def rollout(
 
     The network's forward pass runs in float32 numpy on its own parameters and each action
     is drawn by inverting the cumulative probabilities with one uniform number: an exact
-    sample of the network's policy, without torch's per-call overhead in the inner loop
-    (the REINFORCE update recomputes every log-probability with torch). ``keep_obs`` False
-    (an evaluation: no update follows) keeps no observations, the batch's ``obs`` is empty
-    (B, 0, D), and the memory is that of one step's (the draws are the same)."""
+    sample of the network's policy, without torch's per-call overhead in the inner loop.
+    ``keep_obs`` False (an evaluation: no update follows) keeps no observations, the batch's
+    ``obs`` is empty (B, 0, D), and the memory is that of one step's (the draws are the same)."""
+    steps, stats = rollout_steps(net, env, generator, keep=keep_obs)
+    return steps.batch(), stats
+
+
+def rollout_steps(
+    net: PolicyNetwork,
+    env: VecGridWorld,
+    generator: torch.Generator | np.random.Generator,
+    keep: bool = True,
+) -> tuple[Steps, RolloutStats]:
+    """``rollout``'s episodes as time-major :class:`Steps`; ``keep`` also keeps every
+    observation and every layer's activations (for :func:`numpy_update`)."""
     rng = numpy_rng(generator)
     forward = _Forward(net, env.n)
     ones = np.ones(forward.n_actions, dtype=np.int64)
+    widths = [b.shape[0] for _, b in forward.layers]
+    cap = env.cfg.max_steps
+    store = [np.empty((cap, env.n, w), dtype=np.float32) for w in widths] if keep else []
     obs = env.reset(rng)
     obs_l, act_l, rew_l, mask_l, ill_l = [], [], [], [], []
     any_illegal = np.zeros(env.n, dtype=bool)
-    for _ in range(env.cfg.max_steps):
+    t = 0
+    while t < cap:
         alive = env.active
-        cdf = forward.cumulative(obs)
+        cdf = forward.cumulative(obs, [a[t] for a in store] if keep else None)
         u = rng.random((env.n, 1)) * cdf[:, -1:]
         actions = (cdf <= u) @ ones  # the count of cumulative probabilities <= u
         out = env.step(actions)
-        if keep_obs:
+        if keep:
             obs_l.append(obs)
         act_l.append(actions)
         rew_l.append(out.reward)
@@ -173,19 +237,80 @@ def rollout(
         ill_l.append(out.illegal)
         any_illegal |= out.illegal
         obs = out.obs
+        t += 1
         if not env.active.any():
             break
-    batch = EpisodeBatch(
-        obs=torch.from_numpy(
-            np.stack(obs_l, axis=1) if obs_l else np.zeros((env.n, 0, obs.shape[1]), dtype=obs.dtype)
-        ),
-        actions=torch.from_numpy(np.stack(act_l, axis=1).astype(np.int64)),
-        rewards=torch.from_numpy(np.stack(rew_l, axis=1)),
-        mask=torch.from_numpy(np.stack(mask_l, axis=1)),
-        illegal=torch.from_numpy(np.stack(ill_l, axis=1)),
+    steps = Steps(
+        obs=np.stack(obs_l) if obs_l else np.zeros((0, env.n, obs.shape[1]), dtype=obs.dtype),
+        actions=np.stack(act_l).astype(np.int64),
+        rewards=np.stack(rew_l),
+        mask=np.stack(mask_l),
+        illegal=np.stack(ill_l),
+        layers=[a[:t] for a in store],
     )
     cov = env.coverage()
-    return batch, RolloutStats(coverage=cov, clean_full=(cov >= 1.0) & ~any_illegal)
+    return steps, RolloutStats(coverage=cov, clean_full=(cov >= 1.0) & ~any_illegal)
+
+
+def numpy_update(
+    net: PolicyNetwork, optimizer: torch.optim.Optimizer, steps: Steps, cfg: ReinforceConfig
+) -> UpdateStats:
+    """``dmarl.learning.reinforce.update`` on a rollout's :class:`Steps`, its gradient
+    written out in float32 numpy from the activations the rollout kept (no second forward
+    pass, no autograd, only the steps that happened): the same loss, advantages, clipping
+    and Adam step, its gradient equal to autograd's up to float32 rounding (tested).
+
+    The loss of every row that happened, with ``c`` = ``entropy_coef`` and N rows:
+    ``-(1/B) sum A log pi(a) - (c/N) sum H``. Its gradient by the logits z is
+    ``(A/B) (pi - onehot(a)) + (c/N) pi (log pi + H)``, then back through the layers
+    (tanh' = 1 - tanh^2)."""
+    mask_bt = torch.from_numpy(np.ascontiguousarray(steps.mask.T))
+    rewards_bt = torch.from_numpy(np.ascontiguousarray(steps.rewards.T))
+    adv, w = advantages(rewards_bt, mask_bt, cfg.gamma, cfg.baseline, is_clip=cfg.is_clip)
+    sel = steps.mask.reshape(-1)
+    n_rows = int(sel.sum())
+    n_episodes = steps.mask.shape[1]
+    acts = [steps.obs.reshape(sel.size, -1)[sel]] + [a.reshape(sel.size, -1)[sel] for a in steps.layers]
+    z = acts.pop()
+    a = steps.actions.reshape(-1)[sel]
+    rows = np.arange(n_rows)
+    # log_softmax as torch computes it: z - max - log(sum(exp(z - max)))
+    shifted = z - z.max(axis=1, keepdims=True)
+    logp_all = shifted - np.log(np.exp(shifted).sum(axis=1, keepdims=True))
+    p = np.exp(logp_all)
+    entropy = -(p * logp_all).sum(axis=1)
+    coef = adv.numpy().T.reshape(-1)[sel].astype(np.float32) / np.float32(max(1, n_episodes))
+    g = p * coef[:, None]
+    g[rows, a] -= coef
+    loss = -float((logp_all[rows, a] * coef).sum(dtype=np.float64))
+    if cfg.entropy_coef:
+        scale = np.float32(cfg.entropy_coef / max(1, n_rows))
+        g += scale * p * (logp_all + entropy[:, None])
+        loss -= cfg.entropy_coef * float(entropy.sum(dtype=np.float64)) / max(1, n_rows)
+    linear = [m for m in net.body if isinstance(m, torch.nn.Linear)]
+    for k in range(len(linear) - 1, -1, -1):
+        layer = linear[k]
+        layer.weight.grad = torch.from_numpy(g.T @ acts[k])
+        layer.bias.grad = torch.from_numpy(g.sum(axis=0))
+        if k:
+            g = (g @ layer.weight.detach().numpy()) * (np.float32(1.0) - acts[k] * acts[k])
+    norm = step_with_gradients(net, optimizer, cfg)
+    m = steps.mask
+    n_steps = max(1, n_rows)
+    returns = (steps.rewards.astype(np.float64) * m).sum(axis=0)
+    stats: dict[str, float] = {
+        "return_mean": float(returns.mean()),
+        "length_mean": float(m.sum(axis=0).astype(np.float32).mean()),
+        "entropy": float(entropy.sum(dtype=np.float64)) / n_steps,
+        "illegal_rate": float((steps.illegal & m).sum()) / n_steps,
+    }
+    if unit_weights(None, cfg.is_clip):
+        stats["weight_mean"] = 1.0
+        stats["weighted_return_mean"] = stats["return_mean"]
+    else:
+        stats["weight_mean"] = float(w[mask_bt].mean())
+        stats["weighted_return_mean"] = float((rewards_bt.to(torch.float64) * mask_bt * w).sum(-1).mean())
+    return UpdateStats(loss=loss, grad_norm=norm, **stats)
 
 
 def update_bytes(cfg: PretrainConfig) -> int:
@@ -222,8 +347,8 @@ def pretrain(
     while done < cfg.episodes:
         n = min(cfg.reinforce.batch_episodes, cfg.episodes - done)
         env = envs[n] if n in envs else envs.setdefault(n, VecGridWorld(cfg.world, n))
-        batch, rs = rollout(net, env, rng)
-        st = update(net, opt, batch, cfg.reinforce)
+        steps, rs = rollout_steps(net, env, rng)
+        st = numpy_update(net, opt, steps, cfg.reinforce)
         done += n
         curves.add(done, st.return_mean, st.length_mean, st.illegal_rate, float(rs.coverage.mean()))
         if progress is not None:

@@ -372,6 +372,13 @@ def update(
     optimizer.zero_grad(set_to_none=True)
     loss, stats = batch_loss(net, batch, cfg)
     loss.backward()  # type: ignore[no-untyped-call]
+    norm = step_with_gradients(net, optimizer, cfg)
+    return UpdateStats(loss=float(loss.detach()), grad_norm=norm, **stats)
+
+
+def step_with_gradients(net: PolicyNetwork, optimizer: torch.optim.Optimizer, cfg: ReinforceConfig) -> float:
+    """Clip the gradients in the parameters' ``grad`` to ``cfg.grad_clip`` and take the
+    optimiser's step; the gradient's L2 norm before clipping."""
     params = [p for p in net.parameters() if p.grad is not None]
     if cfg.grad_clip > 0:
         norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
@@ -379,7 +386,7 @@ def update(
         grads = [p.grad for p in params if p.grad is not None]
         norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
     optimizer.step()
-    return UpdateStats(loss=float(loss.detach()), grad_norm=float(norm), **stats)
+    return float(norm)
 
 
 def make_optimizer(net: PolicyNetwork, cfg: ReinforceConfig) -> torch.optim.Optimizer:
