@@ -264,15 +264,16 @@ def test_an_evaluation_keeps_no_observations_and_draws_the_same_episodes(
     monkeypatch.setattr(pretrain_module, "rollout", spy)
     pretrain_module.evaluate_gridworld(net, world, 8, torch.Generator().manual_seed(1))
     assert seen == [False]
-    # the memory estimate of an update covers what a rollout really holds (observations in
-    # the list and stacked) on a grid where the observations dominate, and not by much more
+    # the memory estimate of an update covers what a rollout really holds for it (every
+    # observation and every layer's activations) on a grid where the observations dominate,
+    # and not by much more
     big = GridWorldConfig(rows=12, cols=12, max_steps=40)
     wide = PolicyNetwork(big.obs_dim, generator=torch.Generator().manual_seed(0))
-    full, _ = rollout(wide, VecGridWorld(big, 16), torch.Generator().manual_seed(2))
-    held = 2 * 4 * 16 * big.max_steps * big.obs_dim  # the whole episode length, both copies
-    assert full.obs.shape[1] <= big.max_steps and full.obs.dtype == torch.float32
+    steps, _ = rollout_steps(wide, VecGridWorld(big, 16), np.random.default_rng(2))
+    assert steps.obs.shape == (big.max_steps, 16, big.obs_dim)  # 40 moves never cover 144 cells
+    held = steps.obs.nbytes + sum(a.nbytes for a in steps.layers)
     estimate = update_bytes(PretrainConfig(episodes=16, world=big))
-    assert held <= estimate <= 1.5 * held
+    assert held <= estimate <= 2 * held
 
 
 class _NoStep:

@@ -218,19 +218,21 @@ def rollout_steps(
     ones = np.ones(forward.n_actions, dtype=np.int64)
     widths = [b.shape[0] for _, b in forward.layers]
     cap = env.cfg.max_steps
+    # written step by step: one copy of the observations (pages of unused steps are never touched)
     store = [np.empty((cap, env.n, w), dtype=np.float32) for w in widths] if keep else []
+    obs_store = np.empty((cap if keep else 0, env.n, env.cfg.obs_dim), dtype=np.float32)
     obs = env.reset(rng)
-    obs_l, act_l, rew_l, mask_l, ill_l = [], [], [], [], []
+    act_l, rew_l, mask_l, ill_l = [], [], [], []
     any_illegal = np.zeros(env.n, dtype=bool)
     t = 0
     while t < cap:
         alive = env.active
+        if keep:
+            obs_store[t] = obs
         cdf = forward.cumulative(obs, [a[t] for a in store] if keep else None)
         u = rng.random((env.n, 1)) * cdf[:, -1:]
         actions = (cdf <= u) @ ones  # the count of cumulative probabilities <= u
         out = env.step(actions)
-        if keep:
-            obs_l.append(obs)
         act_l.append(actions)
         rew_l.append(out.reward)
         mask_l.append(alive)
@@ -241,7 +243,7 @@ def rollout_steps(
         if not env.active.any():
             break
     steps = Steps(
-        obs=np.stack(obs_l) if obs_l else np.zeros((0, env.n, obs.shape[1]), dtype=obs.dtype),
+        obs=obs_store[:t],
         actions=np.stack(act_l).astype(np.int64),
         rewards=np.stack(rew_l),
         mask=np.stack(mask_l),
@@ -270,8 +272,8 @@ def numpy_update(
     sel = steps.mask.reshape(-1)
     n_rows = int(sel.sum())
     n_episodes = steps.mask.shape[1]
-    acts = [steps.obs.reshape(sel.size, -1)[sel]] + [a.reshape(sel.size, -1)[sel] for a in steps.layers]
-    z = acts.pop()
+    acts = [steps.obs.reshape(sel.size, -1)] + [a.reshape(sel.size, -1) for a in steps.layers]
+    z = acts.pop()[sel]
     a = steps.actions.reshape(-1)[sel]
     rows = np.arange(n_rows)
     # log_softmax as torch computes it: z - max - log(sum(exp(z - max)))
@@ -280,13 +282,17 @@ def numpy_update(
     p = np.exp(logp_all)
     entropy = -(p * logp_all).sum(axis=1)
     coef = adv.numpy().T.reshape(-1)[sel].astype(np.float32) / np.float32(max(1, n_episodes))
-    g = p * coef[:, None]
-    g[rows, a] -= coef
+    g_rows = p * coef[:, None]
+    g_rows[rows, a] -= coef
     loss = -float((logp_all[rows, a] * coef).sum(dtype=np.float64))
     if cfg.entropy_coef:
         scale = np.float32(cfg.entropy_coef / max(1, n_rows))
-        g += scale * p * (logp_all + entropy[:, None])
+        g_rows += scale * p * (logp_all + entropy[:, None])
         loss -= cfg.entropy_coef * float(entropy.sum(dtype=np.float64)) / max(1, n_rows)
+    # back through the layers on every step's row, 0 on the steps that did not happen: no
+    # copy of the observations (the largest array of a big grid), the activations read in place
+    g = np.zeros((sel.size, z.shape[1]), dtype=np.float32)
+    g[sel] = g_rows
     linear = [m for m in net.body if isinstance(m, torch.nn.Linear)]
     for k in range(len(linear) - 1, -1, -1):
         layer = linear[k]
@@ -314,14 +320,15 @@ def numpy_update(
 
 
 def update_bytes(cfg: PretrainConfig) -> int:
-    """About the memory one update holds: every observation of a batch (float32, in the
-    rollout's list and stacked: twice) and the network's activations over them, kept for
-    the gradient. It grows with the square of the cells (moves and observation size both
-    grow with them): a 10x10 grid takes about 0.04 GB, a 100x100 one about 320 GB
-    (measured peaks: 0.50 GiB at 20x20 and 2.45 GiB at 30x30 against 0.52 and 2.51 estimated)."""
+    """About the memory one update holds: every observation of a batch once (float32, as the
+    rollout writes them), and for each layer's width its activations at every step, their
+    gradient and the backward pass's two temporaries. It grows with the square of the cells
+    (moves and observation size both grow with them): a 10x10 grid takes about 0.04 GB, a
+    100x100 one about 160 GB (measured peaks above the process's own 0.22 GB: 0.37 GB at 20x20
+    and 1.52 GB at 30x30, against 0.35 and 1.50 estimated)."""
     b = min(cfg.reinforce.batch_episodes, cfg.episodes)
     steps, dim = cfg.world.max_steps, cfg.world.obs_dim
-    return 4 * b * steps * (2 * dim + 2 * sum(cfg.hidden) + 2 * 5)
+    return 4 * b * steps * (dim + 4 * sum(cfg.hidden) + 4 * 5)
 
 
 def new_network(cfg: PretrainConfig, generator: torch.Generator) -> PolicyNetwork:
@@ -349,6 +356,7 @@ def pretrain(
         env = envs[n] if n in envs else envs.setdefault(n, VecGridWorld(cfg.world, n))
         steps, rs = rollout_steps(net, env, rng)
         st = numpy_update(net, opt, steps, cfg.reinforce)
+        del steps  # not held while the next batch is flown
         done += n
         curves.add(done, st.return_mean, st.length_mean, st.illegal_rate, float(rs.coverage.mean()))
         if progress is not None:
