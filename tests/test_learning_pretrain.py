@@ -343,3 +343,27 @@ def test_the_numpy_update_steps_as_torchs_update_does() -> None:
         ours.body[0].weight,
         PolicyNetwork(world.obs_dim, generator=torch.Generator().manual_seed(4)).body[0].weight,
     )
+
+
+def test_pretraining_gives_the_same_network_whatever_blas_threads_the_machine_has() -> None:
+    # OpenBLAS splits a product's sum between its threads: unpinned, the trained bits would
+    # depend on the core count (and OPENBLAS_NUM_THREADS) of the machine that ran it
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import hashlib, torch\n"
+        "torch.set_num_threads(1)\n"
+        "from dmarl.learning.pretrain import PretrainConfig, pretrain\n"
+        "net = pretrain(PretrainConfig(episodes=1000)).net\n"
+        "print(hashlib.sha256(b''.join(p.detach().numpy().tobytes() for p in net.parameters())).hexdigest())\n"
+    )
+    hashes = set()
+    for threads in ("1", "2"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": threads}
+        out = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+        )
+        hashes.add(out.stdout.strip())
+    assert len(hashes) == 1

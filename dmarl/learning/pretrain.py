@@ -17,7 +17,8 @@ numpy, dmarl.core, dmarl.learning.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Any, cast
 
@@ -331,6 +332,20 @@ def update_bytes(cfg: PretrainConfig) -> int:
     return 4 * b * steps * (dim + 4 * sum(cfg.hidden) + 4 * 5)
 
 
+@contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """numpy's BLAS on one thread for the duration (the previous limits restored after).
+
+    Pretraining's products are small (a batch's rows by a layer's width): a second BLAS
+    thread made ``dmarl pretrain`` 2-3x slower here while another process used the other
+    core, and OpenBLAS splits a product's sum between its threads, so the trained bits
+    would depend on the machine's core count. With one thread they depend on the seed."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 def new_network(cfg: PretrainConfig, generator: torch.Generator) -> PolicyNetwork:
     return PolicyNetwork(cfg.world.obs_dim, cfg.hidden, generator=generator)
 
@@ -351,16 +366,17 @@ def pretrain(
     curves = Curves()
     done = 0
     envs: dict[int, VecGridWorld] = {}
-    while done < cfg.episodes:
-        n = min(cfg.reinforce.batch_episodes, cfg.episodes - done)
-        env = envs[n] if n in envs else envs.setdefault(n, VecGridWorld(cfg.world, n))
-        steps, rs = rollout_steps(net, env, rng)
-        st = numpy_update(net, opt, steps, cfg.reinforce)
-        del steps  # not held while the next batch is flown
-        done += n
-        curves.add(done, st.return_mean, st.length_mean, st.illegal_rate, float(rs.coverage.mean()))
-        if progress is not None:
-            progress(done, cfg.episodes)
+    with one_blas_thread():
+        while done < cfg.episodes:
+            n = min(cfg.reinforce.batch_episodes, cfg.episodes - done)
+            env = envs[n] if n in envs else envs.setdefault(n, VecGridWorld(cfg.world, n))
+            steps, rs = rollout_steps(net, env, rng)
+            st = numpy_update(net, opt, steps, cfg.reinforce)
+            del steps  # not held while the next batch is flown
+            done += n
+            curves.add(done, st.return_mean, st.length_mean, st.illegal_rate, float(rs.coverage.mean()))
+            if progress is not None:
+                progress(done, cfg.episodes)
     net.eval()
     return PretrainResult(net, curves)
 
@@ -465,7 +481,8 @@ def evaluate_gridworld(
 ) -> GridEvaluation:
     """Run ``episodes`` sampled episodes at once and summarise them."""
     env = VecGridWorld(world, episodes)
-    batch, rs = rollout(net, env, generator, keep_obs=False)
+    with one_blas_thread():
+        batch, rs = rollout(net, env, generator, keep_obs=False)
     m = batch.mask
     assert batch.illegal is not None
     return GridEvaluation(
