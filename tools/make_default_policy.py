@@ -8,7 +8,8 @@ checkpoint into dmarl/data/: ``policy_RxC`` for the generic coverage policy of a
 policy has learned (patchy). ``load_policy("default", cfg)`` looks for the preset's file,
 then the grid's. Everything is seeded and single-threaded, so a rerun with the same code
 makes the same bytes (the report holds each checkpoint's SHA-256); the shipped files predate
-the numpy grid world (5a9f67c), so a rerun today makes other weights (docs/learning.md).
+the numpy grid world (5a9f67c) and pretraining's numpy update (6d43d51), so a rerun today
+makes other weights (docs/learning.md).
 
     python tools/make_default_policy.py                        # paper-boxes, patchy, tiny
     python tools/make_default_policy.py --presets house        # 5x5 (slow: 400 renders first)
