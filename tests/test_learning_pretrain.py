@@ -309,8 +309,12 @@ def test_the_numpy_update_has_autograds_gradient(hidden: tuple[int, ...], cfg: R
     net.zero_grad()
     loss.backward()  # type: ignore[no-untyped-call]
     want = [p.grad.clone() for p in net.parameters() if p.grad is not None]
+    net.zero_grad(set_to_none=True)  # every gradient read below is numpy_update's own
     got_stats = numpy_update(net, _NoStep(), steps, cfg)  # type: ignore[arg-type]
     got = [p.grad for p in net.parameters()]
+    lean, _ = rollout_steps(net, VecGridWorld(world, 5), np.random.default_rng(0), keep=False)
+    with pytest.raises(ValueError, match="keep=True"):
+        numpy_update(net, _NoStep(), lean, cfg)  # type: ignore[arg-type]
     assert len(got) == len(want) == 2 * (len(hidden) + 1)
     for w, g in zip(want, got, strict=True):
         assert g is not None and g.shape == w.shape and g.dtype == torch.float32
@@ -357,8 +361,16 @@ def test_pretraining_gives_the_same_network_whatever_blas_threads_the_machine_ha
         "torch.set_num_threads(1)\n"
         "from dmarl.learning.pretrain import PretrainConfig, pretrain\n"
         "net = pretrain(PretrainConfig(episodes=1000)).net\n"
-        "print(hashlib.sha256(b''.join(p.detach().numpy().tobytes() for p in net.parameters())).hexdigest())\n"
+        "bits = b''.join(p.detach().numpy().tobytes() for p in net.parameters())\n"
+        "print(hashlib.sha256(bits).hexdigest())\n"
     )
+    from threadpoolctl import threadpool_info
+
+    from dmarl.learning.pretrain import one_blas_thread
+
+    with one_blas_thread():  # the limit reaches numpy's BLAS (else the hashes below agree vacuously)
+        blas = [lib for lib in threadpool_info() if lib["user_api"] == "blas"]
+        assert blas and all(lib["num_threads"] == 1 for lib in blas)
     hashes = set()
     for threads in ("1", "2"):
         env = {**os.environ, "OPENBLAS_NUM_THREADS": threads}

@@ -202,7 +202,7 @@ def rollout(
     sample of the network's policy, without torch's per-call overhead in the inner loop.
     ``keep_obs`` False (an evaluation: no update follows) keeps no observations, the batch's
     ``obs`` is empty (B, 0, D), and the memory is that of one step's (the draws are the same)."""
-    steps, stats = rollout_steps(net, env, generator, keep=keep_obs)
+    steps, stats = rollout_steps(net, env, generator, keep=keep_obs, activations=False)
     return steps.batch(), stats
 
 
@@ -211,16 +211,22 @@ def rollout_steps(
     env: VecGridWorld,
     generator: torch.Generator | np.random.Generator,
     keep: bool = True,
+    activations: bool | None = None,
 ) -> tuple[Steps, RolloutStats]:
     """``rollout``'s episodes as time-major :class:`Steps`; ``keep`` also keeps every
-    observation and every layer's activations (for :func:`numpy_update`)."""
+    observation, and ``activations`` (default: as ``keep``) every layer's activations, both
+    needed by :func:`numpy_update`."""
     rng = numpy_rng(generator)
     forward = _Forward(net, env.n)
     ones = np.ones(forward.n_actions, dtype=np.int64)
     widths = [b.shape[0] for _, b in forward.layers]
     cap = env.cfg.max_steps
     # written step by step: one copy of the observations (pages of unused steps are never touched)
-    store = [np.empty((cap, env.n, w), dtype=np.float32) for w in widths] if keep else []
+    store = (
+        [np.empty((cap, env.n, w), dtype=np.float32) for w in widths]
+        if (keep if activations is None else activations)
+        else []
+    )
     obs_store = np.empty((cap if keep else 0, env.n, env.cfg.obs_dim), dtype=np.float32)
     obs = env.reset(rng)
     act_l, rew_l, mask_l, ill_l = [], [], [], []
@@ -230,7 +236,7 @@ def rollout_steps(
         alive = env.active
         if keep:
             obs_store[t] = obs
-        cdf = forward.cumulative(obs, [a[t] for a in store] if keep else None)
+        cdf = forward.cumulative(obs, [a[t] for a in store] if store else None)
         u = rng.random((env.n, 1)) * cdf[:, -1:]
         actions = (cdf <= u) @ ones  # the count of cumulative probabilities <= u
         out = env.step(actions)
@@ -267,6 +273,10 @@ def numpy_update(
     ``-(1/B) sum A log pi(a) - (c/N) sum H``. Its gradient by the logits z is
     ``(A/B) (pi - onehot(a)) + (c/N) pi (log pi + H)``, then back through the layers
     (tanh' = 1 - tanh^2)."""
+    if steps.obs.shape[0] != steps.mask.shape[0] or len(steps.layers) != len(net.body) // 2 + 1:
+        raise ValueError(
+            "numpy_update needs the steps of rollout_steps(keep=True): observations and activations"
+        )
     mask_bt = torch.from_numpy(np.ascontiguousarray(steps.mask.T))
     rewards_bt = torch.from_numpy(np.ascontiguousarray(steps.rewards.T))
     adv, w = advantages(rewards_bt, mask_bt, cfg.gamma, cfg.baseline, is_clip=cfg.is_clip)
@@ -339,7 +349,7 @@ def one_blas_thread() -> Iterator[None]:
     Pretraining's products are small (a batch's rows by a layer's width): a second BLAS
     thread made ``dmarl pretrain`` 2-3x slower here while another process used the other
     core, and OpenBLAS splits a product's sum between its threads, so the trained bits
-    would depend on the machine's core count. With one thread they depend on the seed."""
+    would depend on the machine's core count (torch's own threads are ``--threads``)."""
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1, user_api="blas"):
