@@ -113,10 +113,10 @@ def pretrain_cmd(
         net.train()
     out = out or Path("runs") / f"pretrain_{rows}x{cols}.safetensors"
     writable_file(out, "checkpoint")  # before the training, not after
-    t0 = time.perf_counter()
     with progress_bar(f"pretraining {rows}x{cols}", episodes) as advance:
+        t0 = time.perf_counter()  # the pretraining's time, not the bar's set-up (0.1 s on a terminal)
         result = pretrain(cfg, net, progress=advance)
-    seconds = time.perf_counter() - t0
+        seconds = time.perf_counter() - t0
     ev = evaluate_gridworld(result.net, world, eval_episodes, torch.Generator().manual_seed(seed + 1))
     train_config: dict[str, Any] = cfg.to_dict()
     train_config["evaluation"] = {
