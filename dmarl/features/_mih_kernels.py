@@ -3,7 +3,7 @@
 Module-level functions, so that numba's on-disk cache (``cache=True``) finds them again in
 the next process instead of compiling them anew (about 3 s here, including numba's import).
 
-Imports: numpy, numba.
+Imports: numpy, numba (and its llvmlite, for the prefetch intrinsic).
 """
 
 from __future__ import annotations
