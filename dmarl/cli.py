@@ -89,8 +89,8 @@ def _group_name(info: typer.models.TyperInfo) -> str | None:
 
 
 def main() -> None:
-    """Console entry point: DmarlError or OSError -> one line, exit 1; Ctrl-C -> exit 130;
-    SIGTERM -> 143.
+    """Console entry point: DmarlError, OSError or a dependency not installed -> one line,
+    exit 1; Ctrl-C -> exit 130; SIGTERM -> 143.
 
     Typer's standalone mode prints usage errors itself and turns ``typer.Exit(code)`` into
     the process's exit code; a DmarlError passes through it to here. SIGTERM raises
@@ -131,6 +131,15 @@ def _main() -> None:
     except (KeyboardInterrupt, RuntimeError, ImportError) as e:
         stop = as_stop(e)  # a RuntimeError or ImportError: a stop an import wrapped
         if stop is None:
+            if isinstance(e, ModuleNotFoundError) and e.name:  # a dependency not installed here
+                package = e.name.split(".")[0]
+                typer.echo(
+                    f"error: the Python package '{package}' that dmarl needs is not installed in "
+                    f"this environment: reinstall dmarl (pip install -e . in its folder) or "
+                    f"pip install {package}",
+                    err=True,
+                )
+                sys.exit(1)
             raise
         terminated = isinstance(stop, Terminated)
         typer.echo("terminated" if terminated else "interrupted", err=True)

@@ -531,3 +531,25 @@ def test_a_bad_drone_name_is_one_line_and_leaves_no_recording(tmp_path: Path) ->
         " with '-' or '.'), and not 'dmarl': it prefixes the drone's topics in the recording"
     ]
     assert not out.exists()
+
+
+def test_a_dependency_missing_from_the_environment_is_one_line(tmp_path: Path) -> None:
+    # an environment made before a dependency was added (threadpoolctl, for pretraining):
+    # the command names the package and the fix instead of printing a traceback
+    blocked = tmp_path / "blocked"
+    blocked.mkdir()
+    (blocked / "threadpoolctl.py").write_text(
+        "raise ModuleNotFoundError(\"No module named 'threadpoolctl'\", name='threadpoolctl')\n"
+    )
+    out = tmp_path / "pre.safetensors"
+    proc = subprocess.run(
+        [sys.executable, "-m", "dmarl", "pretrain", "--episodes", "100", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONPATH": f"{blocked}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"},
+    )
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "'threadpoolctl'" in lines[0] and "pip install" in lines[0]
