@@ -266,8 +266,9 @@ def numpy_update(
 ) -> UpdateStats:
     """``dmarl.learning.reinforce.update`` on a rollout's :class:`Steps`, its gradient
     written out in float32 numpy from the activations the rollout kept (no second forward
-    pass, no autograd, only the steps that happened): the same loss, advantages, clipping
-    and Adam step, its gradient equal to autograd's up to float32 rounding (tested).
+    pass, no autograd; the steps that did not happen get a zero gradient): the same loss,
+    advantages, clipping and Adam step, its gradient equal to autograd's up to float32
+    rounding (tested).
 
     The loss of every row that happened, with ``c`` = ``entropy_coef`` and N rows:
     ``-(1/B) sum A log pi(a) - (c/N) sum H``. Its gradient by the logits z is
