@@ -19,7 +19,11 @@ from dmarl.log.mcap_io import RecordingWriter, open_recording
 
 
 def dmarl(
-    *args: str, cwd: Path | None = None, check: bool = True, max_memory: int | None = None
+    *args: str,
+    cwd: Path | None = None,
+    check: bool = True,
+    max_memory: int | None = None,
+    env: dict[str, str] | None = None,
 ) -> subprocess.CompletedProcess[str]:
     """``python -m dmarl ARGS``; ``max_memory`` bounds its address space (a command that
     should refuse a huge job fails fast instead of filling a shared machine if it does not)."""
@@ -37,6 +41,7 @@ def dmarl(
         cwd=cwd,
         timeout=300,
         preexec_fn=bound if max_memory is not None else None,
+        env=env,
     )
     if check:
         assert proc.returncode == 0, proc.stderr
@@ -542,12 +547,15 @@ def test_a_dependency_missing_from_the_environment_is_one_line(tmp_path: Path) -
         "raise ModuleNotFoundError(\"No module named 'threadpoolctl'\", name='threadpoolctl')\n"
     )
     out = tmp_path / "pre.safetensors"
-    proc = subprocess.run(
-        [sys.executable, "-m", "dmarl", "pretrain", "--episodes", "100", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env={**os.environ, "PYTHONPATH": f"{blocked}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"},
+    path = f"{blocked}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"
+    proc = dmarl(
+        "pretrain",
+        "--episodes",
+        "100",
+        "--out",
+        str(out),
+        check=False,
+        env={**os.environ, "PYTHONPATH": path},
     )
     assert proc.returncode == 1, proc.stderr
     assert "Traceback" not in proc.stderr
