@@ -337,6 +337,34 @@ def test_an_error_in_a_batch_lets_the_other_rebuilds_finish(
     assert all(Outputs.beside(tmp_path / name).summary.exists() for name in names)
 
 
+def test_all_on_ray_runs_as_many_rebuilds_at_once_as_jobs(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A local Ray instance gets --jobs CPUs, not one per recording: each rebuild already
+    has its cores / jobs threads (a folder of 4 recordings on 2 cores ran 4 rebuilds at once:
+    a tiny one took 2.8-4.2 s instead of 0.4-0.6 s)."""
+    from dmarl import parallel
+    from dmarl.recon.batch import rebuild_all
+
+    rec, _ = tiny_rec
+    for name in ("a.mcap", "b.mcap", "c.mcap"):
+        (tmp_path / name).write_bytes(rec.read_bytes())
+    asked: list[tuple[str, int, int]] = []
+
+    def in_process(
+        fn: Any, tasks: Any, engine: str = "process", workers: int = 1, on_done: Any = None
+    ) -> Any:
+        asked.append((engine, workers, len(tasks)))
+        return [fn(t) for t in tasks]
+
+    monkeypatch.setattr(parallel, "run_tasks", in_process)
+    rows = rebuild_all(tmp_path, options=ReconOptions(num_threads=1), tau_m=TINY_TAU_M, jobs=2, engine="ray")
+    assert asked == [("ray", 2, 3)] and [r.status for r in rows] == ["built"] * 3
+    asked.clear()
+    rebuild_all(tmp_path, tau_m=TINY_TAU_M, force=True, engine="ray")  # the default: cores / 2
+    assert asked == [("ray", max(1, min(3, (os.cpu_count() or 1) // 2)), 3)]
+
+
 @pytest.mark.slow
 def test_all_runs_on_a_local_ray_instance(
     tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch

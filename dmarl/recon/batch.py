@@ -127,7 +127,7 @@ def rebuild_all(
     threads = opts.num_threads if opts.num_threads > 0 else max(1, cores // n_jobs)
     job_opts = replace(opts, num_threads=threads)
     if engine == "ray":
-        for row in _run_ray(todo, out_dir, job_opts, tau_m):
+        for row in _run_ray(todo, out_dir, job_opts, tau_m, n_jobs):
             rows[Path(row.recording)] = row
             if on_done is not None:
                 on_done(row)
@@ -181,7 +181,12 @@ def _rebuild_task(task: tuple[Path, Path | None, ReconOptions, float]) -> BatchR
     return rebuild_one(*task)
 
 
-def _run_ray(todo: list[Path], out_dir: Path | None, options: ReconOptions, tau_m: float) -> list[BatchRow]:
+def _run_ray(
+    todo: list[Path], out_dir: Path | None, options: ReconOptions, tau_m: float, jobs: int
+) -> list[BatchRow]:
+    """Ray tasks, ``jobs`` at once on a local instance (as many CPUs as that: each rebuild
+    has its ``options.num_threads`` share of the cores, as in worker processes); a cluster's
+    CPUs set the parallelism there."""
     from dmarl.parallel import run_tasks
 
-    return run_tasks(_rebuild_task, [(rec, out_dir, options, tau_m) for rec in todo], "ray", len(todo) or 1)
+    return run_tasks(_rebuild_task, [(rec, out_dir, options, tau_m) for rec in todo], "ray", jobs)
