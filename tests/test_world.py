@@ -79,6 +79,11 @@ def test_photos_come_from_the_installed_scikit_image_folder() -> None:
         img = load_photo(p.name)
         assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
         assert not img.flags.writeable
+        # the photo scikit-image's own loader gives (read from the file without it)
+        loaded = getattr(skimage.data, p.loader)()
+        want = np.asarray(loaded[0] if isinstance(loaded, tuple) else loaded)
+        want = np.repeat(want[:, :, None], 3, axis=2) if want.ndim == 2 else want[:, :, :3]
+        assert np.array_equal(img, want), p.name
 
 
 def test_pieces_of_a_photo_are_disjoint_and_cover_it() -> None:
@@ -113,6 +118,19 @@ def test_textures_are_a_function_of_config_and_seed(tiny_cfg: MissionConfig) -> 
     c = build_textures(tiny_cfg.scene, 4)
     assert not np.array_equal(a.ground.image, c.ground.image)
     assert any(not np.array_equal(a.faces[k].image, c.faces[k].image) for k in a.faces)
+
+
+def test_a_plain_ground_changes_no_box_texture(tiny_cfg: MissionConfig) -> None:
+    """A plain ground skips the photo mosaic (the last of the scene's random draws: about a
+    second at 2048 px): the boxes' textures are those of the same scene on a photo ground,
+    and the ground is the plain concrete at the mosaic's size."""
+    plain_scene = dataclasses.replace(tiny_cfg.scene, ground_texture="plain")
+    photo, plain = build_textures(tiny_cfg.scene, 5), build_textures(plain_scene, 5)
+    assert photo.faces.keys() == plain.faces.keys()
+    assert all(np.array_equal(photo.faces[k].image, plain.faces[k].image) for k in photo.faces)
+    assert photo.ground.origin.startswith("mosaic of ") and not plain.ground.origin.startswith("mosaic")
+    assert plain.ground.image.shape == photo.ground.image.shape
+    assert not np.array_equal(plain.ground.image, photo.ground.image)
 
 
 def _windows(img: np.ndarray, k: int = 8) -> np.ndarray:

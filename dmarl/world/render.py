@@ -157,7 +157,7 @@ class Renderer:
                     row_axis=ar,
                     row_origin=float(origin[ar]),
                     row_scale=float(ax.down[ar]) * h_px / h_m,
-                    texture=tex,
+                    texture=np.ascontiguousarray(tex),  # read by flat index in _shade_hits
                     shade=shade,
                 )
             )
@@ -273,9 +273,13 @@ class Renderer:
     ) -> npt.NDArray[np.float32]:
         """Bilinear texture colour (shaded) of each hit, surface by surface."""
         out = np.empty((len(sid), 3), dtype=np.float32)
+        # each surface's hits in ray order (what np.nonzero(sid == s_id) gives), from one
+        # stable sort instead of a pass over every hit per surface
+        order = np.argsort(sid, kind="stable")
+        ends = np.cumsum(np.bincount(sid, minlength=len(self._surfaces)))
         for s_id in sorted_unique(sid):
+            m = order[(ends[s_id - 1] if s_id else 0) : ends[s_id]]
             surf = self._surfaces[int(s_id)]
-            m = np.nonzero(sid == s_id)[0]
             tm = t[m]
             pc = np.float32(o[surf.col_axis]) + tm * d[m, surf.col_axis].astype(np.float32)
             pr = np.float32(o[surf.row_axis]) + tm * d[m, surf.row_axis].astype(np.float32)
@@ -289,8 +293,13 @@ class Renderer:
             c1, r1 = np.minimum(c0 + 1, w - 1), np.minimum(r0 + 1, h - 1)
             fc = (col - c0)[:, None]
             fr = (row - r0)[:, None]
-            tl, tr = tex[r0, c0].astype(np.float32), tex[r0, c1].astype(np.float32)
-            bl, br = tex[r1, c0].astype(np.float32), tex[r1, c1].astype(np.float32)
+            # the four texels by flat index (np.take: faster than indexing by row and column)
+            texels = tex.reshape(-1, 3)
+            top_row, bottom_row = r0 * w, r1 * w
+            tl = np.take(texels, top_row + c0, axis=0).astype(np.float32)
+            tr = np.take(texels, top_row + c1, axis=0).astype(np.float32)
+            bl = np.take(texels, bottom_row + c0, axis=0).astype(np.float32)
+            br = np.take(texels, bottom_row + c1, axis=0).astype(np.float32)
             top = tl + (tr - tl) * fc
             bot = bl + (br - bl) * fc
             out[m] = (top + (bot - top) * fr) * np.float32(surf.shade)

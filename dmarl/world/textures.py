@@ -9,7 +9,8 @@ Voronoi mosaic of the remaining pieces (random rotation, scale and tint per tile
 with a seeded, non-periodic grain so that the wide ground still has fine detail.
 
 Only photos whose files ship inside the scikit-image wheel are used (``skimage/data/*``);
-the file is checked on disk before its loader is called, so pooch never downloads anything.
+each file is checked on disk and read from there with imageio (which is what scikit-image's
+loader calls, through skimage.io), so pooch never downloads anything.
 Photos with repeated structure (brick, coins, text, chessboard), near-blank or smooth ones
 (cell, clock, retina, hubble_deep_field) and the right half of the motorcycle stereo pair
 (the same scene as the left) are left out on purpose.
@@ -19,7 +20,8 @@ ground_texture``), a box can be a plain painted wall, or brickwork that repeats 
 (features that repeat: only the first picture of it is new), and the ground smooth
 concrete: scenes whose value is uneven (the ``patchy`` preset).
 
-Imports: numpy, skimage.data (photos only), dmarl.config, dmarl.errors.
+Imports: numpy, skimage.data (its folder only), imageio (photos only), dmarl.config,
+dmarl.errors.
 """
 
 from __future__ import annotations
@@ -67,7 +69,7 @@ class PhotoSource:
     name: str
     """Short name of the photo."""
     loader: str
-    """Function of ``skimage.data`` that returns it."""
+    """Function of ``skimage.data`` that returns it (the same array ``load_photo`` reads)."""
     files: tuple[str, ...]
     """Files the loader reads from the ``skimage/data`` folder (all must be present)."""
     tier: int
@@ -186,10 +188,13 @@ def load_photo(name: str) -> U8:
             f"expected one of {', '.join(sources) or '(none found)'}"
         )
     src = sources[name]
+    # the file as scikit-image's own loader reads it (skimage.data.<loader>() is
+    # skimage.io.imread of the file, which is imageio's; the same arrays, tested), without
+    # the 0.2 s skimage.io takes to import
+    import imageio.v3 as iio
     import skimage.data
 
-    loaded = getattr(skimage.data, src.loader)()
-    img = np.asarray(loaded[0] if isinstance(loaded, tuple) else loaded)
+    img = np.asarray(iio.imread(Path(skimage.data.__file__).parent / src.files[0]))
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, axis=2)
     img = img[:, :, :3]
@@ -437,10 +442,15 @@ def _grain(rng: np.random.Generator, n: int) -> F32:
     return np.clip(total, -2.5, 2.5) / np.float32(2.5)
 
 
+def _ground_side(cfg: SceneConfig, px_per_m: float) -> int:
+    """The ground texture's side in pixels."""
+    return int(np.clip(round(cfg.ground_size_m * px_per_m), 8, MAX_GROUND_SIDE))
+
+
 def _ground_texture(
     cfg: SceneConfig, tiles: list[tuple[_Piece, bool]], px_per_m: float, rng: np.random.Generator
 ) -> Texture:
-    n = int(np.clip(round(cfg.ground_size_m * px_per_m), 8, MAX_GROUND_SIDE))
+    n = _ground_side(cfg, px_per_m)
     k = len(tiles)
     c = np.array([bx.center for bx in cfg.boxes])
     h = np.array([bx.size for bx in cfg.boxes]) / 2
@@ -458,17 +468,23 @@ def _ground_texture(
         labels[r0 : r0 + step] = lab
         dist[r0 : r0 + step] = np.sqrt(np.take_along_axis(d2, lab[..., None], axis=2)[..., 0])
     out = np.empty((n, n, 3), dtype=np.float32)
+    flat_out = out.reshape(-1, 3)
+    # each tile's pixels in row-major order (what np.nonzero(labels == j) gives), from one
+    # stable sort instead of a pass over the whole ground per tile
+    order = np.argsort(labels.ravel(), kind="stable")
+    ends = np.cumsum(np.bincount(labels.ravel(), minlength=k))
     origins: list[str] = []
     for j, (piece, mirrored) in enumerate(tiles):
-        rr, cc = np.nonzero(labels == j)
-        if len(rr) == 0:
+        flat = order[(ends[j - 1] if j else 0) : ends[j]]
+        if len(flat) == 0:
             continue
+        rr, cc = flat // n, flat % n
         src = piece.pixels().astype(np.float32)
         if mirrored:
             src = src[:, ::-1]
         src = _colour_jitter(src, rng, _is_grey(piece.photo))
         ph, pw = src.shape[:2]
-        radius = float(dist[rr, cc].max()) + 1.0
+        radius = float(dist.ravel()[flat].max()) + 1.0
         scale = (min(ph, pw) / 2 - 1.5) / radius  # source pixels per ground pixel
         theta = rng.uniform(0, 2 * np.pi)
         cos_t, sin_t = math.cos(theta), math.sin(theta)  # libm, not numpy's CPU-specific kernels
@@ -482,9 +498,14 @@ def _ground_texture(
         x0 = np.clip(np.floor(sx).astype(np.intp), 0, pw - 2)
         fy = np.clip(sy - y0, 0, 1).astype(np.float32)[:, None]
         fx = np.clip(sx - x0, 0, 1).astype(np.float32)[:, None]
-        top = src[y0, x0] + (src[y0, x0 + 1] - src[y0, x0]) * fx
-        bot = src[y0 + 1, x0] + (src[y0 + 1, x0 + 1] - src[y0 + 1, x0]) * fx
-        out[rr, cc] = top + (bot - top) * fy
+        # the four neighbours by flat index (np.take: faster than indexing by row and column)
+        rows = np.ascontiguousarray(src).reshape(-1, 3)
+        i00 = y0 * pw + x0
+        a, b = np.take(rows, i00, axis=0), np.take(rows, i00 + 1, axis=0)
+        top = a + (b - a) * fx
+        a, b = np.take(rows, i00 + pw, axis=0), np.take(rows, i00 + pw + 1, axis=0)
+        bot = a + (b - a) * fx
+        flat_out[flat] = top + (bot - top) * fy
         origins.append(piece.label() + (" mirrored" if mirrored else ""))
     grain = _grain(rng, n)
     out *= (1.0 + GRAIN_AMPLITUDE * grain)[:, :, None]
@@ -586,7 +607,8 @@ def build_textures(scene: SceneConfig, seed: int) -> SceneTextures:
     while len(left) < MIN_GROUND_TILES:
         p, m = used[len(left) % len(used)]
         left.append((p, not m))
-    ground = _ground_texture(scene, left, ground_px, rng)
+    # the mosaic is the rng's last draw: a plain ground skips it and changes no other texture
+    ground = None if scene.ground_texture == "plain" else _ground_texture(scene, left, ground_px, rng)
     # Plain and brick surfaces replace photo ones after every draw above, so the photo
     # faces of a scene come out the same whatever its other boxes are covered with.
     for surf in surfaces:
@@ -595,8 +617,8 @@ def build_textures(scene: SceneConfig, seed: int) -> SceneTextures:
             faces[surf.key] = (
                 _plain_texture(surf, face_px) if kind == "plain" else _brick_texture(surf, face_px)
             )
-    if scene.ground_texture == "plain":
-        ground = _concrete(ground.image.shape[0], seed)
+    if ground is None:
+        ground = _concrete(_ground_side(scene, ground_px), seed)
     for t in [*faces.values(), ground]:
         t.image.setflags(write=False)
     return SceneTextures(MappingProxyType(faces), ground, face_px, ground_px)
