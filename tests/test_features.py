@@ -346,6 +346,10 @@ _WARM_UP = """
 import numpy as np
 from dmarl.features import mih, novelty
 db = novelty.DescriptorDatabase(40)
+# the Xeon's scan price, so that 9000 rows get an index on any machine (faiss scans 10x
+# faster on an AMD EPYC, where the measured price would keep them scanned): the warm-up then
+# measures the index's own prices, as on a machine whose scan is slow
+novelty._SCAN_NS[db.backend] = mih.XEON.scan_row_ns
 db.warm_up().join(300)
 assert (db.backend, 40) in novelty._COSTS and mih._KERNELS, "nothing measured or loaded"
 def measured_again(*a, **k):
