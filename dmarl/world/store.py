@@ -87,6 +87,8 @@ _FINGERPRINT_SOURCES = (
 _DISTRIBUTIONS = (
     ("numpy",),
     ("scikit-image",),
+    ("imageio",),  # reads the texture photos (dmarl/world/textures.py) ...
+    ("pillow",),  # ... with Pillow's decoders (a JPEG's pixels may differ between versions)
     ("opencv-python-headless", "opencv-contrib-python-headless", "opencv-python", "opencv-contrib-python"),
 )
 
