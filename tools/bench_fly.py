@@ -39,7 +39,7 @@ from benchlib import machine_reference_ms
 
 from dmarl.config import preset
 from dmarl.env import MissionEnv
-from dmarl.features import cv
+from dmarl.features import cv, novelty
 from dmarl.features.novelty import DescriptorDatabase
 from dmarl.learning.policies import load_policy
 from dmarl.log.mcap_io import RecordingWriter
@@ -194,9 +194,11 @@ def realistic_descriptors(n: int, rng: np.random.Generator) -> np.ndarray:
 
 def bench_novelty(
     db_size: int, query: np.ndarray, data: np.ndarray, threshold: int, repeats: int
-) -> tuple[float, float, bool, float]:
+) -> tuple[float, float, bool, float, bool]:
     """(ms of is_new, ms of BFMatcher, exact, ms of the first is_new, which builds the
-    multi-index): medians of ``repeats`` after the first."""
+    multi-index, whether the database answered from a multi-index or scanned: its plan
+    follows the index's probe price measured in this process): medians of ``repeats``
+    after the first."""
     db = DescriptorDatabase(threshold)
     db.add(data[:db_size])
     t = time.perf_counter()
@@ -211,7 +213,8 @@ def bench_novelty(
         dmin = cv.bf_min_distances(query, data[:db_size])
         theirs.append(time.perf_counter() - t)
     exact = bool(np.array_equal(mask, dmin > threshold) and np.array_equal(first, mask))
-    return 1000 * statistics.median(ours), 1000 * statistics.median(theirs), exact, first_ms
+    indexed = bool(db._indexes)
+    return 1000 * statistics.median(ours), 1000 * statistics.median(theirs), exact, first_ms, indexed
 
 
 def main() -> None:
@@ -252,8 +255,9 @@ def main() -> None:
             near[row, b // 8] ^= np.uint8(1 << (b % 8))
     query = np.concatenate([near, rng.integers(0, 256, size=(250, 32), dtype=np.uint8)])
     bench_novelty(10_000, query, data, threshold, 1)  # compiles (or loads) the index's kernels
-    n10, b10, e10, f10 = bench_novelty(10_000, query, data, threshold, 7)
-    n100, b100, e100, f100 = bench_novelty(100_000, query, data, threshold, 7)
+    n10, b10, e10, f10, _ = bench_novelty(10_000, query, data, threshold, 7)
+    n100, b100, e100, f100, indexed100 = bench_novelty(100_000, query, data, threshold, 7)
+    costs = novelty.machine_costs(DescriptorDatabase(threshold).backend, threshold)
 
     out = {
         "preset": args.preset,
@@ -281,6 +285,9 @@ def main() -> None:
         "novelty_first_ms_10k": round(f10, 2),
         "novelty_first_ms_100k": round(f100, 2),
         "novelty_exact": e10 and e100,
+        "novelty_indexed_100k": indexed100,
+        "novelty_probe_ns": round(costs.probe_ns, 2),
+        "novelty_scan_row_ns": round(costs.scan_row_ns, 3),
     }
     if args.json:
         print(json.dumps(out, indent=2))
@@ -324,6 +331,12 @@ def main() -> None:
     print(
         f"  db 100k: dmarl {n100:7.2f} ms   cv2.BFMatcher {b100:7.2f} ms   ({b100 / n100:.1f}x,"
         f" target >= 20x)   first query, building the multi-index: {f100:.0f} ms"
+    )
+    how = "the multi-index" if indexed100 else "a scan"
+    print(
+        f"  at 100k the database answered from {how}: its plan follows the prices measured in this"
+        f" process (index probe {out['novelty_probe_ns']:.1f} ns, scanned row"
+        f" {out['novelty_scan_row_ns']:.2f} ns)"
     )
 
 
