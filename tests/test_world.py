@@ -511,6 +511,17 @@ def test_textures_appear_upright_and_unmirrored(tiny_cfg: MissionConfig) -> None
         assert img[cy - 10, cx, 1] > 200 and img[cy + 10, cx, 1] < 100, face
 
 
+def test_a_texture_that_is_not_rgb_bytes_is_refused_by_the_renderer(tiny_cfg: MissionConfig) -> None:
+    scene = build_scene(tiny_cfg)
+    key, t = next(iter(scene.textures.faces.items()))
+    h, w = t.image.shape[:2]
+    for bad in (np.zeros((h, w, 4), np.uint8), np.zeros((h, w), np.uint8), np.zeros((h, w, 3), np.float32)):
+        faces = dict(scene.textures.faces) | {key: Texture(bad, "bad")}
+        odd = scene.with_textures(dataclasses.replace(scene.textures, faces=faces))
+        with pytest.raises(ValueError, match=r"want uint8 \(height, width, 3\)"):
+            Renderer(odd, tiny_cfg.camera)
+
+
 def _patchy_features() -> dict[tuple[str, int, int], np.ndarray]:
     from dmarl.features import cv
     from dmarl.world.render import ViewCache

@@ -140,6 +140,9 @@ class Renderer:
                 t = sc.textures.faces.get((b, face))
                 tex = t.image if t is not None else np.full((1, 1, 3), FLAT_GREY, dtype=np.uint8)
                 name = f"box {b} {face}"
+            if tex.ndim != 3 or tex.shape[2] != 3 or tex.dtype != np.uint8:
+                got = f"{tex.dtype} {tex.shape}"
+                raise ValueError(f"texture of {name} is {got}: want uint8 (height, width, 3)")
             # texel coordinates run from the top-left corner as the surface's viewer sees it
             origin = np.where((ax.right + ax.down) > 0, lo, hi)
             ac, ar = int(np.argmax(np.abs(ax.right))), int(np.argmax(np.abs(ax.down)))
