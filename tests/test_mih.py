@@ -309,3 +309,59 @@ def test_without_numba_the_database_scans_and_gives_the_same_answers(monkeypatch
     db.add(stored)
     np.testing.assert_array_equal(db.is_new(q), ~brute_seen(q, stored, 40))
     assert not db._indexes  # no index was built: everything was scanned
+
+
+@pytest.mark.parametrize("scan_wins", [False, True])
+def test_a_contested_plan_is_raced_on_one_batch_and_the_faster_way_kept(
+    monkeypatch: pytest.MonkeyPatch, scan_wins: bool
+) -> None:
+    """Where the measured prices predict the index cheaper than the scan, but not by the
+    margin, the first batch is answered both ways and the faster one is kept until the next
+    rebuild point; every answer is the brute-force one either way."""
+    costs = mih.Costs(scan_row_ns=2.0)  # the index predicted 1-3x cheaper at 20k rows
+    monkeypatch.setattr(novelty, "scan_row_ns", lambda backend: costs.scan_row_ns)
+    monkeypatch.setattr(novelty, "machine_costs", lambda backend, threshold: costs)
+    assert mih.plan(40, 20_000, costs) is None and mih.plan(40, 20_000, costs, margin=1.0) is not None
+    ticks: list[float] = []
+
+    def clock() -> float:
+        assert ticks, "the clock was read outside a race"
+        return ticks.pop(0)
+
+    def race(index_s: float, scan_s: float) -> None:
+        ticks[:] = [0.0, index_s, index_s + scan_s]
+
+    monkeypatch.setattr(novelty, "_clock", clock)
+    built, looked_up = [], []
+    real_init, real_seen = mih.MultiIndex.__init__, mih.MultiIndex.seen
+    monkeypatch.setattr(mih.MultiIndex, "__init__", lambda s, *a: (built.append(1), real_init(s, *a))[1])
+    monkeypatch.setattr(mih.MultiIndex, "seen", lambda s, *a: (looked_up.append(1), real_seen(s, *a))[1])
+    rng = np.random.default_rng(12)
+    stored = random_desc(rng, 20_000)
+
+    def queries() -> U8:
+        near = flip(stored[rng.choice(len(stored), 100)], rng.choice(256, 38, replace=False))
+        return np.concatenate([near, random_desc(rng, 100), stored[-5:]])
+
+    db = DescriptorDatabase(40)
+    db.add(stored)
+    race(1.0, 0.5 if scan_wins else 2.0)
+    q = queries()
+    np.testing.assert_array_equal(db.is_new(q), ~brute_seen(q, stored, 40))
+    assert not ticks and len(built) == 1  # raced: both ways timed
+    if scan_wins:
+        assert not db._indexes and db._scan_won == {"stored": 20_000}
+    else:
+        assert db._indexes["stored"].size == 20_000 and not db._scan_won
+    looked_up.clear()
+    q = queries()
+    np.testing.assert_array_equal(db.copy().is_new(q), ~brute_seen(q, stored, 40))
+    np.testing.assert_array_equal(db.is_new(q), ~brute_seen(q, stored, 40))
+    assert len(built) == 1 and bool(looked_up) != scan_wins  # the winner answered, no clock read
+    more = random_desc(rng, 4097)  # past the rebuild point: built and raced again
+    db.add(more)
+    stored = np.concatenate([stored, more])
+    race(2.0, 1.0)
+    q = queries()
+    np.testing.assert_array_equal(db.is_new(q), ~brute_seen(q, stored, 40))
+    assert not ticks and len(built) == 2 and not db._indexes and db._scan_won == {"stored": 24_097}

@@ -106,11 +106,11 @@ class Plan:
         )
 
 
-def plan(threshold: int, n: int, costs: Costs = XEON) -> Plan | None:
+def plan(threshold: int, n: int, costs: Costs = XEON, margin: float = _MIN_GAIN) -> Plan | None:
     """The cheapest exact plan for ``n`` stored rows, or None when hashing is not predicted to
-    beat a full scan by ``_MIN_GAIN`` on a machine with these ``costs`` (small databases;
-    large thresholds, which need so many short substrings that their buckets hold much of the
-    database; a machine whose scan is fast)."""
+    beat a full scan by ``margin`` (``_MIN_GAIN`` unless told) on a machine with these
+    ``costs`` (small databases; large thresholds, which need so many short substrings that
+    their buckets hold much of the database; a machine whose scan is fast)."""
     best: Plan | None = None
     for radius in range(_MAX_RADIUS + 1):
         m = -(-(threshold + 1) // (radius + 1))  # the fewest substrings with m (r + 1) > T
@@ -120,7 +120,7 @@ def plan(threshold: int, n: int, costs: Costs = XEON) -> Plan | None:
         p = Plan(threshold, m, b, radius)
         if best is None or p.cost_ns(n, costs) < best.cost_ns(n, costs):
             best = p
-    if best is None or best.cost_ns(n, costs) * _MIN_GAIN > costs.scan_row_ns * n:
+    if best is None or best.cost_ns(n, costs) * margin > costs.scan_row_ns * n:
         return None
     return best
 

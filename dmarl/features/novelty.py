@@ -14,7 +14,8 @@ without approximation. Speed comes from five things that cannot change the answe
    probed within 2 bits) and where it is predicted to beat the scan with this machine's
    costs (:func:`scan_row_ns`, :func:`machine_costs`, measured once a process: an AMD
    EPYC's AVX-512 popcount scans 100k rows faster than the index probes them, a Xeon's
-   does not), a descriptor
+   does not; where the index is predicted cheaper, but less than 3x, the next batch is
+   answered both ways and the faster one kept until the next rebuild), a descriptor
    within the threshold must share a substring within
    the probe radius (the pigeonhole bound), so only the few rows in the probed buckets are
    compared, in full. Rows stored since the index was built (at most 1/8 of it) are scanned,
@@ -47,6 +48,7 @@ from __future__ import annotations
 import importlib
 import os
 import threading
+import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -100,6 +102,11 @@ _INDEX_TAIL_SHARE = 8
 (1/8), then the index is rebuilt over everything: rebuilds cost O(rows) and come
 geometrically further apart, so a mission pays a constant per stored row."""
 _INDEX_TAIL_MIN = 4096
+_RACE_MARGIN = 1.0
+"""A plan predicted cheaper than the scan, but not by ``mih._MIN_GAIN``, is contested: the
+prices behind it are measured on random rows in a few milliseconds, and on a shared machine
+they move 2-4x between processes (docs/features.md), so the first batch of queries decides
+by answering both ways."""
 _INDEX_CANDIDATE_SHARE = 4
 """A query whose buckets hold more than 1/4 of the indexed rows is scanned instead."""
 _INDEX_PARALLEL_MIN = 64
@@ -271,6 +278,12 @@ class DescriptorDatabase:
         self._indexes: dict[str, mih.MultiIndex] = {}
         """Slot ("stored", "foreign") -> the multi-index over a prefix of that buffer (immutable,
         so copies share it)."""
+        self._racing: set[str] = set()
+        """Slots whose index was built on a contested plan: their next query batch is answered
+        by the index and by the scan, and the faster one is kept."""
+        self._scan_won: dict[str, int] = {}
+        """Slot -> the stored rows at which the scan won a race: no index is built again until
+        as many rows came since as would rebuild one."""
         self._threads = int(threads) if threads is not None else _default_threads()
         self._buf: U8 = np.zeros((_MIN_CAPACITY, DESCRIPTOR_BYTES), dtype=np.uint8)
         self._n = 0
@@ -334,6 +347,8 @@ class DescriptorDatabase:
             multi_index=self._multi,
         )
         other._indexes = dict(self._indexes)
+        other._racing = set(self._racing)
+        other._scan_won = dict(self._scan_won)
         self._settle()
         other._buf = self._buf.copy()
         other._n = other._buf_n = self._n
@@ -472,6 +487,25 @@ class DescriptorDatabase:
         if index is None:
             self._scan_rows(q, seen, ~seen, buf, 0, n)
             return
+        if slot in self._racing and bool((~seen).any()):
+            # a contested plan: this batch is answered both ways (the same answer, both exact)
+            # and the faster way is kept until the next rebuild point
+            self._racing.discard(slot)
+            other = seen.copy()
+            t0 = _clock()
+            self._scan_indexed(index, q, seen, buf, n)
+            t1 = _clock()
+            self._scan_rows(q, other, ~other, buf, 0, n)
+            t2 = _clock()
+            if t2 - t1 < t1 - t0:
+                del self._indexes[slot]
+                self._scan_won[slot] = index.size
+            return
+        self._scan_indexed(index, q, seen, buf, n)
+
+    def _scan_indexed(self, index: mih.MultiIndex, q: U8, seen: BoolArray, buf: U8, n: int) -> None:
+        """``_scan`` through the multi-index: its rows looked up, the tail and the queries it
+        left unsettled scanned."""
         todo = np.flatnonzero(~seen)
         if todo.size == 0:
             return
@@ -511,22 +545,35 @@ class DescriptorDatabase:
 
     def _index(self, slot: str, buf: U8, n: int) -> mih.MultiIndex | None:
         """The multi-index of ``slot``, rebuilt when the rows stored since are too many; None
-        where the scan is as fast (few rows, a large threshold, no numba, or turned off)."""
+        where the scan is as fast (few rows, a large threshold, no numba, or turned off) or
+        won the last race. An index built on a contested plan is raced by :meth:`_scan`."""
         if not self._multi or n < _INDEX_MIN_ROWS or n > _INDEX_MAX_ROWS:
             return None
         index = self._indexes.get(slot)
-        if index is not None and n - index.size <= max(_INDEX_TAIL_MIN, index.size // _INDEX_TAIL_SHARE):
+        if index is not None and n - index.size <= _tail_rows(index.size):
             return index
+        won = self._scan_won.get(slot)
+        if index is None and won is not None and n - won <= _tail_rows(won):
+            return None  # the scan won the last race, at nearly this size
         if not mih.available():
             return None
         scan = scan_row_ns(self.backend)
         hopeful = mih.Costs(mih.XEON.probe_ns * _HOPEFUL, mih.XEON.candidate_ns * _HOPEFUL, scan)
         if mih.plan(self._threshold, n, hopeful) is None:  # no index could beat this scan
             return None
-        p = mih.plan(self._threshold, n, machine_costs(self.backend, self._threshold))
+        costs = machine_costs(self.backend, self._threshold)
+        p = mih.plan(self._threshold, n, costs)
+        contested = p is None
         if p is None:
+            p = mih.plan(self._threshold, n, costs, margin=_RACE_MARGIN)
+        if p is None:
+            self._indexes.pop(slot, None)
             return None
         index = self._indexes[slot] = mih.MultiIndex(buf[:n], p)
+        if contested:
+            self._racing.add(slot)
+        else:
+            self._racing.discard(slot)
         return index
 
     def _lookup(self, index: mih.MultiIndex, q: U8) -> tuple[BoolArray, BoolArray]:
@@ -626,6 +673,9 @@ class DescriptorDatabase:
                 hits[i] += found.size
 
 
+_clock: Callable[[], float] = time.perf_counter
+"""The clock races are timed with (replaced in tests)."""
+
 _COSTS: dict[tuple[str, int], mih.Costs] = {}
 _SCAN_NS: dict[str, float] = {}
 _COSTS_LOCK = threading.RLock()
@@ -663,8 +713,6 @@ def machine_costs(backend: str, threshold: int) -> mih.Costs:
 
 
 def _best_of_5_ns(run: Callable[[], object]) -> float:
-    import time
-
     run()  # first-call costs (page faults, thread start) are not the kernel's
     spent = []
     for _ in range(5):
@@ -707,6 +755,12 @@ def _measure_index(threshold: int, scan_ns: float) -> mih.Costs:
     index = mih.MultiIndex(rows, p)
     scale = float(_best_of_5_ns(lambda: index.seen(q)) / (q.shape[0] * p.cost_ns(rows.shape[0])))
     return mih.Costs(mih.XEON.probe_ns * scale, mih.XEON.candidate_ns * scale, scan_ns)
+
+
+def _tail_rows(size: int) -> int:
+    """Rows stored after an index of ``size`` rows (or a race at that size) that trigger a
+    rebuild (or a new race)."""
+    return max(_INDEX_TAIL_MIN, size // _INDEX_TAIL_SHARE)
 
 
 def _grow(buf: U8, n: int, rows: U8, need: int = 0) -> U8:
