@@ -345,6 +345,9 @@ def test_a_contested_plan_is_raced_on_one_batch_and_the_faster_way_kept(
 
     db = DescriptorDatabase(40)
     db.add(stored)
+    few = stored[:10]  # too few queries to decide: the index answers, the race waits
+    np.testing.assert_array_equal(db.is_new(few), np.zeros(10, bool))
+    assert len(built) == 1 and looked_up and db._racing == {"stored"}
     race(1.0, 0.5 if scan_wins else 2.0)
     q = queries()
     np.testing.assert_array_equal(db.is_new(q), ~brute_seen(q, stored, 40))

@@ -107,6 +107,9 @@ _RACE_MARGIN = 1.0
 prices behind it are measured on random rows in a few milliseconds, and on a shared machine
 they move 2-4x between processes (docs/features.md), so the first batch of queries decides
 by answering both ways."""
+_RACE_MIN_QUERIES = 64
+"""Open queries a batch needs to decide a race (fewer time the calls' overheads, not the
+ways): a smaller batch is answered by the index and the race waits."""
 _INDEX_CANDIDATE_SHARE = 4
 """A query whose buckets hold more than 1/4 of the indexed rows is scanned instead."""
 _INDEX_PARALLEL_MIN = 64
@@ -487,7 +490,7 @@ class DescriptorDatabase:
         if index is None:
             self._scan_rows(q, seen, ~seen, buf, 0, n)
             return
-        if slot in self._racing and bool((~seen).any()):
+        if slot in self._racing and int(np.count_nonzero(~seen)) >= _RACE_MIN_QUERIES:
             # a contested plan: this batch is answered both ways (the same answer, both exact)
             # and the faster way is kept until the next rebuild point
             self._racing.discard(slot)
