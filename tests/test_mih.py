@@ -258,8 +258,13 @@ def test_empty_queries_and_an_empty_index() -> None:
 
 
 def _xeon_prices(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Prices and races as on the Xeon, where the index pays from about 9k rows: a contested
+    plan's race is won by the index (a clock whose every interval is longer than the one
+    before: the index is timed first)."""
     monkeypatch.setattr(novelty, "scan_row_ns", lambda backend: mih.XEON.scan_row_ns)
     monkeypatch.setattr(novelty, "machine_costs", lambda backend, threshold: mih.XEON)
+    calls = iter(range(1 << 30))
+    monkeypatch.setattr(novelty, "_clock", lambda: float(next(calls)) ** 2)
 
 
 def test_database_with_the_index_equals_brute_force_while_it_grows(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -288,7 +293,7 @@ def test_database_with_the_index_equals_brute_force_while_it_grows(monkeypatch: 
         np.testing.assert_array_equal(b, ref)
         stored = np.concatenate([stored, pic[ref]])
     assert len(with_index) == len(stored) > 8192
-    assert with_index._indexes  # the index was used (and rebuilt on the way)
+    assert with_index._indexes and not with_index._scan_won  # the index was used (and rebuilt)
     twin = with_index.copy()
     twin.add(random_desc(rng, 5000))
     q = random_desc(rng, 100)
