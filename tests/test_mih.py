@@ -353,23 +353,89 @@ def test_a_contested_plan_is_raced_on_one_batch_and_the_faster_way_kept(
     few = stored[:10]  # too few queries to decide: the index answers, the race waits
     np.testing.assert_array_equal(db.is_new(few), np.zeros(10, bool))
     assert len(built) == 1 and looked_up and db._racing == {"stored"}
+    twin = db.copy()  # a copy made while the race is pending races on its own
+    tail = random_desc(rng, 500)  # stored after the build: the index's tail, scanned
+    db.add(tail)
+    stored = np.concatenate([stored, tail])
     race(1.0, 0.5 if scan_wins else 2.0)
     q = queries()
     np.testing.assert_array_equal(db.is_new(q), ~brute_seen(q, stored, 40))
     assert not ticks and len(built) == 1  # raced: both ways timed
-    if scan_wins:
+    if scan_wins:  # remembered at the raced index's size, not the rows stored by then
         assert not db._indexes and db._scan_won == {"stored": 20_000}
     else:
         assert db._indexes["stored"].size == 20_000 and not db._scan_won
+    race(1.0, 2.0)
+    q = queries()
+    np.testing.assert_array_equal(twin.is_new(q), ~brute_seen(q, stored[:20_000], 40))
+    assert not ticks and "stored" in twin._indexes and not twin._racing
     looked_up.clear()
     q = queries()
     np.testing.assert_array_equal(db.copy().is_new(q), ~brute_seen(q, stored, 40))
     np.testing.assert_array_equal(db.is_new(q), ~brute_seen(q, stored, 40))
     assert len(built) == 1 and bool(looked_up) != scan_wins  # the winner answered, no clock read
-    more = random_desc(rng, 4097)  # past the rebuild point: built and raced again
+    more = random_desc(rng, 3597)  # past the rebuild point (4096 rows after 20k): built and raced again
     db.add(more)
     stored = np.concatenate([stored, more])
     race(2.0, 1.0)
     q = queries()
     np.testing.assert_array_equal(db.is_new(q), ~brute_seen(q, stored, 40))
     assert not ticks and len(built) == 2 and not db._indexes and db._scan_won == {"stored": 24_097}
+
+
+def test_a_stale_index_is_not_kept_where_no_plan_is_worth_one_any_more(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    costs = [mih.XEON]
+    monkeypatch.setattr(novelty, "scan_row_ns", lambda backend: costs[0].scan_row_ns)
+    monkeypatch.setattr(novelty, "machine_costs", lambda backend, threshold: costs[0])
+    rng = np.random.default_rng(14)
+    stored = random_desc(rng, 20_000)
+    db = DescriptorDatabase(40)
+    db.add(stored)
+    db.is_new(stored[:10])
+    assert db._indexes  # the Xeon's prices: an index, outright
+    costs[0] = mih.Costs(scan_row_ns=0.01)  # a scan nothing beats
+    more = random_desc(rng, 4097)  # past the rebuild point
+    db.add(more)
+    q = np.concatenate([random_desc(rng, 100), more[-50:]])
+    np.testing.assert_array_equal(db.is_new(q), ~brute_seen(q, np.concatenate([stored, more]), 40))
+    assert not db._indexes and not db._racing  # the old index is not kept (up to 450 MB)
+
+
+def test_a_race_on_the_known_views_foreign_rows_waits_for_64_open_queries(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """With known views, only a picture's queries the match tables leave open reach the
+    foreign rows' index: a race needs 64 of those, not 64 queries."""
+    from dmarl.features.views import ViewIndex
+
+    costs = mih.Costs(scan_row_ns=2.0)
+    monkeypatch.setattr(novelty, "scan_row_ns", lambda backend: costs.scan_row_ns)
+    monkeypatch.setattr(novelty, "machine_costs", lambda backend, threshold: costs)
+    ticks: list[float] = []
+
+    def clock() -> float:
+        assert ticks, "the clock was read outside a race"
+        return ticks.pop(0)
+
+    monkeypatch.setattr(novelty, "_clock", clock)
+    rng = np.random.default_rng(13)
+    foreign = random_desc(rng, 20_000)
+    views = ViewIndex(40)
+    db = DescriptorDatabase(40, views=views)
+    db.add(foreign)
+    first = random_desc(rng, 40)
+    v0 = views.register("a", first)
+    db.check_and_add(first, v0)  # 40 open queries: the index is built, its race waits
+    assert db._racing == {"foreign"}
+    # a picture that sees the first view's rows again: 50 left open for the foreign rows
+    pic = np.concatenate([first, random_desc(rng, 50)])
+    v1 = views.register("b", pic)
+    np.testing.assert_array_equal(db.is_new(pic, v1), ~brute_seen(pic, np.concatenate([foreign, first]), 40))
+    assert db._racing == {"foreign"} and not ticks  # 50 open: answered by the index, no race
+    pic = random_desc(rng, 100)
+    v2 = views.register("c", pic)
+    ticks[:] = [0.0, 1.0, 1.5]
+    np.testing.assert_array_equal(db.is_new(pic, v2), ~brute_seen(pic, np.concatenate([foreign, first]), 40))
+    assert not ticks and not db._racing and "foreign" not in db._indexes

@@ -14,8 +14,9 @@ without approximation. Speed comes from five things that cannot change the answe
    probed within 2 bits) and where it is predicted to beat the scan with this machine's
    costs (:func:`scan_row_ns`, :func:`machine_costs`, measured once a process: an AMD
    EPYC's AVX-512 popcount scans 100k rows faster than the index probes them, a Xeon's
-   does not; where the index is predicted cheaper, but less than 3x, the next batch is
-   answered both ways and the faster one kept until the next rebuild), a descriptor
+   does not; where the index is predicted cheaper, but less than 3x, the next batch of 64
+   open queries or more is answered both ways and the faster way kept until the next
+   rebuild), a descriptor
    within the threshold must share a substring within
    the probe radius (the pigeonhole bound), so only the few rows in the probed buckets are
    compared, in full. Rows stored since the index was built (at most 1/8 of it) are scanned,
@@ -105,11 +106,14 @@ _INDEX_TAIL_MIN = 4096
 _RACE_MARGIN = 1.0
 """A plan predicted cheaper than the scan, but not by ``mih._MIN_GAIN``, is contested: the
 prices behind it are measured on random rows in a few milliseconds, and on a shared machine
-they move 2-4x between processes (docs/features.md), so the first batch of queries decides
-by answering both ways."""
+they move 2-4x between processes (docs/features.md), so the first batch of at least
+``_RACE_MIN_QUERIES`` open queries decides by answering both ways."""
 _RACE_MIN_QUERIES = 64
 """Open queries a batch needs to decide a race (fewer time the calls' overheads, not the
 ways): a smaller batch is answered by the index and the race waits."""
+_RACE_WARM_QUERIES = 8
+"""Queries the index answers untimed before its leg of a race (its first call in a process
+pays for dispatch and threads: 9 against 6 ms a batch at 20k rows, measured)."""
 _INDEX_CANDIDATE_SHARE = 4
 """A query whose buckets hold more than 1/4 of the indexed rows is scanned instead."""
 _INDEX_PARALLEL_MIN = 64
@@ -285,8 +289,8 @@ class DescriptorDatabase:
         """Slots whose index was built on a contested plan: their next query batch is answered
         by the index and by the scan, and the faster one is kept."""
         self._scan_won: dict[str, int] = {}
-        """Slot -> the stored rows at which the scan won a race: no index is built again until
-        as many rows came since as would rebuild one."""
+        """Slot -> the size of the index that lost its race to the scan (the rows it held): no
+        index is built again until as many rows came since as would have rebuilt that one."""
         self._threads = int(threads) if threads is not None else _default_threads()
         self._buf: U8 = np.zeros((_MIN_CAPACITY, DESCRIPTOR_BYTES), dtype=np.uint8)
         self._n = 0
@@ -495,6 +499,8 @@ class DescriptorDatabase:
             # and the faster way is kept until the next rebuild point
             self._racing.discard(slot)
             other = seen.copy()
+            open_ = np.flatnonzero(~seen)
+            index.seen(np.ascontiguousarray(q[open_[:_RACE_WARM_QUERIES]]))  # first-call costs, untimed
             t0 = _clock()
             self._scan_indexed(index, q, seen, buf, n)
             t1 = _clock()
@@ -503,6 +509,8 @@ class DescriptorDatabase:
             if t2 - t1 < t1 - t0:
                 del self._indexes[slot]
                 self._scan_won[slot] = index.size
+            else:
+                self._scan_won.pop(slot, None)
             return
         self._scan_indexed(index, q, seen, buf, n)
 
@@ -549,12 +557,44 @@ class DescriptorDatabase:
     def _index(self, slot: str, buf: U8, n: int) -> mih.MultiIndex | None:
         """The multi-index of ``slot``, rebuilt when the rows stored since are too many; None
         where the scan is as fast (few rows, a large threshold, no numba, or turned off) or
-        won the last race. An index built on a contested plan is raced by :meth:`_scan`."""
+        won the last race, and then no index is kept. An index built on a contested plan is
+        raced by :meth:`_scan`."""
+        index = self._indexes.get(slot)
+        if index is not None and n - index.size <= _tail_rows(index.size) and n <= _INDEX_MAX_ROWS:
+            return index
+        index = self._new_index(slot, buf, n)
+        if index is None:  # a stale index is not kept (up to 450 MB)
+            self._indexes.pop(slot, None)
+            self._racing.discard(slot)
+        return index
+
+    def _new_index(self, slot: str, buf: U8, n: int) -> mih.MultiIndex | None:
+        """A new multi-index over ``buf[:n]`` where one is worth building (see ``_index``)."""
         if not self._multi or n < _INDEX_MIN_ROWS or n > _INDEX_MAX_ROWS:
             return None
-        index = self._indexes.get(slot)
-        if index is not None and n - index.size <= _tail_rows(index.size):
-            return index
+        won = self._scan_won.get(slot)
+        if won is not None and n - won <= _tail_rows(won):
+            return None  # the scan won the last race, at nearly this size
+        if not mih.available():
+            return None
+        scan = scan_row_ns(self.backend)
+        hopeful = mih.Costs(mih.XEON.probe_ns * _HOPEFUL, mih.XEON.candidate_ns * _HOPEFUL, scan)
+        if mih.plan(self._threshold, n, hopeful) is None:  # no index could beat this scan
+            return None
+        costs = machine_costs(self.backend, self._threshold)
+        p = mih.plan(self._threshold, n, costs)
+        contested = p is None
+        if p is None:
+            p = mih.plan(self._threshold, n, costs, margin=_RACE_MARGIN)
+        if p is None:
+            return None
+        index = self._indexes[slot] = mih.MultiIndex(buf[:n], p)
+        if contested:
+            self._racing.add(slot)
+        else:
+            self._racing.discard(slot)
+            self._scan_won.pop(slot, None)
+        return index
         won = self._scan_won.get(slot)
         if index is None and won is not None and n - won <= _tail_rows(won):
             return None  # the scan won the last race, at nearly this size
@@ -571,12 +611,14 @@ class DescriptorDatabase:
             p = mih.plan(self._threshold, n, costs, margin=_RACE_MARGIN)
         if p is None:
             self._indexes.pop(slot, None)
+            self._racing.discard(slot)
             return None
         index = self._indexes[slot] = mih.MultiIndex(buf[:n], p)
         if contested:
             self._racing.add(slot)
         else:
             self._racing.discard(slot)
+            self._scan_won.pop(slot, None)
         return index
 
     def _lookup(self, index: mih.MultiIndex, q: U8) -> tuple[BoolArray, BoolArray]:
