@@ -595,31 +595,6 @@ class DescriptorDatabase:
             self._racing.discard(slot)
             self._scan_won.pop(slot, None)
         return index
-        won = self._scan_won.get(slot)
-        if index is None and won is not None and n - won <= _tail_rows(won):
-            return None  # the scan won the last race, at nearly this size
-        if not mih.available():
-            return None
-        scan = scan_row_ns(self.backend)
-        hopeful = mih.Costs(mih.XEON.probe_ns * _HOPEFUL, mih.XEON.candidate_ns * _HOPEFUL, scan)
-        if mih.plan(self._threshold, n, hopeful) is None:  # no index could beat this scan
-            return None
-        costs = machine_costs(self.backend, self._threshold)
-        p = mih.plan(self._threshold, n, costs)
-        contested = p is None
-        if p is None:
-            p = mih.plan(self._threshold, n, costs, margin=_RACE_MARGIN)
-        if p is None:
-            self._indexes.pop(slot, None)
-            self._racing.discard(slot)
-            return None
-        index = self._indexes[slot] = mih.MultiIndex(buf[:n], p)
-        if contested:
-            self._racing.add(slot)
-        else:
-            self._racing.discard(slot)
-            self._scan_won.pop(slot, None)
-        return index
 
     def _lookup(self, index: mih.MultiIndex, q: U8) -> tuple[BoolArray, BoolArray]:
         """``index.seen`` on worker threads (its kernel releases the GIL)."""
