@@ -13,10 +13,10 @@ without approximation. Speed comes from five things that cannot change the answe
    descriptors on, where the threshold allows (40 bits: 14 tables of 18-bit substrings,
    probed within 2 bits) and where it is predicted to beat the scan with this machine's
    costs (:func:`scan_row_ns`, :func:`machine_costs`, measured once a process: an AMD
-   EPYC's AVX-512 popcount scans 100k rows faster than the index probes them, a Xeon's
-   does not; where the index is predicted cheaper, but less than 3x, the next batch of 64
-   open queries or more is answered both ways and the faster way kept until the next
-   rebuild), a descriptor
+   EPYC's AVX-512 popcount scans 100k rows nearly as fast as the index probes them, only
+   1.3x slower where nothing is found, a Xeon's several times slower; where the index is
+   predicted cheaper, but less than 3x, the next batch of 64 open queries or more is
+   answered both ways and the faster way kept until the next rebuild), a descriptor
    within the threshold must share a substring within
    the probe radius (the pigeonhole bound), so only the few rows in the probed buckets are
    compared, in full. Rows stored since the index was built (at most 1/8 of it) are scanned,
