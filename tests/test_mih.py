@@ -83,7 +83,7 @@ def test_plans_follow_the_machines_costs() -> None:
     """Where probes are dear or the scan is cheap the database scans; where the scan is dear
     it hashes; either plan is exact."""
     amd = mih.Costs(probe_ns=12.0, candidate_ns=6.0, scan_row_ns=0.3)  # measured on an AMD EPYC (AVX-512)
-    assert mih.plan(40, 100_000, amd) is None  # its popcount scan beats the index at 100k rows
+    assert mih.plan(40, 100_000, amd) is None  # not predicted 3x cheaper than its popcount scan at 100k
     assert mih.plan(40, 100_000, mih.Costs(probe_ns=500.0)) is None
     assert mih.plan(40, 1_000_000, amd) is not None  # a million rows are hashed even there
     assert mih.plan(40, 20_000, mih.Costs(scan_row_ns=40.0)) is not None
