@@ -561,3 +561,35 @@ def test_a_dependency_missing_from_the_environment_is_one_line(tmp_path: Path) -
     assert "Traceback" not in proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert len(lines) == 1 and "'threadpoolctl'" in lines[0] and "pip install" in lines[0]
+
+
+def test_paths_that_look_like_markup_print_as_typed(tmp_path: Path) -> None:
+    # a folder "x[" holding "y]" makes the path read x[/y]/..., a closing tag to rich; [bold]
+    # and :smile: would be eaten or turned into an emoji if the commands printed markup
+    folder = tmp_path / "x[" / "y]"
+    folder.mkdir(parents=True)
+    rec = folder / "run[bold] :smile: [2].mcap"
+    shown = str(rec)
+    outputs = {
+        "fly": dmarl("fly", "--preset", "tiny", "--out", shown, "--seed", "1").stdout,
+        "inspect": dmarl("inspect", shown).stdout,
+        "doctor": dmarl("doctor", shown).stdout,
+        "replay": dmarl("replay", shown, "--verify").stdout,
+    }
+    for name, out in outputs.items():
+        assert shown in out, (name, out)
+    assert "verify: OK" in outputs["replay"]
+    cut = folder / "cut [red].mcap"
+    cut.write_bytes(rec.read_bytes()[: rec.stat().st_size // 2])
+    proc = dmarl("doctor", str(cut), check=False)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr and str(cut) in proc.stdout
+
+
+def test_table_cells_and_styled_text_are_never_read_as_markup(capsys: pytest.CaptureFixture[str]) -> None:
+    from dmarl.commands.common import print_table, styled, text_console
+
+    print_table("runs [bold]x[/]", [("checkpoint", "runs/a[/b]:smile:.safetensors")])
+    text_console().print(styled(("verify: OK", "green"), " - [red]kept[/red] :x:"))
+    out = capsys.readouterr().out
+    assert "runs [bold]x[/]" in out and "runs/a[/b]:smile:.safetensors" in out
+    assert "verify: OK - [red]kept[/red] :x:" in out

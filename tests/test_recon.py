@@ -314,7 +314,13 @@ def test_a_stopped_batch_stops_its_running_rebuilds(
         time.sleep(0.05)
     assert not any(running(pid) for pid in workers() - before)  # the batch's workers are gone
     summaries = [name for name in names if Outputs.beside(tmp_path / name).summary.exists()]
-    assert summaries == done  # only the model that was done before the stop
+    # the model reported done keeps its summary; the other running one (a and b are the same
+    # rebuild, started together) may have finished in its worker just before the stop reached
+    # it, and then its summary is whole (written by rename); c, queued until a worker was
+    # free, was stopped seconds before it could finish and left none
+    assert set(done) <= set(summaries) <= {"a.mcap", "b.mcap"} and len(done) == 1
+    for name in summaries:
+        assert json.loads(Outputs.beside(tmp_path / name).summary.read_text())["registered"] == 12
 
 
 def test_an_error_in_a_batch_lets_the_other_rebuilds_finish(

@@ -33,7 +33,9 @@ import typer
 from dmarl.errors import ConfigError
 
 if TYPE_CHECKING:
+    from rich.console import Console
     from rich.table import Table
+    from rich.text import Text
 
     from dmarl.log.mcap_io import Recording
 
@@ -157,15 +159,14 @@ def progress_bar(description: str, total: int, quiet: bool = False) -> Iterator[
         with _log_heartbeat(lambda: f"{description}: {state[0]}/{state[1]}"):
             yield update
         return
-    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(
-        TextColumn("{task.description}"),
+        TextColumn("{task.description}", markup=False),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
-        console=Console(stderr=True),
+        console=text_console(stderr=True),
         transient=True,
     ) as bar:
         task = bar.add_task(description, total=total)
@@ -195,32 +196,50 @@ def stage_reporter(quiet: bool = False) -> Iterator[Callable[[str], None]]:
         with _log_heartbeat(lambda: current[0]):
             yield on_stage
         return
-    from rich.console import Console
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
     with Progress(
         SpinnerColumn(),
-        TextColumn("{task.description}"),
+        TextColumn("{task.description}", markup=False),
         TimeElapsedColumn(),
-        console=Console(stderr=True),
+        console=text_console(stderr=True),
         transient=True,
     ) as progress:
         task = progress.add_task("starting", total=None)
         yield lambda text: progress.update(task, description=text)
 
 
-def show_table(table: Table) -> None:
-    """Print a rich table without cutting anything: cells wrap on a terminal too narrow for
-    it; into a log or pipe the table prints at its natural width."""
+def text_console(*, stderr: bool = False, **options: Any) -> Console:
+    """A rich console that prints text as it is given: no markup, no emoji codes.
+
+    What the commands print holds paths, names and messages that come from users and files,
+    and ``[...]`` or ``:name:`` in them must come out as typed (``x[/y]/r.mcap`` is a path,
+    not a closing tag; ``run[bold].mcap`` keeps its brackets). Styled words go in as
+    ``styled(...)``. Tables printed on it take their cells and titles literally too.
+    """
     from rich.console import Console
 
-    console = Console()
+    return Console(stderr=stderr, markup=False, emoji=False, **options)
+
+
+def styled(*parts: str | tuple[str, str]) -> Text:
+    """Text from plain strings and (text, style) pairs, e.g. ``styled(("verify: OK", "green"),
+    " - 16 steps")``: the styles apply to those words only, and no text is read as markup."""
+    from rich.text import Text
+
+    return Text.assemble(*parts)
+
+
+def show_table(table: Table) -> None:
+    """Print a rich table without cutting anything: cells wrap on a terminal too narrow for
+    it; into a log or pipe the table prints at its natural width. Cells print as given."""
+    out = text_console()
     for col in table.columns:
         col.overflow = "fold"
         col.min_width = max(col.min_width or 0, *(len(w) for w in str(col.header).split()), 1)
-    if not console.is_terminal:
-        console = Console(width=max(console.width, Console(width=10_000).measure(table).maximum))
-    console.print(table)
+    if not out.is_terminal:
+        out = text_console(width=max(out.width, text_console(width=10_000).measure(table).maximum))
+    out.print(table)
 
 
 def print_table(title: str, rows: list[tuple[str, str]]) -> None:

@@ -13,7 +13,7 @@ from typing import Annotated, Any
 
 import typer
 
-from dmarl.commands.common import json_dump, progress_bar, show_table
+from dmarl.commands.common import json_dump, progress_bar, show_table, styled, text_console
 from dmarl.errors import ConfigError
 
 
@@ -103,8 +103,6 @@ def fly(
 
     Ctrl-C or SIGTERM: every drone lands and the recording is closed, then exit 130 or 143.
     """
-    from rich.console import Console
-
     from dmarl.commands.common import parse_world
     from dmarl.config import REAL_LINKS
     from dmarl.env import MissionEnv
@@ -133,7 +131,7 @@ def fly(
             "after putting each drone back below its start cell"
         )
     pol = resolve_policy(policy, cfg)
-    console = Console(stderr=True)
+    console = text_console(stderr=True)
     if policy == "default" and isinstance(pol, SweepPolicy):
         console.print(f"no trained policy ships for a {cfg.grid.rows}x{cfg.grid.cols} grid: flying 'sweep'")
     path = out if out is not None else default_recording_path(cfg.preset)
@@ -183,15 +181,17 @@ def fly(
     if as_json:
         typer.echo(json_dump(summary))
         return
-    out_console = Console(soft_wrap=True)
+    out_console = text_console(soft_wrap=True)
     cov = ", ".join(f"{face} {100 * c:.0f}%" for face, c in summary["coverage"].items())
     out_console.print(
-        f"[bold]dmarl fly[/] {cfg.preset}: {len(cfg.drones)} drones ({', '.join(cfg.agents)}), "
-        f"policy {pol.name}\n"
-        f"  episodes {summary['episodes']}, steps {summary['steps']}, pictures {summary['pictures']}, "
-        f"new features {summary['new_features']}\n"
-        f"  coverage per face (last episode): {cov}\n"
-        f"  recording {path} ({_human_size(summary['size_bytes'])}), {result.wall_s:.1f} s"
+        styled(
+            ("dmarl fly", "bold"),
+            f" {cfg.preset}: {len(cfg.drones)} drones ({', '.join(cfg.agents)}), policy {pol.name}\n"
+            f"  episodes {summary['episodes']}, steps {summary['steps']}, pictures {summary['pictures']}, "
+            f"new features {summary['new_features']}\n"
+            f"  coverage per face (last episode): {cov}\n"
+            f"  recording {path} ({_human_size(summary['size_bytes'])}), {result.wall_s:.1f} s",
+        )
     )
 
 
@@ -219,7 +219,6 @@ def inspect(
     as_json: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
 ) -> None:
     """Summarise a recording and give its verdict (exit 1 when `dmarl doctor` would find a problem)."""
-    from rich.console import Console
     from rich.table import Table
 
     from dmarl.log.mcap_io import open_recording, summarize
@@ -233,32 +232,33 @@ def inspect(
     if as_json:
         typer.echo(json_dump(info))
     else:
-        console = Console(soft_wrap=True)
+        console = text_console(soft_wrap=True)
         state = {"complete": "complete", "incomplete": "INCOMPLETE", "damaged": "DAMAGED"}[rec.state]
         if info["status"] not in (None, "completed"):
             state += f", stopped ({info['status']})"
         console.print(
-            f"[bold]{recording}[/] ({_human_size(int(info['size_bytes']))}, {state})\n"
-            f"  preset {info['preset']}, drones {', '.join(info['drones']) or 'none'}, "
-            f"episodes {info['episodes']}, "
-            f"steps {info['steps']}, pictures {info['pictures']}, "
-            f"duration {info['duration_s']:.1f} s (log time)",
-            highlight=False,
+            styled(
+                (str(recording), "bold"),
+                f" ({_human_size(int(info['size_bytes']))}, {state})\n"
+                f"  preset {info['preset']}, drones {', '.join(info['drones']) or 'none'}, "
+                f"episodes {info['episodes']}, "
+                f"steps {info['steps']}, pictures {info['pictures']}, "
+                f"duration {info['duration_s']:.1f} s (log time)",
+            )
         )
         table = Table("channel", "messages")
         for topic, n in sorted(info["channels"].items()):
             table.add_row(topic, str(n))
         show_table(table)
         if report.ok:
-            console.print("[green]sound[/]: `dmarl doctor` finds no problem")
+            console.print(styled(("sound", "green"), ": `dmarl doctor` finds no problem"))
         else:
             more = (
                 f" (+{len(report.problems) - 1} more: `dmarl doctor` lists them)"
                 if len(report.problems) > 1
                 else ""
             )
-            console.print("[red]not sound[/]: ", end="")
-            console.print(f"{report.problems[0]}{more}", markup=False, highlight=False)
+            console.print(styled(("not sound", "red"), f": {report.problems[0]}{more}"))
     if not report.ok:
         raise typer.Exit(code=1)
 

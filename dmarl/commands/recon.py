@@ -12,7 +12,15 @@ from typing import Annotated, Any
 
 import typer
 
-from dmarl.commands.common import json_dump, progress_bar, show_table, sound_recording, stage_reporter
+from dmarl.commands.common import (
+    json_dump,
+    progress_bar,
+    show_table,
+    sound_recording,
+    stage_reporter,
+    styled,
+    text_console,
+)
 from dmarl.errors import ReconstructionError
 
 _STAGE_TEXT = {
@@ -169,11 +177,10 @@ def _mm(x: Any) -> str:
 
 
 def _print_summary(s: dict[str, Any]) -> None:
-    from rich.console import Console
     from rich.table import Table
 
-    con = Console(soft_wrap=True)
-    con.print(f"[bold]dmarl reconstruct[/] {s['recording']}")
+    con = text_console(soft_wrap=True)
+    con.print(styled(("dmarl reconstruct", "bold"), f" {s['recording']}"))
     con.print(f"  choice: {s['choice']}")
     con.print(
         f"  pictures {s['pictures']} (of {s['captures']} captures), registered {s['registered']}, "
@@ -246,7 +253,6 @@ def _reconstruct_all(
 ) -> None:
     from dataclasses import asdict
 
-    from rich.console import Console
     from rich.table import Table
 
     from dmarl.recon import colmap
@@ -289,13 +295,13 @@ def _reconstruct_all(
                 _fmt(r.seconds, 1),
             )
         show_table(t)
-        con = Console(soft_wrap=True)
+        con = text_console(soft_wrap=True)
         for r in rows:
             if r.status == "failed":
-                con.print(f"  {Path(r.recording).name}: {r.message}", markup=False)
+                con.print(f"  {Path(r.recording).name}: {r.message}")
             for note in r.notes if r.status == "built" else ():
                 if not note.startswith("pycolmap has no CUDA"):  # said once, below
-                    con.print(f"  {Path(r.recording).name}: {note}", markup=False)
+                    con.print(f"  {Path(r.recording).name}: {note}")
         if options.dense == "auto" and not colmap.has_cuda() and any(r.status == "built" for r in rows):
             con.print(
                 "pycolmap has no CUDA here: models in the world frame (known or prior poses) are "

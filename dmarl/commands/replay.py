@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from dmarl.commands.common import json_dump, progress_bar, show_table, sound_recording
+from dmarl.commands.common import json_dump, progress_bar, show_table, sound_recording, styled, text_console
 from dmarl.errors import ConfigError, RecordingError
 
 if TYPE_CHECKING:
@@ -129,13 +129,15 @@ def replay(
 
 
 def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
-    from rich.console import Console
     from rich.table import Table
 
-    con = Console(soft_wrap=True)
+    con = text_console(soft_wrap=True)
     con.print(
-        f"[bold]dmarl replay[/] {path}: preset {res.cfg.preset}, drones {', '.join(res.cfg.agents)}, "
-        f"{res.events} events refolded in {res.wall_s:.2f} s (flight: {res.log_s:.0f} s of log time)"
+        styled(
+            ("dmarl replay", "bold"),
+            f" {path}: preset {res.cfg.preset}, drones {', '.join(res.cfg.agents)}, "
+            f"{res.events} events refolded in {res.wall_s:.2f} s (flight: {res.log_s:.0f} s of log time)",
+        )
     )
     if with_steps and res.steps:
         steps = Table("ep", "step", "drone", "act", "cell", "reward", "recomp", "case", "new", "return", "db")
@@ -186,14 +188,14 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
         f"{c['pictures']} pictures ({c['renders']} views rendered again or read back from the view store)"
     )
     for why in v.skipped:
-        con.print(f"[yellow]not checked[/]: {why}")
+        con.print(styled(("not checked", "yellow"), f": {why}"))
     if v.ok:
-        con.print(f"[green]verify: OK[/] - {checked} reproduce")
+        con.print(styled(("verify: OK", "green"), f" - {checked} reproduce"))
     else:
         more = f" (+{len(v.divergences) - 1} more)" if len(v.divergences) > 1 else ""
-        con.print(f"[red]verify: FAILED[/] - first divergence: {v.first}{more}")
+        con.print(styled(("verify: FAILED", "red"), f" - first divergence: {v.first}{more}"))
         if v.hint:
-            con.print(f"[yellow]hint[/]: {v.hint}")
+            con.print(styled(("hint", "yellow"), f": {v.hint}"))
 
 
 def view(
@@ -233,30 +235,30 @@ def doctor(
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
     """Validate a recording (schemas, time, steps, pictures, metadata, episodes); list every problem."""
-    from rich.console import Console
-
     from dmarl.replay.doctor import diagnose
 
     report = diagnose(recording, decode_pictures=not no_decode)
     if as_json:
         typer.echo(json_dump(report.to_dict()))
     else:
-        con = Console(soft_wrap=True)
+        con = text_console(soft_wrap=True)
         c = report.counts
         con.print(
-            f"[bold]dmarl doctor[/] {recording}: {_count(c.get('Step', 0), 'step')}, "
-            f"{_count(c.get('Capture', 0), 'picture')}, {_count(c.get('EpisodeStart', 0), 'episode')}, "
-            f"{_count(c.get('channels', 0), 'channel')}"
+            styled(
+                ("dmarl doctor", "bold"),
+                f" {recording}: {_count(c.get('Step', 0), 'step')}, "
+                f"{_count(c.get('Capture', 0), 'picture')}, {_count(c.get('EpisodeStart', 0), 'episode')}, "
+                f"{_count(c.get('channels', 0), 'channel')}",
+            )
         )
         for note in report.notes:
-            con.print(f"  note: {note}", markup=False)
+            con.print(f"  note: {note}")
         for p in report.problems:
-            con.print(f"  [red]problem[/] {p.check}: ", end="")
-            con.print(p.message, markup=False)
+            con.print(styled("  ", ("problem", "red"), f" {p.check}: {p.message}"))
         if report.ok:
-            con.print("[green]no problems found[/]")
+            con.print(styled(("no problems found", "green")))
         else:
-            con.print(f"[red]{len(report.problems)} problem(s)[/]")
+            con.print(styled((f"{len(report.problems)} problem(s)", "red")))
     if not report.ok:
         raise typer.Exit(code=1)
 

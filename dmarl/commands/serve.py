@@ -18,7 +18,7 @@ from typing import Annotated, Any
 
 import typer
 
-from dmarl.commands.common import json_dump, progress_bar
+from dmarl.commands.common import json_dump, progress_bar, text_console
 from dmarl.commands.fly import _after_a_stop, default_recording_path, load_config, resolve_policy
 from dmarl.errors import ConfigError
 
@@ -71,8 +71,6 @@ def serve(
     """
     import json
 
-    from rich.console import Console
-
     from dmarl.config import REAL_LINKS
     from dmarl.errors import DmarlError
     from dmarl.features import cv
@@ -96,7 +94,7 @@ def serve(
     if path.exists():
         raise ConfigError(f"{path} already exists: choose another --out (recordings are never overwritten)")
     hub = Hub(cfg, token, watchdog_s, reply_timeout_s, decode_jpeg=cv.decode_jpeg)
-    console = Console(stderr=True)
+    console = text_console(stderr=True)
     served = listen_on(hub, listen, cert, key)
     host = listen.rsplit(":", 1)[0]
     console.print(f"dmarl serve: listening on {host}:{served.port} ({'TLS' if cert else 'no TLS'})")
