@@ -36,6 +36,11 @@ AIRSIM_DEFAULT_ADDRESS = "127.0.0.1:41451"
 """Where AirSim's RPC server listens by default (settings.json ``ApiServerPort``)."""
 
 
+MAX_LENGTH_M = 1000.0
+"""The longest cell and standoff a config may set, metres: a drone scans an object from
+metres away, and lengths near the float range overflow the renderer's pixel arithmetic."""
+
+
 @dataclass(frozen=True)
 class GridConfig:
     rows: int = 3
@@ -48,7 +53,11 @@ class GridConfig:
     def validate(self) -> None:
         _check(self.rows >= 1 and self.cols >= 1, "grid.rows/grid.cols", "integers >= 1")
         _check(self.rows * self.cols >= 2, "grid.rows*grid.cols", "at least 2 cells")
-        _check(self.cell_m > 0, "grid.cell_m", "a positive number of metres")
+        _check(
+            0 < self.cell_m <= MAX_LENGTH_M,
+            "grid.cell_m",
+            f"a positive number of metres up to {MAX_LENGTH_M:g}",
+        )
 
     @property
     def cells(self) -> int:
@@ -82,7 +91,11 @@ class CameraConfig:
         _check(0 <= self.cx <= self.width, "camera.cx", f"0..{self.width}")
         _check(0 <= self.cy <= self.height, "camera.cy", f"0..{self.height}")
         _check(0 <= self.tilt_deg < 90, "camera.tilt_deg", "0 <= tilt < 90 degrees")
-        _check(self.standoff_m > 0, "camera.standoff_m", "a positive number of metres")
+        _check(
+            0 < self.standoff_m <= MAX_LENGTH_M,
+            "camera.standoff_m",
+            f"a positive number of metres up to {MAX_LENGTH_M:g}",
+        )
         _check(1 <= self.jpeg_quality <= 100, "camera.jpeg_quality", "1..100")
 
 
@@ -531,6 +544,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"bad value for {key}: {value!r}; expected a number")
+        if not math.isfinite(value):  # TOML has inf and nan; no setting means either
+            raise ConfigError(f"bad value for {key}: {value!r}; expected a finite number (not inf or nan)")
         return float(value)
     if tp is str:
         if not isinstance(value, str):

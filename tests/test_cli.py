@@ -104,6 +104,7 @@ def test_bad_input_gives_one_clear_line_and_exit_1(tmp_path: Path, args: list[st
 def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> None:
     (tmp_path / "picture.toml").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)))
     (tmp_path / "negative.toml").write_text('preset = "tiny"\nseed = -5\n')
+    (tmp_path / "far.toml").write_text('preset = "tiny"\n[camera]\nstandoff_m = inf\n')
     victim = tmp_path / "victim.mcap"
     victim.write_bytes(b"a recording that must survive")
     cases = [
@@ -113,6 +114,7 @@ def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> N
             "bad value for seed: expected an integer 0 .. 9223372036854775807",
         ),
         (["fly", "--preset", "tiny", "--seed", str(2**64)], "bad value for seed"),
+        (["fly", "--config", "far.toml"], "bad value for camera.standoff_m: inf; expected a finite number"),
         (["evaluate", "--preset", "tiny", "--heatmap", "victim.mcap"], "victim.mcap does not end in .png"),
     ]
     from dmarl.commands.common import available_memory_bytes

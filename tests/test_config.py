@@ -90,6 +90,39 @@ def test_bad_values_are_rejected_with_the_allowed_values(data: dict[str, object]
         c.from_dict(data)
 
 
+def _float_keys() -> list[tuple[str, str]]:
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(c.MissionConfig)
+    out = []
+    for table in dataclasses.fields(c.MissionConfig):
+        tp = hints[table.name]
+        if dataclasses.is_dataclass(tp):
+            out += [(table.name, k) for k, t in typing.get_type_hints(tp).items() if t is float]
+    return out
+
+
+@pytest.mark.parametrize(("table", "key"), _float_keys())
+@pytest.mark.parametrize("value", [float("inf"), float("-inf"), float("nan")])
+def test_no_number_setting_takes_inf_or_nan(table: str, key: str, value: float) -> None:
+    # +inf passed the "> 0" checks and ended in a traceback where the config is hashed
+    with pytest.raises(ConfigError, match=rf"{table}\.{key}: {value}; expected a finite number"):
+        c.from_dict({table: {key: value}})
+
+
+def test_the_float_keys_walked_include_the_lengths() -> None:
+    assert {("grid", "cell_m"), ("camera", "standoff_m"), ("scene", "pose_jitter_m")} <= set(_float_keys())
+
+
+@pytest.mark.parametrize(("table", "key"), [("grid", "cell_m"), ("camera", "standoff_m")])
+def test_lengths_beyond_a_kilometre_are_refused(table: str, key: str) -> None:
+    c.from_dict({table: {key: 1000.0}})
+    needle = rf"{table}\.{key}: expected a positive number of metres up to 1000$"
+    with pytest.raises(ConfigError, match=needle):
+        c.from_dict({table: {key: 1e308}})  # used to overflow the renderer's pixel arithmetic
+
+
 @pytest.mark.parametrize("name", ["dmarl", "a/b", "bad name", "", "-lead", ".hidden", "drone\n0"])
 def test_a_drone_name_that_cannot_prefix_a_topic_is_refused_when_the_config_loads(name: str) -> None:
     """Not at the recording's first write, after take-off (it left a 0-step recording)."""
