@@ -11,6 +11,7 @@ from __future__ import annotations
 import atexit
 import copy
 import gc
+import os
 import sys
 
 import typer
@@ -107,9 +108,20 @@ def main() -> None:
     _main()
 
 
+def expand_option_tilde(arg: str) -> str:
+    """``--out=~/r.mcap`` -> ``--out=/home/me/r.mcap``: the shell expands a ``~`` only at the
+    start of a word, so in ``--opt=~/...`` it reached dmarl as typed, and an output went into
+    a folder named ``~`` under the current one. A ``~user`` naming no user stays as typed."""
+    name, eq, value = arg.partition("=")
+    if not (eq and name.startswith("--") and value.startswith("~")):
+        return arg
+    return f"{name}={os.path.expanduser(value)}"
+
+
 def _main() -> None:
     from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, as_stop, sigterm_raises
 
+    sys.argv[1:] = [expand_option_tilde(a) for a in sys.argv[1:]]
     try:
         with sigterm_raises():
             app_for(sys.argv[1:])()

@@ -595,3 +595,46 @@ def test_table_cells_and_styled_text_are_never_read_as_markup(capsys: pytest.Cap
     out = capsys.readouterr().out
     assert "runs [bold]x[/]" in out and "runs/a[/b]:smile:.safetensors" in out
     assert "verify: OK - [red]kept[/red] :x:" in out
+
+
+def test_a_tilde_the_shell_left_as_typed_means_the_home_folder(tmp_path: Path) -> None:
+    home, work = tmp_path / "home", tmp_path / "work"
+    home.mkdir()
+    work.mkdir()
+    env = {**os.environ, "HOME": str(home)}
+    # the shell expands no ~ after "--out=" or "replay:": dmarl does, instead of writing into
+    # a folder named "~" under the current one
+    dmarl("fly", "--preset", "tiny", "--seed", "1", "--out=~/t.mcap", cwd=work, env=env)
+    assert (home / "t.mcap").is_file() and not (work / "~").exists()
+    out = dmarl(
+        "evaluate", "--policy", "sweep", "--link", "replay:~/t.mcap", "--episodes", "1", "--json",
+        cwd=work, env=env,
+    ).stdout  # fmt: skip
+    assert json.loads(out)["episodes"] == 1
+    for var, args in (
+        ("DMARL_CACHE_DIR", ["cache", "info"]),
+        ("DMARL_CACHE_DIR", ["fly", "--preset", "tiny"]),
+    ):
+        proc = dmarl(*args, cwd=work, env={**env, var: "~no_such_user_dmarl/x"}, check=False)
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+        assert proc.stderr.strip().splitlines() == [
+            "error: bad DMARL_CACHE_DIR='~no_such_user_dmarl/x': its ~ names no home folder here;"
+            " give the folder's full path"
+        ]
+
+
+def test_only_a_leading_tilde_of_an_option_value_is_expanded() -> None:
+    from dmarl.cli import expand_option_tilde
+
+    home = os.path.expanduser("~")
+    assert expand_option_tilde("--out=~/r.mcap") == f"--out={home}/r.mcap"
+    assert expand_option_tilde("--out=~") == f"--out={home}"
+    for arg in (
+        "--out=a/~/r.mcap",
+        "-o=~/r",
+        "~/r.mcap",
+        "--out",
+        "--name=x~",
+        "--out=~no_such_user_dmarl/r",
+    ):
+        assert expand_option_tilde(arg) == arg

@@ -366,6 +366,15 @@ def record_paths(record: Path | None, prefix: str) -> Any:
     return path
 
 
+def user_path(text: str) -> Path:
+    """A path as typed, with a leading ``~`` or ``~user`` expanded as a shell would have done
+    where it stands at the start of a word; ConfigError when it names no home folder."""
+    try:
+        return Path(text).expanduser()
+    except RuntimeError:
+        raise ConfigError(f"{text}: its ~ names no home folder here; give the full path") from None
+
+
 def parse_world(text: str) -> Any:
     """``--link``: 'sim' or 'replay:FILE.mcap' (a recording served back as the drones)."""
     from dmarl.learning.rollouts import SIM, World
@@ -373,7 +382,7 @@ def parse_world(text: str) -> Any:
     if text == "sim":
         return SIM
     if text.startswith("replay:") and len(text) > len("replay:"):
-        path = Path(text[len("replay:") :])
+        path = user_path(text[len("replay:") :])  # the shell expands no ~ after "replay:"
         if not path.is_file():
             raise ConfigError(f"--link {text}: recording {path} not found: check the path")
         sound_recording(path)  # a world is built from a sound recording only, as train-from-log's

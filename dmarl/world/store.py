@@ -275,7 +275,12 @@ def default_root() -> Path:
     """The store's folder: $DMARL_CACHE_DIR, $XDG_CACHE_HOME/dmarl or ~/.cache/dmarl."""
     explicit = os.environ.get(_ENV_DIR, "").strip()
     if explicit:
-        return Path(explicit).expanduser()
+        try:
+            return Path(explicit).expanduser()
+        except RuntimeError:  # ~name of no user here, or ~ with no home to expand to
+            raise CacheError(
+                f"bad {_ENV_DIR}={explicit!r}: its ~ names no home folder here; give the folder's full path"
+            ) from None
     xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
     return (Path(xdg) if xdg else Path.home() / ".cache") / "dmarl"
 
