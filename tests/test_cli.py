@@ -638,3 +638,17 @@ def test_only_a_leading_tilde_of_an_option_value_is_expanded() -> None:
         "--out=~no_such_user_dmarl/r",
     ):
         assert expand_option_tilde(arg) == arg
+
+
+def test_recover_makes_the_folder_of_its_out_as_fly_does(tmp_path: Path) -> None:
+    rec = tmp_path / "r.mcap"
+    dmarl("fly", "--preset", "tiny", "--seed", "1", "--out", str(rec))
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(rec.read_bytes()[: rec.stat().st_size * 2 // 3])
+    out = tmp_path / "new" / "deeper" / "fixed.mcap"
+    proc = dmarl("recover", str(cut), "--out", str(out))
+    assert f"`dmarl doctor` accepts {out}" in proc.stdout and open_recording(out).complete
+    nowhere = tmp_path / "no" / "f.mcap"
+    gone = dmarl("recover", str(tmp_path / "gone.mcap"), "--out", str(nowhere), check=False)
+    assert gone.returncode == 1 and "gone.mcap not found" in gone.stderr
+    assert not (tmp_path / "no").exists()  # a source that is not there makes no folder

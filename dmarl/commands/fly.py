@@ -13,7 +13,7 @@ from typing import Annotated, Any
 
 import typer
 
-from dmarl.commands.common import json_dump, progress_bar, show_table, styled, text_console
+from dmarl.commands.common import json_dump, progress_bar, show_table, styled, text_console, writable_file
 from dmarl.errors import ConfigError
 
 
@@ -278,6 +278,8 @@ def recover(
         raise ConfigError(f"{out} already exists: choose another --out")
     if out.resolve() == recording.resolve():
         raise ConfigError("--out must differ from the input: the original is never modified")
+    if recording.is_file():  # else do_recover says what is wrong with it, and no folder is made
+        writable_file(out, "recovered recording")  # its folder made as by fly --out; names --out
     report = do_recover(recording, out, check=lambda p: [str(x) for x in diagnose(p).problems])
     if as_json:
         typer.echo(json_dump(asdict(report)))
