@@ -128,9 +128,19 @@ def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> N
         assert len(proc.stderr.strip().splitlines()) == 1, (args, proc.stderr)
     assert victim.read_bytes() == b"a recording that must survive"
     assert not (tmp_path / "recordings").exists()  # no flight started, nothing half-written
-    for args in (["pretrain", "--seed", "-1"], ["evaluate", "--seed", "-1"], ["evaluate", "--threads", "0"]):
+    ranges = [
+        ["pretrain", "--seed", "-1"], ["evaluate", "--seed", "-1"], ["evaluate", "--threads", "0"],
+        ["evaluate", "--episodes", "0"], ["pretrain", "--episodes", "0"],
+        ["pretrain", "--eval-episodes", "0"], ["train", "--updates", "0"], ["train", "--workers", "0"],
+        ["train-from-log", "x.mcap", "--updates", "0"],
+        ["train-from-log", "x.mcap", "--fresh-rollouts", "-1"],
+        ["reconstruct", "x.mcap", "--threads", "0"], ["reconstruct", ".", "--all", "--jobs", "0"],
+        ["fly", "--episodes", "0"],
+    ]  # fmt: skip
+    for args in ranges:  # the README: a value out of its option's range is a usage error, exit 2
         proc = dmarl(*args, cwd=tmp_path, check=False)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr, (args, proc.stderr)
+        assert "is not in the range" in proc.stderr, (args, proc.stderr)
 
 
 def test_bad_config_value_names_key_and_allowed_values(tmp_path: Path) -> None:

@@ -592,9 +592,11 @@ def test_folder_without_all_and_bad_mode_are_refused(tmp_path: Path) -> None:
     assert isinstance(r.exception, ReconstructionError) and "bad --poses" in str(r.exception)
     r = runner.invoke(app, ["reconstruct", str(tmp_path), "--all"])
     assert isinstance(r.exception, ReconstructionError) and "no .mcap recordings" in str(r.exception)
-    for opt, value in (("--matcher", "fastest"), ("--threads", "0"), ("--jobs", "0")):
-        r = runner.invoke(app, ["reconstruct", str(tmp_path), "--all", opt, value])
-        assert isinstance(r.exception, ReconstructionError) and f"bad {opt}" in str(r.exception)
+    r = runner.invoke(app, ["reconstruct", str(tmp_path), "--all", "--matcher", "fastest"])
+    assert isinstance(r.exception, ReconstructionError) and "bad --matcher" in str(r.exception)
+    for opt in ("--threads", "--jobs"):  # a range typer checks: a usage error, exit 2, as elsewhere
+        r = runner.invoke(app, ["reconstruct", str(tmp_path), "--all", opt, "0"])
+        assert r.exit_code == 2 and "0 is not in the range x>=1" in r.output, r.output
     for opt, value in (("--engine", "ray"), ("--jobs", "2")):  # --all's options, given without it
         r = runner.invoke(app, ["reconstruct", str(tmp_path / "x.mcap"), opt, value])
         assert isinstance(r.exception, ReconstructionError) and "add --all" in str(r.exception)

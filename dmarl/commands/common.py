@@ -251,7 +251,7 @@ def print_table(title: str, rows: list[tuple[str, str]]) -> None:
     show_table(table)
 
 
-Episodes = Annotated[int, typer.Option("--episodes", help="Episodes in total.")]
+Episodes = Annotated[int, typer.Option("--episodes", min=1, help="Episodes in total.")]
 Seed = Annotated[
     int,
     typer.Option("--seed", min=0, max=2**63 - 1, help="Seed of initialisation, sampling and start cells."),
@@ -401,7 +401,9 @@ Record = Annotated[
 EngineOpt = Annotated[
     str, typer.Option("--engine", help="Where rollouts fly: process (local processes) or ray.")
 ]
-Workers = Annotated[int, typer.Option("--workers", help="Parallel rollout workers (1 = this process).")]
+Workers = Annotated[
+    int, typer.Option("--workers", min=1, help="Parallel rollout workers (1 = this process).")
+]
 LinkOpt = Annotated[
     str,
     typer.Option("--link", help="sim (the simulator) or replay:FILE.mcap (fly inside a recording)."),

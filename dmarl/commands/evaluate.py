@@ -33,7 +33,7 @@ def evaluate_cmd(
     preset: Preset = None,
     config: ConfigOpt = None,
     link: LinkOpt = "sim",
-    episodes: Annotated[int, typer.Option("--episodes", help="Mission episodes to fly.")] = 20,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Mission episodes to fly.")] = 20,
     seed: Seed = 0,
     engine: EngineOpt = "process",
     workers: Workers = 1,

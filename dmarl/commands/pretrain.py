@@ -42,7 +42,9 @@ def pretrain_cmd(
         Path | None, typer.Option("--out", help="Checkpoint path (default runs/pretrain_RxC.safetensors).")
     ] = None,
     seed: Seed = 0,
-    batch_episodes: Annotated[int, typer.Option("--batch-episodes", help="Episodes per update.")] = 100,
+    batch_episodes: Annotated[
+        int, typer.Option("--batch-episodes", min=1, help="Episodes per update.")
+    ] = 100,
     lr: Lr = 1e-2,
     gamma: Gamma = 0.95,
     baseline: BaselineOpt = "mean",
@@ -50,16 +52,16 @@ def pretrain_cmd(
     grad_clip: Clip = 1.0,
     max_steps: Annotated[
         int | None,
-        typer.Option("--max-steps", help="Moves per episode (default: the preset's for this grid)."),
+        typer.Option("--max-steps", min=1, help="Moves per episode (default: the preset's for this grid)."),
     ] = None,
     start: Annotated[str, typer.Option("--start", help="Start cell ROW,COL or 'random'.")] = "random",
     revisit_reward: Annotated[float, typer.Option("--revisit-reward", help="Reward of a revisit.")] = -0.1,
-    max_visit: Annotated[int, typer.Option("--max-visit", help="Visits before a cell gives -1.")] = 10,
+    max_visit: Annotated[int, typer.Option("--max-visit", min=1, help="Visits before a cell gives -1.")] = 10,
     illegal_rule: Annotated[str, typer.Option("--illegal-rule", help="stay or terminate.")] = "stay",
     hidden: Annotated[str, typer.Option("--hidden", help="Hidden layer widths, e.g. 64 or 64,64.")] = "64",
     init: Annotated[Path | None, typer.Option("--init", help="Continue from this checkpoint.")] = None,
     eval_episodes: Annotated[
-        int, typer.Option("--eval-episodes", help="Sampled episodes to check after.")
+        int, typer.Option("--eval-episodes", min=1, help="Sampled episodes to check after.")
     ] = 2000,
     threads: Threads = 1,
 ) -> None:

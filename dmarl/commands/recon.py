@@ -68,7 +68,7 @@ def reconstruct(
     tau: Annotated[float, typer.Option(help="F-score distance threshold, metres.")] = 0.02,
     all_: Annotated[bool, typer.Option("--all", help="Rebuild every recording in the folder PATH.")] = False,
     jobs: Annotated[
-        int | None, typer.Option(help="--all: models built at once (default: cores / 2).")
+        int | None, typer.Option(min=1, help="--all: models built at once (default: cores / 2).")
     ] = None,
     force: Annotated[bool, typer.Option(help="--all: rebuild up-to-date models too.")] = False,
     engine: Annotated[
@@ -82,6 +82,7 @@ def reconstruct(
     threads: Annotated[
         int | None,
         typer.Option(
+            min=1,
             help="Threads per model (default: all cores; with --all, cores / jobs). COLMAP gives "
             "the same model for a seed only on one thread: --threads 1 for a reproducible build.",
         ),
@@ -118,10 +119,6 @@ def reconstruct(
         raise ReconstructionError(f"bad --dense {dense!r}: expected one of {', '.join(DENSE_MODES)}")
     if engine not in ("process", "ray"):
         raise ReconstructionError(f"bad --engine {engine!r}: expected process or ray")
-    if jobs is not None and jobs < 1:
-        raise ReconstructionError(f"bad --jobs {jobs}: expected at least 1")
-    if threads is not None and threads < 1:
-        raise ReconstructionError(f"bad --threads {threads}: expected at least 1")
     if not tau > 0:
         raise ReconstructionError(f"bad --tau {tau}: expected a positive distance in metres")
     options = ReconOptions(

@@ -72,9 +72,12 @@ def train_cmd(
     preset: Preset = None,
     config: ConfigOpt = None,
     init: Init = None,
-    updates: Annotated[int, typer.Option("--updates", help="REINFORCE updates.")] = 40,
+    updates: Annotated[int, typer.Option("--updates", min=1, help="REINFORCE updates.")] = 40,
     batch_episodes: Annotated[
-        int, typer.Option("--batch-episodes", help="Drone episodes per update (mission episodes x drones).")
+        int,
+        typer.Option(
+            "--batch-episodes", min=1, help="Drone episodes per update (mission episodes x drones)."
+        ),
     ] = 16,
     lr: Lr = 1e-2,
     gamma: Gamma = 0.95,
@@ -151,7 +154,7 @@ def train_from_log_cmd(
     out: Annotated[
         Path | None, typer.Option("--out", help="Checkpoint (default runs/offline_RxC.safetensors).")
     ] = None,
-    updates: Annotated[int, typer.Option("--updates", help="REINFORCE updates.")] = 60,
+    updates: Annotated[int, typer.Option("--updates", min=1, help="REINFORCE updates.")] = 60,
     estimator: Annotated[
         str,
         typer.Option(
@@ -161,15 +164,19 @@ def train_from_log_cmd(
     ] = "auto",
     replay_rollouts: Annotated[
         int,
-        typer.Option("--replay-rollouts", help="Mission episodes flown inside the recordings per update."),
+        typer.Option(
+            "--replay-rollouts", min=0, help="Mission episodes flown inside the recordings per update."
+        ),
     ] = 8,
     fresh_rollouts: Annotated[
         int,
-        typer.Option("--fresh-rollouts", help="Simulated mission episodes per update (0 = none)."),
+        typer.Option("--fresh-rollouts", min=0, help="Simulated mission episodes per update (0 = none)."),
     ] = 0,
     logged_per_update: Annotated[
         int,
-        typer.Option("--logged-per-update", help="Logged mission episodes per update, importance (0 = all)."),
+        typer.Option(
+            "--logged-per-update", min=0, help="Logged mission episodes per update, importance (0 = all)."
+        ),
     ] = 0,
     preset: Preset = None,
     config: ConfigOpt = None,

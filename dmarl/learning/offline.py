@@ -356,8 +356,9 @@ class OfflineConfig:
             raise ConfigError(f"bad value for updates: {self.updates}; expected an integer >= 1")
         if not 0 <= self.seed <= MAX_SEED:
             raise ConfigError(f"bad value for seed: {self.seed}; expected an integer 0 .. {MAX_SEED}")
-        if self.logged_per_update < 0 or self.fresh_rollouts < 0 or self.replay_rollouts < 0:
-            raise ConfigError("replay rollouts, logged episodes and fresh rollouts per update must be >= 0")
+        for name in ("replay_rollouts", "logged_per_update", "fresh_rollouts"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"bad value for {name}: {getattr(self, name)}; expected an integer >= 0")
         self.reinforce.validate()
         return self
 
