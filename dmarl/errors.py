@@ -20,6 +20,10 @@ class RecordingError(DmarlError):
     """A recording is missing, not MCAP, truncated, of an unknown schema, or not dmarl's."""
 
 
+class RecordingExists(RecordingError):
+    """A new recording's path is taken (recordings are never overwritten)."""
+
+
 class CheckpointError(DmarlError):
     """A policy checkpoint is missing, corrupt, or does not fit the mission."""
 

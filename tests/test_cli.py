@@ -662,3 +662,29 @@ def test_recover_makes_the_folder_of_its_out_as_fly_does(tmp_path: Path) -> None
     gone = dmarl("recover", str(tmp_path / "gone.mcap"), "--out", str(nowhere), check=False)
     assert gone.returncode == 1 and "gone.mcap not found" in gone.stderr
     assert not (tmp_path / "no").exists()  # a source that is not there makes no folder
+
+
+def test_a_default_name_taken_meanwhile_moves_on_and_an_out_that_exists_is_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # two `dmarl fly` started in the same second both chose recordings/<time>_tiny.mcap, and
+    # the one that opened it second was refused
+    import dmarl.commands.fly as fly
+    from dmarl.config import preset
+    from dmarl.errors import RecordingExists
+    from dmarl.learning.policies import load_policy
+    from dmarl.mission import recording_metadata
+
+    cfg = preset("tiny")
+    meta = recording_metadata(cfg, load_policy("sweep", cfg))
+    taken = tmp_path / "recordings" / "20261225T000000Z_tiny.mcap"
+    taken.parent.mkdir()
+    taken.write_bytes(b"another flight's recording")
+    names = iter([taken, taken.with_name("20261225T000000Z_tiny_1.mcap")])  # as chosen, then after it
+    monkeypatch.setattr(fly, "default_recording_path", lambda preset_name: next(names))
+    with fly.new_recording(None, "tiny", meta, ()) as writer:
+        assert writer.path.name == "20261225T000000Z_tiny_1.mcap"
+    assert taken.read_bytes() == b"another flight's recording"
+    with pytest.raises(RecordingExists, match="already exists"):
+        fly.new_recording(taken, "tiny", meta, ())
+    assert taken.read_bytes() == b"another flight's recording"

@@ -47,6 +47,26 @@ def default_recording_path(preset_name: str, directory: Path = Path("recordings"
     return path
 
 
+def new_recording(out: Path | None, preset_name: str, meta: dict[str, str], attachments: Any) -> Any:
+    """The RecordingWriter of a new recording at ``out``, or at the next free default path
+    (``recordings/<UTC time>_<preset>.mcap``) when ``out`` is None. A default path that
+    another process created in the meantime (two flights started in the same second) moves
+    on to the next name; an ``--out`` that exists is refused."""
+    from dmarl.errors import RecordingExists
+    from dmarl.log.mcap_io import RecordingWriter
+
+    path = out if out is not None else default_recording_path(preset_name)
+    for _ in range(1000):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            return RecordingWriter(path, meta, attachments)
+        except RecordingExists:
+            if out is not None:
+                raise
+            path = default_recording_path(preset_name)
+    raise RecordingExists(f"no free recording name like {path} in 1000 tries: give one with --out")
+
+
 def _human_size(n: int) -> str:
     size = float(n)
     for unit in ("B", "KB", "MB", "GB"):
@@ -108,7 +128,6 @@ def fly(
     from dmarl.env import MissionEnv
     from dmarl.errors import DmarlError
     from dmarl.learning.policies import SweepPolicy
-    from dmarl.log.mcap_io import RecordingWriter
     from dmarl.mission import Mission, recording_metadata, summary_dict
     from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, stop_reason
 
@@ -141,7 +160,6 @@ def fly(
         from dmarl.env import MissionEnv
 
         env = MissionEnv(cfg)
-    path.parent.mkdir(parents=True, exist_ok=True)
     meta = {**recording_metadata(cfg, pol), **extra_meta}
     attachments = (
         [] if pol.checkpoint is None else [("policy.safetensors", "application/octet-stream", pol.checkpoint)]
@@ -151,7 +169,8 @@ def fly(
     stopped: KeyboardInterrupt | None = None
     flight_failed = False
     try:
-        with RecordingWriter(path, meta, attachments) as writer:
+        with new_recording(out, cfg.preset, meta, attachments) as writer:
+            path = writer.path
             mission = Mission(cfg, pol, sink=writer, env=env)
             with progress_bar("flying", episodes * cfg.episode.max_steps, quiet=as_json) as advance:
                 try:

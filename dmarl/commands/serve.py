@@ -19,7 +19,13 @@ from typing import Annotated, Any
 import typer
 
 from dmarl.commands.common import json_dump, progress_bar, text_console
-from dmarl.commands.fly import _after_a_stop, default_recording_path, load_config, resolve_policy
+from dmarl.commands.fly import (
+    _after_a_stop,
+    default_recording_path,
+    load_config,
+    new_recording,
+    resolve_policy,
+)
 from dmarl.errors import ConfigError
 
 
@@ -74,7 +80,6 @@ def serve(
     from dmarl.config import REAL_LINKS
     from dmarl.errors import DmarlError
     from dmarl.features import cv
-    from dmarl.log.mcap_io import RecordingWriter
     from dmarl.mission import Mission, recording_metadata, summary_dict
     from dmarl.net.grpc_io import serve as listen_on
     from dmarl.net.remote import Hub, NetSink, RemoteMissionEnv
@@ -110,7 +115,6 @@ def serve(
                 "for each drone"
             )
         env = RemoteMissionEnv(cfg, hub)
-        path.parent.mkdir(parents=True, exist_ok=True)
         meta = {
             **recording_metadata(cfg, pol),
             "net_agents": json.dumps(hub.agents(), sort_keys=True),
@@ -121,7 +125,8 @@ def serve(
             if pol.checkpoint is None
             else [("policy.safetensors", "application/octet-stream", pol.checkpoint)]
         )
-        with RecordingWriter(path, meta, attachments) as writer:
+        with new_recording(out, cfg.preset, meta, attachments) as writer:
+            path = writer.path
             sink = NetSink(writer)
             hub.record_to(sink)
             mission = Mission(cfg, pol, sink=sink, env=env)

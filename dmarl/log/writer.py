@@ -34,7 +34,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from dmarl.config import DRONE_NAME  # the one rule, also checked when a config is loaded
-from dmarl.errors import RecordingError
+from dmarl.errors import RecordingError, RecordingExists
 from dmarl.log import schema as wire
 from dmarl.log.events import (  # the metadata names live with the events (the reader needs no writer)
     METADATA_NAME,
@@ -135,7 +135,7 @@ class RecordingWriter:
         try:
             self._file: BinaryIO = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115 - closed in close()
         except FileExistsError:
-            raise RecordingError(
+            raise RecordingExists(
                 f"{self.path} already exists: choose a new path (recordings are never overwritten)"
             ) from None
         except OSError as e:
