@@ -688,3 +688,13 @@ def test_a_default_name_taken_meanwhile_moves_on_and_an_out_that_exists_is_refus
     with pytest.raises(RecordingExists, match="already exists"):
         fly.new_recording(taken, "tiny", meta, ())
     assert taken.read_bytes() == b"another flight's recording"
+
+
+def test_evaluate_without_a_heatmap_writes_nothing(tmp_path: Path) -> None:
+    args = ["evaluate", "--policy", "sweep", "--preset", "tiny", "--episodes", "2"]
+    out = json.loads(dmarl(*args, "--no-heatmap", "--json", cwd=tmp_path).stdout)
+    assert out["heatmap"] is None and out["episodes"] == 2 and out["coverage_heatmaps"]
+    assert list(tmp_path.iterdir()) == []  # a read-only folder can be evaluated in
+    both = dmarl(*args, "--no-heatmap", "--heatmap", "h.png", cwd=tmp_path, check=False)
+    assert both.returncode == 1
+    assert both.stderr.strip() == "error: give --heatmap FILE.png or --no-heatmap, not both"

@@ -24,6 +24,7 @@ from dmarl.commands.common import (
     set_torch_threads,
     writable_file,
 )
+from dmarl.errors import ConfigError
 
 
 def evaluate_cmd(
@@ -42,6 +43,9 @@ def evaluate_cmd(
         Path | None,
         typer.Option("--heatmap", help="Coverage heatmap PNG (default next to the checkpoint, or runs/)."),
     ] = None,
+    no_heatmap: Annotated[
+        bool, typer.Option("--no-heatmap", help="Draw no heatmap (nothing is written; --json reports null).")
+    ] = False,
     threads: Threads = 1,
 ) -> None:
     """Evaluate a policy on seeded episodes, with 95% intervals and coverage heatmaps.
@@ -66,13 +70,16 @@ def evaluate_cmd(
     # one name per (policy, world): an evaluation inside a recording never overwrites the
     # simulator's, and the title says where it was flown
     where = cfg.preset if world.kind == "sim" else f"{cfg.preset}_in_{Path(world.source).stem}"
-    if heatmap is None:
+    if no_heatmap and heatmap is not None:
+        raise ConfigError("give --heatmap FILE.png or --no-heatmap, not both")
+    if heatmap is None and not no_heatmap:
         p = Path(policy)
         if p.suffix == ".safetensors" and p.exists():
             heatmap = p.with_name(f"{p.stem}.coverage_{where}.png")
         else:
             heatmap = Path("runs") / f"evaluate_{policy}.coverage_{where}.png"
-    writable_file(heatmap, "heatmap", ".png")  # before the episodes are flown, not after
+    if heatmap is not None:
+        writable_file(heatmap, "heatmap", ".png")  # before the episodes are flown, not after
     with progress_bar(f"evaluating {name}", episodes) as advance:
         report = evaluate(
             cfg, name, data, episodes, seed, world=world, engine=eng, workers=workers, on_episode=advance
@@ -80,9 +87,10 @@ def evaluate_cmd(
     title = f"{name} on {cfg.preset}: {episodes} episodes"
     if world.kind != "sim":
         title += f" in {Path(world.source).name}"
-    write_heatmaps(report.heatmaps, heatmap, title)
+    if heatmap is not None:
+        write_heatmaps(report.heatmaps, heatmap, title)
     out = report.to_dict()
-    out["heatmap"] = str(heatmap)
+    out["heatmap"] = None if heatmap is None else str(heatmap)
     if as_json:
         typer.echo(json_dump(out))
         return
@@ -101,7 +109,10 @@ def evaluate_cmd(
     ]
     if world.kind != "sim":
         rows.append(("into cells the recording never saw", f"{r.no_fly_total} move(s)"))
-    rows += [("flown in", r.world), ("coverage heatmap", str(heatmap))]
+    rows += [
+        ("flown in", r.world),
+        ("coverage heatmap", "none (--no-heatmap)" if heatmap is None else str(heatmap)),
+    ]
     print_table(f"{name} on {cfg.preset}: {episodes} episodes x {len(cfg.drones)} drones, seed {seed}", rows)
 
 
