@@ -698,3 +698,20 @@ def test_evaluate_without_a_heatmap_writes_nothing(tmp_path: Path) -> None:
     both = dmarl(*args, "--no-heatmap", "--heatmap", "h.png", cwd=tmp_path, check=False)
     assert both.returncode == 1
     assert both.stderr.strip() == "error: give --heatmap FILE.png or --no-heatmap, not both"
+
+
+def test_an_output_under_a_file_is_refused_naming_the_file_before_any_work(tmp_path: Path) -> None:
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap"
+    (tmp_path / "f").write_text("a file")
+    for args, what in (
+        (["view", str(golden), "--save", str(tmp_path / "f" / "x.rrd")], "Rerun file"),
+        (
+            ["evaluate", "--policy", "sweep", "--preset", "tiny", "--heatmap", str(tmp_path / "f" / "h.png")],
+            "heatmap",
+        ),
+    ):
+        proc = dmarl(*args, check=False)
+        assert proc.returncode == 1, proc.stderr
+        why = f"{tmp_path / 'f'} is a file, not a folder; choose another path"
+        # one line: rerun never started, nothing was flown
+        assert proc.stderr.splitlines() == [f"error: cannot write {what} {args[-1]}: {why}"]

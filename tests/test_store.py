@@ -196,6 +196,14 @@ def test_looking_at_a_store_that_does_not_exist_makes_no_folder(tmp_path: Path) 
     assert not (tmp_path / "typo").exists()
 
 
+def test_looking_at_a_store_that_could_not_be_made_says_it_is_unusable(tmp_path: Path) -> None:
+    (tmp_path / "a_file").write_text("not a folder")
+    with pytest.raises(CacheError, match=r"a_file is a file, not a folder\): set DMARL_CACHE_DIR"):
+        ViewStore(tmp_path / "a_file" / "store", create=False)  # `cache info` called it "on"
+    with pytest.raises(CacheError, match="Not a directory"):
+        ViewStore(tmp_path / "a_file" / "store")  # as a mission finds it
+
+
 def test_stale_temporary_files_go_and_concurrent_writers_leave_whole_entries(tmp_path: Path) -> None:
     store = ViewStore(tmp_path)
     stale = tmp_path / "v1" / "view" / ".tmp-dead"

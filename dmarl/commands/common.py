@@ -309,7 +309,9 @@ def writable_file(path: Path, what: str, suffix: str | None = None) -> Path:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise ConfigError(f"cannot write {what} {path}: {e.strerror}; choose another path") from None
+        blocker = next((a for a in path.parents if a.exists() and not a.is_dir()), None)
+        why = f"{blocker} is a file, not a folder" if blocker is not None else e.strerror
+        raise ConfigError(f"cannot write {what} {path}: {why}; choose another path") from None
     if not os.access(path.parent, os.W_OK):
         raise ConfigError(f"cannot write {what} {path}: its folder is not writable; choose another path")
     return path

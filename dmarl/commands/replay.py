@@ -14,7 +14,15 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from dmarl.commands.common import json_dump, progress_bar, show_table, sound_recording, styled, text_console
+from dmarl.commands.common import (
+    json_dump,
+    progress_bar,
+    show_table,
+    sound_recording,
+    styled,
+    text_console,
+    writable_file,
+)
 from dmarl.errors import ConfigError, RecordingError
 
 if TYPE_CHECKING:
@@ -207,6 +215,8 @@ def view(
     """Review a recording in the Rerun viewer (or save an .rrd headless with --save)."""
     if save is not None and save.suffix != ".rrd":
         raise ConfigError(f"--save {save}: expected a path ending in .rrd")
+    if save is not None:  # its folder made and checked before rerun starts (rerun's own refusal
+        writable_file(save, "Rerun file")  # came with its log's WARN lines after dmarl's)
     rec = sound_recording(recording)  # before importing rerun: a bad file is refused at once
     from dmarl.replay.replayer import event_total
     from dmarl.viz import rerun_view
@@ -220,7 +230,6 @@ def view(
             advance(done[0], total)
 
         if save is not None:
-            save.parent.mkdir(parents=True, exist_ok=True)
             res = rerun_view.write_rrd(recording, save, on_event=on_event)
         else:
             res = rerun_view.spawn_viewer(recording, on_event=on_event)

@@ -359,6 +359,13 @@ class ViewStore:
         self._scanned = False
         self._touched: set[Path] = set()
         if not create and not os.path.lexists(self.root):
+            # nothing to read yet; but say so now if the folder could not be made either (a
+            # mission would find the store unusable, and `cache info` used to call it on)
+            above = next((a for a in self.root.parents if os.path.lexists(a)), None)
+            if above is not None and not above.is_dir():
+                raise CacheError(self._unusable(f"{above} is a file, not a folder"))
+            if above is not None and not os.access(above, os.W_OK | os.X_OK):
+                raise CacheError(self._unusable(f"{above} is not writable"))
             return
         try:
             self.base.mkdir(parents=True, exist_ok=True)
