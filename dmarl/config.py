@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import ipaddress
 import math
 import re
 import types
@@ -373,13 +374,24 @@ class MissionConfig:
         return dataclasses.replace(self, **changes).validate()
 
 
-def parse_host_port(address: str) -> tuple[str, int] | None:
-    """(host, port) of 'host:port' ('[::1]:port' for IPv6), or None when it is not one."""
+def parse_host_port(address: str, lowest_port: int = 1) -> tuple[str, int] | None:
+    """(host, port) of 'host:port' ('[::1]:port' for IPv6), or None when it is not one: no
+    port, a port outside ``lowest_port``..65535 (a listening address may take 0: any free
+    port), an IPv6 address without its brackets (``::1:5005`` is one address, no port)."""
     host, sep, port = address.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+    if not sep or not host or not (port.isascii() and port.isdigit()):
+        return None
+    if not lowest_port <= int(port) <= 65535:
         return None
     if host.startswith("[") and host.endswith("]"):
         host = host[1:-1]
+        try:
+            if ipaddress.ip_address(host).version != 6:
+                return None
+        except ValueError:
+            return None
+    elif ":" in host:
+        return None
     if not host or any(c.isspace() for c in host) or ("[" in host or "]" in host):
         return None
     return host, int(port)

@@ -30,7 +30,7 @@ from dmarl.config import MissionConfig, from_dict, preset
 from dmarl.core import grid as gridlib
 from dmarl.drones.safety import SafeLink
 from dmarl.drones.sim import SimLink
-from dmarl.errors import LinkError, SafetyViolation
+from dmarl.errors import ConfigError, LinkError, SafetyViolation
 from dmarl.features import cv
 from dmarl.learning.policies import load_policy
 from dmarl.log import events as ev
@@ -38,7 +38,7 @@ from dmarl.log.mcap_io import RecordingWriter, open_recording, recover
 from dmarl.mission import Mission, recording_metadata
 from dmarl.net import grpc_io
 from dmarl.net.messages import METHOD, Command, Malformed, Reply, decode_command, decode_reply, encode
-from dmarl.net.protocol import AgentCore, backoff_s, bearer, token_ok
+from dmarl.net.protocol import AgentCore, backoff_s, bearer, check_address, token_ok
 from dmarl.net.remote import Connection, Hub, NetSink, RemoteMissionEnv
 from dmarl.replay.doctor import diagnose
 from dmarl.replay.replayer import replay
@@ -617,6 +617,101 @@ def test_bad_input_is_one_line_and_exit_1(tmp_path: Path) -> None:
     assert code == 1 and len(err.strip().splitlines()) == 1 and "at least 16 characters" in err
     code, _, err = _wait(agent, 60)
     assert code == 1 and len(err.strip().splitlines()) == 1 and "cannot read the token file" in err
+
+
+# Bad addresses below are loopback or no address at all: on the old code (which passed them
+# to gRPC) they stayed on 127.0.0.1 (a port taken modulo 65536, or 443), never a DNS lookup.
+BAD_LISTEN = [f"{LOOPBACK}:99999", f"{LOOPBACK}:-5", f"{LOOPBACK}:65537", LOOPBACK, "::1:5005"]
+
+
+def test_an_address_is_host_port_with_a_port_in_range() -> None:
+    assert check_address(f"{LOOPBACK}:0", "--listen", listening=True) == f"{LOOPBACK}:0"
+    assert check_address("[::1]:50051", "--server") == "[::1]:50051"
+    assert check_address("localhost:65535", "--server") == "localhost:65535"
+    for bad in [*BAD_LISTEN, "nonsense", ":50051", "[nonsense]:1", f"{LOOPBACK}:５"]:
+        with pytest.raises(
+            ConfigError, match=r"expected HOST:PORT with a port 0\.\.65535 \(0: any free port"
+        ):
+            check_address(bad, "--listen", listening=True)
+    for bad in [f"{LOOPBACK}:0", f"{LOOPBACK}:99999", LOOPBACK, "nonsense"]:
+        with pytest.raises(
+            ConfigError, match=rf"bad --server '{bad}': expected HOST:PORT with a port 1\.\.65535"
+        ):
+            check_address(bad, "--server")
+
+
+def test_a_bad_listen_address_is_refused_before_grpc_binds_another_port(tiny: MissionConfig) -> None:
+    hub = Hub(tiny, TOKEN, 4.0, 2.0)
+    served: list[grpc_io.Served] = []  # the old code listened on the port modulo 65536 (or 443)
+    try:
+        for bad in BAD_LISTEN:
+            with pytest.raises(ConfigError, match="expected HOST:PORT"):
+                served.append(grpc_io.serve(hub, bad))
+    finally:
+        for x in served:
+            x.stop(0)
+        hub.finish()
+
+
+def test_a_bad_server_address_is_refused_before_any_connection() -> None:
+    said: list[str] = []
+    for bad in [f"{LOOPBACK}:99999", LOOPBACK, f"{LOOPBACK}:0"]:
+        t0 = time.monotonic()
+        with pytest.raises(ConfigError, match="expected HOST:PORT"):
+            grpc_io.run_agent(
+                bad,
+                TOKEN,
+                lambda: Reply(op="hello", drone="drone_0", agent="a"),
+                lambda cmd: pytest.fail("welcomed"),
+                give_up_s=2.0,
+                say=said.append,
+            )
+        assert time.monotonic() - t0 < 1.0
+    assert said == []  # no "connection ... lost or refused; retrying"
+
+
+def test_bad_listen_and_server_addresses_are_one_line_and_exit_1(tmp_path: Path) -> None:
+    token = tmp_path / "token"
+    token.write_text(TOKEN + "\n")
+    out = tmp_path / "never.mcap"
+    bads = (f"{LOOPBACK}:99999", LOOPBACK)
+    t0 = time.monotonic()
+    serves = [
+        _dmarl("serve", "--token-file", str(token), "--preset", "tiny", "--listen", bad, "--wait-s", "1",
+               "--out", str(out))
+        for bad in bads
+    ]  # fmt: skip
+    agents = [
+        _dmarl("agent", "--server", bad, "--drone", "drone_0", "--token-file", str(token)) for bad in bads
+    ]
+    for proc, bad in zip(serves, bads, strict=True):
+        code, _, err = _wait(proc, 60)
+        assert code == 1, err
+        assert err.strip().splitlines() == [
+            f"error: bad --listen '{bad}': expected HOST:PORT with a port 0..65535 (0: any free port; "
+            "IPv6 as [::1]:PORT)"
+        ], err
+    for proc, bad in zip(agents, bads, strict=True):
+        code, _, err = _wait(proc, 60)
+        assert code == 1 and len(err.strip().splitlines()) == 1, err
+        assert err.startswith(f"error: bad --server '{bad}': expected HOST:PORT with a port 1..65535"), err
+    assert time.monotonic() - t0 < 20  # at once, not after retrying for --give-up-s (30 s)
+    assert not out.exists()
+
+
+def test_ipv6_loopback_with_any_free_port_is_listened_on(tiny: MissionConfig) -> None:
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+    except OSError:
+        pytest.skip("no IPv6 loopback here")
+    hub = Hub(tiny, TOKEN, 4.0, 2.0)
+    try:
+        served = grpc_io.serve(hub, "[::1]:0")
+        assert 0 < served.port <= 65535
+        served.stop(0)
+    finally:
+        hub.finish()
 
 
 def test_safety_violation_at_the_agent_reaches_the_server_as_one() -> None:

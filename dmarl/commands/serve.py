@@ -82,9 +82,11 @@ def serve(
     from dmarl.features import cv
     from dmarl.mission import Mission, recording_metadata, summary_dict
     from dmarl.net.grpc_io import serve as listen_on
+    from dmarl.net.protocol import check_address
     from dmarl.net.remote import Hub, NetSink, RemoteMissionEnv
     from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, stop_reason
 
+    check_address(listen, "--listen", listening=True)
     if (tls_cert is None) != (tls_key is None):
         raise ConfigError("give both --tls-cert and --tls-key, or neither")
     token = _token(token_file)
@@ -217,9 +219,10 @@ def agent(
     from dmarl.features import cv
     from dmarl.net.grpc_io import run_agent
     from dmarl.net.messages import Command, Reply
-    from dmarl.net.protocol import AgentCore
+    from dmarl.net.protocol import AgentCore, check_address
     from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, as_stop, stop_reason
 
+    check_address(server, "--server")
     token = _token(token_file)
     ca = _read(ca_cert, "CA certificate") if ca_cert is not None else None
     ident = agent_id or f"{socket.gethostname()}/{drone}"

@@ -36,7 +36,7 @@ from dmarl.net.messages import (
     decode_command,
     encode,
 )
-from dmarl.net.protocol import TOKEN_HEADER, AgentCore, backoff_s, bearer
+from dmarl.net.protocol import TOKEN_HEADER, AgentCore, backoff_s, bearer, check_address
 from dmarl.net.remote import Hub
 
 _OPTIONS: list[tuple[str, int | str]] = [
@@ -95,6 +95,7 @@ class Served:
 
 def serve(hub: Hub, listen: str, cert: bytes | None = None, key: bytes | None = None) -> Served:
     """Start listening on ``listen`` (HOST:PORT; port 0 picks one) for the hub's agents."""
+    check_address(listen, "listen address", listening=True)
     n = len(hub.sessions)
     workers = 4 * n + 8
     handler = grpc.method_handlers_generic_handler(
@@ -150,6 +151,7 @@ def run_agent(
     without landing; ``freeze`` (tests) makes it stop answering, its watchdog still running,
     as a hung agent would. Ctrl-C / SIGTERM: the drone is landed, then the exception goes on.
     """
+    check_address(target, "server address")
     state: dict[str, AgentCore | None] = {"core": None}
     done = threading.Event()
     stop = stop if stop is not None else threading.Event()

@@ -1,6 +1,7 @@
 """The agent's side of the protocol and the rules both sides share, free of I/O.
 
 - ``token_ok``: the shared token, compared in constant time;
+- ``check_address``: a listening or server address is HOST:PORT with a port in range;
 - ``backoff_s``: the reconnection back-off (doubling, capped);
 - ``AgentCore``: what an agent does with each command: runs it on its drone's link (a
   ``SafeLink``: the local safety layer), answers with a ``Reply``, answers a command it has
@@ -53,6 +54,22 @@ def read_token(text: str, where: str) -> str:
             "(make one with: python -c 'import secrets; print(secrets.token_urlsafe(32))')"
         )
     return token
+
+
+def check_address(address: str, what: str, listening: bool = False) -> str:
+    """``address`` when it is HOST:PORT (``[::1]:PORT`` for IPv6) with a port 1..65535, or
+    0..65535 when ``listening`` (0: any free port); else a ConfigError naming ``what`` (the
+    option): gRPC would take the port modulo 65536, or 443 for none, and a server address
+    that is no address would be retried until the agent gives up."""
+    from dmarl.config import parse_host_port
+    from dmarl.errors import ConfigError
+
+    if parse_host_port(address, lowest_port=0 if listening else 1) is None:
+        ports = "0..65535 (0: any free port" if listening else "1..65535 (the server's --listen"
+        raise ConfigError(
+            f"bad {what} {address!r}: expected HOST:PORT with a port {ports}; IPv6 as [::1]:PORT)"
+        )
+    return address
 
 
 def backoff_s(attempt: int, first_s: float = 0.2, cap_s: float = 5.0) -> float:
