@@ -699,6 +699,38 @@ def test_bad_listen_and_server_addresses_are_one_line_and_exit_1(tmp_path: Path)
     assert not out.exists()
 
 
+def test_a_port_in_use_is_dmarls_one_line_without_grpcs_log(tmp_path: Path) -> None:
+    token = tmp_path / "token"
+    token.write_text(TOKEN + "\n")
+    with socket.socket() as taken:
+        taken.bind((LOOPBACK, 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        env = {k: v for k, v in os.environ.items() if k != "GRPC_VERBOSITY"}
+        proc = _dmarl(
+            "serve", "--token-file", str(token), "--preset", "tiny", "--listen", f"{LOOPBACK}:{port}",
+            "--wait-s", "1", "--out", str(tmp_path / "never.mcap"), env=env,
+        )  # fmt: skip
+        code, _, err = _wait(proc, 60)
+    assert code == 1 and len(err.strip().splitlines()) == 1, err
+    assert err.startswith(f"error: cannot listen on {LOOPBACK}:{port}: the port is in use"), err
+
+
+def test_tls_files_grpc_refuses_are_one_line_naming_them(tmp_path: Path) -> None:
+    token, bad = tmp_path / "token", tmp_path / "not.pem"
+    token.write_text(TOKEN + "\n")
+    bad.write_text("not a certificate\n")
+    env = {k: v for k, v in os.environ.items() if k != "GRPC_VERBOSITY"}
+    proc = _dmarl(
+        "serve", "--token-file", str(token), "--preset", "tiny", "--listen", f"{LOOPBACK}:0",
+        "--tls-cert", str(bad), "--tls-key", str(bad), "--wait-s", "1", "--out", str(tmp_path / "never.mcap"),
+        env=env,
+    )  # fmt: skip
+    code, _, err = _wait(proc, 60)
+    assert code == 1 and len(err.strip().splitlines()) == 1, err
+    assert err.startswith(f"error: cannot listen on {LOOPBACK}:0 with TLS: gRPC refused the certificate"), err
+
+
 def test_ipv6_loopback_with_any_free_port_is_listened_on(tiny: MissionConfig) -> None:
     try:
         with socket.socket(socket.AF_INET6) as probe:

@@ -9,12 +9,16 @@ exception inside gRPC. A message over ``MAX_MESSAGE_BYTES`` is refused by gRPC i
 is TLS; the agent then checks the server against ``--ca-cert``.
 
 The agent reconnects with doubling back-off (``protocol.backoff_s``) until the server has
-been out of reach for ``give_up_s``; meanwhile its watchdog lands the drone. Imports: grpc,
-dmarl.net.
+been out of reach for ``give_up_s``; meanwhile its watchdog lands the drone.
+
+gRPC's own log lines (its C core writes them to stderr, e.g. ``add_port.cc ... Failed to add
+port`` before dmarl's one line) are off unless ``GRPC_VERBOSITY`` is set: dmarl reports
+each failure itself. ``GRPC_VERBOSITY=debug`` brings them back. Imports: grpc, dmarl.net.
 """
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 import time
@@ -38,6 +42,9 @@ from dmarl.net.messages import (
 )
 from dmarl.net.protocol import TOKEN_HEADER, AgentCore, backoff_s, bearer, check_address
 from dmarl.net.remote import Hub
+
+# read by gRPC when it makes its first server or channel (not at import); a user's own wins
+os.environ.setdefault("GRPC_VERBOSITY", "NONE")
 
 _OPTIONS: list[tuple[str, int | str]] = [
     ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
@@ -93,6 +100,16 @@ class Served:
         self.server.stop(grace_s).wait(grace_s + 1)
 
 
+def _add_port(server: Any, listen: str, cert: bytes | None, key: bytes | None) -> int:
+    """The port ``server`` listens on at ``listen``; 0 when gRPC could not add it."""
+    try:
+        if cert is not None and key is not None:
+            return int(server.add_secure_port(listen, grpc.ssl_server_credentials([(key, cert)])))
+        return int(server.add_insecure_port(listen))
+    except RuntimeError:  # its message only says to set GRPC_VERBOSITY=debug to see why
+        return 0
+
+
 def serve(hub: Hub, listen: str, cert: bytes | None = None, key: bytes | None = None) -> Served:
     """Start listening on ``listen`` (HOST:PORT; port 0 picks one) for the hub's agents."""
     check_address(listen, "listen address", listening=True)
@@ -107,15 +124,21 @@ def serve(hub: Hub, listen: str, cert: bytes | None = None, key: bytes | None = 
         options=_OPTIONS,
         maximum_concurrent_rpcs=workers // 2,
     )
-    try:
-        if cert is not None and key is not None:
-            port = server.add_secure_port(listen, grpc.ssl_server_credentials([(key, cert)]))
-        else:
-            port = server.add_insecure_port(listen)
-    except RuntimeError as e:
-        raise ConfigError(f"cannot listen on {listen}: {e}") from None
+    port = _add_port(server, listen, cert, key)
+    if port == 0 and cert is not None:  # the address takes a plain port: the TLS files are wrong
+        probe = grpc.server(ThreadPoolExecutor(max_workers=1))
+        bound = _add_port(probe, listen, None, None)
+        probe.stop(None)
+        if bound:
+            raise ConfigError(
+                f"cannot listen on {listen} with TLS: gRPC refused the certificate and key "
+                "(expected --tls-cert: a PEM certificate chain, --tls-key: its own PEM private key)"
+            )
     if port == 0:
-        raise ConfigError(f"cannot listen on {listen}: the address is in use or not this machine's")
+        raise ConfigError(
+            f"cannot listen on {listen}: the port is in use or the address is not this machine's "
+            "(choose another, or port 0 for any free port; GRPC_VERBOSITY=debug shows gRPC's reason)"
+        )
     server.start()
     return Served(server, port)
 
