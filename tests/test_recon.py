@@ -248,6 +248,67 @@ def test_all_shows_each_rebuilds_notes_in_its_table(
     assert "t.mcap: SIFT not kept between rebuilds" in " ".join(result.output.split())
 
 
+def _half(rec: Path, out: Path) -> Path:
+    """The first half of a recording: what a killed writer leaves (``dmarl recover`` mends it)."""
+    data = rec.read_bytes()
+    out.write_bytes(data[: len(data) // 2])
+    return out
+
+
+def test_all_refuses_the_recordings_reconstruct_refuses(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    """--all gives each recording the single command's verdict: a cut-off one is refused in
+    the single command's one line (naming `dmarl recover`), nothing of its model is written,
+    the others are built, and the command exits 1 as for a failed rebuild."""
+    rec, s = tiny_rec
+    shutil.copy(rec, tmp_path / "a.mcap")
+    half = _half(rec, tmp_path / "half.mcap")
+    single = runner.invoke(app, ["reconstruct", str(half), "--tau", str(TINY_TAU_M)])
+    assert single.exit_code == 1 and "dmarl recover" in str(single.exception)
+    result = runner.invoke(  # two worker processes
+        app, ["reconstruct", str(tmp_path), "--all", "--jobs", "2", "--tau", str(TINY_TAU_M), "--json"]
+    )
+    assert result.exit_code == 1, result.output
+    rows = {Path(r["recording"]).name: r for r in json.loads(result.output)}
+    assert rows["a.mcap"]["status"] == "built" and rows["a.mcap"]["points"] == s["points"]
+    assert rows["half.mcap"]["status"] == "refused"
+    assert rows["half.mcap"]["message"] == str(single.exception)
+    assert not Outputs.beside(half).project.exists() and not Outputs.beside(half).summary.exists()
+    table = runner.invoke(app, ["reconstruct", str(tmp_path), "--all", "--tau", str(TINY_TAU_M)])
+    assert table.exit_code == 1
+    text = " ".join(table.output.split())
+    assert "a.mcap │ up-to-date" in text and "half.mcap │ refused" in text
+    assert f"half.mcap: {single.exception}" in text
+
+
+def test_a_model_built_before_the_check_is_up_to_date_only_for_a_sound_recording(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    """A summary of version 1 was written for cut-off recordings too: --all asks the doctor
+    before calling its model up to date, and leaves the old model where it is."""
+    from dmarl.recon.batch import rebuild_all
+    from dmarl.recon.recording import fingerprint
+
+    rec, s = tiny_rec
+    half = _half(rec, tmp_path / "half.mcap")
+    shutil.copy(rec, tmp_path / "a.mcap")
+    for src in (tmp_path / "a.mcap", half):  # models as the old code left them
+        built, there = Outputs.beside(rec), Outputs.beside(src)
+        shutil.copytree(built.project, there.project)
+        shutil.copy(built.ply, there.ply)
+        old = json.loads(built.summary.read_text())
+        old.update(summary_version=1, source=fingerprint(src))
+        there.summary.write_text(json.dumps(old))
+    rows = rebuild_all(tmp_path, tau_m=TINY_TAU_M)
+    assert [(Path(r.recording).name, r.status) for r in rows] == [
+        ("a.mcap", "up-to-date"),
+        ("half.mcap", "refused"),
+    ]
+    assert rows[0].points == s["points"] and "dmarl recover" in rows[1].message
+    assert json.loads(Outputs.beside(half).summary.read_text())["summary_version"] == 1  # kept
+
+
 @pytest.mark.slow
 def test_all_builds_in_parallel_worker_processes(
     tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path
@@ -385,6 +446,7 @@ def test_all_runs_on_a_local_ray_instance(
     reference = rebuild_recording(ref, options=ReconOptions(num_threads=1), tau_m=TINY_TAU_M)
     for name in ("a.mcap", "b.mcap"):
         (tmp_path / name).write_bytes(rec.read_bytes())
+    half = _half(rec, tmp_path / "half.mcap")  # refused in its task, as by the single command
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     result = runner.invoke(
         app,
@@ -393,8 +455,12 @@ def test_all_runs_on_a_local_ray_instance(
             *("--jobs", "2", "--threads", "1", "--tau", str(TINY_TAU_M)),
         ],
     )
-    assert result.exit_code == 0, result.output
-    assert "a.mcap" in result.output and "b.mcap" in result.output and "failed" not in result.output
+    assert result.exit_code == 1, result.output
+    text = " ".join(result.output.split())
+    assert "a.mcap │ built" in text and "b.mcap │ built" in text and "failed" not in text
+    assert "half.mcap │ refused" in text
+    assert f"half.mcap: {half} is incomplete" in text and "`dmarl recover`" in text
+    assert not Outputs.beside(half).summary.exists()
     for name in ("a", "b"):
         summary = json.loads((tmp_path / f"{name}.recon.json").read_text())
         assert summary["registered"] == 12 and summary["points"] == reference["points"]

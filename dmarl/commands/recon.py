@@ -16,7 +16,6 @@ from dmarl.commands.common import (
     json_dump,
     progress_bar,
     show_table,
-    sound_recording,
     stage_reporter,
     styled,
     text_console,
@@ -144,7 +143,6 @@ def reconstruct(
         raise ReconstructionError(
             f"{path} is a folder: give a recording, or add --all to rebuild every one in it"
         )
-    sound_recording(path)
     summary = _reconstruct_one(path, out, options, tau, verbose)
     if as_json:
         typer.echo(json_dump(summary))
@@ -294,7 +292,7 @@ def _reconstruct_all(
         show_table(t)
         con = text_console(soft_wrap=True)
         for r in rows:
-            if r.status == "failed":
+            if r.status in ("failed", "refused"):
                 con.print(f"  {Path(r.recording).name}: {r.message}")
             for note in r.notes if r.status == "built" else ():
                 if not note.startswith("pycolmap has no CUDA"):  # said once, below
@@ -304,7 +302,7 @@ def _reconstruct_all(
                 "pycolmap has no CUDA here: models in the world frame (known or prior poses) are "
                 "densified on the CPU, free-pose ones stay sparse"
             )
-    if any(r.status == "failed" for r in rows):
+    if any(r.status in ("failed", "refused") for r in rows):
         raise typer.Exit(code=1)
 
 

@@ -5,7 +5,16 @@ modification time, or failing that the same SHA-256: a copied or touched file is
 rebuilt) and the same options, and its PLY and COLMAP project exist. Models run in worker
 processes (``concurrent.futures`` with the ``spawn`` start method; COLMAP's threads are split
 between them), or on a Ray cluster with ``engine="ray"`` when Ray is installed (the
-optional scale-out engine). Imports: dmarl.recon, dmarl.errors, dmarl.parallel (ray lazily, through it).
+optional scale-out engine).
+
+Each recording gets the verdict ``dmarl reconstruct FILE`` gives it: one the doctor rejects
+(cut off, damaged) is ``refused``, its row holding the single command's one line (naming
+``dmarl recover``), and nothing of its model is written or taken away; the others are built.
+A model whose summary predates that check (summary version 1) is up to date only when its
+recording is sound.
+
+Imports: dmarl.recon, dmarl.errors, dmarl.replay.doctor (the verdict), dmarl.parallel (ray
+lazily, through it).
 """
 
 from __future__ import annotations
@@ -21,10 +30,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from dmarl.errors import DmarlError, ReconstructionError
+from dmarl.errors import DmarlError, ReconstructionError, RecordingError
 from dmarl.parallel import quiet_worker, workers_start_masked
 from dmarl.recon.data import ReconOptions
-from dmarl.recon.recording import Outputs, fingerprint, options_key, rebuild_recording
+from dmarl.recon.recording import SOUND_SUMMARY_VERSION, Outputs, fingerprint, options_key, rebuild_recording
 from dmarl.stopping import as_stop, signals_held
 
 Engine = Literal["process", "ray"]
@@ -37,7 +46,8 @@ well to 2 threads; more models at once use the cores better than more threads pe
 class BatchRow:
     recording: str
     status: str
-    """built, up-to-date or failed."""
+    """built, up-to-date, refused (the doctor rejects the recording: ``message`` says why
+    and what to do) or failed (the rebuild did not succeed: ``message``)."""
     pictures: int | None = None
     registered: int | None = None
     points: int | None = None
@@ -95,8 +105,20 @@ def rebuild_one(path: Path, out_dir: Path | None, options: ReconOptions, tau_m: 
     try:
         summary = rebuild_recording(path, out_dir, options, tau_m)
     except DmarlError as e:
-        return BatchRow(str(path), "failed", seconds=round(time.perf_counter() - t0, 3), message=str(e))
+        status = "refused" if isinstance(e, RecordingError) else "failed"
+        return BatchRow(str(path), status, seconds=round(time.perf_counter() - t0, 3), message=str(e))
     return _row(summary, path, "built")
+
+
+def _refusal(path: Path) -> BatchRow | None:
+    """The refused row of a recording the doctor rejects; None for a sound one."""
+    from dmarl.replay.doctor import require_sound
+
+    try:
+        require_sound(path)
+    except RecordingError as e:
+        return BatchRow(str(path), "refused", message=str(e))
+    return None
 
 
 def rebuild_all(
@@ -117,7 +139,11 @@ def rebuild_all(
         outputs = Outputs.beside(rec, out_dir)
         if not force and up_to_date(rec, outputs, opts, tau_m):
             old = json.loads(outputs.summary.read_text(encoding="utf-8"))
-            rows[rec] = _row(old, rec, "up-to-date")
+            # a version 1 summary was written without asking the doctor: ask now
+            version = old.get("summary_version")
+            old_kind = not isinstance(version, int) or version < SOUND_SUMMARY_VERSION
+            refused = _refusal(rec) if old_kind else None
+            rows[rec] = refused or _row(old, rec, "up-to-date")
             if on_done is not None:
                 on_done(rows[rec])
         else:

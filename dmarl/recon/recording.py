@@ -3,9 +3,10 @@
 ``load_pictures`` reads a recording's ``Capture`` events (through the reader of
 :mod:`dmarl.log.mcap_io`, never raw MCAP) into pipeline inputs; byte-identical pictures (a
 simulated drone revisiting a cell shows a cached render again) are used once.
-``rebuild_recording`` runs :func:`dmarl.recon.pipeline.reconstruct`, scores simulated
-recordings against the true scene (:mod:`dmarl.recon.truth`) and stores the outputs beside
-the recording:
+``rebuild_recording`` refuses a recording the doctor rejects (``require_sound``: a
+RecordingError, one line naming ``dmarl recover``, before anything is written), runs
+:func:`dmarl.recon.pipeline.reconstruct`, scores simulated recordings against the true scene
+(:mod:`dmarl.recon.truth`) and stores the outputs beside the recording:
 
 - ``<stem>.colmap/``: the COLMAP project (``database.db``, ``images/``, ``sparse/0/``,
   ``dense/`` with CUDA);
@@ -13,7 +14,7 @@ the recording:
 - ``<stem>.recon.json``: the summary, scores and the source's fingerprint (size, mtime,
   SHA-256) and options, which ``--all`` uses to skip up-to-date models.
 
-Imports: numpy, dmarl (config, log reader, world, recon).
+Imports: numpy, dmarl (config, log reader, the doctor's verdict, world, recon).
 """
 
 from __future__ import annotations
@@ -36,12 +37,16 @@ from dmarl.errors import ConfigError, ReconstructionError
 from dmarl.recon.data import ImageInput, Intrinsics, ReconOptions, ReconResult
 
 if TYPE_CHECKING:
+    from dmarl.log.mcap_io import Recording
     from dmarl.world.store import ViewStore
 
 DEFAULT_TAU_M = 0.02
 """Distance threshold of the F-score, metres (2 cm)."""
-SUMMARY_VERSION = 1
+SUMMARY_VERSION = 2
 """Version of the ``.recon.json`` layout."""
+SOUND_SUMMARY_VERSION = 2
+"""From this version a summary is written only for a recording the doctor finds sound
+(version 1 was written for cut-off and damaged recordings too)."""
 _FACE_CODE = {"+x": "px", "-x": "mx", "+y": "py", "-y": "my"}
 
 
@@ -88,10 +93,16 @@ def picture_name(index: int, drone: str, face: str, row: int, col: int) -> str:
 
 def load_pictures(path: Path) -> RecordingPictures:
     """The distinct pictures of a recording with their poses, cells and intrinsics."""
-    from dmarl.log.events import Capture
     from dmarl.log.mcap_io import open_recording
 
-    rec = open_recording(path)
+    return pictures_of(open_recording(path))
+
+
+def pictures_of(rec: Recording) -> RecordingPictures:
+    """``load_pictures`` of a recording already open."""
+    from dmarl.log.events import Capture
+
+    path = rec.path
     config = _config_of(rec.metadata)
     images: list[ImageInput] = []
     # the face plane lies standoff_m away horizontally; the camera looks tilt_deg below that
@@ -191,15 +202,20 @@ def rebuild_recording(
 ) -> dict[str, Any]:
     """Rebuild a recording's model beside it (or in ``out_dir``); the summary as written.
     ``store``: where the pictures' SIFT is kept between rebuilds (``reconstruct``'s)."""
+    from dmarl.replay.doctor import require_sound
+
     opts = options or ReconOptions()
     if not tau_m > 0:
         raise ReconstructionError(f"bad --tau {tau_m}: expected a positive distance in metres")
     path = Path(path)
     t0 = time.perf_counter()
-    source = fingerprint(path) if path.is_file() else None
     if on_stage is not None:
         on_stage("read")
-    pics = load_pictures(path)
+    # a recording the doctor rejects (cut off, damaged) is refused in its one line, before
+    # anything is written: the model of an earlier rebuild stays as it was
+    rec = require_sound(path)
+    source = fingerprint(path)
+    pics = pictures_of(rec)
     read_s = time.perf_counter() - t0
     outputs = Outputs.beside(path, out_dir)
     with _only_writer(outputs):
