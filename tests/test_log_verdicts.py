@@ -11,8 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import NonSeekingReader, make_reader
 
+from dmarl.errors import RecordingError
 from dmarl.log.events import Capture, Step
-from dmarl.log.mcap_io import CorruptRecording, open_recording, recover
+from dmarl.log.mcap_io import CorruptRecording, TruncatedRecording, open_recording, recover
 from dmarl.replay.doctor import diagnose
 
 GOLDEN = Path(__file__).resolve().parent.parent / "recordings" / "golden" / "tiny_untrained_s3.mcap"
@@ -179,6 +180,63 @@ def test_a_cut_file_is_incomplete_and_recovers_to_a_sound_one(tmp_path: Path, ke
     assert report.steps == sum(isinstance(e, Step) for e in events)
     assert report.captures == sum(isinstance(e, Capture) for e in events)
     assert _mcap_validating_reader_accepts(fixed)
+
+
+def _chunk_claims(data: bytes, length: int, records: int) -> bytes:
+    """The third chunk of ``data`` with its record length and its records' length changed."""
+    offset, _ = LAYOUT["chunks"][2]
+    (name_len,) = struct.unpack("<I", DATA[offset + 37 : offset + 41])  # after times, size, CRC
+    records_at = offset + 41 + name_len
+    b = bytearray(data)
+    b[offset + 1 : offset + 9] = struct.pack("<Q", length)
+    b[records_at : records_at + 8] = struct.pack("<Q", records)
+    return bytes(b)
+
+
+@pytest.mark.parametrize(
+    ("length", "records", "closed"),
+    [
+        (2**40, 2**39, True),  # more than an MCAP record can hold
+        (2**31, 2**32, True),  # the records run past the chunk's own end
+        (2**31, 2**30, True),  # a consistent claim: but the file ends with the closing magic
+        (2**40, 2**39, False),
+        (2**31, 2**32, False),
+    ],
+)
+def test_a_chunk_claiming_more_than_the_file_holds_is_damage_not_a_cut(
+    tmp_path: Path, length: int, records: int, closed: bool
+) -> None:
+    """A damaged chunk length far before the end used to read as a cut ("the file ends inside
+    a record that starts at byte 39454 (233015 bytes of it are there)") of a full-length file;
+    recover still saves everything before it."""
+    offset, _ = LAYOUT["chunks"][2]
+    source = DATA if closed else DATA[: int(len(DATA) * 0.9)]  # a killed writer's file, damaged
+    path = _mutant(tmp_path, _chunk_claims(source, length, records))
+    rec = open_recording(path)
+    assert rec.state == "damaged" and rec.problems[0].startswith(f"damaged record at byte {offset}: ")
+    assert "the file ends" not in rec.problems[0]
+    first = diagnose(path).problems[0].message
+    assert first.endswith("`dmarl recover` writes a complete, closed copy of everything before the damage")
+    fixed = tmp_path / "fixed.mcap"
+    recover(path, fixed)
+    assert diagnose(fixed).ok
+    kept = list(rec.events())
+    assert kept == list(open_recording(GOLDEN).events())[: len(kept)] and len(kept) > 0
+
+
+@settings(max_examples=100, deadline=None)
+@given(at=st.integers(8, len(DATA) - 4), new=st.binary(min_size=4, max_size=4))
+def test_a_closed_file_with_changed_bytes_is_never_called_cut(
+    tmp_path_factory: pytest.TempPathFactory, at: int, new: bytes
+) -> None:
+    path = _mutant(tmp_path_factory.mktemp("over"), DATA[:at] + new + DATA[at + 4 :])
+    try:
+        rec = open_recording(path)
+    except TruncatedRecording as e:
+        raise AssertionError(f"bytes {at}..{at + 3} changed and called a stopped mission: {e}") from None
+    except RecordingError:
+        return
+    assert rec.state != "incomplete", rec.problems
 
 
 @settings(max_examples=150, deadline=None)

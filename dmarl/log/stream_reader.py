@@ -18,8 +18,11 @@ reading goes on (its framing is whole); any other damaged record ends the readin
 
 A cut is told from damage by the record where reading stopped: a killed writer leaves a record
 whose claimed length runs past the end of the file *and* whose own fields cannot all be read
-from what is left; a record whose fields end inside the file while its length field says
-otherwise is damage.
+from what is left, each inside that claimed length; a record whose fields end inside the file
+while its length field says otherwise, one with a field that runs past its own claimed end, and
+one claiming more than an MCAP record can hold (MAX_RECORD_BYTES) are damage, however far
+before the file's end they lie. So is any record that stops the reading of a file ending in the
+closing magic: that file was closed, so no kill cut it off.
 
 Imports: mcap (stream reader, records), the standard library.
 """
@@ -79,6 +82,10 @@ class _Truncated(Exception):
     """A read would go past the end of the file."""
 
 
+class _Overrun(Exception):
+    """A record's field would go past the record's own claimed end."""
+
+
 class _ExactReader(io.BufferedIOBase):
     """A file view whose reads return exactly what is asked, or raise _Truncated.
 
@@ -86,9 +93,10 @@ class _ExactReader(io.BufferedIOBase):
     record a crash cut off, and never allocates a bogus huge length.
     """
 
-    def __init__(self, f: IO[bytes], size: int) -> None:
+    def __init__(self, f: IO[bytes], size: int, limit: int | None = None) -> None:
         self._f = f
         self._size = size
+        self._limit = limit  # reads past it raise _Overrun first: a record's claimed end
 
     def readable(self) -> bool:
         return True
@@ -97,6 +105,8 @@ class _ExactReader(io.BufferedIOBase):
         pos = self._f.tell()
         if n is None or n < 0:
             n = self._size - pos
+        if self._limit is not None and pos + n > self._limit:
+            raise _Overrun(pos)
         if pos + n > self._size:
             raise _Truncated(pos)
         data = self._f.read(n)
@@ -127,6 +137,10 @@ class FileStream:
     footer: bool = False
     data_crc: int = 0
     """The data-section CRC of the data end record (0: none was written)."""
+    stopped_at: int | None = None
+    """Where the record that ended the reading starts (None: read to the end)."""
+    stop_reason: str = ""
+    """Why reading stopped there (the problem without its place)."""
     chunks: list[tuple[int, int]] = field(default_factory=list)
     """(offset, length) of every chunk record."""
     message_count: int = 0
@@ -306,6 +320,7 @@ class FileStream:
 
     def _stop(self, start: int, why: str) -> None:
         """Reading stopped at the record that starts at ``start``: a cut, or damage."""
+        self.stopped_at, self.stop_reason = start, why
         self.cut = self._is_cut(start)
         if not self.cut:
             self.problems.append(f"damaged record at byte {start}: {why}")
@@ -323,6 +338,8 @@ class FileStream:
 
     def _is_cut(self, start: int) -> bool:
         left = self.size - start
+        if self.size > len(MAGIC) and self._pread(len(MAGIC), self.size - len(MAGIC)) == MAGIC:
+            return False  # it ends with the closing magic: the writer closed it, nothing cut it off
         if self.footer:  # only the closing magic is left to read
             return left < len(MAGIC) and MAGIC.startswith(self._pread(left, start))
         if left < 9:  # the file ends inside the magic, or inside a record's opcode and length
@@ -330,10 +347,11 @@ class FileStream:
         opcode = self._pread(1, start)[0]
         (length,) = struct.unpack("<Q", self._pread(8, start + 1))
         cls = _BY_OPCODE.get(opcode)
-        if cls is None or start + 9 + length <= self.size:
-            return False  # unknown bytes, or a record that lies inside the file: damage
-        # It claims more than the file holds: a cut, unless its own fields end inside the file.
-        body = _ExactReader(io.BytesIO(self._pread(left - 9, start + 9)), left - 9)
+        if cls is None or start + 9 + length <= self.size or length > MAX_RECORD_BYTES:
+            return False  # unknown bytes, a record inside the file, or a length no writer wrote
+        # It claims more than the file holds: a cut, unless its own fields end inside the file
+        # or one of them runs past the record's claimed end (a damaged field length).
+        body = _ExactReader(io.BytesIO(self._pread(left - 9, start + 9)), left - 9, limit=length)
         try:
             _read_fields(cls, body, length)
         except (_Truncated, EndOfFile):
