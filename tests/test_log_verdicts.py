@@ -182,6 +182,51 @@ def test_a_cut_file_is_incomplete_and_recovers_to_a_sound_one(tmp_path: Path, ke
     assert _mcap_validating_reader_accepts(fixed)
 
 
+@pytest.mark.parametrize(
+    ("at", "record"),
+    [(60, 54), (62, 54), (16, 8)],  # the metadata record's length and name; the header's length
+)
+def test_damage_near_the_start_of_a_full_length_file_is_not_a_mission_that_stopped(
+    tmp_path: Path, at: int, record: int
+) -> None:
+    """Four bytes overwritten near the start of a closed recording read as a mission that
+    stopped at once ("ends after 54 of 272469 bytes"): the file is full length and damaged."""
+    path = _mutant(tmp_path, DATA[:at] + b"\xff" * 4 + DATA[at + 4 :])
+    with pytest.raises(CorruptRecording) as info:
+        open_recording(path)
+    msg = str(info.value)
+    assert msg.startswith(
+        f"{path} is damaged at byte {record} (of {len(DATA)} bytes), before its dmarl metadata"
+    )
+    assert "nothing before the damage holds dmarl data" in msg and "another copy" in msg
+    assert "stopped at once" not in msg and "ends after" not in msg and "\n" not in msg
+    assert [p.message for p in diagnose(path).problems] == [msg]
+
+
+@pytest.mark.parametrize(
+    ("keep", "where"),
+    [
+        (5, "inside the MCAP magic"),
+        (8, "right after the MCAP magic"),
+        (20, "inside its first record"),
+        (54, "right after its header"),
+        (100, "inside the record at byte 54"),
+    ],
+)
+def test_a_file_cut_before_its_metadata_is_a_mission_that_stopped_at_once(
+    tmp_path: Path, keep: int, where: str
+) -> None:
+    """A file that really ends there says how long it is ("ends after 0 of 5 bytes" counted
+    the whole records, not the file) and where it ends."""
+    path = _mutant(tmp_path, DATA[:keep])
+    with pytest.raises(TruncatedRecording) as info:
+        open_recording(path)
+    assert str(info.value) == (
+        f"{path} ends after {keep} bytes, {where}, before any dmarl data (no metadata, no messages): "
+        "the mission stopped at once; there is nothing to read or recover"
+    )
+
+
 def _chunk_claims(data: bytes, length: int, records: int) -> bytes:
     """The third chunk of ``data`` with its record length and its records' length changed."""
     offset, _ = LAYOUT["chunks"][2]

@@ -282,13 +282,18 @@ def open_recording(path: Path | str) -> Recording:
 
 def _no_metadata(p: Path, size: int, stream: FileStream, scan: _Scan) -> RecordingError:
     if stream.problems and not stream.cut:
+        if stream.stopped_at is None:  # read to the end, a CRC or the summary wrong
+            where, why = "", stream.problems[0]
+        else:
+            where, why = f" at byte {stream.stopped_at} (of {size} bytes)", stream.stop_reason
         return CorruptRecording(
-            f"{p} is damaged before its dmarl metadata ({stream.problems[0]}): "
-            "nothing can be read or recovered"
+            f"{p} is damaged{where}, before its dmarl metadata ({why}): nothing before the damage "
+            "holds dmarl data, so there is nothing to read or recover; use another copy of the "
+            "recording, or fly the mission again"
         )
     if not scan.header or not (scan.metadata or scan.channels or scan.attachments):
         return TruncatedRecording(
-            f"{p} ends after {stream.good_bytes} of {size} bytes, before any dmarl data "
+            f"{p} ends after {size} bytes, {_cut_inside(size, stream, scan)}, before any dmarl data "
             "(no metadata, no messages): the mission stopped at once; there is nothing to read or recover"
         )
     topics = ", ".join(sorted(scan.channels)) or "none"
@@ -296,6 +301,16 @@ def _no_metadata(p: Path, size: int, stream: FileStream, scan: _Scan) -> Recordi
         f"{p} is an MCAP file but not a dmarl recording (no '{METADATA_NAME}' metadata record; "
         f"topics: {topics}): open it with Foxglove instead"
     )
+
+
+def _cut_inside(size: int, stream: FileStream, scan: _Scan) -> str:
+    """Where a file cut before any dmarl data ends, in words."""
+    if size < len(MAGIC):
+        return "inside the MCAP magic"
+    at = stream.stopped_at if stream.stopped_at is not None else stream.good_bytes
+    if not scan.header:
+        return "inside its first record" if at < size else "right after the MCAP magic"
+    return f"inside the record at byte {at}" if at < size else "right after its header"
 
 
 def _schema_version(p: Path, meta: dict[str, str]) -> int:
