@@ -38,7 +38,7 @@ from dmarl.log.mcap_io import RecordingWriter, open_recording, recover
 from dmarl.mission import Mission, recording_metadata
 from dmarl.net import grpc_io
 from dmarl.net.messages import METHOD, Command, Malformed, Reply, decode_command, decode_reply, encode
-from dmarl.net.protocol import AgentCore, backoff_s, bearer, check_address, token_ok
+from dmarl.net.protocol import AgentCore, backoff_s, bearer, check_address, connection_failure, token_ok
 from dmarl.net.remote import Connection, Hub, NetSink, RemoteMissionEnv
 from dmarl.replay.doctor import diagnose
 from dmarl.replay.replayer import replay
@@ -797,3 +797,71 @@ def test_sigterm_lands_what_each_process_flies(tmp_path: Path) -> None:
     end = events[-1]
     assert isinstance(end, ev.MissionEnd) and end.status == "terminated"
     assert not [e for e in events if isinstance(e, ev.Fault) and e.drone == "drone_0"]
+
+
+def test_what_grpc_says_of_a_failed_connection_becomes_the_fix() -> None:
+    # gRPC's own log is off, so these details are all a user learns (as gRPC 1.86 words them)
+    cases = [
+        ("Socket closed", False, "if it listens with TLS, give --ca-cert"),
+        (
+            "Tls handshake failed (TSI_PROTOCOL_FAILURE): SSL_ERROR_SSL: error:1000007d:SSL routines:"
+            "OPENSSL_internal:CERTIFICATE_VERIFY_FAILED: self signed certificate",
+            True,
+            "not signed by --ca-cert",
+        ),
+        ("Hostname Verification Check failed.", True, "give --server-name"),
+        (
+            "failed to connect to all addresses; last error: UNAVAILABLE: ipv4:127.0.0.1:9: "
+            "Connection refused",
+            False,
+            "nothing listens there",
+        ),
+        (
+            "failed to connect: Ssl handshake failed: WRONG_VERSION_NUMBER",
+            True,
+            "does the server listen with --tls-cert",
+        ),
+    ]
+    for details, tls, needle in cases:
+        assert needle in connection_failure(details, tls), details
+    assert connection_failure("something  new\n from gRPC", False) == "something new from gRPC"
+    assert connection_failure("", True) == ""
+
+
+@pytest.mark.slow
+def test_an_agent_that_cannot_reach_a_tls_server_says_what_to_give(tmp_path: Path) -> None:
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    for name, cn in (("server", "localhost"), ("other", "other")):
+        subprocess.run(
+            ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes",
+             "-keyout", str(tmp_path / f"{name}.key"), "-out", str(tmp_path / f"{name}.pem"),
+             "-days", "1", "-subj", f"/CN={cn}",
+             "-addext", f"subjectAltName=DNS:{cn},IP:127.0.0.1"],
+            check=True, capture_output=True, timeout=60,
+        )  # fmt: skip
+    cfg = preset("tiny")
+    hub = Hub(cfg, TOKEN, 4.0, 2.0, decode_jpeg=cv.decode_jpeg)
+    cert, key = (tmp_path / "server.pem").read_bytes(), (tmp_path / "server.key").read_bytes()
+    served = grpc_io.serve(hub, f"{LOOPBACK}:0", cert, key)
+    target = f"{LOOPBACK}:{served.port}"
+    try:
+        for ca, needle in (
+            (None, "give --ca-cert"),
+            ((tmp_path / "other.pem").read_bytes(), "not signed by --ca-cert"),
+        ):
+            said: list[str] = []
+            with pytest.raises(LinkError, match=needle):
+                grpc_io.run_agent(
+                    target,
+                    TOKEN,
+                    lambda: Reply(op="hello", drone="drone_0", agent="a"),
+                    lambda cmd: pytest.fail("welcomed"),
+                    ca_cert=ca,
+                    give_up_s=1.0,
+                    say=said.append,
+                )
+            assert said and all(needle in line for line in said if "retrying" in line), said
+    finally:
+        hub.finish()
+        served.stop(0.5)

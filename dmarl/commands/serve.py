@@ -114,7 +114,7 @@ def serve(
         if missing:
             raise ConfigError(
                 f"no agent for {', '.join(missing)} within {wait_s:g} s: start `dmarl agent --drone NAME` "
-                "for each drone"
+                "for each drone (an agent that started but cannot connect says why in its own output)"
             )
         env = RemoteMissionEnv(cfg, hub)
         meta = {

@@ -40,7 +40,7 @@ from dmarl.net.messages import (
     decode_command,
     encode,
 )
-from dmarl.net.protocol import TOKEN_HEADER, AgentCore, backoff_s, bearer, check_address
+from dmarl.net.protocol import TOKEN_HEADER, AgentCore, backoff_s, bearer, check_address, connection_failure
 from dmarl.net.remote import Hub
 
 # read by gRPC when it makes its first server or channel (not at import); a user's own wins
@@ -191,6 +191,7 @@ def run_agent(
 
     threading.Thread(target=watchdog, name="dmarl watchdog", daemon=True).start()
     attempt, last_contact = 0, time.monotonic()
+    why = ""  # the last failure gRPC gave a reason for, in words
     metadata = ((TOKEN_HEADER, bearer(token)),)
     options = list(_OPTIONS)
     if server_name:
@@ -220,7 +221,7 @@ def run_agent(
                         break
                     if freeze is not None and freeze.is_set():
                         continue
-                    last_contact, attempt = time.monotonic(), 0
+                    last_contact, attempt, why = time.monotonic(), 0, ""
                     cmd = decode_command(data)
                     if isinstance(cmd, Malformed):
                         say(f"ignored a bad message from the server: {cmd.reason}")
@@ -246,6 +247,7 @@ def run_agent(
                     raise AgentRefused(f"the server refused this agent: {e.details()}") from None
                 if code == grpc.StatusCode.RESOURCE_EXHAUSTED:
                     say(f"the server refused a message: {e.details()}")
+                why = connection_failure(str(e.details() or ""), tls=ca_cert is not None) or why
             finally:
                 outbox.put(None)
                 call.cancel()
@@ -253,10 +255,11 @@ def run_agent(
             if stop.is_set():
                 return state["core"]
             away = time.monotonic() - last_contact
+            because = f" ({why})" if why else ""
             if away > give_up_s:
-                raise LinkError(f"the server at {target} has been out of reach for {away:.0f} s")
+                raise LinkError(f"the server at {target} has been out of reach for {away:.0f} s{because}")
             wait = backoff_s(attempt)
-            say(f"connection to {target} lost or refused; retrying in {wait:.1f} s")
+            say(f"connection to {target} lost or refused{because}; retrying in {wait:.1f} s")
             if stop.wait(wait):
                 return state["core"]
             attempt += 1

@@ -72,6 +72,27 @@ def check_address(address: str, what: str, listening: bool = False) -> str:
     return address
 
 
+def connection_failure(details: str, tls: bool) -> str:
+    """Why an agent's connection failed, in words and with the fix where it is known, from
+    the details gRPC gives (its own log is off: ``GRPC_VERBOSITY`` unset); "" when none."""
+    text = " ".join(details.split())
+    low = text.lower()
+    if "certificate_verify_failed" in low or "certificate verify failed" in low:
+        return (
+            "the server's TLS certificate is not signed by --ca-cert: give the certificate (or CA)"
+            " that signed the server's --tls-cert"
+        )
+    if "hostname verification" in low:
+        return "the server's TLS certificate names another host: give --server-name with a name it holds"
+    if "connection refused" in low:
+        return "nothing listens there: start `dmarl serve`, or check --server's host and port"
+    if not tls and ("socket closed" in low or "handshake" in low or "ssl" in low):
+        return "the server closed the connection: if it listens with TLS, give --ca-cert (and --server-name)"
+    if tls and ("handshake" in low or "ssl" in low or "wrong_version_number" in low):
+        return "the TLS handshake failed: does the server listen with --tls-cert and --tls-key?"
+    return text[:200]
+
+
 def backoff_s(attempt: int, first_s: float = 0.2, cap_s: float = 5.0) -> float:
     """Wait before reconnection attempt ``attempt`` (0-based): first_s * 2**attempt, capped."""
     return float(min(cap_s, first_s * (2.0 ** max(0, min(attempt, 30)))))
