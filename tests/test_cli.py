@@ -661,7 +661,15 @@ def test_recover_makes_the_folder_of_its_out_as_fly_does(tmp_path: Path) -> None
     nowhere = tmp_path / "no" / "f.mcap"
     gone = dmarl("recover", str(tmp_path / "gone.mcap"), "--out", str(nowhere), check=False)
     assert gone.returncode == 1 and "gone.mcap not found" in gone.stderr
-    assert not (tmp_path / "no").exists()  # a source that is not there makes no folder
+    (tmp_path / "text.mcap").write_text("not a recording")
+    (tmp_path / "early.mcap").write_bytes(rec.read_bytes()[:1000])  # cut before any step
+    for source in ("text.mcap", "early.mcap"):
+        refused = dmarl("recover", str(tmp_path / source), "--out", str(nowhere), check=False)
+        assert refused.returncode == 1 and refused.stderr.count("\n") == 1, refused.stderr
+    assert not (tmp_path / "no").exists()  # a source with nothing to recover makes no folder
+    refused = dmarl("view", str(cut), "--save", str(nowhere.with_suffix(".rrd")), check=False)
+    assert refused.returncode == 1 and "is incomplete" in refused.stderr
+    assert not (tmp_path / "no").exists()  # nor does a view of a recording it refuses
 
 
 def test_a_default_name_taken_meanwhile_moves_on_and_an_out_that_exists_is_refused(

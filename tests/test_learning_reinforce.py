@@ -303,3 +303,11 @@ def test_entropy_bonus_alone_raises_entropy() -> None:
 def test_bad_hyper_parameters_are_refused_naming_the_key(change: dict[str, object], key: str) -> None:
     with pytest.raises(ConfigError, match=key):
         ReinforceConfig(**change).validate()  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("key", ["lr", "gamma", "entropy_coef", "grad_clip", "is_clip"])
+@pytest.mark.parametrize("value", [float("inf"), float("nan")])
+def test_a_non_finite_hyper_parameter_is_refused_before_training(key: str, value: float) -> None:
+    # --lr inf used to train to a checkpoint of non-finite weights
+    with pytest.raises(ConfigError, match=rf"bad value for {key}: {value}"):
+        ReinforceConfig(**{key: value}).validate()

@@ -297,23 +297,30 @@ def available_memory_bytes() -> int | None:
     return free
 
 
-def writable_file(path: Path, what: str, suffix: str | None = None) -> Path:
+def writable_file(path: Path, what: str, suffix: str | None = None, *, make_folder: bool = True) -> Path:
     """``path`` when a file can be written there (its folder created); a ConfigError naming
     the problem otherwise. Commands call it before the work whose result goes there. With
     ``suffix``, a path with another ending is refused (``--heatmap run.mcap`` would
-    otherwise overwrite a recording with a picture)."""
+    otherwise overwrite a recording with a picture). ``make_folder`` False checks that the
+    missing folders could be made, and makes none (the work makes them if it writes)."""
     if path.is_dir():
         raise ConfigError(f"{what} {path} is a folder: give a file name")
     if suffix is not None and path.suffix.lower() != suffix:
         raise ConfigError(f"{what} {path} does not end in {suffix}: give a {suffix} file name")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        blocker = next((a for a in path.parents if a.exists() and not a.is_dir()), None)
-        why = f"{blocker} is a file, not a folder" if blocker is not None else e.strerror
-        raise ConfigError(f"cannot write {what} {path}: {why}; choose another path") from None
-    if not os.access(path.parent, os.W_OK):
-        raise ConfigError(f"cannot write {what} {path}: its folder is not writable; choose another path")
+    blocker = next((a for a in path.parents if a.exists() and not a.is_dir()), None)
+    if blocker is not None:
+        raise ConfigError(
+            f"cannot write {what} {path}: {blocker} is a file, not a folder; choose another path"
+        )
+    if make_folder:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ConfigError(f"cannot write {what} {path}: {e.strerror}; choose another path") from None
+    existing = next(a for a in (path.parent, *path.parent.parents) if a.exists())
+    if not os.access(existing, os.W_OK | os.X_OK):
+        where = "its folder is" if existing == path.parent else f"{existing} is"
+        raise ConfigError(f"cannot write {what} {path}: {where} not writable; choose another path")
     return path
 
 

@@ -57,7 +57,7 @@ def new_recording(out: Path | None, preset_name: str, meta: dict[str, str], atta
 
     path = out if out is not None else default_recording_path(preset_name)
     for _ in range(1000):
-        path.parent.mkdir(parents=True, exist_ok=True)
+        writable_file(path, "recording")  # its folder made; one that cannot be is one line
         try:
             return RecordingWriter(path, meta, attachments)
         except RecordingExists:
@@ -297,8 +297,9 @@ def recover(
         raise ConfigError(f"{out} already exists: choose another --out")
     if out.resolve() == recording.resolve():
         raise ConfigError("--out must differ from the input: the original is never modified")
-    if recording.is_file():  # else do_recover says what is wrong with it, and no folder is made
-        writable_file(out, "recovered recording")  # its folder made as by fly --out; names --out
+    # a folder that cannot be made is refused now, naming --out; recover makes it only when it
+    # has something to write
+    writable_file(out, "recovered recording", make_folder=False)
     report = do_recover(recording, out, check=lambda p: [str(x) for x in diagnose(p).problems])
     if as_json:
         typer.echo(json_dump(asdict(report)))

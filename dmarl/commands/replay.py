@@ -215,9 +215,9 @@ def view(
     """Review a recording in the Rerun viewer (or save an .rrd headless with --save)."""
     if save is not None and save.suffix != ".rrd":
         raise ConfigError(f"--save {save}: expected a path ending in .rrd")
+    rec = sound_recording(recording)  # before importing rerun: a bad file is refused at once
     if save is not None:  # its folder made and checked before rerun starts (rerun's own refusal
         writable_file(save, "Rerun file")  # came with its log's WARN lines after dmarl's)
-    rec = sound_recording(recording)  # before importing rerun: a bad file is refused at once
     from dmarl.replay.replayer import event_total
     from dmarl.viz import rerun_view
 

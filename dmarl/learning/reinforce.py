@@ -90,15 +90,20 @@ class ReinforceConfig:
     def validate(self) -> ReinforceConfig:
         from dmarl.errors import ConfigError
 
+        finite = math.isfinite  # inf passed the ">= 0" checks and trained to non-finite weights
         checks = [
-            (self.lr > 0, "lr", "a positive learning rate"),
+            (finite(self.lr) and self.lr > 0, "lr", "a positive, finite learning rate"),
             (0.0 <= self.gamma <= 1.0, "gamma", "0..1"),
             (self.batch_episodes >= 1, "batch_episodes", "an integer >= 1"),
             (self.baseline in BASELINES, "baseline", ", ".join(BASELINES)),
             (self.credit in CREDITS, "credit", ", ".join(CREDITS)),
-            (self.entropy_coef >= 0, "entropy_coef", ">= 0"),
-            (self.grad_clip >= 0, "grad_clip", ">= 0 (0 = off)"),
-            (self.is_clip >= 0, "is_clip", ">= 0 (0 = no truncation)"),
+            (finite(self.entropy_coef) and self.entropy_coef >= 0, "entropy_coef", "a finite number >= 0"),
+            (finite(self.grad_clip) and self.grad_clip >= 0, "grad_clip", "a finite number >= 0 (0 = off)"),
+            (
+                finite(self.is_clip) and self.is_clip >= 0,
+                "is_clip",
+                "a finite number >= 0 (0 = no truncation)",
+            ),
         ]
         for ok, key, allowed in checks:
             if not ok:

@@ -23,6 +23,7 @@ Imports: dmarl.log (reader, writer, closing, events), dmarl.errors.
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import os
 from collections.abc import Callable, Iterator
@@ -108,6 +109,9 @@ def recover(
     part = out.with_name(out.name + ".part")
     tally, counts = Tally(), collections.Counter[type]()
     source_end: MissionEnd | None = None
+    made = [d for d in (out.parent, *out.parent.parents) if not d.exists()]  # innermost first
+    out.parent.mkdir(parents=True, exist_ok=True)
+    recovered = False
     try:
         with RecordingWriter(
             part,
@@ -162,8 +166,12 @@ def recover(
             raise RecordingError(f"recover could not write a sound copy of {rec.path}: {problems[0]}")
         os.replace(part, out)
         fsync_folder(out)
+        recovered = True
     finally:
         part.unlink(missing_ok=True)
+        for d in made if not recovered else ():  # nothing written: the folders made for it go too
+            with contextlib.suppress(OSError):
+                d.rmdir()
     return RecoverReport(
         src=rec.path,
         dst=out,
