@@ -32,6 +32,9 @@ FACES: tuple[str, ...] = ("+x", "-x", "+y", "-y")
 LINKS: tuple[str, ...] = ("sim", "bebop", "airsim", "replay")
 REAL_LINKS: tuple[str, ...] = ("bebop",)
 """Links that fly hardware (one episode per mission; the safety layer in between)."""
+WALL_CLOCK_LINKS: tuple[str, ...] = ("bebop", "airsim")
+"""Links whose pictures come from outside dmarl as time passes: a mission with one of them
+logs the wall clock (nanoseconds since 1970), not the simulated 2 s a step."""
 ACTIONS: tuple[str, ...] = ("left", "right", "up", "down")
 AIRSIM_DEFAULT_ADDRESS = "127.0.0.1:41451"
 """Where AirSim's RPC server listens by default (settings.json ``ApiServerPort``)."""

@@ -3,7 +3,9 @@ policy and turns every step into events for the recorder.
 
 It holds the policy, the environment (which holds the drone links and the shared
 descriptor database) and, optionally, a recording writer. Simulated time is a
-deterministic clock, so a simulated mission is a function of (config, seed, policy).
+deterministic clock, so a simulated mission is a function of (config, seed, policy); a
+flight of real drones is given the wall clock (``clock``), so that its log times say when
+each picture came in.
 
 Stops. The events of a step are held until the step is done and then written and made
 durable together, with Ctrl-C and SIGTERM held meanwhile (``dmarl.stopping``), so the file
@@ -40,6 +42,9 @@ from dmarl.stopping import as_stop, signals_held, sigterm_raises, stop_reason
 
 STEP_NS = 2_000_000_000
 """Simulated duration of one mission step (every drone moves once), nanoseconds."""
+
+Clock = Callable[[], int]
+"""Nanoseconds since 1970 (``time.time_ns``): the log time of a flight of real drones."""
 
 
 class EventSink(Protocol):
@@ -171,6 +176,7 @@ class Mission:
         sink: EventSink | None = None,
         env: MissionEnv | None = None,
         t0_ns: int = 0,
+        clock: Clock | None = None,
     ) -> None:
         self.cfg = cfg
         self.policy = policy
@@ -179,7 +185,11 @@ class Mission:
         seeds = np.random.SeedSequence(cfg.seed).spawn(2)
         self.env.rng = np.random.default_rng(seeds[0])
         self.policy_rng = np.random.default_rng(seeds[1])
-        self.t_ns = t0_ns
+        self.clock = clock
+        """None: the simulated clock (log time ``t0_ns`` + STEP_NS a step, so a simulated
+        mission is a function of its inputs); else the log time is when things happened:
+        a step's events carry the time its pictures came in."""
+        self.t_ns = t0_ns if clock is None else clock()
         self._jpeg_cache: dict[tuple[str, tuple[int, int], int], bytes] = {}
         self._faces = {d.name: d.face for d in cfg.drones}
         self.result: MissionResult | None = None
@@ -193,6 +203,14 @@ class Mission:
         return self.sink.tally
 
     # -- events ---------------------------------------------------------------------
+
+    def _tick(self) -> None:
+        """Move the log time on: STEP_NS (the simulated clock), or to the clock's time, never
+        back and always on by at least 1 ns (a clock set back keeps the log in order)."""
+        if self.clock is None:
+            self.t_ns += STEP_NS
+        else:
+            self.t_ns = max(self.t_ns + 1, self.clock())
 
     def _emit(self, event: ev.Event) -> None:
         self.sink.write(event)
@@ -313,6 +331,8 @@ class Mission:
     def finish(self, status: str) -> None:
         """Close an open episode (stopped for ``status``), then write the MissionEnd."""
         with signals_held():
+            if self.clock is not None:
+                self._tick()
             closing = self.sink.tally.close_episode("" if status == "completed" else status, self.t_ns)
             if closing is not None:
                 self._emit(closing)
@@ -325,6 +345,8 @@ class Mission:
     def run_episode(self, episode: int, on_step: Callable[[], None] | None = None) -> EpisodeResult:
         env = self.env
         obs, infos = env.reset()
+        if self.clock is not None:
+            self._tick()  # take-off and the start pictures took real time
         self.policy.reset(dict(env.starts))
         trajs = {a: Trajectory() for a in env.possible_agents}
         pictures = 0
@@ -349,11 +371,13 @@ class Mission:
             self.sink.flush_step()
         legal = {a: infos[a]["legal_mask"] for a in env.agents}
         while env.agents:
-            self.t_ns += STEP_NS
+            self._tick()
             choices = {a: self.policy.act(a, obs[a], legal[a], self.policy_rng) for a in env.agents}
             before = {a: env.cells[a] for a in env.agents}
             acting = list(env.agents)
             next_obs, rewards, terms, truncs, infos = env.step({a: c.action for a, c in choices.items()})
+            if self.clock is not None:
+                self._tick()  # the moves and pictures took real time
             for agent in acting:
                 if agent not in infos:  # lost in flight (a remote agent stopped answering)
                     self._emit(
@@ -403,7 +427,7 @@ class Mission:
         coverage = {a: grid.coverage(env.visits[a], env.blocked[a]) for a in env.possible_agents}
         visits = {a: env.visits[a].copy() for a in env.possible_agents}
         result = EpisodeResult(episode, trajs, coverage, len(env.database), pictures, visits)
-        self.t_ns += STEP_NS
+        self._tick()
         self._emit(
             ev.EpisodeEnd(
                 t_ns=self.t_ns,

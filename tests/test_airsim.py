@@ -213,7 +213,9 @@ def test_a_whole_mission_flies_in_emulated_airsim_and_its_recording_verifies(
     port = shared_port
     toml = write_toml(tmp_path / "mission.toml", port)
     rec = tmp_path / "airsim.mcap"
+    before = time.time_ns()
     dmarl("fly", "--config", str(toml), "--policy", "sweep", "--out", str(rec), "--json")
+    after = time.time_ns()
     doctor = dmarl("doctor", str(rec))
     assert doctor.returncode == 0
     verify = dmarl("replay", str(rec), "--verify", "--no-render")
@@ -223,6 +225,8 @@ def test_a_whole_mission_flies_in_emulated_airsim_and_its_recording_verifies(
     events = list(open_recording(rec).events())
     start = next(e for e in events if isinstance(e, ev.MissionStart))
     assert start.links == ("airsim", "airsim")
+    # the log says when things happened (the wall clock), not the simulated 2 s a step
+    assert all(before <= e.t_ns <= after for e in events)
     end = next(e for e in events if isinstance(e, ev.MissionEnd))
     assert end.status == "completed"
     captures = [e for e in events if isinstance(e, ev.Capture)]
@@ -346,6 +350,7 @@ def test_a_split_mission_with_an_airsim_agent_flies_and_verifies(tmp_path: Path,
     token.write_text("a-token-for-this-test\n")
     rec, port_file = tmp_path / "split.mcap", tmp_path / "port"
     run = [sys.executable, "-m", "dmarl"]
+    before = time.time_ns()
     server = subprocess.Popen(
         [*run, "serve", "--config", str(toml), "--token-file", str(token), "--listen", f"{LOOPBACK}:0",
          "--port-file", str(port_file), "--policy", "sweep", "--out", str(rec), "--wait-s", "60"],
@@ -377,5 +382,7 @@ def test_a_split_mission_with_an_airsim_agent_flies_and_verifies(tmp_path: Path,
                 p.communicate()
     assert dmarl("doctor", str(rec)).returncode == 0
     assert dmarl("replay", str(rec), "--verify", "--no-render").returncode == 0
-    start = next(e for e in open_recording(rec).events() if isinstance(e, ev.MissionStart))
+    events = list(open_recording(rec).events())
+    start = next(e for e in events if isinstance(e, ev.MissionStart))
     assert start.links == ("airsim", "airsim")
+    assert all(before <= e.t_ns <= time.time_ns() for e in events)  # the server logs the wall clock

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from dmarl.config import preset
@@ -79,3 +81,21 @@ def test_a_mission_without_a_recorder_builds_no_step_events(monkeypatch: pytest.
     bare = Mission(cfg, load_policy("random", cfg)).run(2)
     assert [e.returns for e in bare.episodes] == [e.returns for e in recorded.episodes]
     assert bare.pictures == recorded.pictures and bare.steps == recorded.steps
+
+
+def test_a_mission_given_a_clock_logs_its_times_in_order_even_when_it_goes_back() -> None:
+    """Real drones log the wall clock; a clock set back (NTP) never puts the log out of order,
+    and everything but the times is what the simulated clock gives."""
+    cfg = preset("tiny").replace(seed=4)
+    readings = iter([10**18 + 5 * 10**9, *(10**18 + (i % 7) * 10**9 for i in range(10_000))])
+    sink = ListSink()
+    Mission(cfg, load_policy("random", cfg, seed=4), sink=sink, clock=lambda: next(readings)).run(2)
+    times = [e.t_ns for e in sink.events]
+    assert times[0] == 10**18 + 5 * 10**9  # the MissionStart: when the mission began
+    assert all(a <= b for a, b in itertools.pairwise(times))
+    steps = [e.t_ns for e in sink.events if isinstance(e, ev.EpisodeStart | ev.EpisodeEnd | ev.MissionEnd)]
+    assert len(set(steps)) == len(steps)  # each moment of the mission at its own time
+    simulated = fly("random", 4)
+    assert [{**ev.event_to_dict(e), "t_ns": 0} for e in sink.events] == [
+        {**ev.event_to_dict(e), "t_ns": 0} for e in simulated.events
+    ]

@@ -8,6 +8,7 @@ wrong and what to do (inspect: the recording has a problem, shown after its summ
 from __future__ import annotations
 
 import datetime as dt
+import time
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -124,7 +125,7 @@ def fly(
     Ctrl-C or SIGTERM: every drone lands and the recording is closed, then exit 130 or 143.
     """
     from dmarl.commands.common import parse_world
-    from dmarl.config import REAL_LINKS
+    from dmarl.config import REAL_LINKS, WALL_CLOCK_LINKS
     from dmarl.env import MissionEnv
     from dmarl.errors import DmarlError
     from dmarl.learning.policies import SweepPolicy
@@ -171,7 +172,8 @@ def fly(
     try:
         with new_recording(out, cfg.preset, meta, attachments) as writer:
             path = writer.path
-            mission = Mission(cfg, pol, sink=writer, env=env)
+            wall = any(d.link in WALL_CLOCK_LINKS for d in cfg.drones)
+            mission = Mission(cfg, pol, sink=writer, env=env, clock=time.time_ns if wall else None)
             with progress_bar("flying", episodes * cfg.episode.max_steps, quiet=as_json) as advance:
                 try:
                     result = mission.run(episodes, progress=advance)

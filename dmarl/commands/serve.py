@@ -13,6 +13,7 @@ agent: its drone landed).
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -77,7 +78,7 @@ def serve(
     """
     import json
 
-    from dmarl.config import REAL_LINKS
+    from dmarl.config import REAL_LINKS, WALL_CLOCK_LINKS
     from dmarl.errors import DmarlError
     from dmarl.features import cv
     from dmarl.mission import Mission, recording_metadata, summary_dict
@@ -131,7 +132,8 @@ def serve(
             path = writer.path
             sink = NetSink(writer)
             hub.record_to(sink)
-            mission = Mission(cfg, pol, sink=sink, env=env)
+            wall = any(d.link in WALL_CLOCK_LINKS for d in cfg.drones)  # an agent flies its drone's link
+            mission = Mission(cfg, pol, sink=sink, env=env, clock=time.time_ns if wall else None)
             with progress_bar("flying", episodes * cfg.episode.max_steps, quiet=as_json) as advance:
                 try:
                     result = mission.run(episodes, progress=advance)
