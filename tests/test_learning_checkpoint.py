@@ -82,6 +82,32 @@ def test_weights_that_do_not_match_the_metadata_are_refused(tmp_path: Path) -> N
         ck.from_bytes(forged, "forged")
 
 
+def _with_metadata(data: bytes, **changes: str) -> bytes:
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8 : 8 + n])
+    header["__metadata__"].update(changes)
+    new_header = json.dumps(header).encode()
+    new_header += b" " * (-len(new_header) % 8)
+    return len(new_header).to_bytes(8, "little") + new_header + data[8 + n :]
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"obs_dim": "-5"},  # torch refused to build the network: a traceback
+        {"hidden": "[100000000000]"},  # torch tried to allocate 7.2 TB for it
+        {"hidden": "[0]"},
+    ],
+)
+def test_metadata_describing_an_impossible_network_is_refused_before_building_it(
+    changes: dict[str, str],
+) -> None:
+    forged = _with_metadata(ck.to_bytes(make_net(), (2, 3)), **changes)
+    with pytest.raises(CheckpointError, match="do not match") as info:
+        ck.from_bytes(forged, "forged")
+    assert "forged" in str(info.value)
+
+
 def test_checkpoint_of_another_grid_names_both_grids(tmp_path: Path) -> None:
     path = ck.save(tmp_path / "p33.safetensors", make_net(3, 3), (3, 3))
     with pytest.raises(CheckpointError, match=r"3x3 grid but the mission's grid is 2x3"):
@@ -134,3 +160,125 @@ def test_a_run_stopped_while_saving_leaves_the_previous_files_whole(
         artifacts.save_run(tmp_path / "p.safetensors", net, (3, 3), {"tool": "test"}, curves, "second")
     assert {p: p.read_bytes() for p in before} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.curves.json", "p.png", "p.safetensors"]
+
+
+def test_two_runs_saving_to_one_out_never_share_a_temporary_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two `train --out same` runs wrote one `same.safetensors.tmp`: the second's rename found
+    the file gone, or moved the first's half-written bytes into place."""
+    from dmarl.learning import artifacts
+
+    out = tmp_path / "same.safetensors"
+    mine = artifacts.run_paths(out)
+    monkeypatch.setattr(artifacts.os, "getpid", lambda: 999_999_999)
+    other = artifacts.run_paths(out)
+    finals = {out, artifacts.curves_path(out), artifacts.plot_path(out)}
+    assert set(mine) & set(other) == finals  # the same final files, no temporary one shared
+    assert other[4].suffix == ".png"  # savefig reads the format from the name
+
+
+def test_a_save_that_fails_on_a_full_disk_names_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """matplotlib's and a write's OSError on a full disk carry no file name: the line read
+    "error: No space left on device; check the path, ..." after a whole training run."""
+    import errno
+
+    from dmarl.learning import artifacts
+    from dmarl.learning.network import PolicyNetwork
+
+    def disk_full(curves: object, path: Path, title: str) -> Path:
+        path.write_bytes(b"\x89PNG half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(artifacts, "plot_curves", disk_full)
+    net = PolicyNetwork(18, (8,), generator=torch.Generator().manual_seed(0))
+    out = tmp_path / "p.safetensors"
+    with pytest.raises(OSError, match="No space left") as info:
+        artifacts.save_run(out, net, (3, 3), {}, {"return_mean": [1.0], "length_mean": [5.0]}, "t")
+    assert info.value.filename == str(tmp_path / "p.png")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_weights_that_are_not_finite_are_refused_when_loaded_naming_the_file(
+    tmp_path: Path, value: float
+) -> None:
+    """Such a checkpoint used to be accepted: `dmarl fly` took off, photographed the start
+    cells and stopped at the first step ("policy ... gives no probabilities"), and under
+    train --init the line named the policy "training", not the file."""
+    from dmarl.learning.weights import read_weights
+
+    net = make_net()
+    with torch.no_grad():
+        net.body[0].weight[0, 0] = value
+    path = ck.save(tmp_path / "bad.safetensors", net, (2, 3))
+    for load in (lambda: ck.load(path), lambda: read_weights(path.read_bytes(), str(path))):
+        with pytest.raises(CheckpointError, match="NaN or infinite") as info:
+            load()
+        assert str(path) in str(info.value)
+    with pytest.raises(CheckpointError, match="NaN or infinite"):
+        load_policy(str(path), preset("tiny"))
+
+
+@pytest.mark.parametrize(
+    "dtype", [torch.bfloat16, torch.float8_e4m3fn, torch.int32, torch.bool, torch.complex64]
+)
+def test_weights_of_a_dtype_other_than_float_are_refused_by_both_loaders(
+    tmp_path: Path, dtype: torch.dtype
+) -> None:
+    """bfloat16 and float8 weights were a KeyError traceback in the numpy loader (evaluate,
+    fly); ints, bools and complex numbers were taken as weights by both."""
+    from safetensors import safe_open
+
+    from dmarl.learning.weights import read_weights
+
+    good = ck.save(tmp_path / "good.safetensors", make_net(), (2, 3))
+    with safe_open(str(good), "pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k).to(dtype) for k in f.keys()}  # noqa: SIM118
+    path = tmp_path / "other.safetensors"
+    save_file(tensors, str(path), metadata=meta)
+    for load in (lambda: ck.load(path), lambda: read_weights(path.read_bytes(), str(path))):
+        with pytest.raises(CheckpointError, match="weights of dtype") as info:
+            load()
+        assert str(path) in str(info.value)
+    for dtype_ok in (torch.float16, torch.float64):
+        save_file(
+            {k: (v.real if v.is_complex() else v).to(torch.float32).to(dtype_ok) for k, v in tensors.items()},
+            str(path),
+            metadata=meta,
+        )
+        assert ck.load(path).grid == read_weights(path.read_bytes()).meta.grid == (2, 3)
+
+
+def test_a_large_foreign_safetensors_file_is_refused_from_its_header_alone(tmp_path: Path) -> None:
+    """A model's weights from elsewhere (gigabytes) were read whole, several times over,
+    before the missing dmarl metadata was noticed: a 1 GB file took 2.1 GB and 5 s to
+    refuse, so a 10 GB one ended in the OOM killer instead of one line."""
+    import tracemalloc
+
+    from dmarl.learning.policies import load_policy
+
+    size = 256 * 2**20
+    header = json.dumps({"w": {"dtype": "F32", "shape": [size // 4], "data_offsets": [0, size]}}).encode()
+    header += b" " * (-len(header) % 8)
+    path = tmp_path / "model.safetensors"
+    with path.open("wb") as f:
+        f.write(len(header).to_bytes(8, "little") + header)
+        f.truncate(8 + len(header) + size)  # sparse: no disk used
+    own = ck.save(tmp_path / "own.safetensors", make_net(), (2, 3))
+    with own.open("ab") as f:
+        f.write(b"\0" * 2**20)  # a dmarl checkpoint's header with far more data than its network
+    for load in (lambda p: ck.load(p), lambda p: load_policy(str(p), preset("tiny"))):
+        tracemalloc.start()
+        try:
+            with pytest.raises(CheckpointError, match="not a dmarl policy checkpoint"):
+                load(path)
+            with pytest.raises(CheckpointError, match="do not match"):
+                load(own)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert peak < 2**20 // 2

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +21,7 @@ from typer.testing import CliRunner
 from dmarl.cli import app as dmarl_app
 from dmarl.commands import evaluate, pretrain, train
 from dmarl.config import preset
-from dmarl.errors import RecordingError
+from dmarl.errors import ConfigError, RecordingError
 from dmarl.learning import checkpoint as ck
 from dmarl.learning.evaluate import evaluate as evaluate_policy
 from dmarl.learning.offline import (
@@ -106,9 +107,48 @@ def test_a_recording_of_another_grid_is_refused_naming_both_grids(recordings: di
         read_logged_episodes([recordings["random"]], 3, 3, 10)
 
 
+def test_a_recording_of_another_grid_is_told_what_sets_the_policys_grid(recordings: dict[str, Path]) -> None:
+    """The refusal used to advise "--init a 2x3 checkpoint"; but the policy's grid is the
+    task's (--preset/--config, else the first recording) and --init must fit it, so that
+    advice only led to a second refusal."""
+    with pytest.raises(RecordingError) as info:
+        read_logged_episodes([recordings["random"]], 3, 3, 10)
+    message = str(info.value)
+    assert "--init" not in message
+    assert "--preset/--config, else the first recording" in message and "of one grid" in message
+
+
 def test_a_folder_without_recordings_is_refused(tmp_path: Path) -> None:
     with pytest.raises(RecordingError, match=r"holds no \.mcap recordings"):
         read_logged_episodes([tmp_path], 2, 3, 10)
+
+
+def test_a_folder_entry_named_like_a_recording_that_is_none_is_named(tmp_path: Path) -> None:
+    from dmarl.learning.offline import expand_paths
+
+    (tmp_path / "a.mcap").write_bytes(b"")
+    (tmp_path / "x.mcap").mkdir()
+    with pytest.raises(RecordingError, match=r"x\.mcap is a folder, not a recording"):
+        expand_paths([tmp_path])
+    (tmp_path / "x.mcap").rmdir()
+    (tmp_path / "x.mcap").symlink_to(tmp_path / "gone.mcap")
+    with pytest.raises(RecordingError, match=r"x\.mcap is a link to nothing, not a recording"):
+        expand_paths([tmp_path])
+
+
+def test_a_recording_given_twice_is_refused_not_counted_twice(tmp_path: Path) -> None:
+    """`train-from-log recordings/a.mcap recordings/` weighted a.mcap's episodes double."""
+    from dmarl.learning.offline import expand_paths
+
+    (tmp_path / "a.mcap").write_bytes(b"")
+    (tmp_path / "b.mcap").write_bytes(b"")
+    assert expand_paths([tmp_path]) == [tmp_path / "a.mcap", tmp_path / "b.mcap"]
+    with pytest.raises(RecordingError, match=r"a\.mcap is given twice: name each recording once"):
+        expand_paths([tmp_path / "a.mcap", tmp_path])
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / "link.mcap").symlink_to(tmp_path / "b.mcap")
+    with pytest.raises(RecordingError, match=r"link\.mcap is given twice \(also as .*b\.mcap\)"):
+        expand_paths([tmp_path / "b.mcap", tmp_path / "elsewhere" / "link.mcap"])
 
 
 def test_behaviour_policy_as_target_gives_weights_one_and_the_on_policy_loss(
@@ -307,6 +347,27 @@ def test_a_damaged_recording_is_no_world(recordings: dict[str, Path], tmp_path: 
         res = CliRunner().invoke(dmarl_app, args)
         assert res.exit_code == 1, res.output
         assert "is incomplete" in str(res.exception) and "dmarl doctor" in str(res.exception)
+    assert not out.exists()
+
+
+def test_a_folder_is_no_world(recordings: dict[str, Path], tmp_path: Path) -> None:
+    """--link replay:DIR said the recording DIR was "not found": it says that DIR is a folder
+    and that replay: takes one .mcap recording (fly and evaluate share the parser), and
+    nothing is flown or written."""
+    folder = tmp_path / "recs"
+    folder.mkdir()
+    shutil.copy(recordings["sweep"], folder / "sweep.mcap")
+    out = tmp_path / "inside.mcap"
+    for args in (
+        ["fly", "--link", f"replay:{folder}", "--out", str(out)],
+        ["evaluate", "--policy", "sweep", "--link", f"replay:{folder}", "--episodes", "1"],
+    ):
+        res = CliRunner().invoke(dmarl_app, args)
+        assert res.exit_code == 1, res.output
+        assert isinstance(res.exception, ConfigError), res.output
+        message = str(res.exception)
+        assert f"{folder} is a folder" in message and "replay: takes one .mcap recording" in message
+        assert "not found" not in message
     assert not out.exists()
 
 

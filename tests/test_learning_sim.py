@@ -158,6 +158,82 @@ def test_heatmap_cells_take_the_colour_of_their_value_and_long_titles_fit() -> N
     assert cols.min() > 0 and cols.max() < wide.shape[1] - 1
 
 
+def test_a_heatmap_that_cannot_be_written_whole_leaves_the_previous_one_and_names_its_path(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A full disk left a truncated PNG in the heatmap's place (over the previous one), and
+    the error line named no file: "error: No space left on device; check the path, ..."."""
+    import errno
+
+    from dmarl.learning.heatmap import write_heatmaps
+
+    path = tmp_path / "h.png"
+    write_heatmaps({"+x": np.ones((2, 3))}, path, "before")
+    before = path.read_bytes()
+    real_write = Path.write_bytes
+
+    def disk_full(self: Path, data: bytes) -> int:
+        real_write(self, bytes(data)[: len(data) // 2])
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_bytes", disk_full)
+    with pytest.raises(OSError, match="No space left") as info:
+        write_heatmaps({"+x": np.zeros((2, 3))}, path, "after")
+    assert info.value.filename == str(path)
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["h.png"]
+
+
+def test_two_evaluations_writing_one_heatmap_never_share_its_temporary_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two `evaluate --heatmap same.png` runs wrote one `same.tmp.png`: the later rename found
+    it gone ("No such file or directory: same.png") after the whole evaluation."""
+    from dmarl.learning import heatmap
+
+    path = tmp_path / "h.png"
+    real_replace = heatmap.os.replace
+
+    def other_run_first(src: str, dst: str) -> None:  # another process writes meanwhile
+        with monkeypatch.context() as m:
+            m.setattr(heatmap.os, "getpid", lambda: 999_999_999)
+            m.setattr(heatmap.os, "replace", real_replace)
+            heatmap.write_heatmaps({"+x": np.zeros((2, 3))}, path, "other")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(heatmap.os, "replace", other_run_first)
+    heatmap.write_heatmaps({"+x": np.ones((2, 3))}, path, "mine")
+    assert heatmap.temporary_path(path).suffix == ".png"  # the encoder reads the format from it
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["h.png"]
+
+
+def test_init_default_starts_from_the_policy_shipped_for_the_preset(tmp_path: Path) -> None:
+    """`--policy default` on patchy flies policy_patchy, but `train --preset patchy --init
+    default` started from policy_3x3 (the grid's), not the policy shipped for the preset."""
+    out = tmp_path / "t.safetensors"
+    args = ["train", "--preset", "patchy", "--init", "default", "--updates", "1", "--batch-episodes", "2"]
+    r = CliRunner().invoke(app(), [*args, "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert Path(ck.load(out).train_config["init"]).name == "policy_patchy.safetensors"
+    assert load_policy("default", preset("patchy")).name == "default:policy_patchy.safetensors"
+
+
+def test_record_into_a_folder_of_an_earlier_run_is_refused_before_any_rollout(tmp_path: Path) -> None:
+    """A second `train --record DIR` met the first run's DIR/train_0003_0000.mcap at its
+    fourth update: three updates flown, then "already exists: choose a new path", the
+    training lost."""
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    earlier = rec / "train_0003_0000.mcap"
+    earlier.write_bytes(b"an earlier run's recording")
+    out = tmp_path / "t.safetensors"
+    args = ["train", "--preset", "tiny", "--init", "none", "--updates", "4", "--batch-episodes", "2"]
+    r = CliRunner().invoke(app(), [*args, "--record", str(rec), "--out", str(out)])
+    assert r.exit_code != 0
+    assert "--record" in str(r.exception) and "train_0003_0000.mcap" in str(r.exception)
+    assert sorted(p.name for p in rec.iterdir()) == ["train_0003_0000.mcap"]  # nothing flown
+    assert earlier.read_bytes() == b"an earlier run's recording" and not out.exists()
+
+
 def test_train_cli_from_a_pretrained_checkpoint_and_records(tmp_path: Path) -> None:
     pre = tmp_path / "pre.safetensors"
     r = CliRunner().invoke(

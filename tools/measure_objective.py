@@ -153,8 +153,9 @@ def train_under(
     tc = SimTrainConfig(updates=updates, reinforce=ReinforceConfig(lr=1e-2, batch_episodes=16), seed=7)
     res = train_in_sim(task, tc, copy.deepcopy(net))
     data = checkpoint_bytes(res.net, cfg.grid.rows, cfg.grid.cols, {"objective": objective})
-    rep = evaluate(cfg, f"trained under {objective}", data, episodes, seed=1000)
+    rep = evaluate(task, f"trained under {objective}", data, episodes, seed=1000)  # its return under it
     return {
+        "return_mean": rep.returns.mean,
         "coverage_mean": rep.coverage.mean,
         "full_coverage_rate": rep.full_coverage_rate,
         "length_mean": rep.length.mean,

@@ -23,7 +23,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -297,12 +297,22 @@ def available_memory_bytes() -> int | None:
     return free
 
 
-def writable_file(path: Path, what: str, suffix: str | None = None, *, make_folder: bool = True) -> Path:
+def writable_file(
+    path: Path,
+    what: str,
+    suffix: str | None = None,
+    *,
+    make_folder: bool = True,
+    also: Sequence[Path] = (),
+) -> Path:
     """``path`` when a file can be written there (its folder created); a ConfigError naming
     the problem otherwise. Commands call it before the work whose result goes there. With
     ``suffix``, a path with another ending is refused (``--heatmap run.mcap`` would
     otherwise overwrite a recording with a picture). ``make_folder`` False checks that the
-    missing folders could be made, and makes none (the work makes them if it writes)."""
+    missing folders could be made, and makes none (the work makes them if it writes).
+    ``also``: the other files the work writes beside it (its temporary files), whose names
+    must fit in the folder too."""
+    _check_name_length(path, what, also)
     if path.is_dir():
         raise ConfigError(f"{what} {path} is a folder: give a file name")
     if suffix is not None and path.suffix.lower() != suffix:
@@ -324,6 +334,24 @@ def writable_file(path: Path, what: str, suffix: str | None = None, *, make_fold
     return path
 
 
+def _check_name_length(path: Path, what: str, also: Sequence[Path]) -> None:
+    """A ConfigError when the name of ``path`` or of one of ``also`` is longer than its
+    folder's file system allows (the OS would refuse it only when the work writes it)."""
+    existing = next((a for a in (path.parent, *path.parent.parents) if os.path.isdir(a)), Path("."))
+    try:
+        name_max = os.pathconf(existing, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    longest = max((path, *also), key=lambda p: len(os.fsencode(p.name)))
+    size = len(os.fsencode(longest.name))
+    if size > name_max:
+        which = "its name" if longest == path else f"the name of its file {longest.name}"
+        raise ConfigError(
+            f"cannot write {what} {path}: {which} is {size} bytes long, more than the {name_max} "
+            "its folder allows; choose a shorter name"
+        )
+
+
 def mission_config(preset_name: str | None, config: Path | None, seed: int | None) -> Any:
     from dmarl.commands.fly import load_config
 
@@ -331,9 +359,10 @@ def mission_config(preset_name: str | None, config: Path | None, seed: int | Non
 
 
 def initial_network(
-    init: str | None, rows: int, cols: int, hidden: tuple[int, ...], seed: int
+    init: str | None, rows: int, cols: int, hidden: tuple[int, ...], seed: int, preset: str | None = None
 ) -> tuple[Any, str]:
-    """The network to start from: a checkpoint, the shipped default, or a fresh one."""
+    """The network to start from: a checkpoint, the shipped default (for ``preset``, else
+    for the grid size, as ``--policy default``), or a fresh one."""
     import torch
 
     from dmarl.core import grid
@@ -342,12 +371,14 @@ def initial_network(
     from dmarl.learning.network import PolicyNetwork
     from dmarl.learning.policies import default_checkpoint_path
 
+    if init == "":
+        raise ConfigError("--init is empty: give a checkpoint file, default or none")
     if init is None or init in ("none", "scratch"):
         net = PolicyNetwork(
             grid.observation_size(rows, cols), hidden, generator=torch.Generator().manual_seed(seed)
         )
         return net, "scratch"
-    path = default_checkpoint_path(rows, cols) if init == "default" else Path(init)
+    path = default_checkpoint_path(rows, cols, preset) if init == "default" else Path(init)
     if path is None:
         raise CheckpointError(f"no default checkpoint ships for a {rows}x{cols} grid: give a checkpoint file")
     ckpt = ck.load(path)
@@ -364,10 +395,18 @@ def set_torch_threads(threads: int) -> None:
 
 
 def record_paths(record: Path | None, prefix: str) -> Any:
-    """--record DIR: every rollout becomes one recording ``DIR/PREFIX_UUUU_EEEE.mcap``."""
+    """--record DIR: every rollout becomes one recording ``DIR/PREFIX_UUUU_EEEE.mcap``. A
+    folder already holding such recordings (an earlier run's) is refused now, before any
+    rollout: recordings are never overwritten, and the run would meet them midway."""
     if record is None:
         return None
     record.mkdir(parents=True, exist_ok=True)
+    earlier = sorted(record.glob(f"{prefix}_[0-9][0-9][0-9][0-9]_[0-9][0-9][0-9][0-9].mcap"))
+    if earlier:
+        raise ConfigError(
+            f"--record {record} already holds {len(earlier)} recording(s) of an earlier run "
+            f"({earlier[0].name}, ...): give a new or empty folder (recordings are never overwritten)"
+        )
 
     def path(update_index: int, rollout: int) -> str:
         return str(record / f"{prefix}_{update_index:04d}_{rollout:04d}.mcap")
@@ -392,6 +431,11 @@ def parse_world(text: str) -> Any:
         return SIM
     if text.startswith("replay:") and len(text) > len("replay:"):
         path = user_path(text[len("replay:") :])  # the shell expands no ~ after "replay:"
+        if path.is_dir():
+            raise ConfigError(
+                f"--link {text}: {path} is a folder: replay: takes one .mcap recording "
+                f"(replay:{path / 'NAME.mcap'})"
+            )
         if not path.is_file():
             raise ConfigError(f"--link {text}: recording {path} not found: check the path")
         sound_recording(path)  # a world is built from a sound recording only, as train-from-log's

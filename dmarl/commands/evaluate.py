@@ -65,7 +65,7 @@ def evaluate_cmd(
     task = mission_config(preset, config, seed) if world.kind == "sim" or preset or config else None
     cfg = world_config(world, task, seed)
     name, data = policy_spec(policy, cfg, seed)
-    from dmarl.learning.heatmap import write_heatmaps
+    from dmarl.learning.heatmap import temporary_path, write_heatmaps
 
     # one name per (policy, world): an evaluation inside a recording never overwrites the
     # simulator's, and the title says where it was flown
@@ -79,7 +79,8 @@ def evaluate_cmd(
         else:
             heatmap = Path("runs") / f"evaluate_{policy}.coverage_{where}.png"
     if heatmap is not None:
-        writable_file(heatmap, "heatmap", ".png")  # before the episodes are flown, not after
+        # before the episodes are flown, not after
+        writable_file(heatmap, "heatmap", ".png", also=[temporary_path(heatmap)])
     with progress_bar(f"evaluating {name}", episodes) as advance:
         report = evaluate(
             cfg, name, data, episodes, seed, world=world, engine=eng, workers=workers, on_episode=advance

@@ -22,6 +22,7 @@ from dmarl.commands.common import (
     Threads,
     available_memory_bytes,
     default_max_steps,
+    initial_network,
     parse_cell,
     parse_grid,
     parse_hidden,
@@ -58,8 +59,18 @@ def pretrain_cmd(
     revisit_reward: Annotated[float, typer.Option("--revisit-reward", help="Reward of a revisit.")] = -0.1,
     max_visit: Annotated[int, typer.Option("--max-visit", min=1, help="Visits before a cell gives -1.")] = 10,
     illegal_rule: Annotated[str, typer.Option("--illegal-rule", help="stay or terminate.")] = "stay",
-    hidden: Annotated[str, typer.Option("--hidden", help="Hidden layer widths, e.g. 64 or 64,64.")] = "64",
-    init: Annotated[Path | None, typer.Option("--init", help="Continue from this checkpoint.")] = None,
+    hidden: Annotated[
+        str | None,
+        typer.Option("--hidden", help="Hidden layer widths of a new network, e.g. 64 or 64,64 (default 64)."),
+    ] = None,
+    init: Annotated[
+        str | None,
+        typer.Option(
+            "--init",
+            help="Continue from this checkpoint ('default' = the one shipped for the grid; "
+            "none = a new network, the default).",
+        ),
+    ] = None,
     eval_episodes: Annotated[
         int, typer.Option("--eval-episodes", min=1, help="Sampled episodes to check after.")
     ] = 2000,
@@ -67,14 +78,14 @@ def pretrain_cmd(
 ) -> None:
     """Teach a fresh policy the rules of the grid (the paper's first stage), in seconds."""
     rows, cols = parse_grid(grid_size)  # bad input is refused before torch loads
-    start_cell, hidden_sizes = parse_cell(start), parse_hidden(hidden)
+    start_cell, hidden_sizes = parse_cell(start), parse_hidden("64" if hidden is None else hidden)
+    import dataclasses
     import time
 
     import torch
 
     from dmarl.errors import ConfigError
-    from dmarl.learning import checkpoint as ck
-    from dmarl.learning.artifacts import save_run
+    from dmarl.learning.artifacts import checkpoint_path, run_paths, save_run
     from dmarl.learning.gridworld import GridWorldConfig
     from dmarl.learning.pretrain import PretrainConfig, evaluate_gridworld, pretrain, update_bytes
     from dmarl.learning.reinforce import ReinforceConfig
@@ -99,6 +110,16 @@ def pretrain_cmd(
     )
     cfg = PretrainConfig(episodes=episodes, world=world, reinforce=rl, hidden=hidden_sizes, seed=seed)
     cfg.validate()
+    net, source = None, None
+    if init is not None and init not in ("none", "scratch"):
+        net, source = initial_network(init, rows, cols, hidden_sizes, seed)
+        if hidden is not None and net.hidden != hidden_sizes:
+            raise ConfigError(
+                f"--hidden {hidden} differs from the widths of the --init checkpoint "
+                f"({','.join(map(str, net.hidden))}): a network keeps its widths; drop one of the two"
+            )
+        net.train()
+        cfg = dataclasses.replace(cfg, hidden=net.hidden)  # what the run's config records
     need, free = update_bytes(cfg), available_memory_bytes()
     if free is not None and need > 0.8 * free:  # refused before it fills the memory, not after
         raise ConfigError(
@@ -107,14 +128,8 @@ def pretrain_cmd(
             f"observation values), more than the {free / 1e9:.1f} GB free here can take: use a "
             "smaller --grid, fewer --batch-episodes or a lower --max-steps"
         )
-    net = None
-    if init is not None:
-        start_ck = ck.load(init)
-        ck.check_fits(start_ck, rows, cols, str(init))
-        net = start_ck.network
-        net.train()
     out = out or Path("runs") / f"pretrain_{rows}x{cols}.safetensors"
-    writable_file(out, "checkpoint")  # before the training, not after
+    writable_file(checkpoint_path(out), "checkpoint", also=run_paths(out))  # before the training
     with progress_bar(f"pretraining {rows}x{cols}", episodes) as advance:
         t0 = time.perf_counter()  # the pretraining's time, not the bar's set-up (0.1 s on a terminal)
         result = pretrain(cfg, net, progress=advance)
@@ -128,8 +143,8 @@ def pretrain_cmd(
         "illegal_per_episode": ev.illegal_per_episode,
         "length_mean": ev.length_mean,
     }
-    if init is not None:
-        train_config["init"] = str(init)
+    if source is not None:
+        train_config["init"] = source
     files = save_run(
         out, result.net, (rows, cols), train_config, result.curves.to_dict(), f"pretraining {rows}x{cols}"
     )

@@ -103,7 +103,7 @@ def train_cmd(
 
     import torch
 
-    from dmarl.learning.artifacts import save_run
+    from dmarl.learning.artifacts import checkpoint_path, run_paths, save_run
     from dmarl.learning.simtrain import SimTrainConfig, train_in_sim
 
     torch.set_num_threads(max(1, threads))
@@ -111,10 +111,11 @@ def train_cmd(
     rows, cols = cfg.grid.rows, cfg.grid.cols
     rl = _reinforce(lr, gamma, baseline, credit, entropy_coef, grad_clip, batch_episodes=batch_episodes)
     tc = SimTrainConfig(updates=updates, reinforce=rl, hidden=parse_hidden(hidden), seed=seed).validate()
-    net, source = initial_network(init, rows, cols, tc.hidden, seed)
+    net, source = initial_network(init, rows, cols, tc.hidden, seed, cfg.preset)
     train_config: dict[str, Any] = {**tc.to_dict(), "preset": cfg.preset, "init": source}
     out = out or Path("runs") / f"train_{cfg.preset}.safetensors"
-    writable_file(out, "checkpoint")  # before the training, not after
+    writable_file(checkpoint_path(out), "checkpoint", also=run_paths(out))  # before the training
+    record_to = record_paths(record, "train")
     t0 = time.perf_counter()
     with progress_bar(f"training on {cfg.preset}", updates) as advance:
         result = train_in_sim(
@@ -123,7 +124,7 @@ def train_cmd(
             net,
             engine=eng,
             workers=workers,
-            record=record_paths(record, "train"),
+            record=record_to,
             progress=advance,
             train_config=train_config,
         )
@@ -216,7 +217,7 @@ def train_from_log_cmd(
     import torch
 
     from dmarl.config import to_dict
-    from dmarl.learning.artifacts import save_run
+    from dmarl.learning.artifacts import checkpoint_path, run_paths, save_run
     from dmarl.learning.offline import (
         OfflineConfig,
         check_compatible,
@@ -262,7 +263,7 @@ def train_from_log_cmd(
             advance(i + 1, len(files))
     assert task is not None
     rows, cols = task.grid.rows, task.grid.cols
-    net, source = initial_network(init, rows, cols, parse_hidden(hidden), seed)
+    net, source = initial_network(init, rows, cols, parse_hidden(hidden), seed, task.preset)
     train_config: dict[str, Any] = {
         **oc.to_dict(),
         "init": source,
@@ -272,7 +273,8 @@ def train_from_log_cmd(
         "episode": to_dict(task.episode),
     }
     out = out or Path("runs") / f"offline_{rows}x{cols}.safetensors"
-    writable_file(out, "checkpoint")  # before the training, not after
+    writable_file(checkpoint_path(out), "checkpoint", also=run_paths(out))  # before the training
+    record_to = record_paths(record, "offline")
     t0 = time.perf_counter()
     with progress_bar("learning from the recordings", updates) as advance:
         result = train_from_log(
@@ -283,7 +285,7 @@ def train_from_log_cmd(
             logged=logged,
             engine=eng,
             workers=workers,
-            record=record_paths(record, "offline"),
+            record=record_to,
             progress=advance,
             train_config=train_config,
         )

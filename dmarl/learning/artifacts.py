@@ -36,6 +36,27 @@ def plot_path(checkpoint: Path) -> Path:
     return checkpoint.with_suffix(".png")
 
 
+def checkpoint_path(out: Path) -> Path:
+    """The checkpoint ``save_run`` writes for ``--out OUT`` (``.safetensors`` added when missing)."""
+    return out if out.suffix == ".safetensors" else out.with_name(out.name + ".safetensors")
+
+
+def _moves(out: Path) -> list[tuple[Path, Path]]:
+    """(temporary, final) of each file ``save_run`` writes for the checkpoint ``out``; the
+    temporary names carry the process id, so two runs saving to one ``--out`` never write
+    into each other's files (the later rename wins)."""
+    cp, png, tag = curves_path(out), plot_path(out), f".{os.getpid()}.tmp"
+    moves = [(out.with_name(out.name + tag), out), (cp.with_name(cp.name + tag), cp)]
+    moves.append((png.with_name(png.stem + tag + ".png"), png))  # savefig reads the format from the suffix
+    return moves
+
+
+def run_paths(out: Path) -> list[Path]:
+    """Every path ``save_run`` writes for ``--out OUT``, its temporary files too (a command
+    checks them all before the training, not after)."""
+    return [p for pair in _moves(checkpoint_path(out)) for p in pair]
+
+
 def save_run(
     out: Path,
     net: PolicyNetwork,
@@ -49,20 +70,26 @@ def save_run(
     renamed into place with Ctrl-C and SIGTERM held, so a run stopped while saving leaves
     the previous set whole (a stop used to leave a truncated PNG, or a new checkpoint beside
     an old picture)."""
-    if out.suffix != ".safetensors":
-        out = out.with_name(out.name + ".safetensors")
+    out = checkpoint_path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cp, png = curves_path(out), plot_path(out)
-    moves = [(out.with_name(out.name + ".tmp"), out), (cp.with_name(cp.name + ".tmp"), cp)]
-    moves.append((png.with_name(png.stem + ".tmp.png"), png))  # savefig reads the format from the suffix
+    moves = _moves(out)
+    writing = out
     try:
         moves[0][0].write_bytes(ck.to_bytes(net, grid, dict(train_config)))
+        writing = cp
         text = json.dumps({"title": title, **curves}, indent=1, default=float) + "\n"
         moves[1][0].write_text(text, encoding="utf-8")
+        writing = png
         plot_curves({k: [float(x) for x in v] for k, v in curves.items()}, moves[2][0], title)
         with signals_held():
             for tmp, final in moves:
                 os.replace(tmp, final)
+    except OSError as e:
+        if e.filename is not None:
+            raise
+        # a full disk's error carries no name (a write's, matplotlib's): the file it was
+        raise OSError(e.errno, e.strerror or str(e), str(writing)) from None
     finally:
         for tmp, _ in moves:
             tmp.unlink(missing_ok=True)

@@ -14,12 +14,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from dmarl.errors import CheckpointError
 from dmarl.learning.network import PolicyNetwork
-from dmarl.learning.weights import FORMAT_VERSION, check_grid, load_checked
+from dmarl.learning.weights import (
+    FORMAT_VERSION,
+    check_finite,
+    check_grid,
+    check_shapes,
+    load_checked,
+    read_checkpoint_file,
+)
 
 
 @dataclass(frozen=True)
@@ -71,8 +79,12 @@ def save(
     return path
 
 
-def from_bytes(data: bytes, source: str = "checkpoint") -> Checkpoint:
+def from_bytes(data: bytes, source: str = "checkpoint", *, finite: bool = True) -> Checkpoint:
+    """The checkpoint in ``data``; ``finite`` as in :func:`dmarl.learning.weights.read_weights`."""
     tensors, meta = load_checked(st_load, data, source)
+    check_shapes({k: tuple(v.shape) for k, v in tensors.items()}, meta, source)
+    if finite:
+        check_finite(all(bool(torch.isfinite(v).all()) for v in tensors.values()), source)
     net = PolicyNetwork(meta.obs_dim, meta.hidden)
     try:
         net.load_state_dict(tensors, strict=True)
@@ -83,13 +95,7 @@ def from_bytes(data: bytes, source: str = "checkpoint") -> Checkpoint:
 
 
 def load(path: Path) -> Checkpoint:
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise CheckpointError(f"checkpoint {path} not found: check the path") from None
-    except OSError as e:
-        raise CheckpointError(f"cannot read checkpoint {path}: {e.strerror}") from None
-    return from_bytes(data, str(path))
+    return from_bytes(read_checkpoint_file(path), str(path))
 
 
 def check_fits(ckpt: Checkpoint, rows: int, cols: int, source: str) -> None:

@@ -7,11 +7,12 @@ Drawn with numpy and OpenCV's text (``dmarl.features.cv``) rather than matplotli
 that on the project's machines (docs/features.md). ``heatmap_image`` is pure (it returns
 the RGB array); ``write_heatmaps`` writes the PNG.
 
-Imports: numpy, dmarl.features.cv.
+Imports: os, numpy, dmarl.features.cv.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -85,9 +86,23 @@ def heatmap_image(heatmaps: Mapping[str, npt.NDArray[np.float64]], title: str) -
     return img
 
 
+def temporary_path(path: Path) -> Path:
+    """Where ``write_heatmaps`` writes the picture before renaming it to ``path`` (the name
+    carries the process id: two evaluations writing one heatmap never share it)."""
+    return path.with_name(f"{path.stem}.{os.getpid()}.tmp.png")
+
+
 def write_heatmaps(heatmaps: Mapping[str, npt.NDArray[np.float64]], path: Path, title: str) -> Path:
-    """Write ``heatmap_image`` as a PNG at ``path`` (its folder created); returns ``path``."""
+    """Write ``heatmap_image`` as a PNG at ``path`` (its folder created); returns ``path``.
+    The picture goes to a temporary file renamed into place, so a write that fails (a full
+    disk) leaves the previous heatmap whole; its OSError names ``path``."""
     data = cv.encode_png(heatmap_image(heatmaps, title))
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(data)
+    tmp = temporary_path(path)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from None
     return path

@@ -103,6 +103,12 @@ def expand_paths(paths: Iterable[Path]) -> list[Path]:
             found = sorted(p.glob("*.mcap"))
             if not found:
                 raise RecordingError(f"{p} holds no .mcap recordings")
+            for f in found:  # named like a recording, but none: said, not met midway
+                if not f.is_file():
+                    what = "a folder" if f.is_dir() else "a link to nothing" if f.is_symlink() else "no file"
+                    raise RecordingError(
+                        f"{f} is {what}, not a recording: remove or rename it, or name the recordings to use"
+                    )
             out.extend(found)
         elif not p.exists():
             raise RecordingError(f"recording {p} not found: check the path")
@@ -110,6 +116,12 @@ def expand_paths(paths: Iterable[Path]) -> list[Path]:
             out.append(p)
     if not out:
         raise RecordingError("no recordings given: name .mcap files or folders holding them")
+    seen: dict[Path, Path] = {}
+    for p in out:  # one file twice would count its episodes twice
+        first = seen.setdefault(p.resolve(), p)
+        if first is not p:
+            also = "" if first == p else f" (also as {first})"
+            raise RecordingError(f"recording {p} is given twice{also}: name each recording once")
     return out
 
 
@@ -118,8 +130,8 @@ def check_compatible(cfg: MissionConfig, source: str, rows: int, cols: int, max_
     if (cfg.grid.rows, cfg.grid.cols) != (rows, cols):
         raise RecordingError(
             f"{source} was flown on a {cfg.grid.rows}x{cfg.grid.cols} grid but the policy is for "
-            f"{rows}x{cols}: train on recordings of a {rows}x{cols} grid (or --init a {cfg.grid.rows}x"
-            f"{cfg.grid.cols} checkpoint)"
+            f"{rows}x{cols} (the grid of --preset/--config, else the first recording): train on "
+            f"recordings of one grid, with no --preset/--config or one of that grid"
         )
     if cfg.reward.max_visit != max_visit:
         raise RecordingError(

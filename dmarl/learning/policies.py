@@ -20,7 +20,7 @@ from dmarl.config import MissionConfig
 from dmarl.core import grid
 from dmarl.core.policy import ActionChoice, Obs, Policy
 from dmarl.errors import CheckpointError
-from dmarl.learning.weights import Weights, check_grid, read_weights
+from dmarl.learning.weights import Weights, check_grid, read_checkpoint_file, read_weights
 
 if TYPE_CHECKING:
     from dmarl.learning.checkpoint import Checkpoint
@@ -247,6 +247,10 @@ def load_policy(spec: str, cfg: MissionConfig, seed: int = 0) -> Policy:
     ships for that size it falls back to ``sweep`` (say so to the user).
     """
     rows, cols = cfg.grid.rows, cfg.grid.cols
+    if not spec:
+        raise CheckpointError(
+            f"--policy is empty: give one of {', '.join(POLICY_NAMES)}, or a checkpoint file"
+        )
     if spec == "random":
         return RandomPolicy()
     if spec == "sweep":
@@ -280,11 +284,7 @@ def load_policy(spec: str, cfg: MissionConfig, seed: int = 0) -> Policy:
 
 
 def _read(path: Path) -> Weights:
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise CheckpointError(f"cannot read checkpoint {path}: {e.strerror}") from None
-    return read_weights(data, str(path))
+    return read_weights(read_checkpoint_file(path), str(path))
 
 
 def policy_spec(spec: str, cfg: MissionConfig, seed: int = 0) -> tuple[str, bytes | None]:

@@ -11,14 +11,19 @@ float32 bits; verify therefore recomputes a recording's probabilities with which
 the two reproduces them.
 
 ``parse_metadata`` is the one reader of a checkpoint's metadata (the torch loader uses it
-too). Imports: numpy, safetensors.numpy, dmarl.core, dmarl.errors.
+too), ``read_checkpoint_file`` the one reader of a checkpoint file (its header first, so a
+foreign model's gigabytes are refused unread). Imports: os, numpy, safetensors.numpy,
+dmarl.core, dmarl.errors.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+import math
+import os
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,16 +48,31 @@ class CheckpointMeta:
     train_config: dict[str, Any]
 
 
-def header_metadata(data: bytes) -> dict[str, str]:
-    """The ``__metadata__`` table of a safetensors file's JSON header (empty when unreadable)."""
+FLOAT_DTYPES = ("F16", "F32", "F64")
+"""The safetensors dtypes a checkpoint's weights may have (dmarl writes F32): both loaders
+read them as real numbers; bfloat16 and float8 the numpy loader cannot read at all."""
+
+
+def _header(data: bytes) -> dict[str, Any]:
     # safetensors layout: 8-byte little-endian header length, then a JSON header.
     try:
         n = int.from_bytes(data[:8], "little")
         header = json.loads(data[8 : 8 + n])
     except (ValueError, UnicodeDecodeError):
         return {}
-    meta = header.get("__metadata__", {}) if isinstance(header, dict) else {}
+    return header if isinstance(header, dict) else {}
+
+
+def header_metadata(data: bytes) -> dict[str, str]:
+    """The ``__metadata__`` table of a safetensors file's JSON header (empty when unreadable)."""
+    meta = _header(data).get("__metadata__", {})
     return {str(k): str(v) for k, v in meta.items()} if isinstance(meta, dict) else {}
+
+
+def header_dtypes(data: bytes) -> set[str]:
+    """The dtypes of the tensors a safetensors file's JSON header lists (empty when unreadable)."""
+    header = _header(data)
+    return {str(v.get("dtype")) for k, v in header.items() if k != "__metadata__" and isinstance(v, dict)}
 
 
 def parse_metadata(data: bytes, source: str) -> CheckpointMeta:
@@ -106,6 +126,12 @@ def load_checked(
 ) -> tuple[dict[str, Any], CheckpointMeta]:
     """(tensors, metadata) of a checkpoint through a safetensors loader (numpy or torch);
     CheckpointError when the bytes are not a dmarl checkpoint."""
+    other = sorted(header_dtypes(data) - set(FLOAT_DTYPES))
+    if other:
+        raise CheckpointError(
+            f"{source} holds weights of dtype {', '.join(other)}; a checkpoint's are "
+            f"{', '.join(FLOAT_DTYPES)}: give a checkpoint that dmarl pretrain, train or train-from-log wrote"
+        )
     try:
         tensors = load(data)
     except (SafetensorError, ValueError, RuntimeError) as e:
@@ -116,21 +142,85 @@ def load_checked(
     return tensors, parse_metadata(data, source)
 
 
-def read_weights(data: bytes, source: str = "checkpoint") -> Weights:
-    """The weights of a dmarl checkpoint (CheckpointError when it is not one)."""
-    tensors, meta = load_checked(st_load, data, source)
-    widths = [meta.obs_dim, *meta.hidden, -1]
-    layers: list[tuple[F64, F64]] = []
+def expected_shapes(meta: CheckpointMeta) -> dict[str, tuple[int, ...]]:
+    """Tensor name -> shape of the network ``meta`` describes (``PolicyNetwork``'s names)."""
+    widths = [meta.obs_dim, *meta.hidden, N_ACTIONS]
+    shapes: dict[str, tuple[int, ...]] = {}
     for k in range(len(meta.hidden) + 1):
-        w, b = tensors.pop(f"body.{2 * k}.weight", None), tensors.pop(f"body.{2 * k}.bias", None)
-        if w is None or b is None or w.ndim != 2 or b.shape != (w.shape[0],) or w.shape[1] != widths[k]:
-            break
-        if w.shape[0] != (widths[k + 1] if k < len(meta.hidden) else N_ACTIONS):
-            break
-        layers.append((w.astype(np.float64), b.astype(np.float64)))
-    if len(layers) != len(meta.hidden) + 1 or tensors:
+        shapes[f"body.{2 * k}.weight"] = (widths[k + 1], widths[k])
+        shapes[f"body.{2 * k}.bias"] = (widths[k + 1],)
+    return shapes
+
+
+def check_shapes(shapes: Mapping[str, tuple[int, ...]], meta: CheckpointMeta, source: str) -> None:
+    """CheckpointError unless the tensors (name -> shape) are exactly the network ``meta``
+    describes; checked before a network is built from ``meta`` (a forged width would
+    otherwise be allocated, or refused by torch in a traceback)."""
+    if dict(shapes) != expected_shapes(meta):
         raise CheckpointError(f"{source}: weights do not match the network its metadata describes")
-    return Weights(meta, tuple(layers), data)
+
+
+def check_finite(finite: bool, source: str) -> None:
+    """CheckpointError unless every weight is finite (``finite``): a NaN or infinite one
+    gives no probabilities, which a mission would find only after take-off."""
+    if not finite:
+        raise CheckpointError(
+            f"{source}: its weights hold NaN or infinite values, not a usable network: retrain it "
+            "or use another checkpoint"
+        )
+
+
+def read_weights(data: bytes, source: str = "checkpoint", *, finite: bool = True) -> Weights:
+    """The weights of a dmarl checkpoint (CheckpointError when it is not one, or with
+    ``finite`` when a weight is NaN or infinite; ``replay --verify`` reads a recording's
+    checkpoint as it is, to report what it computed)."""
+    tensors, meta = load_checked(st_load, data, source)
+    check_shapes({k: tuple(v.shape) for k, v in tensors.items()}, meta, source)
+    if finite:
+        check_finite(all(bool(np.isfinite(v).all()) for v in tensors.values()), source)
+    layers = tuple(
+        (
+            tensors[f"body.{2 * k}.weight"].astype(np.float64),
+            tensors[f"body.{2 * k}.bias"].astype(np.float64),
+        )
+        for k in range(len(meta.hidden) + 1)
+    )
+    return Weights(meta, layers, data)
+
+
+_MAX_HEADER = 100_000_000
+"""safetensors' own bound on the JSON header's length."""
+
+
+def read_checkpoint_file(path: Path) -> bytes:
+    """A checkpoint file's bytes, read no further than its network can take: the header
+    first, then (when its metadata is dmarl's) at most the bytes of the weights it
+    describes. A foreign safetensors file (a model's gigabytes) is refused from its header
+    alone; one whose header does not parse goes to the loader as read so far, which says
+    so. CheckpointError when missing or unreadable."""
+    try:
+        with path.open("rb") as f:
+            data = f.read(8)
+            n = int.from_bytes(data, "little") if len(data) == 8 else 0
+            if 0 < n <= _MAX_HEADER:
+                data += f.read(n)
+                if _header(data):  # a safetensors header: its metadata must be dmarl's
+                    shapes = expected_shapes(parse_metadata(data, str(path))).values()
+                    limit = len(data) + 8 * sum(math.prod(s) for s in shapes)  # float64 at most
+                    if min(min(s) for s in shapes) < 1 or os.fstat(f.fileno()).st_size > limit:
+                        raise CheckpointError(
+                            f"{path}: weights do not match the network its metadata describes"
+                        )
+                    data += f.read()
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {path} not found: check the path") from None
+    except IsADirectoryError:
+        raise CheckpointError(
+            f"checkpoint {path} is a folder: give a checkpoint file (.safetensors)"
+        ) from None
+    except OSError as e:
+        raise CheckpointError(f"cannot read checkpoint {path}: {e.strerror}") from None
+    return data
 
 
 def check_grid(trained: tuple[int, int], rows: int, cols: int, source: str) -> None:
