@@ -236,6 +236,58 @@ def test_a_stopped_rebuild_is_never_up_to_date_and_two_at_once_are_refused(
     assert outputs.summary.is_file()  # the refused one touched nothing
 
 
+def test_a_failed_rebuild_leaves_nothing_of_the_old_model_behind(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A rebuild that failed took the old summary (and, from its write stage on, sparse/ and
+    dense/) away but kept the old PLY, which `dmarl view` then showed as the recording's
+    model. A failed rebuild now leaves none of the old model: not the PLY, nor the COLMAP
+    parts, also when it fails before the pipeline writes anything."""
+    from dmarl.recon import pipeline
+    from dmarl.viz.rerun_view import cloud_path
+
+    rec = Path(shutil.copy(tiny_rec[0], tmp_path / "t.mcap"))
+    outputs = Outputs.beside(rec)
+    args = ["reconstruct", str(rec), "--tau", str(TINY_TAU_M)]
+
+    def fails(*a: Any, **k: Any) -> None:
+        raise ReconstructionError("no model this time")
+
+    # before the project is touched; after the new sparse/0 is written, before the PLY
+    for stage in ("_check_inputs", "_dense"):
+        assert runner.invoke(app, args).exit_code == 0
+        assert outputs.ply.is_file() and (outputs.project / "dense").is_dir()
+        monkeypatch.setattr(pipeline, stage, fails)
+        r = runner.invoke(app, args)
+        monkeypatch.undo()
+        assert r.exit_code == 1 and str(r.exception) == "no model this time", (stage, r.output)
+        assert not outputs.summary.exists(), stage
+        assert not outputs.ply.exists() and not cloud_path(rec).exists(), stage  # what dmarl view shows
+        assert not (outputs.project / "dense").exists(), stage
+        if stage == "_check_inputs":
+            left = sorted(p.name for p in outputs.project.iterdir())
+            assert left == [], left  # no old sparse/, images/, database.db either
+    assert runner.invoke(app, args).exit_code == 0 and outputs.ply.is_file()  # and builds again
+
+
+def test_dense_cuda_without_cuda_is_refused_before_any_work_and_keeps_the_old_model(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """It failed only after extraction, matching and mapping, and took the old model away."""
+    from dmarl.recon import colmap, pipeline
+
+    rec = Path(shutil.copy(tiny_rec[0], tmp_path / "t.mcap"))
+    outputs = Outputs.beside(rec)
+    args = ["reconstruct", str(rec), "--tau", str(TINY_TAU_M)]
+    assert runner.invoke(app, args).exit_code == 0
+    before = {p: p.read_bytes() for p in (outputs.ply, outputs.summary)}
+    monkeypatch.setattr(colmap, "has_cuda", lambda: False)
+    monkeypatch.setattr(pipeline, "_check_inputs", lambda *a: pytest.fail("the rebuild started"))
+    r = runner.invoke(app, [*args, "--dense", "cuda"])
+    assert r.exit_code == 1 and str(r.exception) == pipeline.CUDA_MISSING, r.output
+    assert {p: p.read_bytes() for p in before} == before
+
+
 def test_all_shows_each_rebuilds_notes_in_its_table(
     tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -280,6 +332,38 @@ def test_all_refuses_the_recordings_reconstruct_refuses(
     text = " ".join(table.output.split())
     assert "a.mcap │ up-to-date" in text and "half.mcap │ refused" in text
     assert f"half.mcap: {single.exception}" in text
+
+
+def test_all_refuses_each_mcap_entry_that_is_no_recording_in_a_line(
+    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    """--all skipped a broken `*.mcap` link and a folder named `x.mcap` without a word (and
+    exited 0): each is a refused row now, its line saying what the entry is and what to do,
+    nothing of a model is written for it, and the command exits 1."""
+    rec, s = tiny_rec
+    shutil.copy(rec, tmp_path / "a.mcap")
+    (tmp_path / "gone.mcap").symlink_to(tmp_path / "moved" / "gone.mcap")
+    (tmp_path / "x.mcap").mkdir()
+    args = ["reconstruct", str(tmp_path), "--all", "--tau", str(TINY_TAU_M)]
+    result = runner.invoke(app, [*args, "--json"])
+    assert result.exit_code == 1, result.output
+    rows = {Path(r["recording"]).name: r for r in json.loads(result.output)}
+    assert rows["a.mcap"]["status"] == "built" and rows["a.mcap"]["points"] == s["points"]
+    gone, folder = rows["gone.mcap"], rows["x.mcap"]
+    assert gone["status"] == "refused" and folder["status"] == "refused"
+    assert "is a link to" in gone["message"] and "which does not exist" in gone["message"]
+    assert "is a folder, not a recording" in folder["message"]
+    for name in ("gone.mcap", "x.mcap"):
+        assert not Outputs.beside(tmp_path / name).project.exists()
+    table = runner.invoke(app, args)
+    assert table.exit_code == 1
+    text = " ".join(table.output.split())
+    assert "a.mcap │ up-to-date" in text and "gone.mcap │ refused" in text and "x.mcap │ refused" in text
+    assert f"x.mcap: {folder['message']}" in text and f"gone.mcap: {gone['message']}" in text
+    (tmp_path / "a.mcap").unlink()  # nothing else: the rows still, not "holds no .mcap recordings"
+    only = runner.invoke(app, [*args, "--json"])
+    assert only.exit_code == 1, only.output
+    assert [r["status"] for r in json.loads(only.output)] == ["refused", "refused"]
 
 
 def test_a_model_built_before_the_check_is_up_to_date_only_for_a_sound_recording(
@@ -666,6 +750,17 @@ def test_folder_without_all_and_bad_mode_are_refused(tmp_path: Path) -> None:
     for opt, value in (("--engine", "ray"), ("--jobs", "2")):  # --all's options, given without it
         r = runner.invoke(app, ["reconstruct", str(tmp_path / "x.mcap"), opt, value])
         assert isinstance(r.exception, ReconstructionError) and "add --all" in str(r.exception)
+
+
+@pytest.mark.parametrize("tau", ["inf", "nan", "0", "-0.02"])
+def test_a_tau_that_is_not_a_positive_finite_distance_is_refused(tmp_path: Path, tau: str) -> None:
+    """--tau inf was taken: every score read 1.000 and the summary's JSON held Infinity,
+    which strict JSON readers refuse."""
+    for args in ([str(tmp_path / "x.mcap")], [str(tmp_path), "--all"]):
+        r = runner.invoke(app, ["reconstruct", *args, "--tau", tau])
+        assert isinstance(r.exception, ReconstructionError) and "bad --tau" in str(r.exception), r.output
+    with pytest.raises(ReconstructionError, match="bad --tau"):
+        rebuild_recording(tmp_path / "x.mcap", tau_m=float(tau))
 
 
 def test_free_poses_align_to_the_recorded_centres(tmp_path: Path) -> None:

@@ -107,6 +107,8 @@ def test_auto_picks_prior_for_commanded_poses_and_known_otherwise(
     priors = [_image(f"{i}.png", True) for i in range(5)]
     poses, pairs, why = choose_modes(priors, ReconOptions())
     assert (poses, pairs) == ("prior", "exhaustive") and "where the drones were sent" in why
+    # what the pipeline does with them (no bundle adjustment from the priors: docs/reconstruct.md)
+    assert "aligned to the poses' centres and orientations" in why and "bundle" not in why
     assert choose_modes(priors, ReconOptions(poses="known"))[0] == "known", "asked: trusted"
     assert choose_modes([_image(f"{i}.png", False) for i in range(5)], ReconOptions())[0] == "known"
     pics = load_pictures(commanded_rec)

@@ -3,6 +3,7 @@ checked with `rerun rrd verify`; the pure helpers (colours, PLY reader, pacing).
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -97,9 +98,31 @@ def test_point_cloud_beside_the_recording_is_shown(tmp_path: Path) -> None:
     body["x"], body["y"], body["z"], body["r"] = pts[:, 0], pts[:, 1], pts[:, 2], 200
     src.with_suffix(".ply").write_bytes(header.encode() + body.tobytes())
     res = rv.write_rrd(src, tmp_path / "out.rrd")
-    assert res.cloud_points == 3
+    assert res.cloud_points == 3 and res.cloud_note == ""
     paths, _, _ = entities(tmp_path / "out.rrd")
     assert "/world/reconstruction" in paths
+
+
+def test_a_point_cloud_built_from_another_file_of_the_name_is_not_shown(tmp_path: Path) -> None:
+    """A recording flown again under the name of one that was rebuilt showed the old cloud."""
+    from dmarl.recon.recording import fingerprint
+
+    src = tmp_path / GOLDEN.name
+    shutil.copy(GOLDEN, src)
+    src.with_suffix(".ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n0 0 1\n"
+    )
+    summary = src.with_suffix(".recon.json")
+    summary.write_text(json.dumps({"source": fingerprint(src)}))
+    assert rv.write_rrd(src, tmp_path / "a.rrd").cloud_points == 1  # built from this very file
+    other = {**fingerprint(src), "size": 1, "sha256": "0" * 64}
+    summary.write_text(json.dumps({"source": other}))
+    res = runner.invoke(app, ["view", str(src), "--save", str(tmp_path / "b.rrd")])
+    assert res.exit_code == 0, res.output
+    assert "reconstruction" not in res.stdout and "built from another file" in res.stderr
+    paths, _, _ = entities(tmp_path / "b.rrd")
+    assert "/world/reconstruction" not in paths
 
 
 def test_read_ply_ascii_and_errors(tmp_path: Path) -> None:

@@ -7,6 +7,7 @@ short rich summary (or JSON). pycolmap and numpy are imported inside the command
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -45,8 +46,8 @@ def reconstruct(
         str,
         typer.Option(
             help="auto (picked: prior for real links or commanded poses, else known; free without "
-            "poses), known (triangulate with the recorded poses), prior (refine the recorded poses "
-            "by bundle adjustment) or free (SfM)."
+            "poses), known (triangulate with the recorded poses), prior (SfM, aligned to the recorded "
+            "poses' centres and orientations) or free (SfM, aligned to their centres)."
         ),
     ] = "auto",
     pairs: Annotated[
@@ -118,8 +119,8 @@ def reconstruct(
         raise ReconstructionError(f"bad --dense {dense!r}: expected one of {', '.join(DENSE_MODES)}")
     if engine not in ("process", "ray"):
         raise ReconstructionError(f"bad --engine {engine!r}: expected process or ray")
-    if not tau > 0:
-        raise ReconstructionError(f"bad --tau {tau}: expected a positive distance in metres")
+    if not (math.isfinite(tau) and tau > 0):
+        raise ReconstructionError(f"bad --tau {tau}: expected a positive, finite distance in metres")
     options = ReconOptions(
         poses=None if poses == "auto" else poses,  # type: ignore[arg-type]  # checked above
         pairs=pairs,

@@ -10,6 +10,8 @@ optional scale-out engine).
 Each recording gets the verdict ``dmarl reconstruct FILE`` gives it: one the doctor rejects
 (cut off, damaged) is ``refused``, its row holding the single command's one line (naming
 ``dmarl recover``), and nothing of its model is written or taken away; the others are built.
+An entry named ``*.mcap`` that is not a file (a folder, a link to nothing) is ``refused`` in
+its row too, its line saying what it is.
 A model whose summary predates that check (summary version 1) is up to date only when its
 recording is sound.
 
@@ -33,7 +35,13 @@ from typing import Any, Literal
 from dmarl.errors import DmarlError, ReconstructionError, RecordingError
 from dmarl.parallel import quiet_worker, workers_start_masked
 from dmarl.recon.data import ReconOptions
-from dmarl.recon.recording import SOUND_SUMMARY_VERSION, Outputs, fingerprint, options_key, rebuild_recording
+from dmarl.recon.recording import (
+    SOUND_SUMMARY_VERSION,
+    Outputs,
+    built_from,
+    options_key,
+    rebuild_recording,
+)
 from dmarl.stopping import as_stop, signals_held
 
 Engine = Literal["process", "ray"]
@@ -46,8 +54,9 @@ well to 2 threads; more models at once use the cores better than more threads pe
 class BatchRow:
     recording: str
     status: str
-    """built, up-to-date, refused (the doctor rejects the recording: ``message`` says why
-    and what to do) or failed (the rebuild did not succeed: ``message``)."""
+    """built, up-to-date, refused (the doctor rejects the recording, or the entry is no
+    recording at all: a folder or a broken link named ``*.mcap``; ``message`` says why and
+    what to do) or failed (the rebuild did not succeed: ``message``)."""
     pictures: int | None = None
     registered: int | None = None
     points: int | None = None
@@ -59,10 +68,26 @@ class BatchRow:
 
 
 def find_recordings(folder: Path) -> list[Path]:
-    """The ``.mcap`` recordings directly inside ``folder``, sorted by name."""
+    """The entries named ``*.mcap`` directly inside ``folder``, sorted by name: the
+    recordings, and what only bears the name (``not_a_recording`` says which)."""
     if not folder.is_dir():
         raise ReconstructionError(f"{folder} is not a folder: --all rebuilds every recording in a folder")
-    return sorted(p for p in folder.iterdir() if p.suffix == ".mcap" and p.is_file())
+    return sorted(p for p in folder.iterdir() if p.suffix == ".mcap")
+
+
+def not_a_recording(path: Path) -> str | None:
+    """Why an entry named ``*.mcap`` cannot be a recording (a folder, a link to nothing, a
+    FIFO...), in one line; None for a file (the doctor judges what is in it)."""
+    if path.is_file():
+        return None
+    if path.is_dir():
+        return (
+            f"{path} is a folder, not a recording: rename it, or rebuild the recordings in it "
+            f"with `dmarl reconstruct {path} --all`"
+        )
+    if path.is_symlink() and not path.exists():
+        return f"{path} is a link to {os.readlink(path)}, which does not exist: mend the link or remove it"
+    return f"{path} is not a file: expected a .mcap recording (a regular file)"
 
 
 def up_to_date(recording: Path, outputs: Outputs, options: ReconOptions, tau_m: float) -> bool:
@@ -75,15 +100,9 @@ def up_to_date(recording: Path, outputs: Outputs, options: ReconOptions, tau_m: 
         old = json.loads(outputs.summary.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError):
         return False
-    src = old.get("source") or {}
     if old.get("options") != json.loads(json.dumps(options_key(options, tau_m))):
         return False
-    st = recording.stat()
-    if src.get("size") != st.st_size:
-        return False
-    if src.get("mtime_ns") == st.st_mtime_ns:
-        return True
-    return bool(src.get("sha256") == fingerprint(recording)["sha256"])
+    return bool(built_from(recording, outputs.summary))
 
 
 def _row(summary: dict[str, Any], path: Path, status: str) -> BatchRow:
@@ -137,7 +156,12 @@ def rebuild_all(
     todo: list[Path] = []
     for rec in find_recordings(folder):
         outputs = Outputs.beside(rec, out_dir)
-        if not force and up_to_date(rec, outputs, opts, tau_m):
+        why = not_a_recording(rec)
+        if why is not None:  # said in its row, not skipped in silence
+            rows[rec] = BatchRow(str(rec), "refused", message=why)
+            if on_done is not None:
+                on_done(rows[rec])
+        elif not force and up_to_date(rec, outputs, opts, tau_m):
             old = json.loads(outputs.summary.read_text(encoding="utf-8"))
             # a version 1 summary was written without asking the doctor: ask now
             version = old.get("summary_version")

@@ -309,7 +309,7 @@ def _dense(
     if opts.dense == "off":
         return ("off", *empty)
     if opts.dense == "cuda" and not cuda:
-        raise ReconstructionError("--dense cuda: this pycolmap has no CUDA (use --dense auto, cpu or off)")
+        raise ReconstructionError(CUDA_MISSING)
     if opts.dense == "cpu" and poses != "known" and assembled.similarity is None:
         raise ReconstructionError(
             "--dense cpu needs a model in the world frame: known poses, or free poses aligned to recorded"
@@ -364,14 +364,23 @@ SPARSE_ONLY_NOTE = (
 )
 
 
-def _fresh_project(out_dir: Path) -> tuple[Path, Path]:
-    """Empty the COLMAP parts of ``out_dir`` (database, images, sparse, dense)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+CUDA_MISSING = "--dense cuda: this pycolmap has no CUDA (use --dense auto, cpu or off)"
+
+
+def clear_project(out_dir: Path) -> None:
+    """Take the COLMAP parts of a previous model out of ``out_dir`` (database, pairs,
+    images, sparse, dense); other files there are left alone."""
     for sub in ("images", "sparse", "dense"):
         if (out_dir / sub).exists():
             shutil.rmtree(out_dir / sub)
     for f in ("database.db", "database.db-shm", "database.db-wal", "pairs.txt"):
         (out_dir / f).unlink(missing_ok=True)
+
+
+def _fresh_project(out_dir: Path) -> tuple[Path, Path]:
+    """Empty the COLMAP parts of ``out_dir`` (database, images, sparse, dense)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    clear_project(out_dir)
     (out_dir / "images").mkdir()
     return out_dir / "images", out_dir / "database.db"
 

@@ -46,8 +46,8 @@ def choose_modes(images: Sequence[ImageInput], options: ReconOptions) -> tuple[P
         poses = "prior"
         reasons.append(
             "poses prior: the recorded poses are where the drones were sent (a real link, or a "
-            "simulator logging commanded poses), not where the pictures were taken, so they start "
-            "a bundle adjustment that refines them"
+            "simulator logging commanded poses), not where the pictures were taken, so SfM rebuilds "
+            "from the pictures and the model is aligned to the poses' centres and orientations"
         )
     elif with_pose == n:
         poses = "known"

@@ -14,6 +14,9 @@ RecordingError, one line naming ``dmarl recover``, before anything is written), 
 - ``<stem>.recon.json``: the summary, scores and the source's fingerprint (size, mtime,
   SHA-256) and options, which ``--all`` uses to skip up-to-date models.
 
+A rebuild takes the old model away (the summary first) before it builds, and writes the
+summary last: one that fails or is stopped leaves no old PLY or summary behind.
+
 Imports: numpy, dmarl (config, log reader, the doctor's verdict, world, recon).
 """
 
@@ -183,6 +186,24 @@ def fingerprint(path: Path) -> dict[str, Any]:
     return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": h.hexdigest()}
 
 
+def built_from(recording: Path, summary: Path) -> bool | None:
+    """Whether the model whose summary is ``summary`` was built from ``recording`` as it is
+    now (its size, then its modification time, else its SHA-256); None without a readable
+    summary naming its source."""
+    try:
+        src = json.loads(summary.read_text(encoding="utf-8")).get("source")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return None
+    if not isinstance(src, dict):
+        return None
+    st = recording.stat()
+    if src.get("size") != st.st_size:
+        return False
+    if src.get("mtime_ns") == st.st_mtime_ns:
+        return True
+    return bool(src.get("sha256") == fingerprint(recording)["sha256"])
+
+
 def options_key(options: ReconOptions, tau_m: float) -> dict[str, Any]:
     """The options that change a model or its score (verbosity does not)."""
     d = asdict(options)
@@ -205,8 +226,14 @@ def rebuild_recording(
     from dmarl.replay.doctor import require_sound
 
     opts = options or ReconOptions()
-    if not tau_m > 0:
-        raise ReconstructionError(f"bad --tau {tau_m}: expected a positive distance in metres")
+    if not (math.isfinite(tau_m) and tau_m > 0):
+        raise ReconstructionError(f"bad --tau {tau_m}: expected a positive, finite distance in metres")
+    if opts.dense == "cuda":  # refused before the work, and before the old model is taken away
+        from dmarl.recon.colmap import has_cuda
+        from dmarl.recon.pipeline import CUDA_MISSING
+
+        if not has_cuda():
+            raise ReconstructionError(CUDA_MISSING)
     path = Path(path)
     t0 = time.perf_counter()
     if on_stage is not None:
@@ -227,7 +254,8 @@ def _only_writer(outputs: Outputs) -> Iterator[None]:
     """Hold the model's folder for this rebuild alone (an advisory lock on the folder itself:
     two rebuilds into one place broke each other's database), and take its summary away
     first: a rebuild stopped midway leaves no summary, so ``--all`` never calls a half-rebuilt
-    model up to date."""
+    model up to date. Then the rest of the old model (``_take_away``): a rebuild that fails
+    or is stopped leaves none of it, so ``dmarl view`` never shows the old PLY as this one's."""
     try:
         outputs.project.mkdir(parents=True, exist_ok=True)
         fd = os.open(outputs.project, os.O_RDONLY)
@@ -241,10 +269,27 @@ def _only_writer(outputs: Outputs) -> Iterator[None]:
                 f"another dmarl reconstruct is writing {outputs.project}: wait for it to finish, "
                 "or give --out another folder"
             ) from None
-        outputs.summary.unlink(missing_ok=True)
+        _take_away(outputs)
         yield
     finally:
         os.close(fd)  # releases the lock
+
+
+def _take_away(outputs: Outputs) -> None:
+    """The old model, summary first: then the PLY, what a killed rebuild left half-written
+    and the COLMAP parts (``dmarl.recon.pipeline.clear_project``)."""
+    from dmarl.recon.pipeline import clear_project
+
+    try:
+        outputs.summary.unlink(missing_ok=True)
+        for f in (outputs.ply, *(p.with_name(p.name + ".tmp") for p in (outputs.ply, outputs.summary))):
+            f.unlink(missing_ok=True)
+        clear_project(outputs.project)
+    except OSError as e:
+        raise ReconstructionError(
+            f"cannot take the old model away ({e.filename}: {e.strerror}): remove it, or give --out "
+            "another folder"
+        ) from None
 
 
 def _rebuild(

@@ -468,6 +468,8 @@ class ViewResult:
     seconds: float
     cloud_points: int
     """Points of the reconstruction shown (0 without one)."""
+    cloud_note: str = ""
+    """Why a reconstruction beside the recording is not shown ('' when none is left out)."""
 
 
 def viewer_executable() -> str | None:
@@ -484,9 +486,22 @@ def _new_stream(recording: Path) -> rr.RecordingStream:
     return stream
 
 
-def _load_cloud(recording: Path) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8] | None] | None:
+def _load_cloud(
+    recording: Path,
+) -> tuple[tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8] | None] | None, str]:
+    """(the point cloud beside ``recording``, or None; a note when one is there but is not
+    shown: its summary says it was built from another file of that name)."""
     path = cloud_path(recording)
-    return read_ply_points(path) if path.is_file() else None
+    if not path.is_file():
+        return None, ""
+    from dmarl.recon.recording import built_from
+
+    if built_from(recording, path.with_suffix(".recon.json")) is False:
+        return None, (
+            f"{path.name} beside it was built from another file named {recording.name}: not shown"
+            f" (`dmarl reconstruct {recording}` rebuilds it)"
+        )
+    return read_ply_points(path), ""
 
 
 class LiveViewer:
@@ -509,7 +524,7 @@ class LiveViewer:
         self.recording = recording
         self.cfg = cfg
         self.metadata: dict[str, str] = dict(rec.metadata)
-        self.cloud = _load_cloud(recording)
+        self.cloud, self.cloud_note = _load_cloud(recording)
         self.pacer = pacer if pacer is not None else Pacer(rate)
         self.stream = _new_stream(recording)
         bp = blueprint(cfg.agents, cfg)
@@ -562,7 +577,7 @@ def _run(recording: Path, save: Path | None, on_event: Callable[[ev.Event], None
             viewer.logger.log_step(o)
     viewer.close()
     cloud = 0 if viewer.cloud is None else len(viewer.cloud[0])
-    return ViewResult(save, viewer.events, time.perf_counter() - t, cloud)
+    return ViewResult(save, viewer.events, time.perf_counter() - t, cloud, viewer.cloud_note)
 
 
 def write_rrd(recording: Path, out: Path, on_event: Callable[[ev.Event], None] | None = None) -> ViewResult:
