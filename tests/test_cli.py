@@ -708,6 +708,51 @@ def test_evaluate_without_a_heatmap_writes_nothing(tmp_path: Path) -> None:
     assert both.stderr.strip() == "error: give --heatmap FILE.png or --no-heatmap, not both"
 
 
+LONG = "c" * 240
+
+
+@pytest.mark.parametrize(
+    ("args", "name"),
+    [
+        # the checkpoint's name fits (252 bytes), its temporary's (256) did not: the
+        # training ran to its end, then was lost in "File name too long"
+        (["pretrain", "--grid", "2x3", "--episodes", "200", "--eval-episodes", "10"], LONG + ".safetensors"),
+        (["train", "--preset", "tiny", "--init", "none", "--updates", "1"], LONG + ".safetensors"),
+        (["evaluate", "--policy", "sweep", "--preset", "tiny", "--heatmap"], LONG + "h" * 12 + ".png"),
+    ],
+)
+def test_an_output_name_too_long_for_its_folder_is_refused_before_any_work(
+    tmp_path: Path, args: list[str], name: str
+) -> None:
+    option = [] if args[-1] == "--heatmap" else ["--out"]
+    proc = dmarl(*args, *option, str(tmp_path / name), check=False)
+    assert proc.returncode == 1, proc.stderr
+    line = proc.stderr.strip()
+    assert "\n" not in line and line.startswith("error: cannot write ") and "choose a shorter name" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["pretrain", "--grid", "2x3", "--episodes", "200", "--eval-episodes", "10"],
+        ["train", "--preset", "tiny", "--init", "none", "--updates", "1"],
+    ],
+)
+def test_an_out_without_suffix_whose_checkpoint_is_a_folder_is_refused_before_any_work(
+    tmp_path: Path, args: list[str]
+) -> None:
+    """--out run writes run.safetensors; with a folder of that name the check passed (run
+    itself is free), the training ran, and the save failed: "run.safetensors.tmp: Is a directory"."""
+    (tmp_path / "run.safetensors").mkdir()
+    proc = dmarl(*args, "--out", str(tmp_path / "run"), check=False)
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr.splitlines() == [
+        f"error: checkpoint {tmp_path / 'run.safetensors'} is a folder: give a file name"
+    ]
+    assert [p.name for p in tmp_path.iterdir()] == ["run.safetensors"]
+
+
 def test_an_output_under_a_file_is_refused_naming_the_file_before_any_work(tmp_path: Path) -> None:
     golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap"
     (tmp_path / "f").write_text("a file")
@@ -723,3 +768,41 @@ def test_an_output_under_a_file_is_refused_naming_the_file_before_any_work(tmp_p
         why = f"{tmp_path / 'f'} is a file, not a folder; choose another path"
         # one line: rerun never started, nothing was flown
         assert proc.stderr.splitlines() == [f"error: cannot write {what} {args[-1]}: {why}"]
+
+
+def test_pretrain_takes_init_as_train_does_and_keeps_a_checkpoint_s_widths(tmp_path: Path) -> None:
+    """`--init none` and `--init default` mean what they mean to `train`; `--hidden` is a new
+    network's, and one that contradicts the --init checkpoint is refused, not ignored."""
+    base = ["pretrain", "--grid", "3x3", "--episodes", "100", "--eval-episodes", "5"]
+    dmarl(*base, "--init", "none", "--out", str(tmp_path / "new.safetensors"))
+    dmarl(*base, "--init", "default", "--out", str(tmp_path / "on.safetensors"))
+    from dmarl.learning import checkpoint as ck
+
+    init = ck.load(tmp_path / "on.safetensors").train_config["init"]
+    assert init.endswith("policy_3x3.safetensors"), init
+    assert "init" not in ck.load(tmp_path / "new.safetensors").train_config
+    proc = dmarl(
+        *base, "--init", "default", "--hidden", "128", "--out", str(tmp_path / "x.safetensors"), check=False
+    )
+    assert proc.returncode == 1 and "--hidden 128 differs" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "x.safetensors").exists()
+
+
+def test_an_empty_policy_or_init_and_a_folder_as_checkpoint_are_one_line(tmp_path: Path) -> None:
+    (tmp_path / "ckpt.safetensors").mkdir()
+    cases = [
+        (["evaluate", "--policy", "", "--episodes", "1", "--no-heatmap"], "--policy is empty"),
+        (
+            ["train", "--preset", "tiny", "--init", "", "--out", str(tmp_path / "t.safetensors")],
+            "--init is empty",
+        ),
+        (["pretrain", "--init", "", "--out", str(tmp_path / "p.safetensors")], "--init is empty"),
+        (["pretrain", "--hidden", "", "--out", str(tmp_path / "h.safetensors")], "bad hidden sizes ''"),
+        (["evaluate", "--policy", str(tmp_path / "ckpt.safetensors"), "--no-heatmap"], "is a folder"),
+    ]
+    for args, said in cases:
+        proc = dmarl(*args, check=False)
+        assert proc.returncode == 1 and said in proc.stderr and "Traceback" not in proc.stderr, (
+            args,
+            proc.stderr,
+        )

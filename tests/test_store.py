@@ -227,6 +227,32 @@ def test_stale_temporary_files_go_and_concurrent_writers_leave_whole_entries(tmp
     assert not list((tmp_path / "v1" / "view").glob(".tmp-*"))
 
 
+def test_clear_leaves_the_writes_in_flight_of_other_processes_alone(tmp_path: Path) -> None:
+    """`dmarl cache clear` during a `dmarl fly` deleted the flight's temporary file between
+    its write and its rename, and the flight stopped: "view store folder ... is unusable"."""
+    store = ViewStore(tmp_path)
+    folder = tmp_path / "v1" / "view"
+    folder.mkdir(parents=True, exist_ok=True)
+    young, stale = folder / ".tmp-writing", folder / ".tmp-dead"
+    young.write_bytes(b"an entry being written")
+    stale.write_bytes(b"half an entry")
+    os.utime(stale, (time.time() - 7200, time.time() - 7200))
+    store.put("view", KEY, {"x": np.zeros(10, np.uint8)})
+    assert store.clear() == 1
+    assert young.exists() and not stale.exists() and not store.path("view", KEY).exists()
+    young.unlink()
+    code = (
+        "import sys, numpy as np; from pathlib import Path; from dmarl.world.store import ViewStore, digest\n"
+        "s = ViewStore(Path(sys.argv[1]))\n"
+        "for r in range(400):\n"
+        "    s.put('view', digest({'n': r}), {'x': np.full(200000, r % 256, np.uint8)})\n"
+    )
+    writer = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)])
+    while writer.poll() is None:
+        store.clear()
+    assert writer.returncode == 0
+
+
 def test_bad_settings_and_unusable_folders_say_what_to_do(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

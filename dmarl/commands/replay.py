@@ -236,6 +236,8 @@ def view(
     cloud = f", reconstruction {res.cloud_points} points" if res.cloud_points else ""
     where = f"wrote {res.path}" if res.path is not None else "sent to the Rerun viewer"
     typer.echo(f"{where}: {res.events} events in {res.seconds:.2f} s{cloud}")
+    if res.cloud_note:
+        typer.echo(f"note: {res.cloud_note}", err=True)
 
 
 def doctor(

@@ -118,7 +118,7 @@ class PolicyOracle:
 
             source = f"attachment {POLICY_ATTACHMENT}"
             try:
-                weights = read_weights(data, source)
+                weights = read_weights(data, source, finite=False)  # what it computed, NaN or not
                 check_grid(weights.meta.grid, cfg.grid.rows, cfg.grid.cols, source)
             except DmarlError as e:
                 problems.append(
@@ -129,7 +129,7 @@ class PolicyOracle:
             def torch_policy() -> Policy:
                 from dmarl.learning import checkpoint as ck
 
-                return NetworkPolicy(ck.from_bytes(data, source), name)
+                return NetworkPolicy(ck.from_bytes(data, source, finite=False), name)
 
             oracle = PolicyOracle(NetworkPolicy(weights, name), network=True, alternatives=[torch_policy])
             return oracle, None, problems

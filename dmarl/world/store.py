@@ -515,14 +515,20 @@ class ViewStore:
 
     def clear(self) -> int:
         """Delete every entry (of every format version) this process may delete; returns
-        how many (another user's entries in a shared folder stay)."""
+        how many (another user's entries in a shared folder stay). A temporary file goes
+        only when stale, as in ``evict``: a younger one is another process's write in
+        flight, whose rename would fail (and stop its mission) if it went."""
         n = 0
+        now = time.time()
         for _, entry in list(self._files()):
+            tmp = entry.name.startswith(".tmp-")
             try:
+                if tmp and now - entry.stat().st_mtime <= STALE_TMP_S:
+                    continue
                 Path(entry.path).unlink(missing_ok=True)
             except OSError:
                 continue
-            n += 0 if entry.name.startswith(".tmp-") else 1
+            n += 0 if tmp else 1
         return n
 
 
