@@ -806,3 +806,32 @@ def test_an_empty_policy_or_init_and_a_folder_as_checkpoint_are_one_line(tmp_pat
             args,
             proc.stderr,
         )
+
+
+def test_a_policy_trained_with_another_max_visit_is_refused_by_train_and_fly(tmp_path: Path) -> None:
+    """dmarl train now writes the mission's reward (its visit scale) into the checkpoint;
+    a mission with another reward.max_visit refuses it in one line, before any work, and
+    --policy default flies sweep there and says why."""
+    from dmarl.learning.weights import parse_metadata, visit_scale
+
+    ckpt = tmp_path / "t.safetensors"
+    dmarl("train", "--preset", "tiny", "--init", "none", "--updates", "1", "--out", str(ckpt))
+    assert visit_scale(parse_metadata(ckpt.read_bytes(), str(ckpt)).train_config) == 10
+    toml = tmp_path / "m.toml"
+    toml.write_text('preset = "tiny"\n[reward]\nmax_visit = 4\n')
+    for args in (
+        ["train", "--config", str(toml), "--init", str(ckpt), "--updates", "1", "--out", str(tmp_path / "u")],
+        ["fly", "--config", str(toml), "--policy", str(ckpt), "--out", str(tmp_path / "f.mcap")],
+    ):
+        proc = dmarl(*args, check=False)
+        assert proc.returncode == 1, proc.stderr
+        assert proc.stderr.splitlines() == [
+            f"error: {ckpt} was trained with reward.max_visit 10 but the mission's is 4: its visit counts "
+            "would mean something else to it; set reward.max_visit = 10 in the mission's config, or "
+            "train a policy with this one"
+        ]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["m.toml", *(p.name for p in tmp_path.glob("t.*"))]
+    )
+    proc = dmarl("fly", "--config", str(toml), "--out", str(tmp_path / "s.mcap"))
+    assert "this mission's is 4: flying 'sweep'" in proc.stderr

@@ -282,3 +282,56 @@ def test_a_large_foreign_safetensors_file_is_refused_from_its_header_alone(tmp_p
         finally:
             tracemalloc.stop()
         assert peak < 2**20 // 2
+
+
+def test_the_visit_scale_is_read_from_each_training_config_dmarl_writes() -> None:
+    from dmarl.learning.policies import default_checkpoint_path
+    from dmarl.learning.weights import parse_metadata, visit_scale
+
+    assert visit_scale({"reward": {"max_visit": 4}, "world": {"max_visit": 9}}) == 4  # train, train-from-log
+    assert visit_scale({"world": {"max_visit": 7}}) == 7  # pretrain
+    assert visit_scale({"pretrain": {"world": {"max_visit": 6}}, "simulator": {}}) == 6  # shipped
+    for unknown in ({}, {"reward": {"max_visit": "10"}}, {"world": {"max_visit": True}}, {"reward": 3}):
+        assert visit_scale(unknown) is None
+    for name in ("tiny", "paper-boxes", "house", "patchy"):
+        cfg = preset(name)
+        path = default_checkpoint_path(cfg.grid.rows, cfg.grid.cols, name)
+        assert path is not None
+        assert visit_scale(parse_metadata(path.read_bytes(), str(path)).train_config) == cfg.reward.max_visit
+
+
+def test_a_checkpoint_trained_with_another_max_visit_is_refused_naming_both(tmp_path: Path) -> None:
+    """A visit count enters the network as count / (max_visit + 1): a policy trained with
+    max_visit 4 read every count of a max_visit 10 mission as less than half of what it
+    learnt, and nothing said so."""
+    import dataclasses
+
+    from dmarl.commands.common import initial_network
+
+    path = ck.save(tmp_path / "p.safetensors", make_net(), (2, 3), {"reward": {"max_visit": 4}})
+    cfg = preset("tiny")
+    with pytest.raises(
+        CheckpointError, match=r"trained with reward.max_visit 4 but the mission's is 10"
+    ) as info:
+        load_policy(str(path), cfg)
+    assert str(path) in str(info.value) and "set reward.max_visit = 4" in str(info.value)
+    with pytest.raises(CheckpointError, match=r"reward.max_visit 4 but the mission's is 10"):
+        initial_network(str(path), 2, 3, (8,), 0, max_visit=10)
+    same = cfg.replace(reward=dataclasses.replace(cfg.reward, max_visit=4))
+    assert isinstance(load_policy(str(path), same), NetworkPolicy)
+    assert initial_network(str(path), 2, 3, (8,), 0, max_visit=4)[1] == str(path)
+    silent = ck.save(tmp_path / "q.safetensors", make_net(), (2, 3), {"lr": 0.01})  # says nothing: taken
+    assert isinstance(load_policy(str(silent), cfg), NetworkPolicy)
+
+
+def test_default_flies_sweep_when_the_shipped_policy_has_another_max_visit() -> None:
+    import dataclasses
+
+    from dmarl.learning.policies import SweepPolicy, default_checkpoint
+
+    cfg = preset("tiny")
+    assert isinstance(load_policy("default", cfg), NetworkPolicy) and default_checkpoint(cfg)[1] == ""
+    other = cfg.replace(reward=dataclasses.replace(cfg.reward, max_visit=3))
+    assert isinstance(load_policy("default", other), SweepPolicy)
+    path, why = default_checkpoint(other)
+    assert path is None and "trained with reward.max_visit 10, this mission's is 3" in why

@@ -359,10 +359,18 @@ def mission_config(preset_name: str | None, config: Path | None, seed: int | Non
 
 
 def initial_network(
-    init: str | None, rows: int, cols: int, hidden: tuple[int, ...], seed: int, preset: str | None = None
+    init: str | None,
+    rows: int,
+    cols: int,
+    hidden: tuple[int, ...],
+    seed: int,
+    preset: str | None = None,
+    *,
+    max_visit: int,
 ) -> tuple[Any, str]:
     """The network to start from: a checkpoint, the shipped default (for ``preset``, else
-    for the grid size, as ``--policy default``), or a fresh one."""
+    for the grid size, as ``--policy default``), or a fresh one. A checkpoint trained for
+    another grid or another ``max_visit`` (the training's visit scale) is refused."""
     import torch
 
     from dmarl.core import grid
@@ -370,6 +378,7 @@ def initial_network(
     from dmarl.learning import checkpoint as ck
     from dmarl.learning.network import PolicyNetwork
     from dmarl.learning.policies import default_checkpoint_path
+    from dmarl.learning.weights import check_visit_scale
 
     if init == "":
         raise ConfigError("--init is empty: give a checkpoint file, default or none")
@@ -383,6 +392,7 @@ def initial_network(
         raise CheckpointError(f"no default checkpoint ships for a {rows}x{cols} grid: give a checkpoint file")
     ckpt = ck.load(path)
     ck.check_fits(ckpt, rows, cols, str(path))
+    check_visit_scale(ckpt.train_config, max_visit, str(path))
     return ckpt.network, str(path)
 
 

@@ -128,7 +128,7 @@ def fly(
     from dmarl.config import REAL_LINKS, WALL_CLOCK_LINKS
     from dmarl.env import MissionEnv
     from dmarl.errors import DmarlError
-    from dmarl.learning.policies import SweepPolicy
+    from dmarl.learning.policies import SweepPolicy, default_checkpoint
     from dmarl.mission import Mission, recording_metadata, summary_dict
     from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, stop_reason
 
@@ -153,7 +153,7 @@ def fly(
     pol = resolve_policy(policy, cfg)
     console = text_console(stderr=True)
     if policy == "default" and isinstance(pol, SweepPolicy):
-        console.print(f"no trained policy ships for a {cfg.grid.rows}x{cfg.grid.cols} grid: flying 'sweep'")
+        console.print(f"{default_checkpoint(cfg)[1]}: flying 'sweep'")
     path = out if out is not None else default_recording_path(cfg.preset)
     if path.exists():
         raise ConfigError(f"{path} already exists: choose another --out (recordings are never overwritten)")

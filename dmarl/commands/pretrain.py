@@ -112,7 +112,7 @@ def pretrain_cmd(
     cfg.validate()
     net, source = None, None
     if init is not None and init not in ("none", "scratch"):
-        net, source = initial_network(init, rows, cols, hidden_sizes, seed)
+        net, source = initial_network(init, rows, cols, hidden_sizes, seed, max_visit=world.max_visit)
         if hidden is not None and net.hidden != hidden_sizes:
             raise ConfigError(
                 f"--hidden {hidden} differs from the widths of the --init checkpoint "

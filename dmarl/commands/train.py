@@ -103,6 +103,7 @@ def train_cmd(
 
     import torch
 
+    from dmarl.config import to_dict
     from dmarl.learning.artifacts import checkpoint_path, run_paths, save_run
     from dmarl.learning.simtrain import SimTrainConfig, train_in_sim
 
@@ -111,8 +112,15 @@ def train_cmd(
     rows, cols = cfg.grid.rows, cfg.grid.cols
     rl = _reinforce(lr, gamma, baseline, credit, entropy_coef, grad_clip, batch_episodes=batch_episodes)
     tc = SimTrainConfig(updates=updates, reinforce=rl, hidden=parse_hidden(hidden), seed=seed).validate()
-    net, source = initial_network(init, rows, cols, tc.hidden, seed, cfg.preset)
-    train_config: dict[str, Any] = {**tc.to_dict(), "preset": cfg.preset, "init": source}
+    net, source = initial_network(
+        init, rows, cols, tc.hidden, seed, cfg.preset, max_visit=cfg.reward.max_visit
+    )
+    train_config: dict[str, Any] = {
+        **tc.to_dict(),
+        "preset": cfg.preset,
+        "init": source,
+        "reward": to_dict(cfg.reward),  # the visit scale the network learns (weights.visit_scale)
+    }
     out = out or Path("runs") / f"train_{cfg.preset}.safetensors"
     writable_file(checkpoint_path(out), "checkpoint", also=run_paths(out))  # before the training
     record_to = record_paths(record, "train")
@@ -263,7 +271,9 @@ def train_from_log_cmd(
             advance(i + 1, len(files))
     assert task is not None
     rows, cols = task.grid.rows, task.grid.cols
-    net, source = initial_network(init, rows, cols, parse_hidden(hidden), seed, task.preset)
+    net, source = initial_network(
+        init, rows, cols, parse_hidden(hidden), seed, task.preset, max_visit=task.reward.max_visit
+    )
     train_config: dict[str, Any] = {
         **oc.to_dict(),
         "init": source,

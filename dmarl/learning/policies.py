@@ -20,7 +20,15 @@ from dmarl.config import MissionConfig
 from dmarl.core import grid
 from dmarl.core.policy import ActionChoice, Obs, Policy
 from dmarl.errors import CheckpointError
-from dmarl.learning.weights import Weights, check_grid, read_checkpoint_file, read_weights
+from dmarl.learning.weights import (
+    Weights,
+    check_grid,
+    check_visit_scale,
+    parse_metadata,
+    read_checkpoint_file,
+    read_weights,
+    visit_scale,
+)
 
 if TYPE_CHECKING:
     from dmarl.learning.checkpoint import Checkpoint
@@ -243,8 +251,10 @@ POLICY_NAMES = ("default", "random", "sweep", "greedy", "untrained")
 def load_policy(spec: str, cfg: MissionConfig, seed: int = 0) -> Policy:
     """Resolve a ``--policy`` value: a name in POLICY_NAMES or a checkpoint path.
 
-    ``default`` is the trained checkpoint shipped for the mission's grid size; where none
-    ships for that size it falls back to ``sweep`` (say so to the user).
+    ``default`` is the trained checkpoint shipped for the mission's preset or grid size;
+    where none ships for it, or the shipped one was trained with another
+    ``reward.max_visit``, it falls back to ``sweep`` (:func:`default_checkpoint` says why:
+    tell the user). A checkpoint file trained for another grid or ``max_visit`` is refused.
     """
     rows, cols = cfg.grid.rows, cfg.grid.cols
     if not spec:
@@ -267,7 +277,7 @@ def load_policy(spec: str, cfg: MissionConfig, seed: int = 0) -> Policy:
         data = ck.to_bytes(net, (rows, cols), {"untrained": True, "seed": seed})
         return NetworkPolicy(ck.from_bytes(data, "untrained network"), "untrained")
     if spec == "default":
-        path = default_checkpoint_path(rows, cols, cfg.preset)
+        path, _ = default_checkpoint(cfg)
         if path is None:
             return SweepPolicy(rows, cols)
         return NetworkPolicy(_read(path), f"default:{path.name}")
@@ -280,7 +290,24 @@ def load_policy(spec: str, cfg: MissionConfig, seed: int = 0) -> Policy:
         )
     weights = _read(path)
     check_grid(weights.meta.grid, rows, cols, str(path))
+    check_visit_scale(weights.meta.train_config, cfg.reward.max_visit, str(path))
     return NetworkPolicy(weights, str(path))
+
+
+def default_checkpoint(cfg: MissionConfig) -> tuple[Path | None, str]:
+    """(the shipped checkpoint ``--policy default`` flies on this mission, "") or (None, why
+    none fits: then ``default`` flies ``sweep``)."""
+    rows, cols = cfg.grid.rows, cfg.grid.cols
+    path = default_checkpoint_path(rows, cols, cfg.preset)
+    if path is None:
+        return None, f"no trained policy ships for a {rows}x{cols} grid"
+    trained = visit_scale(parse_metadata(read_checkpoint_file(path), str(path)).train_config)
+    if trained is not None and trained != cfg.reward.max_visit:
+        return None, (
+            f"the trained policy shipped for a {rows}x{cols} grid was trained with reward.max_visit "
+            f"{trained}, this mission's is {cfg.reward.max_visit}"
+        )
+    return path, ""
 
 
 def _read(path: Path) -> Weights:

@@ -223,6 +223,34 @@ def read_checkpoint_file(path: Path) -> bytes:
     return data
 
 
+def visit_scale(train_config: Mapping[str, Any]) -> int | None:
+    """The ``max_visit`` a checkpoint's observations were scaled with in training (a visit
+    count enters the network as ``count / (max_visit + 1)``), from its ``train_config``: the
+    mission's ``reward`` (``dmarl train``, ``train-from-log``), the grid world's ``world``
+    (``dmarl pretrain``) or its ``pretrain`` stage's (the shipped checkpoints, whose
+    simulator stage used the same value); None when the config does not say."""
+    for keys in (("reward",), ("world",), ("pretrain", "world")):
+        node: Any = train_config
+        for k in keys:
+            node = node.get(k) if isinstance(node, Mapping) else None
+        value = node.get("max_visit") if isinstance(node, Mapping) else None
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    return None
+
+
+def check_visit_scale(train_config: Mapping[str, Any], max_visit: int, source: str) -> None:
+    """CheckpointError when the checkpoint was trained with another ``reward.max_visit``
+    than ``max_visit``: the same visit count would reach the network as another number."""
+    trained = visit_scale(train_config)
+    if trained is not None and trained != max_visit:
+        raise CheckpointError(
+            f"{source} was trained with reward.max_visit {trained} but the mission's is {max_visit}: "
+            f"its visit counts would mean something else to it; set reward.max_visit = {trained} in "
+            "the mission's config, or train a policy with this one"
+        )
+
+
 def check_grid(trained: tuple[int, int], rows: int, cols: int, source: str) -> None:
     """CheckpointError unless a network trained for ``trained`` fits a rows x cols grid."""
     if trained != (rows, cols):
