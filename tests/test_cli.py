@@ -835,3 +835,20 @@ def test_a_policy_trained_with_another_max_visit_is_refused_by_train_and_fly(tmp
     )
     proc = dmarl("fly", "--config", str(toml), "--out", str(tmp_path / "s.mcap"))
     assert "this mission's is 4: flying 'sweep'" in proc.stderr
+
+
+def test_no_fly_cells_that_wall_off_part_of_the_face_are_refused_before_take_off(tmp_path: Path) -> None:
+    """Such a mission used to fly: the walled-off cells were never photographed, coverage
+    never completed, and every episode ran to its step limit."""
+    toml = tmp_path / "m.toml"
+    toml.write_text('preset = "tiny"\n[[drones]]\nname = "a"\nno_fly = [[0, 1], [1, 1]]\n')
+    proc = dmarl("fly", "--config", str(toml), "--out", str(tmp_path / "f.mcap"), check=False)
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr.splitlines() == [
+        "error: drones[a].no_fly walls off 2 cell(s) from its start [1, 0]: [0, 2], [1, 2]; no move "
+        "reaches them, so they are never photographed: free a path to them, or list them in no_fly too"
+    ]
+    assert [p.name for p in tmp_path.iterdir()] == ["m.toml"]
+    toml.write_text('preset = "tiny"\n[[drones]]\nname = "a"\nno_fly = [[0, 1], [1, 1], [0, 2], [1, 2]]\n')
+    dmarl("fly", "--config", str(toml), "--out", str(tmp_path / "f.mcap"))
+    assert (tmp_path / "f.mcap").is_file()

@@ -128,3 +128,45 @@ def test_features_reward_is_bounded_and_revisits_never_pay(
     assert -1.0 <= parts.reward <= 1.0 and parts.case in rw.CASES
     if v > 0:
         assert parts.reward <= 0.0
+
+
+def _reached_by_dilation(
+    rows: int, cols: int, start: grid.Cell, blocked: frozenset[grid.Cell]
+) -> set[grid.Cell]:
+    """The cells reachable from ``start``, by growing a mask one 4-neighbour step at a time
+    until it stops growing (independent of grid.move)."""
+    free = np.ones((rows, cols), bool)
+    for r, c in blocked:
+        free[r, c] = False
+    mask = np.zeros((rows, cols), bool)
+    mask[start] = True
+    while True:
+        grown = mask.copy()
+        grown[1:, :] |= mask[:-1, :]
+        grown[:-1, :] |= mask[1:, :]
+        grown[:, 1:] |= mask[:, :-1]
+        grown[:, :-1] |= mask[:, 1:]
+        grown &= free
+        if (grown == mask).all():
+            return {(int(r), int(c)) for r, c in zip(*np.nonzero(mask), strict=True)}
+        mask = grown
+
+
+@given(
+    rows=st.integers(1, 4),
+    cols=st.integers(1, 4),
+    data=st.data(),
+)
+def test_unreachable_cells_match_a_flood_fill(rows: int, cols: int, data: st.DataObject) -> None:
+    cells = [(r, c) for r in range(rows) for c in range(cols)]
+    start = data.draw(st.sampled_from(cells))
+    blocked = frozenset(data.draw(st.sets(st.sampled_from(cells))) - {start})
+    reached = _reached_by_dilation(rows, cols, start, blocked)
+    expected = [cell for cell in cells if cell not in reached and cell not in blocked]
+    assert grid.unreachable(rows, cols, start, blocked) == expected
+
+
+def test_a_wall_of_no_fly_cells_cuts_off_the_far_side() -> None:
+    wall = frozenset({(0, 1), (1, 1), (2, 1)})
+    assert grid.unreachable(3, 3, (0, 0), wall) == [(0, 2), (1, 2), (2, 2)]
+    assert grid.unreachable(3, 3, (0, 0), wall - {(2, 1)}) == []

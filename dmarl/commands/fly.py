@@ -35,7 +35,27 @@ def load_config(
         cfg = cfgmod.preset(preset_name or "paper-boxes")
     if seed is not None:
         cfg = cfg.replace(seed=seed)
+    check_reachable(cfg)
     return cfg
+
+
+def check_reachable(cfg: Any) -> None:
+    """ConfigError when a drone's no-fly cells wall off cells it should photograph: no move
+    reaches them, so coverage never completes and an episode runs to its step limit. (A
+    world served back from a recording may have such cells, which it never photographed; it
+    is not built through here.)"""
+    from dmarl.core import grid
+
+    rows, cols = cfg.grid.rows, cfg.grid.cols
+    for d in cfg.drones:
+        cut = grid.unreachable(rows, cols, d.start_cell(cfg.grid), d.no_fly_cells(cfg.grid))
+        if cut:
+            cells = ", ".join(f"[{r}, {c}]" for r, c in cut[:6]) + (", ..." if len(cut) > 6 else "")
+            raise ConfigError(
+                f"drones[{d.name}].no_fly walls off {len(cut)} cell(s) from its start "
+                f"{list(d.start_cell(cfg.grid))}: {cells}; no move reaches them, so they are never "
+                "photographed: free a path to them, or list them in no_fly too"
+            )
 
 
 def default_recording_path(preset_name: str, directory: Path = Path("recordings")) -> Path:

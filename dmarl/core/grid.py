@@ -68,6 +68,21 @@ def decode_cell(obs: npt.NDArray[np.float32], rows: int, cols: int) -> Cell:
     return (i // cols, i % cols)
 
 
+def unreachable(rows: int, cols: int, start: Cell, blocked: frozenset[Cell] = frozenset()) -> list[Cell]:
+    """The cells, neither blocked nor ``start``, that no sequence of moves from ``start``
+    reaches (no-fly cells walling them off), in row-major order."""
+    seen = {start}
+    todo = [start]
+    while todo:
+        cell = todo.pop()
+        for action in range(N_ACTIONS):
+            nxt = move(cell, action)
+            if inside(nxt, rows, cols) and nxt not in blocked and nxt not in seen:
+                seen.add(nxt)
+                todo.append(nxt)
+    return [(r, c) for r in range(rows) for c in range(cols) if (r, c) not in seen and (r, c) not in blocked]
+
+
 def coverage(visits: npt.NDArray[np.int64], blocked: frozenset[Cell] = frozenset()) -> float:
     """Share of the cells outside ``blocked`` visited at least once."""
     if not blocked:
