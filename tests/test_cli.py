@@ -852,3 +852,14 @@ def test_no_fly_cells_that_wall_off_part_of_the_face_are_refused_before_take_off
     toml.write_text('preset = "tiny"\n[[drones]]\nname = "a"\nno_fly = [[0, 1], [1, 1], [0, 2], [1, 2]]\n')
     dmarl("fly", "--config", str(toml), "--out", str(tmp_path / "f.mcap"))
     assert (tmp_path / "f.mcap").is_file()
+
+
+def test_evaluate_says_why_default_evaluates_the_sweep(tmp_path: Path) -> None:
+    toml = tmp_path / "m.toml"
+    toml.write_text('preset = "tiny"\n[reward]\nmax_visit = 4\n')
+    proc = dmarl("evaluate", "--config", str(toml), "--episodes", "2", "--no-heatmap", "--json")
+    assert json.loads(proc.stdout)["policy"] == "sweep"
+    assert proc.stderr.splitlines() == [
+        "note: the trained policy shipped for a 2x3 grid was trained with reward.max_visit 10, this "
+        "mission's is 4: evaluating 'sweep'"
+    ]

@@ -58,13 +58,15 @@ def evaluate_cmd(
     eng = check_engine(engine, workers)
     world = parse_world(link)
     from dmarl.learning.evaluate import evaluate
-    from dmarl.learning.policies import policy_spec
+    from dmarl.learning.policies import default_checkpoint, policy_spec
     from dmarl.learning.rollouts import world_config
 
     set_torch_threads(threads)  # only if something imported torch (evaluation flies numpy)
     task = mission_config(preset, config, seed) if world.kind == "sim" or preset or config else None
     cfg = world_config(world, task, seed)
     name, data = policy_spec(policy, cfg, seed)
+    if policy == "default" and data is None:  # on stderr: --json keeps stdout to the JSON
+        typer.echo(f"note: {default_checkpoint(cfg)[1]}: evaluating 'sweep'", err=True)
     from dmarl.learning.heatmap import temporary_path, write_heatmaps
 
     # one name per (policy, world): an evaluation inside a recording never overwrites the
