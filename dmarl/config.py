@@ -43,6 +43,13 @@ AIRSIM_DEFAULT_ADDRESS = "127.0.0.1:41451"
 MAX_LENGTH_M = 1000.0
 """The longest cell and standoff a config may set, metres: a drone scans an object from
 metres away, and lengths near the float range overflow the renderer's pixel arithmetic."""
+MAX_GRID_SIDE = 1000
+"""The most rows and columns a face's grid may have: the observation holds two values per
+cell, and a far larger grid fills the memory before the first step."""
+MAX_PICTURE_PX = 4096
+"""The widest and tallest picture a camera may take, pixels (a Bebop 2's full photo is
+4096 wide): the renderer holds several float arrays of the picture's size (about 2.7 GB at
+4096 x 4096), and a far larger one fills the memory."""
 
 
 @dataclass(frozen=True)
@@ -55,7 +62,11 @@ class GridConfig:
     """Distance between neighbouring viewpoints, metres (one move = one cell)."""
 
     def validate(self) -> None:
-        _check(self.rows >= 1 and self.cols >= 1, "grid.rows/grid.cols", "integers >= 1")
+        _check(
+            1 <= self.rows <= MAX_GRID_SIDE and 1 <= self.cols <= MAX_GRID_SIDE,
+            "grid.rows/grid.cols",
+            f"integers 1..{MAX_GRID_SIDE}",
+        )
         _check(self.rows * self.cols >= 2, "grid.rows*grid.cols", "at least 2 cells")
         _check(
             0 < self.cell_m <= MAX_LENGTH_M,
@@ -90,7 +101,11 @@ class CameraConfig:
     """JPEG quality of recorded pictures (1-100)."""
 
     def validate(self) -> None:
-        _check(self.width >= 16 and self.height >= 16, "camera.width/height", ">= 16 pixels")
+        _check(
+            16 <= self.width <= MAX_PICTURE_PX and 16 <= self.height <= MAX_PICTURE_PX,
+            "camera.width/height",
+            f"16..{MAX_PICTURE_PX} pixels",
+        )
         _check(self.fx > 0 and self.fy > 0, "camera.fx/fy", "positive focal lengths in pixels")
         _check(0 <= self.cx <= self.width, "camera.cx", f"0..{self.width}")
         _check(0 <= self.cy <= self.height, "camera.cy", f"0..{self.height}")

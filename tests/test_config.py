@@ -123,6 +123,26 @@ def test_lengths_beyond_a_kilometre_are_refused(table: str, key: str) -> None:
         c.from_dict({table: {key: 1e308}})  # used to overflow the renderer's pixel arithmetic
 
 
+GRID_LIMIT = r"grid\.rows/grid\.cols: expected integers 1\.\.1000$"
+PICTURE_LIMIT = r"camera\.width/height: expected 16\.\.4096 pixels$"
+
+
+@pytest.mark.parametrize(
+    ("data", "needle"),
+    [
+        ({"grid": {"rows": 100_000, "cols": 100_000}}, GRID_LIMIT),
+        ({"grid": {"rows": 2, "cols": 1001}}, GRID_LIMIT),
+        ({"camera": {"width": 100_000, "height": 100_000}}, PICTURE_LIMIT),
+        ({"camera": {"height": 4097}}, PICTURE_LIMIT),
+    ],
+)
+def test_a_grid_or_picture_too_large_for_the_memory_is_refused(data: dict[str, object], needle: str) -> None:
+    # a 100000 x 100000 grid or picture ended `dmarl fly` in a MemoryError traceback
+    with pytest.raises(ConfigError, match=needle):
+        c.from_dict(data)
+    c.from_dict({"grid": {"rows": 1000, "cols": 1000}, "camera": {"width": 4096, "height": 4096}})
+
+
 @pytest.mark.parametrize("name", ["dmarl", "a/b", "bad name", "", "-lead", ".hidden", "drone\n0"])
 def test_a_drone_name_that_cannot_prefix_a_topic_is_refused_when_the_config_loads(name: str) -> None:
     """Not at the recording's first write, after take-off (it left a 0-step recording)."""
