@@ -619,6 +619,33 @@ def test_bad_input_is_one_line_and_exit_1(tmp_path: Path) -> None:
     assert code == 1 and len(err.strip().splitlines()) == 1 and "cannot read the token file" in err
 
 
+def test_a_time_option_that_is_no_finite_number_of_seconds_is_one_line(tmp_path: Path) -> None:
+    # --wait-s nan waited for the agents forever, --give-up-s nan retried forever, --wait-s -1
+    # said "no agent ... within -1 s" and --watchdog-s inf never landed a drone whose server left
+    token = tmp_path / "token"
+    token.write_text(TOKEN + "\n")
+    serve = ("serve", "--token-file", str(token), "--preset", "tiny", "--listen", f"{LOOPBACK}:0")
+    cases = [
+        ((*serve, "--wait-s", "nan"), "--wait-s nan"),
+        ((*serve, "--wait-s", "-1"), "--wait-s -1.0"),
+        ((*serve, "--watchdog-s", "inf"), "--watchdog-s inf"),
+        (("agent", "--server", f"{LOOPBACK}:1", "--drone", "drone_0", "--token-file", str(token),
+          "--give-up-s", "nan"), "--give-up-s nan"),
+    ]  # fmt: skip
+    procs = [_dmarl(*args) for args, _ in cases]
+    try:
+        for proc, (_, option) in zip(procs, cases, strict=True):
+            code, _, err = _wait(proc, 60)
+            assert code == 1 and err.strip().splitlines() == [
+                f"error: bad {option}: expected a finite number of seconds >= 0"
+            ], err
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+
+
 # Bad addresses below are loopback or no address at all: on the old code (which passed them
 # to gRPC) they stayed on 127.0.0.1 (a port taken modulo 65536, or 443), never a DNS lookup.
 BAD_LISTEN = [f"{LOOPBACK}:99999", f"{LOOPBACK}:-5", f"{LOOPBACK}:65537", LOOPBACK, "::1:5005"]

@@ -12,6 +12,7 @@ agent: its drone landed).
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from pathlib import Path
@@ -35,6 +36,12 @@ def _read(path: Path, what: str) -> bytes:
         return path.read_bytes()
     except OSError as e:
         raise ConfigError(f"cannot read the {what} {path}: {e.strerror or e}") from None
+
+
+def _seconds(value: float, option: str) -> None:
+    """A time option: a finite number of seconds >= 0 (nan would wait or retry forever)."""
+    if not (math.isfinite(value) and value >= 0):
+        raise ConfigError(f"bad {option} {value}: expected a finite number of seconds >= 0")
 
 
 def _token(path: Path) -> str:
@@ -88,6 +95,12 @@ def serve(
     from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, stop_reason
 
     check_address(listen, "--listen", listening=True)
+    for value, option in (
+        (watchdog_s, "--watchdog-s"),
+        (reply_timeout_s, "--reply-timeout-s"),
+        (wait_s, "--wait-s"),
+    ):
+        _seconds(value, option)
     if (tls_cert is None) != (tls_key is None):
         raise ConfigError("give both --tls-cert and --tls-key, or neither")
     token = _token(token_file)
@@ -225,6 +238,7 @@ def agent(
     from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, as_stop, stop_reason
 
     check_address(server, "--server")
+    _seconds(give_up_s, "--give-up-s")
     token = _token(token_file)
     ca = _read(ca_cert, "CA certificate") if ca_cert is not None else None
     ident = agent_id or f"{socket.gethostname()}/{drone}"
