@@ -386,3 +386,17 @@ def test_a_split_mission_with_an_airsim_agent_flies_and_verifies(tmp_path: Path,
     start = next(e for e in events if isinstance(e, ev.MissionStart))
     assert start.links == ("airsim", "airsim")
     assert all(before <= e.t_ns <= time.time_ns() for e in events)  # the server logs the wall clock
+
+
+def test_a_lifetime_of_nan_is_one_line() -> None:
+    # typer's range check lets nan through: the emulator served for 0 s and exited 0
+    done = subprocess.run(
+        [sys.executable, "-m", "dmarl", "emulate", "airsim", "--preset", "tiny", "--port", "0",
+         "--lifetime", "nan"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 1, done
+    assert done.stderr.strip().splitlines() == [
+        "error: bad --lifetime nan: expected a number of seconds >= 0"
+    ]
+    assert done.stdout == ""

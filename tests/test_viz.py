@@ -167,8 +167,9 @@ def test_pacer_follows_log_time_at_the_rate() -> None:
     fast(ev.Fault(t_ns=0, drone="", kind="k", message="m"))
     fast(ev.Fault(t_ns=10**12, drone="", kind="k", message="m"))
     assert slept == [1.0, 1.0]
-    with pytest.raises(ConfigError, match="rate"):
-        rv.Pacer(-1.0)
+    for bad in (-1.0, float("nan")):  # nan streamed at full speed, as 0 does
+        with pytest.raises(ConfigError, match="bad rate"):
+            rv.Pacer(bad)
 
 
 def test_live_viewer_streams_a_replay(tmp_path: Path) -> None:

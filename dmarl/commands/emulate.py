@@ -8,6 +8,7 @@ wrong; 2 a usage error.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -68,6 +69,8 @@ def emulate(
         raise ConfigError(BEBOP_NOT_SEPARATE)
     if target != "airsim":
         raise ConfigError(f"unknown emulator {target!r}: expected airsim or bebop")
+    if lifetime is not None and math.isnan(lifetime):  # typer's range lets nan through: it served 0 s
+        raise ConfigError("bad --lifetime nan: expected a number of seconds >= 0")
     cfg = load_config(preset, config, seed)
     from dmarl.drones import airsim_frames
 

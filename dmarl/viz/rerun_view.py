@@ -612,7 +612,7 @@ class Pacer:
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
-        if rate < 0:
+        if not rate >= 0:  # nan too: it streamed at full speed, as 0 does
             raise ConfigError(
                 f"bad rate {rate}: expected 0 (as fast as possible) or a positive multiple of real time"
             )
