@@ -646,6 +646,25 @@ def test_a_time_option_that_is_no_finite_number_of_seconds_is_one_line(tmp_path:
                 proc.communicate()
 
 
+def test_an_out_that_cannot_be_written_is_refused_before_the_agents_join(tmp_path: Path) -> None:
+    # it was refused only once every agent had joined and built its drone's link
+    token, blocker = tmp_path / "token", tmp_path / "a file"
+    token.write_text(TOKEN + "\n")
+    blocker.write_text("not a folder\n")
+    out = blocker / "x.mcap"
+    t0 = time.monotonic()
+    serve = _dmarl(
+        "serve", "--token-file", str(token), "--preset", "tiny", "--listen", f"{LOOPBACK}:0",
+        "--wait-s", "30", "--out", str(out),
+    )  # fmt: skip
+    code, _, err = _wait(serve, 60)
+    assert code == 1 and err.strip().splitlines() == [
+        f"error: cannot write recording {out}: {blocker} is a file, not a folder; choose another path"
+    ], err
+    assert time.monotonic() - t0 < 20  # at once, not after --wait-s
+    assert blocker.read_text() == "not a folder\n"
+
+
 # Bad addresses below are loopback or no address at all: on the old code (which passed them
 # to gRPC) they stayed on 127.0.0.1 (a port taken modulo 65536, or 443), never a DNS lookup.
 BAD_LISTEN = [f"{LOOPBACK}:99999", f"{LOOPBACK}:-5", f"{LOOPBACK}:65537", LOOPBACK, "::1:5005"]

@@ -20,7 +20,7 @@ from typing import Annotated, Any
 
 import typer
 
-from dmarl.commands.common import json_dump, progress_bar, text_console
+from dmarl.commands.common import json_dump, progress_bar, text_console, writable_file
 from dmarl.commands.fly import (
     _after_a_stop,
     default_recording_path,
@@ -114,6 +114,7 @@ def serve(
     path = out if out is not None else default_recording_path(cfg.preset)
     if path.exists():
         raise ConfigError(f"{path} already exists: choose another --out (recordings are never overwritten)")
+    writable_file(path, "recording", make_folder=False)  # now, not once every agent has joined
     hub = Hub(cfg, token, watchdog_s, reply_timeout_s, decode_jpeg=cv.decode_jpeg)
     console = text_console(stderr=True)
     served = listen_on(hub, listen, cert, key)
