@@ -719,6 +719,11 @@ LONG = "c" * 240
         (["pretrain", "--grid", "2x3", "--episodes", "200", "--eval-episodes", "10"], LONG + ".safetensors"),
         (["train", "--preset", "tiny", "--init", "none", "--updates", "1"], LONG + ".safetensors"),
         (["evaluate", "--policy", "sweep", "--preset", "tiny", "--heatmap"], LONG + "h" * 12 + ".png"),
+        # its copy in the making, NAME.PID.part, is longer than NAME: "File name too long"
+        (
+            ["recover", str(Path(__file__).parents[1] / "recordings/golden/tiny_sweep_s1.mcap")],
+            LONG + "r" * 5 + ".mcap",
+        ),
     ],
 )
 def test_an_output_name_too_long_for_its_folder_is_refused_before_any_work(

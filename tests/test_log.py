@@ -634,6 +634,26 @@ def test_recover_copies_a_complete_recording_unchanged(
         recover(path, path)
 
 
+def test_recover_never_writes_over_a_file_another_process_made(
+    mission: tuple[Path, list[list[Event]], list[int]], tmp_path: Path
+) -> None:
+    path, _, _ = mission
+    out = tmp_path / "fixed.mcap"
+    theirs = out.with_name("fixed.mcap.part")  # someone's file: recover wrote its copy over it
+    theirs.write_bytes(b"their file")
+
+    def a_flight_starts_meanwhile(p: Path) -> list[str]:
+        out.write_bytes(b"another recording")  # os.replace renamed the recovered copy over it
+        return []
+
+    with pytest.raises(RecordingError, match=r"appeared while recovering into it: it is kept"):
+        recover(path, out, check=a_flight_starts_meanwhile)
+    assert out.read_bytes() == b"another recording" and theirs.read_bytes() == b"their file"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fixed.mcap", "fixed.mcap.part"]
+    recover(path, tmp_path / "again.mcap")
+    assert open_recording(tmp_path / "again.mcap").complete and theirs.read_bytes() == b"their file"
+
+
 # ----------------------------------------------------------------------------- bad files
 
 

@@ -312,6 +312,7 @@ def recover(
     """Write a complete, closed recording (one `dmarl doctor` accepts) from what another holds."""
     from dataclasses import asdict
 
+    from dmarl.log.mcap_io import part_path
     from dmarl.log.mcap_io import recover as do_recover
     from dmarl.replay.doctor import diagnose
 
@@ -321,7 +322,7 @@ def recover(
         raise ConfigError("--out must differ from the input: the original is never modified")
     # a folder that cannot be made is refused now, naming --out; recover makes it only when it
     # has something to write
-    writable_file(out, "recovered recording", make_folder=False)
+    writable_file(out, "recovered recording", make_folder=False, also=[part_path(out)])
     report = do_recover(recording, out, check=lambda p: [str(x) for x in diagnose(p).problems])
     if as_json:
         typer.echo(json_dump(asdict(report)))

@@ -32,7 +32,7 @@ if TYPE_CHECKING:
         UnsupportedSchemaVersion,
         open_recording,
     )
-    from dmarl.log.recover import NothingToRecover, RecoverReport, recover
+    from dmarl.log.recover import NothingToRecover, RecoverReport, part_path, recover
     from dmarl.log.stream_reader import MAGIC
     from dmarl.log.summary import summarize
     from dmarl.log.writer import RecordingWriter, metadata_for
@@ -48,6 +48,7 @@ _HOME = {
     "open_recording": "reader",
     "NothingToRecover": "recover",
     "RecoverReport": "recover",
+    "part_path": "recover",
     "recover": "recover",
     "MAGIC": "stream_reader",
     "summarize": "summary",
@@ -85,6 +86,7 @@ __all__ = [
     "UnsupportedSchemaVersion",
     "metadata_for",
     "open_recording",
+    "part_path",
     "recover",
     "summarize",
 ]

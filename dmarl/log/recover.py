@@ -14,8 +14,9 @@ record, without a trailing partial step), and writes a new file with:
 
 A source that is already sound comes out with the same events. Nothing to save (no step and
 no picture) raises ``NothingToRecover``. ``src`` is only read; ``dst`` is written beside
-itself as ``dst.part``, checked by ``check`` when one is given (the CLI passes ``dmarl
-doctor``), and renamed only when complete and accepted.
+itself as ``dst.PID.part``, checked by ``check`` when one is given (the CLI passes ``dmarl
+doctor``), and renamed only when complete and accepted, never over a file that appeared at
+``dst`` meanwhile.
 
 Imports: dmarl.log (reader, writer, closing, events), dmarl.errors.
 """
@@ -30,7 +31,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from dmarl.errors import RecordingError
+from dmarl.errors import RecordingError, RecordingExists
 from dmarl.log.closing import Tally
 from dmarl.log.events import (
     RECOVERY_METADATA_NAME,
@@ -80,6 +81,34 @@ class RecoverReport:
     """The MissionEnd status of dst."""
 
 
+def part_path(dst: Path) -> Path:
+    """The temporary file ``recover`` writes before renaming it to ``dst``: this process's own,
+    so that it is never a file of another's."""
+    return dst.with_name(f"{dst.name}.{os.getpid()}.part")
+
+
+def _into_place(part: Path, out: Path, overwrite: bool) -> None:
+    """Rename ``part`` to ``out``; without ``overwrite``, never over a file that appeared at
+    ``out`` since it was checked (another process's recording): a hard link refuses to
+    replace one, and where the file system has no hard links ``out`` is checked once more."""
+    if overwrite:
+        os.replace(part, out)
+        return
+    taken = RecordingExists(
+        f"{out} appeared while recovering into it: it is kept as it is; choose another --out"
+    )
+    try:
+        os.link(part, out)
+    except FileExistsError:
+        raise taken from None
+    except OSError:  # no hard links on this file system
+        if os.path.lexists(out):
+            raise taken from None
+        os.replace(part, out)
+    else:
+        part.unlink()
+
+
 def recover(
     src: Path | str,
     dst: Path | str,
@@ -106,7 +135,7 @@ def recover(
             f"nothing to recover: {rec.path} holds no MissionStart event (the mission stopped before its "
             "first step was written)"
         )
-    part = out.with_name(out.name + ".part")
+    part = part_path(out)
     tally, counts = Tally(), collections.Counter[type]()
     source_end: MissionEnd | None = None
     made = [d for d in (out.parent, *out.parent.parents) if not d.exists()]  # innermost first
@@ -164,7 +193,7 @@ def recover(
         problems = check(part) if check is not None else []
         if problems:
             raise RecordingError(f"recover could not write a sound copy of {rec.path}: {problems[0]}")
-        os.replace(part, out)
+        _into_place(part, out, overwrite)
         fsync_folder(out)
         recovered = True
     finally:
