@@ -803,6 +803,10 @@ def test_an_empty_policy_or_init_and_a_folder_as_checkpoint_are_one_line(tmp_pat
         ),
         (["pretrain", "--init", "", "--out", str(tmp_path / "p.safetensors")], "--init is empty"),
         (["pretrain", "--hidden", "", "--out", str(tmp_path / "h.safetensors")], "bad hidden sizes ''"),
+        (  # it asked torch for a 4 TB layer: a traceback
+            ["pretrain", "--hidden", "1000000,1000000", "--out", str(tmp_path / "h.safetensors")],
+            "bad hidden sizes '1000000,1000000': expected widths up to 4096",
+        ),
         (["evaluate", "--policy", str(tmp_path / "ckpt.safetensors"), "--no-heatmap"], "is a folder"),
     ]
     for args, said in cases:

@@ -65,6 +65,11 @@ def parse_cell(text: str) -> tuple[int, int] | None:
     return r, c
 
 
+MAX_HIDDEN = 4096
+"""The widest hidden layer a network from scratch may have (the shipped ones are 64 wide; a
+4096 x 4096 layer is 64 MB)."""
+
+
 def parse_hidden(text: str) -> tuple[int, ...]:
     try:
         out = tuple(int(x) for x in text.split(",") if x.strip())
@@ -74,6 +79,8 @@ def parse_hidden(text: str) -> tuple[int, ...]:
         ) from None
     if not out or any(h < 1 for h in out):
         raise ConfigError(f"bad hidden sizes {text!r}: expected positive widths")
+    if any(h > MAX_HIDDEN for h in out):  # 100000,100000 is a 40 GB layer: a traceback from torch
+        raise ConfigError(f"bad hidden sizes {text!r}: expected widths up to {MAX_HIDDEN}")
     return out
 
 
