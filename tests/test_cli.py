@@ -121,6 +121,9 @@ def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> N
 
     if available_memory_bytes() is not None:  # where the free memory is known (Linux)
         cases.append((["pretrain", "--grid", "300x300", "--episodes", "10"], "GB per update"))
+        # the check after pretraining: a numpy MemoryError traceback once the pretraining was done
+        eval_args = ["pretrain", "--grid", "2x3", "--episodes", "10", "--eval-episodes", str(10**14)]
+        cases.append((eval_args, "use fewer --eval-episodes"))
     for args, needle in cases:
         proc = dmarl(*args, cwd=tmp_path, check=False, max_memory=8 * 2**30)
         assert proc.returncode == 1, (args, proc.stderr)

@@ -87,7 +87,13 @@ def pretrain_cmd(
     from dmarl.errors import ConfigError
     from dmarl.learning.artifacts import checkpoint_path, run_paths, save_run
     from dmarl.learning.gridworld import GridWorldConfig
-    from dmarl.learning.pretrain import PretrainConfig, evaluate_gridworld, pretrain, update_bytes
+    from dmarl.learning.pretrain import (
+        PretrainConfig,
+        evaluate_gridworld,
+        evaluation_bytes,
+        pretrain,
+        update_bytes,
+    )
     from dmarl.learning.reinforce import ReinforceConfig
 
     torch.set_num_threads(max(1, threads))
@@ -127,6 +133,13 @@ def pretrain_cmd(
             f"({min(batch_episodes, episodes)} episodes x {world.max_steps} moves x {world.obs_dim} "
             f"observation values), more than the {free / 1e9:.1f} GB free here can take: use a "
             "smaller --grid, fewer --batch-episodes or a lower --max-steps"
+        )
+    need = evaluation_bytes(world, cfg.hidden, eval_episodes)
+    if free is not None and need > 0.8 * free:  # the check after the pretraining, refused before it
+        raise ConfigError(
+            f"checking {eval_episodes} episodes of a {rows}x{cols} grid at once holds about "
+            f"{need / 1e9:.1f} GB, more than the {free / 1e9:.1f} GB free here can take: use fewer "
+            "--eval-episodes"
         )
     out = out or Path("runs") / f"pretrain_{rows}x{cols}.safetensors"
     writable_file(checkpoint_path(out), "checkpoint", also=run_paths(out))  # before the training

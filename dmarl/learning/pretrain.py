@@ -17,7 +17,7 @@ numpy, dmarl.core, dmarl.learning.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Any, cast
@@ -341,6 +341,15 @@ def update_bytes(cfg: PretrainConfig) -> int:
     b = min(cfg.reinforce.batch_episodes, cfg.episodes)
     steps, dim = cfg.world.max_steps, cfg.world.obs_dim
     return 4 * b * steps * (dim + 4 * sum(cfg.hidden) + 4 * 5)
+
+
+def evaluation_bytes(world: GridWorldConfig, hidden: Sequence[int], episodes: int) -> int:
+    """About the memory :func:`evaluate_gridworld` holds: all its episodes at once, each with
+    its visits and observations (about 40 bytes a cell) and every step's records (about 32
+    bytes a move). Measured peaks above the process's own: 0.93 GB for 1,000,000 episodes of
+    2x3 (14 moves), 1.30 GB for 200,000 of 3x3 (200 moves), 0.20 GB for 20,000 of 10x10 (202
+    moves), against 1.01, 1.42 and 0.22 estimated."""
+    return 4 * episodes * (10 * world.cells + 8 * world.max_steps + sum(hidden) + 16)
 
 
 @contextmanager
