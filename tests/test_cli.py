@@ -796,6 +796,28 @@ def test_pretrain_takes_init_as_train_does_and_keeps_a_checkpoint_s_widths(tmp_p
     assert not (tmp_path / "x.safetensors").exists()
 
 
+def test_an_out_ending_in_a_slash_is_refused_not_written_as_a_file_of_that_name(tmp_path: Path) -> None:
+    # Path drops the slash: `--out recordings/` wrote a recording named recordings, and every
+    # later flight's default path (recordings/<utc>_<preset>.mcap) ran into that file
+    fixed = tmp_path / "rec.mcap"
+    dmarl("fly", "--preset", "tiny", "--policy", "sweep", "--out", str(fixed))
+    folder = str(tmp_path / "out") + "/"
+    cases = [
+        ["fly", "--preset", "tiny", "--policy", "sweep", "--out", folder],
+        ["recover", str(fixed), "--out", folder],
+        ["pretrain", "--grid", "2x3", "--episodes", "10", "--eval-episodes", "5", "--out", folder],
+        ["train", "--preset", "tiny", "--updates", "1", "--out", folder],
+        ["train-from-log", str(fixed), "--updates", "1", "--out", folder],
+        ["serve", "--token-file", str(fixed), "--preset", "tiny", "--out", folder],
+    ]
+    for args in cases:
+        proc = dmarl(*args, cwd=tmp_path, check=False)
+        assert proc.returncode == 1 and proc.stderr.strip().splitlines() == [
+            f"error: --out {folder} ends in '/', so it names a folder: give a file name in it ({folder}NAME)"
+        ], (args, proc.stderr)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec.mcap"]
+
+
 def test_an_empty_policy_or_init_and_a_folder_as_checkpoint_are_one_line(tmp_path: Path) -> None:
     (tmp_path / "ckpt.safetensors").mkdir()
     cases = [

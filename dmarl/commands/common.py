@@ -431,6 +431,17 @@ def record_paths(record: Path | None, prefix: str) -> Any:
     return path
 
 
+def output_file(text: str) -> Path:
+    """``--out FILE`` as typed; a path ending in '/' names a folder and is refused: Path drops
+    the slash, and the output became a file of the folder's name (``--out recordings/`` wrote
+    a recording named ``recordings``, where every later flight's default path goes)."""
+    if text.endswith(("/", os.sep)):
+        raise ConfigError(
+            f"--out {text} ends in '/', so it names a folder: give a file name in it ({text}NAME)"
+        )
+    return Path(text)
+
+
 def user_path(text: str) -> Path:
     """A path as typed, with a leading ``~`` or ``~user`` expanded as a shell would have done
     where it stands at the start of a word; ConfigError when it names no home folder."""

@@ -14,7 +14,15 @@ from typing import Annotated, Any
 
 import typer
 
-from dmarl.commands.common import json_dump, progress_bar, show_table, styled, text_console, writable_file
+from dmarl.commands.common import (
+    json_dump,
+    output_file,
+    progress_bar,
+    show_table,
+    styled,
+    text_console,
+    writable_file,
+)
 from dmarl.errors import ConfigError
 
 
@@ -118,7 +126,12 @@ def fly(
     ] = None,
     config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
     out: Annotated[
-        Path | None, typer.Option(help="Recording to write (default recordings/<utc>_<preset>.mcap).")
+        Path | None,
+        typer.Option(
+            parser=output_file,
+            metavar="<path>",
+            help="Recording to write (default recordings/<utc>_<preset>.mcap).",
+        ),
     ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed (overrides the config's).")] = None,
     policy: Annotated[
@@ -306,7 +319,10 @@ def inspect(
 
 def recover(
     recording: Annotated[Path, typer.Argument(help="A crashed, stopped or damaged (or any) recording.")],
-    out: Annotated[Path, typer.Option(help="Where to write the repaired recording.")],
+    out: Annotated[
+        Path,
+        typer.Option(parser=output_file, metavar="<path>", help="Where to write the repaired recording."),
+    ],
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
     """Write a complete, closed recording (one `dmarl doctor` accepts) from what another holds."""

@@ -23,6 +23,7 @@ from dmarl.commands.common import (
     available_memory_bytes,
     default_max_steps,
     initial_network,
+    output_file,
     parse_cell,
     parse_grid,
     parse_hidden,
@@ -40,7 +41,13 @@ def pretrain_cmd(
     episodes: Episodes = 10_000,
     grid_size: Annotated[str, typer.Option("--grid", help="Grid size ROWSxCOLS.")] = "3x3",
     out: Annotated[
-        Path | None, typer.Option("--out", help="Checkpoint path (default runs/pretrain_RxC.safetensors).")
+        Path | None,
+        typer.Option(
+            "--out",
+            parser=output_file,
+            metavar="<path>",
+            help="Checkpoint path (default runs/pretrain_RxC.safetensors).",
+        ),
     ] = None,
     seed: Seed = 0,
     batch_episodes: Annotated[

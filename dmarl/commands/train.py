@@ -26,6 +26,7 @@ from dmarl.commands.common import (
     Workers,
     initial_network,
     mission_config,
+    output_file,
     parse_hidden,
     print_table,
     progress_bar,
@@ -91,7 +92,13 @@ def train_cmd(
     workers: Workers = 1,
     record: Record = None,
     out: Annotated[
-        Path | None, typer.Option("--out", help="Checkpoint (default runs/train_PRESET.safetensors).")
+        Path | None,
+        typer.Option(
+            "--out",
+            parser=output_file,
+            metavar="<path>",
+            help="Checkpoint (default runs/train_PRESET.safetensors).",
+        ),
     ] = None,
     threads: Threads = 1,
 ) -> None:
@@ -161,7 +168,13 @@ def train_from_log_cmd(
     recordings: Annotated[list[Path], typer.Argument(help="Recordings (.mcap) or folders of them.")],
     init: Init = None,
     out: Annotated[
-        Path | None, typer.Option("--out", help="Checkpoint (default runs/offline_RxC.safetensors).")
+        Path | None,
+        typer.Option(
+            "--out",
+            parser=output_file,
+            metavar="<path>",
+            help="Checkpoint (default runs/offline_RxC.safetensors).",
+        ),
     ] = None,
     updates: Annotated[int, typer.Option("--updates", min=1, help="REINFORCE updates.")] = 60,
     estimator: Annotated[
