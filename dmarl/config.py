@@ -649,16 +649,41 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+MAX_TEXT_FILE_BYTES = 16 * 2**20
+"""The most a config, token or certificate file is read of: such a file is kilobytes, and a
+wrong path (a device such as /dev/zero, a huge file) would otherwise be read into memory
+whole, until the machine's memory is full."""
+
+
+def _too_large(path: Path, what: str) -> ConfigError:
+    """The error of a settings file larger than any is."""
+    size = f"{MAX_TEXT_FILE_BYTES // 2**20} MB"
+    return ConfigError(f"{what} {path} holds more than {size}: it is not a {what}; check the path")
+
+
+def read_small_file(path: Path, what: str) -> bytes:
+    """The bytes of a file that holds a few settings; ConfigError (naming ``what`` and the
+    file) when it holds more than ``MAX_TEXT_FILE_BYTES``. OSError as ``open`` raises it."""
+    with open(path, "rb") as f:
+        data = f.read(MAX_TEXT_FILE_BYTES + 1)
+    if len(data) > MAX_TEXT_FILE_BYTES:
+        raise _too_large(path, what)
+    return data
+
+
 def read_toml(path: Path, what: str = "config file") -> dict[str, Any]:
     """The tables of a TOML file; ConfigError naming the file when it is missing or bad."""
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, encoding="utf-8") as f:  # text mode, as read_text: universal newlines
+            text = f.read(MAX_TEXT_FILE_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"{what} {path} not found: check the path") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{what} {path} is not a text file (not UTF-8): expected a TOML file") from None
     except OSError as e:
         raise ConfigError(f"cannot read {what} {path}: {e.strerror}") from None
+    if len(text) > MAX_TEXT_FILE_BYTES:
+        raise _too_large(path, what)
     import tomllib  # here, not at the top: a command that reads no TOML does not load it
 
     try:

@@ -121,6 +121,15 @@ def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> N
 
     if available_memory_bytes() is not None:  # where the free memory is known (Linux)
         cases.append((["pretrain", "--grid", "300x300", "--episodes", "10"], "GB per update"))
+    if Path("/dev/zero").exists():  # a settings file was read whole: until the memory was full
+        golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+        too_much = "/dev/zero holds more than 16 MB: it is not a"
+        cases += [
+            (["fly", "--config", "/dev/zero"], too_much),
+            (["replay", str(golden), "--reward-config", "/dev/zero"], too_much),
+            (["serve", "--token-file", "/dev/zero", "--preset", "tiny", "--wait-s", "1"], too_much),
+            (["agent", "--server", "127.0.0.1:1", "--drone", "d", "--token-file", "/dev/zero"], too_much),
+        ]
         # the check after pretraining: a numpy MemoryError traceback once the pretraining was done
         eval_args = ["pretrain", "--grid", "2x3", "--episodes", "10", "--eval-episodes", str(10**14)]
         cases.append((eval_args, "use fewer --eval-episodes"))

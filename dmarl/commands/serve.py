@@ -32,8 +32,10 @@ from dmarl.errors import ConfigError
 
 
 def _read(path: Path, what: str) -> bytes:
+    from dmarl.config import read_small_file
+
     try:
-        return path.read_bytes()
+        return read_small_file(path, what)
     except OSError as e:
         raise ConfigError(f"cannot read the {what} {path}: {e.strerror or e}") from None
 
