@@ -566,3 +566,41 @@ def test_dmarl_fly_writes_the_same_bytes_with_the_store_off_cold_and_warm(tmp_pa
     )
     assert bad.returncode == 1 and bad.stderr.startswith("error: bad SOURCE_DATE_EPOCH='yesterday'")
     assert not (tmp_path / "bad.mcap").exists()
+
+
+def test_an_entry_that_cannot_be_read_or_replaced_is_recomputed_and_the_flight_goes_on(
+    tmp_path: Path,
+) -> None:
+    """A folder in an entry's place (or another user's unreadable file in a shared store)
+    stopped a flight partway: "cannot read view store entry". The store only saves time: such
+    an entry is computed as if absent, and left as it is."""
+    cfg = preset("tiny")
+    ViewCache(cfg, store=ViewStore(tmp_path)).shot("+x", (0, 1), 2)
+    (entry,) = [p for p in tmp_path.rglob("*.bin") if p.parent.name == "shot"]
+    want = decode(entry.read_bytes(), "shot", entry.stem)
+    entry.unlink()
+    entry.mkdir()
+    again = ViewCache(cfg, store=ViewStore(tmp_path))
+    shot = again.shot("+x", (0, 1), 2)
+    assert again.extractions == 1 and again.store is not None
+    assert again.store.stats.corrupt == 1 and again.store.stats.unwritable == 1
+    assert want is not None and np.array_equal(shot.descriptors, want["descriptors"])
+    assert entry.is_dir() and not [p for p in entry.parent.iterdir() if p.name.startswith(".tmp-")]
+    env = {**os.environ, "DMARL_CACHE_DIR": str(tmp_path)}
+    out = tmp_path / "f.mcap"
+    proc = subprocess.run(
+        [sys.executable, "-m", "dmarl", "fly", "--preset", "tiny", "--out", str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    doctor = subprocess.run(
+        [sys.executable, "-m", "dmarl", "doctor", str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert doctor.returncode == 0, doctor.stdout

@@ -315,8 +315,11 @@ class StoreStats:
     hits: int = 0
     misses: int = 0
     corrupt: int = 0
-    """Entries found damaged (bad checksum, truncated, wrong header) and not used."""
+    """Entries found damaged (bad checksum, truncated, wrong header) or unreadable (a folder
+    in their place, another user's file) and not used."""
     writes: int = 0
+    unwritable: int = 0
+    """Entries not stored because something that cannot be replaced holds their place."""
     evicted: int = 0
 
 
@@ -402,8 +405,10 @@ class ViewStore:
         except FileNotFoundError:
             self.stats.misses += 1
             return None
-        except OSError as e:
-            raise CacheError(f"cannot read view store entry {path}: {e.strerror}") from None
+        except OSError:  # a folder in its place, another user's file, a bad sector: never
+            self.stats.corrupt += 1  # trusted, recomputed (the store only saves time)
+            self.stats.misses += 1
+            return None
         arrays = decode(data, kind, key)
         if arrays is None:
             self.stats.corrupt += 1
@@ -430,12 +435,20 @@ class ViewStore:
             try:
                 with os.fdopen(fd, "wb") as f:
                     f.write(data)
-                os.replace(tmp, path)
             except BaseException:
                 Path(tmp).unlink(missing_ok=True)
                 raise
-        except OSError as e:
+        except OSError as e:  # the folder cannot take a file: the whole store is unusable
             raise CacheError(self._unusable(f"writing {path.name}: {e.strerror or e}")) from None
+        try:
+            os.replace(tmp, path)
+        except OSError:  # only this entry's place is taken (a folder, another user's file)
+            Path(tmp).unlink(missing_ok=True)
+            self.stats.unwritable += 1
+            return
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
         self.stats.writes += 1
         self._touched.add(path)
         self._written_since_scan += len(data)
