@@ -906,3 +906,24 @@ def test_evaluate_says_why_default_evaluates_the_sweep(tmp_path: Path) -> None:
         "note: the trained policy shipped for a 2x3 grid was trained with reward.max_visit 10, this "
         "mission's is 4: evaluating 'sweep'"
     ]
+
+
+def test_a_recording_name_without_mcap_or_an_empty_out_is_refused_before_any_work(tmp_path: Path) -> None:
+    """fly --out x.txt wrote a recording that reconstruct --all and train-from-log DIR, which
+    look for *.mcap, then passed over; --out '' said '. already exists'."""
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap"
+    for args, line in (
+        (
+            ["fly", "--preset", "tiny", "--out", str(tmp_path / "x.txt")],
+            f"error: recording {tmp_path / 'x.txt'} does not end in .mcap: give a .mcap file name",
+        ),
+        (
+            ["recover", str(golden), "--out", str(tmp_path / "r")],
+            f"error: recovered recording {tmp_path / 'r'} does not end in .mcap: give a .mcap file name",
+        ),
+        (["fly", "--preset", "tiny", "--out", ""], "error: --out is empty: give a file name"),
+    ):
+        proc = dmarl(*args, check=False, cwd=tmp_path)
+        assert proc.returncode == 1, proc.stderr
+        assert proc.stderr.splitlines() == [line]
+    assert list(tmp_path.iterdir()) == []

@@ -435,6 +435,8 @@ def output_file(text: str) -> Path:
     """``--out FILE`` as typed; a path ending in '/' names a folder and is refused: Path drops
     the slash, and the output became a file of the folder's name (``--out recordings/`` wrote
     a recording named ``recordings``, where every later flight's default path goes)."""
+    if not text.strip():  # Path("") is ".": "--out '' already exists" said nothing useful
+        raise ConfigError("--out is empty: give a file name")
     if text.endswith(("/", os.sep)):
         raise ConfigError(
             f"--out {text} ends in '/', so it names a folder: give a file name in it ({text}NAME)"

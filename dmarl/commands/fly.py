@@ -86,7 +86,7 @@ def new_recording(out: Path | None, preset_name: str, meta: dict[str, str], atta
 
     path = out if out is not None else default_recording_path(preset_name)
     for _ in range(1000):
-        writable_file(path, "recording")  # its folder made; one that cannot be is one line
+        writable_file(path, "recording", ".mcap")  # its folder made; one that cannot be is one line
         try:
             return RecordingWriter(path, meta, attachments)
         except RecordingExists:
@@ -190,6 +190,7 @@ def fly(
     path = out if out is not None else default_recording_path(cfg.preset)
     if path.exists():
         raise ConfigError(f"{path} already exists: choose another --out (recordings are never overwritten)")
+    writable_file(path, "recording", ".mcap", make_folder=False)  # before the scene is built
     if env is None:  # links and view store first: a refused setting leaves no empty recording
         from dmarl.env import MissionEnv
 
@@ -198,8 +199,6 @@ def fly(
     attachments = (
         [] if pol.checkpoint is None else [("policy.safetensors", "application/octet-stream", pol.checkpoint)]
     )
-    if env is None:
-        env = MissionEnv(cfg)  # the scene is built before the file exists: a stop now leaves nothing behind
     stopped: KeyboardInterrupt | None = None
     flight_failed = False
     try:
@@ -338,7 +337,7 @@ def recover(
         raise ConfigError("--out must differ from the input: the original is never modified")
     # a folder that cannot be made is refused now, naming --out; recover makes it only when it
     # has something to write
-    writable_file(out, "recovered recording", make_folder=False, also=[part_path(out)])
+    writable_file(out, "recovered recording", ".mcap", make_folder=False, also=[part_path(out)])
     report = do_recover(recording, out, check=lambda p: [str(x) for x in diagnose(p).problems])
     if as_json:
         typer.echo(json_dump(asdict(report)))

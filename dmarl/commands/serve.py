@@ -118,7 +118,7 @@ def serve(
     path = out if out is not None else default_recording_path(cfg.preset)
     if path.exists():
         raise ConfigError(f"{path} already exists: choose another --out (recordings are never overwritten)")
-    writable_file(path, "recording", make_folder=False)  # now, not once every agent has joined
+    writable_file(path, "recording", ".mcap", make_folder=False)  # now, not once every agent has joined
     hub = Hub(cfg, token, watchdog_s, reply_timeout_s, decode_jpeg=cv.decode_jpeg)
     console = text_console(stderr=True)
     served = listen_on(hub, listen, cert, key)
