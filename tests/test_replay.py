@@ -138,6 +138,9 @@ def test_what_if_refuses_a_rule_that_changes_the_flight_and_unknown_keys() -> No
         parse_reward_config({"bogus": 1}, base)
     with pytest.raises(ConfigError, match="only the reward"):
         parse_reward_config({"reward": {"max_visit": 2}, "grid": {"rows": 4}}, base)
+    # a file with another section and no [reward] said "unknown config key reward.grid"
+    with pytest.raises(ConfigError, match=r"only the reward; found other keys \[grid\] \(expected"):
+        parse_reward_config({"grid": {"rows": 4}}, base)
 
 
 def test_replay_cli_what_if_side_by_side(tmp_path: Path) -> None:

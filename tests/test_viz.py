@@ -194,3 +194,17 @@ def test_view_refuses_a_save_path_that_is_not_rrd(tmp_path: Path) -> None:
     res = runner.invoke(app, ["view", str(GOLDEN), "--save", str(tmp_path / "x.png")])
     assert res.exit_code != 0
     assert isinstance(res.exception, ConfigError)
+
+
+def test_view_save_takes_an_rrd_name_in_any_case(tmp_path: Path) -> None:
+    """--save v.RRD was refused, while --heatmap takes .PNG."""
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap"
+    out = tmp_path / "v.RRD"
+    proc = subprocess.run(
+        [sys.executable, "-m", "dmarl", "view", str(golden), "--save", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert out.stat().st_size > 0

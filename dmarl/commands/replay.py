@@ -213,7 +213,7 @@ def view(
     ] = None,
 ) -> None:
     """Review a recording in the Rerun viewer (or save an .rrd headless with --save)."""
-    if save is not None and save.suffix != ".rrd":
+    if save is not None and save.suffix.lower() != ".rrd":  # as --heatmap takes .PNG
         raise ConfigError(f"--save {save}: expected a path ending in .rrd")
     rec = sound_recording(recording)  # before importing rerun: a bad file is refused at once
     if save is not None:  # its folder made and checked before rerun starts (rerun's own refusal

@@ -27,7 +27,10 @@ def parse_reward_config(
 ) -> RewardConfig:
     """The recording's reward config with the keys of ``data`` (a TOML/JSON table) applied."""
     table = data.get("reward", data) if isinstance(data.get("reward"), dict) else data
-    others = sorted(k for k in data if k != "reward") if table is not data else []
+    if table is not data:
+        others = sorted(k for k in data if k != "reward")
+    else:  # reward keys at the top level: a table there is another section ([grid]), no reward key
+        others = sorted(f"[{k}]" for k, v in data.items() if isinstance(v, dict))
     if others:
         raise ConfigError(
             f"{source}: a what-if changes only the reward; found other keys {', '.join(others)} "
