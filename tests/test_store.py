@@ -194,6 +194,11 @@ def test_looking_at_a_store_that_does_not_exist_makes_no_folder(tmp_path: Path) 
     store = ViewStore(missing, create=False)  # as `dmarl cache info` and `clear` open it
     assert store.info(verify=True).entries == {} and store.clear() == 0
     assert not (tmp_path / "typo").exists()
+    empty = tmp_path / "empty"  # an existing folder gains nothing either (it gained v2/)
+    empty.mkdir()
+    store = ViewStore(empty, create=False)
+    assert store.info(verify=True).entries == {} and store.clear() == 0
+    assert list(empty.iterdir()) == []
 
 
 def test_looking_at_a_store_that_could_not_be_made_says_it_is_unusable(tmp_path: Path) -> None:

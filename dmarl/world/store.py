@@ -361,10 +361,11 @@ class ViewStore:
         self._written_since_scan = 0
         self._scanned = False
         self._touched: set[Path] = set()
-        if not create and not os.path.lexists(self.root):
-            # nothing to read yet; but say so now if the folder could not be made either (a
+        if not create and not os.path.lexists(self.base):
+            # nothing to read yet (no folder, or one without this format's entries: nothing
+            # is made in it); but say so now if the folder could not be made either (a
             # mission would find the store unusable, and `cache info` used to call it on)
-            above = next((a for a in self.root.parents if os.path.lexists(a)), None)
+            above = next((a for a in (self.root, *self.root.parents) if os.path.lexists(a)), None)
             if above is not None and not above.is_dir():
                 raise CacheError(self._unusable(f"{above} is a file, not a folder"))
             if above is not None and not os.access(above, os.W_OK | os.X_OK):
