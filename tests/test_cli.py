@@ -927,3 +927,29 @@ def test_a_recording_name_without_mcap_or_an_empty_out_is_refused_before_any_wor
         assert proc.returncode == 1, proc.stderr
         assert proc.stderr.splitlines() == [line]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_task_config_beside_a_recording_world_is_not_refused_for_its_drones_no_fly(tmp_path: Path) -> None:
+    """With --link replay:FILE the world, drones included, comes from the recording and the
+    config sets only the task: its drones' no-fly cells are never flown, so they cannot wall
+    anything off (the mission config a recording was flown with was refused there)."""
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+    toml = tmp_path / "m.toml"
+    toml.write_text('preset = "tiny"\n[[drones]]\nname = "a"\nno_fly = [[0, 1], [1, 1]]\n')
+    link = f"replay:{golden}"
+    evaluated = dmarl(
+        "evaluate", "--config", str(toml), "--link", link, "--policy", "sweep", "--episodes", "1",
+        "--no-heatmap", "--json", check=False,
+    )  # fmt: skip
+    assert evaluated.returncode == 0, evaluated.stderr
+    out = tmp_path / "f.mcap"
+    flown = dmarl(
+        "fly", "--config", str(toml), "--link", link, "--policy", "sweep", "--out", str(out), check=False
+    )
+    assert flown.returncode == 0, flown.stderr
+    assert out.is_file()
+    logged = dmarl(
+        "train-from-log", str(golden), "--config", str(toml), "--updates", "1",
+        "--out", str(tmp_path / "p.safetensors"), check=False,
+    )  # fmt: skip
+    assert logged.returncode == 0, logged.stderr

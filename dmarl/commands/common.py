@@ -359,10 +359,14 @@ def _check_name_length(path: Path, what: str, also: Sequence[Path]) -> None:
         )
 
 
-def mission_config(preset_name: str | None, config: Path | None, seed: int | None) -> Any:
+def mission_config(
+    preset_name: str | None, config: Path | None, seed: int | None, *, flown: bool = True
+) -> Any:
+    """As ``fly.load_config``; ``flown`` False where only the task is used (a recording's
+    world flies it)."""
     from dmarl.commands.fly import load_config
 
-    return load_config(preset_name, config, seed)
+    return load_config(preset_name, config, seed, flown=flown)
 
 
 def initial_network(

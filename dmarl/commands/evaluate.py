@@ -62,7 +62,8 @@ def evaluate_cmd(
     from dmarl.learning.rollouts import world_config
 
     set_torch_threads(threads)  # only if something imported torch (evaluation flies numpy)
-    task = mission_config(preset, config, seed) if world.kind == "sim" or preset or config else None
+    sim = world.kind == "sim"  # else the recording's drones fly: the config sets the task only
+    task = mission_config(preset, config, seed, flown=sim) if sim or preset or config else None
     cfg = world_config(world, task, seed)
     name, data = policy_spec(policy, cfg, seed)
     if policy == "default" and data is None:  # on stderr: --json keeps stdout to the JSON

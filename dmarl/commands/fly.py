@@ -27,9 +27,16 @@ from dmarl.errors import ConfigError
 
 
 def load_config(
-    preset_name: str | None, config: Path | None, seed: int | None, episodes_max_steps: int | None = None
+    preset_name: str | None,
+    config: Path | None,
+    seed: int | None,
+    episodes_max_steps: int | None = None,
+    *,
+    flown: bool = True,
 ) -> Any:
-    """The mission config from --preset / --config / --seed (shared by every command)."""
+    """The mission config from --preset / --config / --seed (shared by every command).
+    ``flown`` False: only its task is used (a recording's world flies it), so its drones'
+    no-fly cells are not checked (:func:`check_reachable`)."""
     from dmarl import config as cfgmod
 
     if config is not None and preset_name is not None:
@@ -43,7 +50,8 @@ def load_config(
         cfg = cfgmod.preset(preset_name or "paper-boxes")
     if seed is not None:
         cfg = cfg.replace(seed=seed)
-    check_reachable(cfg)
+    if flown:
+        check_reachable(cfg)
     return cfg
 
 
@@ -51,7 +59,7 @@ def check_reachable(cfg: Any) -> None:
     """ConfigError when a drone's no-fly cells wall off cells it should photograph: no move
     reaches them, so coverage never completes and an episode runs to its step limit. (A
     world served back from a recording may have such cells, which it never photographed; it
-    is not built through here.)"""
+    is not built through here, and a config that sets only its task is not checked.)"""
     from dmarl.core import grid
 
     rows, cols = cfg.grid.rows, cfg.grid.cols
@@ -171,7 +179,7 @@ def fly(
     if world.kind == "replay":
         from dmarl.learning.rollouts import environment, replay_metadata, world_config
 
-        task = load_config(preset, config, seed) if preset or config else None
+        task = load_config(preset, config, seed, flown=False) if preset or config else None
         cfg = world_config(world, task, seed)
         env = environment(world, cfg)
         extra_meta = replay_metadata(world)

@@ -269,7 +269,11 @@ def train_from_log_cmd(
             views = read_views(path)
             if task is None:
                 task = (
-                    mission_config(preset, config, seed) if preset or config else views.cfg.replace(seed=seed)
+                    # its drones fly only in the fresh simulated rollouts; the replayed and
+                    # logged episodes fly the recordings' own
+                    mission_config(preset, config, seed, flown=fresh_rollouts > 0)
+                    if preset or config
+                    else views.cfg.replace(seed=seed)
                 )
             rows, cols = task.grid.rows, task.grid.cols
             check_compatible(views.cfg, str(path), rows, cols, task.reward.max_visit)
