@@ -911,3 +911,20 @@ def test_an_agent_that_cannot_reach_a_tls_server_says_what_to_give(tmp_path: Pat
     finally:
         hub.finish()
         served.stop(0.5)
+
+
+def test_serve_says_why_default_flies_the_sweep_as_fly_does(tmp_path: Path) -> None:
+    token = tmp_path / "token"
+    token.write_text(TOKEN + "\n")
+    toml = tmp_path / "m.toml"
+    toml.write_text('preset = "tiny"\n[reward]\nmax_visit = 4\n')
+    proc = _dmarl(
+        "serve", "--token-file", str(token), "--config", str(toml), "--listen", f"{LOOPBACK}:0",
+        "--wait-s", "0.5", "--out", str(tmp_path / "never.mcap"),
+    )  # fmt: skip
+    code, _, err = _wait(proc, 60)
+    assert code != 0  # no agent joined
+    assert (
+        "the trained policy shipped for a 2x3 grid was trained with reward.max_visit 10, this "
+        "mission's is 4: flying 'sweep'"
+    ) in " ".join(err.split()), err

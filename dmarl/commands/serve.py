@@ -92,6 +92,7 @@ def serve(
     from dmarl.config import REAL_LINKS, WALL_CLOCK_LINKS
     from dmarl.errors import DmarlError
     from dmarl.features import cv
+    from dmarl.learning.policies import SweepPolicy, default_checkpoint
     from dmarl.mission import Mission, recording_metadata, summary_dict
     from dmarl.net.grpc_io import serve as listen_on
     from dmarl.net.protocol import check_address
@@ -121,6 +122,8 @@ def serve(
     writable_file(path, "recording", ".mcap", make_folder=False)  # now, not once every agent has joined
     hub = Hub(cfg, token, watchdog_s, reply_timeout_s, decode_jpeg=cv.decode_jpeg)
     console = text_console(stderr=True)
+    if policy == "default" and isinstance(pol, SweepPolicy):  # as dmarl fly says it
+        console.print(f"{default_checkpoint(cfg)[1]}: flying 'sweep'")
     served = listen_on(hub, listen, cert, key)
     host = listen.rsplit(":", 1)[0]
     console.print(f"dmarl serve: listening on {host}:{served.port} ({'TLS' if cert else 'no TLS'})")
