@@ -55,6 +55,13 @@ def _informative(curves: CurveData, key: str) -> bool:
     return not (key == "weight_mean" and np.allclose(v, 1.0))
 
 
+def _whole_updates(ax: Any) -> None:
+    """Ticks of the update axis at whole updates only (there is no update 1.5)."""
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+
+
 def plot_curves(curves: CurveData, path: Path, title: str) -> Path:
     """Return and episode length per update (raw, faint; smoothed, solid), one PNG."""
     plt = _pyplot()
@@ -79,6 +86,7 @@ def plot_curves(curves: CurveData, path: Path, title: str) -> Path:
         ax.plot(x, y, color="C0", alpha=0.3, linewidth=0.8)
         ax.plot(x, smooth(y, _window(y.size)), color="C0", linewidth=1.8)
         ax.set_xlabel("update")
+        _whole_updates(ax)
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
     fig.suptitle(title)
@@ -110,6 +118,7 @@ def plot_comparison(
     axes[1].set_ylabel("episode length (epi_len)")
     for ax in axes:
         ax.set_xlabel("update")
+        _whole_updates(ax)
         ax.grid(True, alpha=0.3)
         ax.legend()
     fig.suptitle(title)

@@ -1,0 +1,46 @@
+"""The learning-curve picture every training command writes next to its checkpoint."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from dmarl.learning.plots import plot_curves
+
+
+def _curves(n: int) -> dict[str, list[float]]:
+    return {
+        "return_mean": [3.0 + 0.1 * i for i in range(n)],
+        "length_mean": [8.0] * n,
+        "coverage_mean": [1.0] * n,
+        "illegal_rate": [0.0] * n,
+        "new_per_picture": [300.0] * n,
+        "weight_mean": [1.0] * n,
+        "new_features": [5411.0 - i for i in range(n)],
+    }
+
+
+def _drawn(curves: dict[str, list[float]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    """The visible panels of the figure ``plot_curves`` saves."""
+    from matplotlib.figure import Figure
+
+    saved: list[Figure] = []
+    real = Figure.savefig
+
+    def keep(self: Figure, *args: Any, **kwargs: Any) -> None:
+        saved.append(self)
+        real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    plot_curves(curves, tmp_path / "run.png", "t")
+    assert (tmp_path / "run.png").is_file() and len(saved) == 1
+    return [ax for ax in saved[0].axes if ax.get_visible()]
+
+
+def test_update_axis_ticks_whole_updates(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`dmarl train --updates 3` drew its curves with ticks at updates 1.5 and 2.5."""
+    for ax in _drawn(_curves(3), tmp_path, monkeypatch):
+        ticks = [t for t in ax.get_xticks() if ax.get_xlim()[0] <= t <= ax.get_xlim()[1]]
+        assert ticks and all(float(t).is_integer() for t in ticks), (ax.get_ylabel(), ticks)
