@@ -44,3 +44,14 @@ def test_update_axis_ticks_whole_updates(tmp_path: Path, monkeypatch: pytest.Mon
     for ax in _drawn(_curves(3), tmp_path, monkeypatch):
         ticks = [t for t in ax.get_xticks() if ax.get_xlim()[0] <= t <= ax.get_xlim()[1]]
         assert ticks and all(float(t).is_integer() for t in ticks), (ax.get_ylabel(), ticks)
+
+
+def test_new_features_per_mission_episode_drawn(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """docs/learning.md lists new features per mission episode among the PNG's curves, and
+    `dmarl train` prints its first -> last; the picture had no panel for it."""
+    labels = [ax.get_ylabel() for ax in _drawn(_curves(5), tmp_path, monkeypatch)]
+    assert "new features per mission episode" in labels
+    curves = _curves(5)
+    curves["new_features"] = [float("nan")] * 5  # pretraining: no pictures, no panel
+    labels = [ax.get_ylabel() for ax in _drawn(curves, tmp_path, monkeypatch)]
+    assert "new features per mission episode" not in labels

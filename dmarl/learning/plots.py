@@ -70,6 +70,7 @@ def plot_curves(curves: CurveData, path: Path, title: str) -> Path:
         ("coverage_mean", "coverage"),
         ("illegal_rate", "illegal move rate"),
         ("new_per_picture", "new features per picture"),
+        ("new_features", "new features per mission episode"),
         ("weight_mean", "mean importance weight"),
     )
     extra = [(k, lbl) for k, lbl in optional if _informative(curves, k)]
