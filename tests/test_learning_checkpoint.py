@@ -335,3 +335,28 @@ def test_default_flies_sweep_when_the_shipped_policy_has_another_max_visit() -> 
     assert isinstance(load_policy("default", other), SweepPolicy)
     path, why = default_checkpoint(other)
     assert path is None and "trained with reward.max_visit 10, this mission's is 3" in why
+
+
+def test_curves_json_is_standard_json(tmp_path: Path) -> None:
+    """A curve with no value for an update (pretraining's new features) was written as NaN,
+    which is not JSON: JSON.parse and other strict readers refused every pretraining's
+    NAME.curves.json. It is null there, and NaN again when dmarl reads it back."""
+    from dmarl.learning import artifacts
+
+    net = PolicyNetwork(18, (8,), generator=torch.Generator().manual_seed(0))
+    nan = float("nan")
+    curves = {
+        "episodes": [10, 20],
+        "return_mean": [1.0, 2.0],
+        "length_mean": [5.0, 4.0],
+        "new_features": [nan, nan],
+    }
+    files = artifacts.save_run(tmp_path / "p.safetensors", net, (3, 3), {"tool": "test"}, curves, "t")
+
+    def refuse(name: str) -> None:
+        raise ValueError(f"{name} is not JSON")
+
+    data = json.loads(files.curves.read_text(encoding="utf-8"), parse_constant=refuse)
+    assert data["new_features"] == [None, None] and data["episodes"] == [10, 20]
+    back = artifacts.load_curves(files.checkpoint)
+    assert back["return_mean"] == [1.0, 2.0] and all(np.isnan(back["new_features"]))

@@ -2,12 +2,15 @@
 
 ``save_run`` writes ``NAME.safetensors`` with ``NAME.curves.json`` and ``NAME.png``
 beside it (the PNG next to the checkpoint, as the CLI promises). ``load_curves`` reads the
-JSON back for comparison plots. Imports: json, os, dmarl.learning, dmarl.stopping.
+JSON back for comparison plots (a missing value, null in the JSON, as NaN). Imports: json,
+math, numbers, os, dmarl.learning, dmarl.stopping.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import numbers
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -51,6 +54,15 @@ def _moves(out: Path) -> list[tuple[Path, Path]]:
     return moves
 
 
+def _json_value(x: Any) -> Any:
+    """A curve's value as JSON holds it: NaN (the update has no such value) as null, which
+    JSON has (NaN is not JSON: strict readers refuse the whole file)."""
+    if isinstance(x, numbers.Integral):
+        return int(x)
+    f = float(x)
+    return f if math.isfinite(f) else None
+
+
 def run_paths(out: Path) -> list[Path]:
     """Every path ``save_run`` writes for ``--out OUT``, its temporary files too (a command
     checks them all before the training, not after)."""
@@ -78,7 +90,8 @@ def save_run(
     try:
         moves[0][0].write_bytes(ck.to_bytes(net, grid, dict(train_config)))
         writing = cp
-        text = json.dumps({"title": title, **curves}, indent=1, default=float) + "\n"
+        values = {k: [_json_value(x) for x in v] for k, v in curves.items()}
+        text = json.dumps({"title": title, **values}, indent=1, allow_nan=False) + "\n"
         moves[1][0].write_text(text, encoding="utf-8")
         writing = png
         plot_curves({k: [float(x) for x in v] for k, v in curves.items()}, moves[2][0], title)
@@ -107,4 +120,4 @@ def load_curves(path: Path) -> dict[str, list[float]]:
         ) from None
     except (OSError, ValueError) as e:
         raise CheckpointError(f"cannot read learning curves {p}: {e}") from None
-    return {k: list(v) for k, v in data.items() if isinstance(v, list)}
+    return {k: [math.nan if x is None else x for x in v] for k, v in data.items() if isinstance(v, list)}
