@@ -234,6 +234,11 @@ def test_cells_a_recording_never_saw_are_no_fly_and_counted(tmp_path: Path) -> N
     assert report.no_fly_total > 0 and report.coverage.mean <= 1.0
     assert report.heatmaps["+x"][0, 0] == 0.0  # top-left was never photographed: never entered
     assert "replay of" in report.world
+    # the picture drew those cells as 0.00, like cells no episode happened to reach, while
+    # the coverage it sits beside leaves them out: they are marked no-fly, in the JSON too
+    assert all(len(report.no_fly_cells[d.face]) == 3 for d in views.cfg.drones)
+    assert (0, 0) in report.no_fly_cells["+x"]
+    assert report.to_dict()["no_fly_cells"]["+x"] == [list(c) for c in report.no_fly_cells["+x"]]
 
 
 def test_estimator_plan_per_recording(recordings: dict[str, Path], tmp_path: Path) -> None:

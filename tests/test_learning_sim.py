@@ -158,6 +158,21 @@ def test_heatmap_cells_take_the_colour_of_their_value_and_long_titles_fit() -> N
     assert cols.min() > 0 and cols.max() < wide.shape[1] - 1
 
 
+def test_heatmap_marks_no_fly_cells() -> None:
+    """A no-fly cell (in a replay: one the recording never saw) was drawn as a dark 0.00
+    cell, as if the policy had missed it; it is light grey, marked no-fly."""
+    from dmarl.features import cv
+    from dmarl.learning.heatmap import NO_FLY, heatmap_image
+
+    values = np.array([[0.0, 1.0], [0.5, 0.0]])
+    img = heatmap_image({"+x": values}, "t", {"+x": [(1, 1)]})
+    assert np.all(img == NO_FLY, axis=-1).sum() > 200
+    assert (
+        np.all(img == cv.viridis(0.0), axis=-1).sum()
+        < 0.6 * np.all(heatmap_image({"+x": values}, "t") == cv.viridis(0.0), axis=-1).sum()
+    )
+
+
 def test_a_heatmap_that_cannot_be_written_whole_leaves_the_previous_one_and_names_its_path(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -92,7 +92,7 @@ def evaluate_cmd(
     if world.kind != "sim":
         title += f" in {Path(world.source).name}"
     if heatmap is not None:
-        write_heatmaps(report.heatmaps, heatmap, title)
+        write_heatmaps(report.heatmaps, heatmap, title, report.no_fly_cells)
     out = report.to_dict()
     out["heatmap"] = None if heatmap is None else str(heatmap)
     if as_json:

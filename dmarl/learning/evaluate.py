@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -74,6 +74,9 @@ class EvalReport:
     """Face -> (rows, cols) share of episodes that visited each cell."""
     world: str = "simulator"
     """Where the episodes were flown (the simulator, or a recording served back)."""
+    no_fly_cells: dict[str, list[tuple[int, int]]] = field(default_factory=dict)
+    """Face -> its no-fly cells (in a replay: the cells the recording never saw), which no
+    episode may enter; their heatmap share is 0."""
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -88,6 +91,7 @@ class EvalReport:
             "world": self.world,
             "full_coverage_rate": self.full_coverage_rate,
             "coverage_heatmaps": {f: h.round(4).tolist() for f, h in self.heatmaps.items()},
+            "no_fly_cells": {f: [list(c) for c in cells] for f, cells in self.no_fly_cells.items()},
         }
         for key, st in (
             ("return", self.returns),
@@ -164,4 +168,5 @@ def evaluate(
         max_steps=cfg.episode.max_steps,
         heatmaps={f: v / episodes for f, v in visited.items()},
         world=world.label,
+        no_fly_cells={d.face: sorted(d.no_fly_cells(flown.grid)) for d in flown.drones},
     )

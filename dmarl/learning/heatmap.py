@@ -1,6 +1,7 @@
 """Coverage heatmaps as pictures: one panel per face, the share of episodes in which each
 cell was visited (row 0 at the top, col 0 at the left as the drone sees the face), its value
-written in the cell, a colour bar, and a title.
+written in the cell (a no-fly cell, which no episode may enter, light grey and marked so), a
+colour bar, and a title.
 
 Drawn with numpy and OpenCV's text (``dmarl.features.cv``) rather than matplotlib: an
 ``evaluate`` is a second or two of flying, and importing matplotlib alone took longer than
@@ -13,7 +14,7 @@ Imports: os, numpy, dmarl.features.cv.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ U8 = npt.NDArray[np.uint8]
 BLACK = (0, 0, 0)
 GREY = (110, 110, 110)
 WHITE = (255, 255, 255)
+NO_FLY = (215, 215, 215)
 
 
 def _text(
@@ -37,8 +39,13 @@ def _text(
     cv.put_text(img, text, (left, y + h // 2), scale, rgb)
 
 
-def heatmap_image(heatmaps: Mapping[str, npt.NDArray[np.float64]], title: str) -> U8:
-    """The RGB picture (H, W, 3) of the heatmaps (face -> (rows, cols) shares in [0, 1])."""
+def heatmap_image(
+    heatmaps: Mapping[str, npt.NDArray[np.float64]],
+    title: str,
+    no_fly: Mapping[str, Collection[tuple[int, int]]] | None = None,
+) -> U8:
+    """The RGB picture (H, W, 3) of the heatmaps (face -> (rows, cols) shares in [0, 1]);
+    ``no_fly`` (face -> cells) are drawn as such, not as cells no episode reached."""
     faces = list(heatmaps.items()) or [("-", np.zeros((1, 1)))]
     rows = max(h.shape[0] for _, h in faces)
     cols = max(h.shape[1] for _, h in faces)
@@ -58,10 +65,18 @@ def heatmap_image(heatmaps: Mapping[str, npt.NDArray[np.float64]], title: str) -
         x0 = margin + k * (pw + gap)
         y0 = top
         colours = cv.viridis(h)
+        blocked = (no_fly or {}).get(face, ())
         for (r, c), v in np.ndenumerate(h):
-            img[y0 + r * cell : y0 + (r + 1) * cell, x0 + c * cell : x0 + (c + 1) * cell] = colours[r, c]
+            centre = (x0 + c * cell + cell // 2, y0 + r * cell + cell // 2)
+            block = img[y0 + r * cell : y0 + (r + 1) * cell, x0 + c * cell : x0 + (c + 1) * cell]
+            if (r, c) in blocked:
+                block[:] = NO_FLY
+                label = "no-fly" if cv.text_size("no-fly", scale)[0] <= cell - 4 else "-"
+                _text(img, label, *centre, scale, BLACK)
+                continue
+            block[:] = colours[r, c]
             shade = WHITE if v < 0.6 else BLACK  # as matplotlib's viridis plots do
-            _text(img, f"{v:.2f}", x0 + c * cell + cell // 2, y0 + r * cell + cell // 2, scale, shade)
+            _text(img, f"{v:.2f}", *centre, scale, shade)
         img[y0 - 1, x0 - 1 : x0 + h.shape[1] * cell + 1] = GREY
         img[y0 + h.shape[0] * cell, x0 - 1 : x0 + h.shape[1] * cell + 1] = GREY
         img[y0 - 1 : y0 + h.shape[0] * cell + 1, x0 - 1] = GREY
@@ -92,11 +107,16 @@ def temporary_path(path: Path) -> Path:
     return path.with_name(f"{path.stem}.{os.getpid()}.tmp.png")
 
 
-def write_heatmaps(heatmaps: Mapping[str, npt.NDArray[np.float64]], path: Path, title: str) -> Path:
+def write_heatmaps(
+    heatmaps: Mapping[str, npt.NDArray[np.float64]],
+    path: Path,
+    title: str,
+    no_fly: Mapping[str, Collection[tuple[int, int]]] | None = None,
+) -> Path:
     """Write ``heatmap_image`` as a PNG at ``path`` (its folder created); returns ``path``.
     The picture goes to a temporary file renamed into place, so a write that fails (a full
     disk) leaves the previous heatmap whole; its OSError names ``path``."""
-    data = cv.encode_png(heatmap_image(heatmaps, title))
+    data = cv.encode_png(heatmap_image(heatmaps, title, no_fly))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_path(path)
     try:
