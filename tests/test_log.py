@@ -394,6 +394,13 @@ def test_recording_explains_itself(mission: tuple[Path, list[list[Event]], list[
     assert (s["steps"], s["pictures"], s["episodes"], s["faults"]) == (10, 10, 1, 1)
     assert s["drones"] == ["drone_0", "drone_1"] and s["status"] == "completed" and s["complete"]
     assert s["duration_s"] == pytest.approx(12.0) and s["size_bytes"] == path.stat().st_size
+    assert s["seed"] == 3 and json.loads(json.dumps(s))["seed"] == 3  # a number, as evaluate --json gives
+
+
+def test_inspect_gives_no_seed_for_metadata_that_holds_none() -> None:
+    from dmarl.log.summary import _seed
+
+    assert [_seed(raw) for raw in ("7", "", "-1", "1.5", "x", "\u0661")] == [7, None, None, None, None, None]
 
 
 def test_an_independent_decoder_reads_every_channel(

@@ -46,7 +46,7 @@ def summarize(rec: Recording) -> dict[str, Any]:
         "schema_version": rec.schema_version,
         "dmarl_version": rec.metadata.get("dmarl_version", ""),
         "preset": rec.metadata.get("preset", ""),
-        "seed": rec.metadata.get("seed", ""),
+        "seed": _seed(rec.metadata.get("seed", "")),
         "created_utc": rec.metadata.get("created_utc", ""),
         "drones": sorted(drones),
         "episodes": channels.get(EpisodeStart.topic, 0),
@@ -59,6 +59,12 @@ def summarize(rec: Recording) -> dict[str, Any]:
         "size_bytes": rec.size_bytes,
         "attachments": [name for name, _, _ in rec.attachments],
     }
+
+
+def _seed(raw: str) -> int | None:
+    """The mission seed as a number (metadata holds text; ``evaluate --json`` gives a number
+    too), or None when the recording holds none a mission could have been flown with."""
+    return int(raw) if raw.isascii() and raw.isdigit() else None
 
 
 __all__ = ["summarize"]
