@@ -55,3 +55,17 @@ def test_new_features_per_mission_episode_drawn(tmp_path: Path, monkeypatch: pyt
     curves["new_features"] = [float("nan")] * 5  # pretraining: no pictures, no panel
     labels = [ax.get_ylabel() for ax in _drawn(curves, tmp_path, monkeypatch)]
     assert "new features per mission episode" not in labels
+
+
+def test_axes_stay_within_the_values_a_curve_can_take(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A flat illegal-move rate of 0 was drawn on an axis from -0.04, a flat coverage of 1 up
+    to 1.05: rates and counts are never negative, coverage and rates never above 1."""
+    limits = {ax.get_ylabel(): ax.get_ylim() for ax in _drawn(_curves(4), tmp_path, monkeypatch)}
+    assert limits["illegal move rate"][0] == 0.0 and limits["illegal move rate"][1] > 0.0
+    assert limits["coverage"][1] == 1.0 and limits["coverage"][0] < 1.0
+    assert limits["new features per picture"][0] > 0.0  # flat at 300: padded, nowhere near 0
+    assert limits["episode return"][0] < 3.0  # a return can be negative: left as drawn
+    curves = _curves(4)
+    curves["return_mean"] = [0.0] * 4
+    limits = {ax.get_ylabel(): ax.get_ylim() for ax in _drawn(curves, tmp_path, monkeypatch)}
+    assert limits["episode return"][0] < 0.0

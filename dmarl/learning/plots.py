@@ -62,6 +62,25 @@ def _whole_updates(ax: Any) -> None:
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
 
 
+_RANGE: dict[str, tuple[float, float]] = {
+    "length_mean": (0.0, np.inf),
+    "coverage_mean": (0.0, 1.0),
+    "illegal_rate": (0.0, 1.0),
+    "new_per_picture": (0.0, np.inf),
+    "new_features": (0.0, np.inf),
+    "weight_mean": (0.0, np.inf),
+}
+"""The values each curve can take: its axis is not padded past them (a flat illegal-move
+rate of 0 was drawn on an axis from -0.04, as if rates could be negative)."""
+
+
+def bounded_ylim(key: str, lo: float, hi: float) -> tuple[float, float]:
+    """Matplotlib's y-limits ``(lo, hi)`` for curve ``key``, cut at the values it can take."""
+    floor, ceiling = _RANGE.get(key, (-np.inf, np.inf))
+    new_lo, new_hi = max(lo, floor), min(hi, ceiling)
+    return (new_lo, new_hi) if new_lo < new_hi else (lo, hi)
+
+
 def plot_curves(curves: CurveData, path: Path, title: str) -> Path:
     """Return and episode length per update (raw, faint; smoothed, solid), one PNG."""
     plt = _pyplot()
@@ -89,6 +108,7 @@ def plot_curves(curves: CurveData, path: Path, title: str) -> Path:
         ax.set_xlabel("update")
         _whole_updates(ax)
         ax.set_ylabel(label)
+        ax.set_ylim(*bounded_ylim(key, *ax.get_ylim()))
         ax.grid(True, alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
