@@ -57,7 +57,7 @@ def test_new_features_per_mission_episode_drawn(tmp_path: Path, monkeypatch: pyt
     assert "new features per mission episode" not in labels
 
 
-def test_axes_stay_within_the_values_a_curve_can_take(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_axes_stay_within_what_a_curve_can_take(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A flat illegal-move rate of 0 was drawn on an axis from -0.04, a flat coverage of 1 up
     to 1.05: rates and counts are never negative, coverage and rates never above 1."""
     limits = {ax.get_ylabel(): ax.get_ylim() for ax in _drawn(_curves(4), tmp_path, monkeypatch)}
