@@ -838,3 +838,38 @@ def test_compiled_depth_search_gives_the_numpy_densifier_points(
     assert len(clouds[False]) > 1000
     keys = {c: {tuple(p) for p in np.round(xyz / 1e-5).astype(np.int64)} for c, xyz in clouds.items()}
     assert len(keys[True] ^ keys[False]) <= 0.002 * len(keys[False])
+
+
+def test_the_summary_gives_every_camera_error_in_mm(capsys: pytest.CaptureFixture[str]) -> None:
+    """The centre-alignment residual was printed as `median 0.000234... m` beside pose errors
+    in mm; now both are in mm."""
+    from dmarl.commands.recon import _print_summary
+
+    summary: dict[str, Any] = {
+        "recording": "r.mcap",
+        "choice": "known poses",
+        "pictures": 18,
+        "captures": 18,
+        "registered": 18,
+        "points": 900,
+        "mean_reprojection_error_px": 0.5,
+        "mean_track_length": 3.0,
+        "connected": True,
+        "model_sizes": [18],
+        "pairs_matched": 40,
+        "pairs_verified": 38,
+        "models": 1,
+        "center_error": [{"model": 0, "median_m": 0.000234567, "max_m": 0.0125, "cameras": 18}],
+        "pose_error": {"cameras": 18, "position_mean_m": 0.0021, "rotation_mean_deg": 0.01},
+        "logged_pose_error": {"cameras": 18, "position_mean_m": 0.002, "rotation_mean_deg": 0.01},
+        "seconds": {"total": 1.0},
+        "cpu_seconds": {},
+        "dense": "off",
+        "project": "p",
+        "ply": "p.ply",
+        "cloud_points": 900,
+    }
+    _print_summary(summary)
+    out = capsys.readouterr().out
+    assert "median 0.23 mm, max 12.5 mm over 18 cameras" in out, out
+    assert "position mean 2.10 mm" in out and " m," not in out.replace(" mm,", "")

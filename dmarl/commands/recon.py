@@ -169,7 +169,10 @@ def _fmt(x: Any, nd: int = 3) -> str:
 
 
 def _mm(x: Any) -> str:
-    return "-" if x is None else f"{x * 1000:.1f} mm"
+    """A length in metres, printed in mm (the summary's other lengths are in mm too)."""
+    if x is None:
+        return "-"
+    return f"{x * 1000:.1f} mm" if abs(x) >= 0.01 else f"{x * 1000:.2f} mm"
 
 
 def _print_summary(s: dict[str, Any]) -> None:
@@ -190,8 +193,8 @@ def _print_summary(s: dict[str, Any]) -> None:
     )
     for ce in s.get("center_error") or []:
         con.print(
-            f"  model {ce['model']}: camera centres after similarity alignment: median {ce['median_m']} m, "
-            f"max {ce['max_m']} m over {ce['cameras']} cameras"
+            f"  model {ce['model']}: camera centres after similarity alignment: "
+            f"median {_mm(ce['median_m'])}, max {_mm(ce['max_m'])} over {ce['cameras']} cameras"
         )
     pe, le = s.get("pose_error"), s.get("logged_pose_error")
     if pe and le and pe.get("cameras"):
