@@ -221,7 +221,10 @@ def plot(result: dict[str, Any], cfg: MissionConfig, path: Path) -> None:
             label=label,
             markerfacecolor="none" if line != "-" else None,
         )
-    ax.axvline(cfg.episode.max_pictures * len(cfg.drones), color="grey", linestyle="--", linewidth=1)
+    budget = cfg.episode.max_pictures * len(cfg.drones)
+    ax.axvline(
+        budget, color="grey", linestyle="--", linewidth=1, label=f"the preset's budget ({budget} pictures)"
+    )
     ax.set_xlabel("pictures per mission episode")
     ax.set_ylabel(f"completeness at {result['tau_m'] * 100:.0f} cm (vs a full survey)")
     ax.set_title(f"{result['preset']}: what each picture budget rebuilds")
