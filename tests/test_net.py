@@ -928,3 +928,20 @@ def test_serve_says_why_default_flies_the_sweep_as_fly_does(tmp_path: Path) -> N
         "the trained policy shipped for a 2x3 grid was trained with reward.max_visit 10, this "
         "mission's is 4: flying 'sweep'"
     ) in " ".join(err.split()), err
+
+
+def test_an_agent_link_that_is_no_link_kind_is_refused_before_connecting(tmp_path: Path) -> None:
+    # --link bogus retried the server for --give-up-s and said nothing of the link; with a
+    # server it was refused only after the connection, by the server
+    token = tmp_path / "token"
+    token.write_text(TOKEN + "\n")
+    t0 = time.monotonic()
+    agent = _dmarl(
+        "agent", "--server", f"{LOOPBACK}:1", "--drone", "drone_0", "--token-file", str(token),
+        "--link", "bogus",
+    )  # fmt: skip
+    code, _, err = _wait(agent, 60)
+    assert code == 1 and err.strip().splitlines() == [
+        "error: bad --link 'bogus': expected sim, bebop or airsim (default: the mission config's)"
+    ], err
+    assert time.monotonic() - t0 < 20  # at once, not after retrying for --give-up-s (30 s)

@@ -214,6 +214,10 @@ def _agent_link(cfg: Any, drone: str, link: str | None) -> Any:
     return raw if isinstance(raw, SafeLink) else SafeLink(raw, cfg.grid, SafetyLimits())
 
 
+AGENT_LINKS = ("sim", "bebop", "airsim")
+"""The links an agent flies (``--link``); a replay is flown by ``dmarl fly`` alone."""
+
+
 def agent(
     server: Annotated[str, typer.Option(help="The server's HOST:PORT.")],
     drone: Annotated[str, typer.Option(help="The drone this agent flies (its name in the mission).")],
@@ -247,6 +251,10 @@ def agent(
 
     check_address(server, "--server")
     _seconds(give_up_s, "--give-up-s")
+    if link is not None and link not in AGENT_LINKS:
+        raise ConfigError(
+            f"bad --link {link!r}: expected sim, bebop or airsim (default: the mission config's)"
+        )
     token = _token(token_file)
     ca = _read(ca_cert, "CA certificate") if ca_cert is not None else None
     ident = agent_id or f"{socket.gethostname()}/{drone}"
