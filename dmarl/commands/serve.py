@@ -62,7 +62,12 @@ def serve(
     preset: Annotated[str | None, typer.Option(help="Mission preset (default paper-boxes).")] = None,
     config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
     out: Annotated[
-        Path | None, typer.Option(parser=output_file, metavar="<path>", help="Recording to write.")
+        Path | None,
+        typer.Option(
+            parser=output_file,
+            metavar="<path>",
+            help="Recording to write (default recordings/<utc>_<preset>.mcap).",
+        ),
     ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed (overrides the config's).")] = None,
     policy: Annotated[str, typer.Option(help="As for dmarl fly.")] = "default",
