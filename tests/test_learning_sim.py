@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -299,3 +300,26 @@ def test_train_refuses_a_checkpoint_of_another_grid(tmp_path: Path) -> None:
     other = ck.save(tmp_path / "p55.safetensors", new_network(preset("house"), (8,), 0), (5, 5))
     r = CliRunner().invoke(app(), ["train", "--preset", "tiny", "--init", str(other), "--updates", "1"])
     assert r.exit_code != 0 and "5x5 grid but the mission's grid is 2x3" in str(r.exception)
+
+
+def test_evaluate_of_a_config_flies_its_seed_as_fly_does(tmp_path: Path) -> None:
+    # `dmarl evaluate --config mission.toml` flew seed 0 whatever the file's `seed`, so its
+    # scene and episodes were not the mission `dmarl fly --config` and `dmarl train --config`
+    # fly; --seed still overrides it, and a preset (seed 0) evaluates as before
+    mission = tmp_path / "mission.toml"
+    mission.write_text('preset = "tiny"\nseed = 7\n')
+
+    def run(*extra: str) -> dict[str, Any]:
+        args = ["evaluate", "--policy", "sweep", "--episodes", "1", "--no-heatmap", "--json", *extra]
+        result = CliRunner().invoke(app(), args)
+        assert result.exit_code == 0, result.output
+        return json.loads(result.output)  # type: ignore[no-any-return]
+
+    from_file = run("--config", str(mission))
+    assert from_file["seed"] == 7
+    assert run("--config", str(mission), "--seed", "7") == from_file
+    assert run("--config", str(mission), "--seed", "0")["seed"] == 0
+    assert run("--preset", "tiny")["seed"] == 0
+    cfg = preset("tiny").replace(seed=7)
+    flown = evaluate(cfg, "sweep", None, 1, seed=7).to_dict()
+    assert from_file["new_features_mean"] == flown["new_features_mean"]

@@ -13,7 +13,6 @@ from dmarl.commands.common import (
     EngineOpt,
     LinkOpt,
     Preset,
-    Seed,
     Threads,
     Workers,
     json_dump,
@@ -26,6 +25,19 @@ from dmarl.commands.common import (
 )
 from dmarl.errors import ConfigError
 
+ConfigSeed = Annotated[
+    int | None,
+    typer.Option(
+        "--seed",
+        min=0,
+        max=2**63 - 1,
+        help=(
+            "Seed of the scene, sampling and start cells "
+            "(default: the config's; 0 for a preset or a recording)."
+        ),
+    ),
+]
+
 
 def evaluate_cmd(
     policy: Annotated[
@@ -35,7 +47,7 @@ def evaluate_cmd(
     config: ConfigOpt = None,
     link: LinkOpt = "sim",
     episodes: Annotated[int, typer.Option("--episodes", min=1, help="Mission episodes to fly.")] = 20,
-    seed: Seed = 0,
+    seed: ConfigSeed = None,
     engine: EngineOpt = "process",
     workers: Workers = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
@@ -64,6 +76,8 @@ def evaluate_cmd(
     set_torch_threads(threads)  # only if something imported torch (evaluation flies numpy)
     sim = world.kind == "sim"  # else the recording's drones fly: the config sets the task only
     task = mission_config(preset, config, seed, flown=sim) if sim or preset or config else None
+    if seed is None:  # the config's seed, as `dmarl fly --config` and `dmarl train --config` fly it
+        seed = task.seed if task is not None else 0
     cfg = world_config(world, task, seed)
     name, data = policy_spec(policy, cfg, seed)
     if policy == "default" and data is None:  # on stderr: --json keeps stdout to the JSON
