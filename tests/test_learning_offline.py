@@ -452,3 +452,28 @@ def test_an_evaluation_inside_a_recording_keeps_its_own_heatmap(
         heatmaps.append(Path(json.loads(res.output)["heatmap"]))
     assert heatmaps[0] != heatmaps[1] and all(h.is_file() for h in heatmaps)
     assert heatmaps[1].name == f"evaluate_sweep.coverage_tiny_in_{recordings['sweep'].stem}.png"
+
+
+def test_fresh_rollouts_fly_the_scene_of_the_task_they_join(
+    recordings: dict[str, Path], tmp_path: Path
+) -> None:
+    # the fresh simulated rollouts flew the scene of --seed (0 by default), not that of the
+    # recording (or --config) whose task they follow, as `dmarl train --config` flies it
+    def scene_of_fresh_rollout(name: str, *task: str) -> int:
+        rec = tmp_path / name
+        args = [
+            "train-from-log", str(recordings["sweep"]), *task, "--init", "none", "--updates", "1",
+            "--replay-rollouts", "1", "--fresh-rollouts", "1", "--record", str(rec),
+            "--out", str(tmp_path / f"{name}.safetensors"),
+        ]  # fmt: skip
+        result = CliRunner().invoke(app(), args)
+        assert result.exit_code == 0, result.output
+        start = next(iter(open_recording(rec / "offline_0000_0000.mcap").events()))
+        assert isinstance(start, ev.MissionStart)
+        return int(json.loads(start.config_json)["scene"]["seed"])
+
+    assert read_views(recordings["sweep"]).cfg.seed == 6
+    assert scene_of_fresh_rollout("from_recording") == 6
+    mission = tmp_path / "mission.toml"
+    mission.write_text('preset = "tiny"\nseed = 3\n')
+    assert scene_of_fresh_rollout("from_config", "--config", str(mission)) == 3

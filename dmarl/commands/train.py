@@ -270,10 +270,12 @@ def train_from_log_cmd(
             if task is None:
                 task = (
                     # its drones fly only in the fresh simulated rollouts; the replayed and
-                    # logged episodes fly the recordings' own
-                    mission_config(preset, config, seed, flown=fresh_rollouts > 0)
+                    # logged episodes fly the recordings' own. Its own seed stays: it builds the
+                    # scene the fresh rollouts fly, as `dmarl train` keeps the config's (--seed
+                    # seeds the network and every episode)
+                    mission_config(preset, config, None, flown=fresh_rollouts > 0)
                     if preset or config
-                    else views.cfg.replace(seed=seed)
+                    else views.cfg
                 )
             rows, cols = task.grid.rows, task.grid.cols
             check_compatible(views.cfg, str(path), rows, cols, task.reward.max_visit)
