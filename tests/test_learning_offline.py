@@ -336,6 +336,12 @@ def test_a_flight_inside_a_recording_is_recorded_and_verifies(
     assert res.exit_code == 0, res.output
     report = json.loads(res.output)["verify"]
     assert report["ok"] and report["checked"]["source_pictures"] == report["checked"]["pictures"] > 0
+    # the line says the pictures were checked against the source (it said only "0 views
+    # rendered again or read back from the view store", as if they had not been checked)
+    res = CliRunner().invoke(dmarl_app, ["replay", str(out), "--verify"])
+    assert res.exit_code == 0, res.output
+    n = report["checked"]["pictures"]
+    assert f"{n} pictures ({n} checked against the source recording's takes)" in res.output, res.output
 
 
 def test_a_damaged_recording_is_no_world(recordings: dict[str, Path], tmp_path: Path) -> None:

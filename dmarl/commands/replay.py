@@ -191,9 +191,14 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
     if v is None:
         return
     c = v.checked
+    how = (  # a flight inside a recording: its pictures are the source's takes, not renders
+        f"{c['source_pictures']} checked against the source recording's takes"
+        if c.get("source_pictures")
+        else f"{c['renders']} views rendered again or read back from the view store"
+    )
     checked = (
         f"{c['steps']} steps and rewards, {c['probabilities']} action probabilities, "
-        f"{c['pictures']} pictures ({c['renders']} views rendered again or read back from the view store)"
+        f"{c['pictures']} pictures ({how})"
     )
     for why in v.skipped:
         con.print(styled(("not checked", "yellow"), f": {why}"))
