@@ -120,7 +120,7 @@ def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> N
     from dmarl.commands.common import available_memory_bytes
 
     if available_memory_bytes() is not None:  # where the free memory is known (Linux)
-        cases.append((["pretrain", "--grid", "300x300", "--episodes", "10"], "GB per update"))
+        cases.append((["pretrain", "--grid", "300x300", "--episodes", "10"], "about 1.2 TB per update"))
     if Path("/dev/zero").exists():  # a settings file was read whole: until the memory was full
         golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
         too_much = "/dev/zero holds more than 16 MB: it is not a"
@@ -132,7 +132,7 @@ def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> N
         ]
         # the check after pretraining: a numpy MemoryError traceback once the pretraining was done
         eval_args = ["pretrain", "--grid", "2x3", "--episodes", "10", "--eval-episodes", str(10**14)]
-        cases.append((eval_args, "use fewer --eval-episodes"))
+        cases.append((eval_args, "holds about 78.2 PB, more than"))
     for args, needle in cases:
         proc = dmarl(*args, cwd=tmp_path, check=False, max_memory=8 * 2**30)
         assert proc.returncode == 1, (args, proc.stderr)
@@ -953,3 +953,17 @@ def test_a_task_config_beside_a_recording_world_is_not_refused_for_its_drones_no
         "--out", str(tmp_path / "p.safetensors"), check=False,
     )  # fmt: skip
     assert logged.returncode == 0, logged.stderr
+
+
+def test_sizes_are_given_in_the_unit_people_read() -> None:
+    """A huge --eval-episodes was refused as needing 'about 1536000000.0 GB'."""
+    from dmarl.commands.common import human_size
+
+    assert [human_size(n) for n in (0, 1023, 2_281_342, 1.5e12, 1.5e18, 1e30)] == [
+        "0 B",
+        "1023 B",
+        "2.2 MB",
+        "1.4 TB",
+        "1.3 EB",
+        "867361737988.4 EB",
+    ]

@@ -281,6 +281,17 @@ def _read_int(path: str) -> int | None:
         return None
 
 
+def human_size(n: float) -> str:
+    """A size in bytes as people read it: ``512 B``, ``2.2 MB``, ``1.3 EB`` (powers of 1024)."""
+    size = float(n)
+    units = ("B", "KB", "MB", "GB", "TB", "PB", "EB")
+    for unit in units:
+        if abs(size) < 1024 or unit == units[-1]:
+            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
+        size /= 1024
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
 def available_memory_bytes() -> int | None:
     """The memory this process can still get: Linux's MemAvailable, or less where a
     control group (a container, a batch job) sets a lower limit; None where unknown."""

@@ -15,6 +15,7 @@ from typing import Annotated, Any
 import typer
 
 from dmarl.commands.common import (
+    human_size,
     json_dump,
     output_file,
     progress_bar,
@@ -102,15 +103,6 @@ def new_recording(out: Path | None, preset_name: str, meta: dict[str, str], atta
                 raise
             path = default_recording_path(preset_name)
     raise RecordingExists(f"no free recording name like {path} in 1000 tries: give one with --out")
-
-
-def _human_size(n: int) -> str:
-    size = float(n)
-    for unit in ("B", "KB", "MB", "GB"):
-        if size < 1024 or unit == "GB":
-            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
-        size /= 1024
-    return f"{n} B"  # pragma: no cover
 
 
 def resolve_policy(spec: str, cfg: Any) -> Any:
@@ -251,7 +243,7 @@ def fly(
             f"  episodes {summary['episodes']}, steps {summary['steps']}, pictures {summary['pictures']}, "
             f"new features {summary['new_features']}\n"
             f"  coverage per face (last episode): {cov}\n"
-            f"  recording {path} ({_human_size(summary['size_bytes'])}), {result.wall_s:.1f} s",
+            f"  recording {path} ({human_size(summary['size_bytes'])}), {result.wall_s:.1f} s",
         )
     )
 
@@ -300,7 +292,7 @@ def inspect(
         console.print(
             styled(
                 (str(recording), "bold"),
-                f" ({_human_size(int(info['size_bytes']))}, {state})\n"
+                f" ({human_size(int(info['size_bytes']))}, {state})\n"
                 f"  preset {info['preset']}, drones {', '.join(info['drones']) or 'none'}, "
                 f"episodes {info['episodes']}, "
                 f"steps {info['steps']}, pictures {info['pictures']}, "

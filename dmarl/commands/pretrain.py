@@ -22,6 +22,7 @@ from dmarl.commands.common import (
     Threads,
     available_memory_bytes,
     default_max_steps,
+    human_size,
     initial_network,
     output_file,
     parse_cell,
@@ -136,16 +137,16 @@ def pretrain_cmd(
     need, free = update_bytes(cfg), available_memory_bytes()
     if free is not None and need > 0.8 * free:  # refused before it fills the memory, not after
         raise ConfigError(
-            f"pretraining a {rows}x{cols} grid holds about {need / 1e9:.1f} GB per update "
+            f"pretraining a {rows}x{cols} grid holds about {human_size(need)} per update "
             f"({min(batch_episodes, episodes)} episodes x {world.max_steps} moves x {world.obs_dim} "
-            f"observation values), more than the {free / 1e9:.1f} GB free here can take: use a "
+            f"observation values), more than the {human_size(free)} free here can take: use a "
             "smaller --grid, fewer --batch-episodes or a lower --max-steps"
         )
     need = evaluation_bytes(world, cfg.hidden, eval_episodes)
     if free is not None and need > 0.8 * free:  # the check after the pretraining, refused before it
         raise ConfigError(
             f"checking {eval_episodes} episodes of a {rows}x{cols} grid at once holds about "
-            f"{need / 1e9:.1f} GB, more than the {free / 1e9:.1f} GB free here can take: use fewer "
+            f"{human_size(need)}, more than the {human_size(free)} free here can take: use fewer "
             "--eval-episodes"
         )
     out = out or Path("runs") / f"pretrain_{rows}x{cols}.safetensors"
