@@ -313,6 +313,15 @@ def test_fold_state_is_fresh_per_episode(flown: tuple[MissionConfig, list[ev.Eve
     assert fold.finish() == []
 
 
+def test_the_stopped_episode_note_counts_its_steps_in_words(tmp_path: Path) -> None:
+    """The doctor said 'was stopped (interrupted) after 1 steps'."""
+    for stop_at, said in ((3, "after 1 step:"), (5, "after 2 steps:")):
+        src = tmp_path / f"stopped_{stop_at}.mcap"
+        _stopped_recording(src, stop_at)
+        notes = diagnose(src).notes
+        assert any(f"episode 0 was stopped (interrupted) {said}" in n for n in notes), notes
+
+
 def test_doctor_and_replay_agree_on_a_copy(tmp_path: Path) -> None:
     copy = tmp_path / "copy.mcap"
     shutil.copy(SWEEP, copy)
@@ -348,7 +357,8 @@ def test_doctor_holds_a_stopped_episode_to_its_reason(tmp_path: Path) -> None:
     assert any("closes it as ended, but the last step of" in p.message for p in report.problems)
 
 
-def _stopped_recording(path: Path) -> None:
+def _stopped_recording(path: Path, stop_at: int = 5) -> None:
+    """A tiny mission (2 drones) stopped by Ctrl-C at the policy's ``stop_at``-th choice."""
     from dmarl.learning.policies import RandomPolicy
     from dmarl.mission import Mission, recording_metadata
 
@@ -357,7 +367,7 @@ def _stopped_recording(path: Path) -> None:
 
         def act(self, agent, obs, legal, rng):  # type: ignore[no-untyped-def]
             self.calls += 1
-            if self.calls == 5:
+            if self.calls == stop_at:
                 raise KeyboardInterrupt
             return super().act(agent, obs, legal, rng)
 

@@ -216,12 +216,12 @@ class EventChecker:
             if d in self.step and self.step[d] != n:
                 self.r.add(
                     "episodes",
-                    f"EpisodeEnd of episode {e.episode}: {d} took {self.step[d]} steps, it says {n}",
+                    f"EpisodeEnd of episode {e.episode}: {d} took {_steps(self.step[d])}, it says {n}",
                 )
         if e.reason:
             self.stopped = e
             self.r.notes.append(
-                f"episode {e.episode} was stopped ({e.reason}) after {max(e.lengths, default=0)} steps: "
+                f"episode {e.episode} was stopped ({e.reason}) after {_steps(max(e.lengths, default=0))}: "
                 "its EpisodeEnd holds the totals of the steps recorded"
             )
             return
@@ -273,6 +273,10 @@ class EventChecker:
                 if got != want:
                     r.add("episodes", f"MissionEnd counts {got} {name}, the recording holds {want}")
         r.counts.update({k: v for k, v in self.total.items()})
+
+
+def _steps(n: int) -> str:
+    return "1 step" if n == 1 else f"{n} steps"
 
 
 __all__ = ["EventChecker", "Report"]
