@@ -945,3 +945,19 @@ def test_an_agent_link_that_is_no_link_kind_is_refused_before_connecting(tmp_pat
         "error: bad --link 'bogus': expected sim, bebop or airsim (default: the mission config's)"
     ], err
     assert time.monotonic() - t0 < 20  # at once, not after retrying for --give-up-s (30 s)
+
+
+def test_a_port_another_dmarl_serve_listens_on_is_refused(tiny: MissionConfig) -> None:
+    # gRPC sets SO_REUSEPORT by default: a second server on the same port was started too,
+    # and the kernel then handed each agent's connection to one of the two at random
+    first, second = Hub(tiny, TOKEN, 4.0, 2.0), Hub(tiny, TOKEN, 4.0, 2.0)
+    try:
+        served = grpc_io.serve(first, f"{LOOPBACK}:0")
+        try:
+            with pytest.raises(ConfigError, match="the port is in use"):
+                grpc_io.serve(second, f"{LOOPBACK}:{served.port}")
+        finally:
+            served.stop(0)
+    finally:
+        first.finish()
+        second.finish()

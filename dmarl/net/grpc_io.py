@@ -60,6 +60,12 @@ _OPTIONS: list[tuple[str, int | str]] = [
     ("grpc.http2.min_time_between_pings_ms", 5_000),
     ("grpc.http2.max_ping_strikes", 0),
 ]
+_SERVER_OPTIONS: list[tuple[str, int | str]] = [
+    *_OPTIONS,
+    # gRPC binds with SO_REUSEPORT by default: a second `dmarl serve` on a port another one
+    # listens on was started too, and the kernel handed each agent to one of them at random
+    ("grpc.so_reuseport", 0),
+]
 
 
 # ----------------------------------------------------------------------------- server
@@ -121,12 +127,12 @@ def serve(hub: Hub, listen: str, cert: bytes | None = None, key: bytes | None = 
     server = grpc.server(
         ThreadPoolExecutor(max_workers=workers, thread_name_prefix="dmarl serve"),
         handlers=[handler],
-        options=_OPTIONS,
+        options=_SERVER_OPTIONS,
         maximum_concurrent_rpcs=workers // 2,
     )
     port = _add_port(server, listen, cert, key)
     if port == 0 and cert is not None:  # the address takes a plain port: the TLS files are wrong
-        probe = grpc.server(ThreadPoolExecutor(max_workers=1))
+        probe = grpc.server(ThreadPoolExecutor(max_workers=1), options=_SERVER_OPTIONS)
         bound = _add_port(probe, listen, None, None)
         probe.stop(None)
         if bound:
