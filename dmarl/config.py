@@ -341,6 +341,56 @@ class EpisodeConfig:
 
 
 @dataclass(frozen=True)
+class SafetyLimits:
+    """The safety layer's limits for every real drone (``[safety]`` in a mission TOML;
+    ``dmarl.drones.safety.SafeLink`` enforces them). Simulated drones ignore them."""
+
+    min_altitude_m: float = 0.5
+    """Lowest viewpoint altitude allowed above the take-off point, metres."""
+    max_altitude_m: float = 5.0
+    """Highest viewpoint altitude allowed, metres; also set as the drone's own max altitude."""
+    max_altitude_error_m: float = 0.5
+    """Land when the measured altitude is further than this from the cell's altitude, metres
+    (0 = do not compare with the cell; the min/max bounds are still checked)."""
+    max_distance_m: float = 10.0
+    """Radius of the drone's own geofence around its take-off point, metres (Bebop: >= 10)."""
+    max_speed_m_s: float = 0.5
+    """Horizontal speed limit of autonomous moves, set on the drone, m/s."""
+    max_vertical_speed_m_s: float = 0.5
+    """Vertical speed limit, set on the drone, m/s (Bebop: 0.5-2.5)."""
+    takeoff_battery_pct: float = 50.0
+    """Refuse take-off below this charge, percent (an unknown charge is refused too)."""
+    land_battery_pct: float = 25.0
+    """Refuse moves and land below this charge, percent."""
+    connect_timeout_s: float = 30.0
+    """Watchdog of connect (and of pushing the limits to the drone), seconds."""
+    takeoff_timeout_s: float = 60.0
+    """Watchdog of take-off including the climb to the start cell, seconds."""
+    command_timeout_s: float = 30.0
+    """Watchdog of one move or one capture, seconds."""
+    land_timeout_s: float = 60.0
+    """Watchdog of landing, seconds."""
+
+    def validate(self) -> SafetyLimits:
+        def need(ok: bool, key: str, allowed: str) -> None:
+            if not ok:
+                raise ConfigError(f"bad value for safety.{key}: expected {allowed}")
+
+        for f in dataclasses.fields(self):  # inf would be no bound at all, an endless watchdog
+            need(math.isfinite(getattr(self, f.name)), f.name, "a finite number")
+        need(0 <= self.min_altitude_m < self.max_altitude_m, "min/max_altitude_m", "0 <= min < max metres")
+        need(self.max_altitude_error_m >= 0, "max_altitude_error_m", ">= 0 metres (0 disables)")
+        need(self.max_distance_m > 0, "max_distance_m", "a positive number of metres")
+        speeds_ok = self.max_speed_m_s > 0 and self.max_vertical_speed_m_s > 0
+        need(speeds_ok, "max_speed_m_s/max_vertical_speed_m_s", "positive speeds in m/s")
+        battery_ok = 0 <= self.land_battery_pct <= self.takeoff_battery_pct <= 100
+        need(battery_ok, "land_battery_pct/takeoff_battery_pct", "0 <= land <= takeoff <= 100 percent")
+        for key in ("connect_timeout_s", "takeoff_timeout_s", "command_timeout_s", "land_timeout_s"):
+            need(getattr(self, key) > 0, key, "a positive number of seconds")
+        return self
+
+
+@dataclass(frozen=True)
 class MissionConfig:
     preset: str = "paper-boxes"
     """Name of the preset this config started from ('custom' for hand-written TOML)."""
@@ -361,6 +411,8 @@ class MissionConfig:
     """Reward function parameters."""
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
     """Episode limits and feature extraction."""
+    safety: SafetyLimits = field(default_factory=SafetyLimits)
+    """The safety layer's limits of real drones (docs/hardware.md, "Safety limits")."""
 
     def validate(self) -> MissionConfig:
         # a recording holds the seed as an int64; numpy's generators take no negative seed
@@ -377,6 +429,7 @@ class MissionConfig:
             d.validate(self.grid)
         self.reward.validate()
         self.episode.validate()
+        self.safety.validate()
         return self
 
     @property

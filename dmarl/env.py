@@ -307,7 +307,7 @@ def sim_links(cfg: MissionConfig) -> list[DroneLink]:
             )
         if d.link == "bebop":
             from dmarl.drones.bebop import BebopLink
-            from dmarl.drones.safety import SafeLink, SafetyLimits
+            from dmarl.drones.safety import SafeLink
             from dmarl.world.scene import build_scene
             from dmarl.world.viewpoints import viewpoint_pose
 
@@ -317,10 +317,10 @@ def sim_links(cfg: MissionConfig) -> list[DroneLink]:
                 return viewpoint_pose(cfg, _scene, _face, cell)
 
             bebop = BebopLink(d.name, d.face, cfg.grid, cfg.camera, poses=poses, ip_address=d.ip_address)
-            links.append(SafeLink(bebop, cfg.grid, SafetyLimits()))
+            links.append(SafeLink(bebop, cfg.grid, cfg.safety))
         elif d.link == "airsim":
             from dmarl.drones.airsim import AirSimLink
-            from dmarl.drones.safety import SafeLink, SafetyLimits
+            from dmarl.drones.safety import SafeLink
             from dmarl.world.scene import build_scene
             from dmarl.world.viewpoints import viewpoint_pose
 
@@ -334,7 +334,7 @@ def sim_links(cfg: MissionConfig) -> list[DroneLink]:
                 d.name, d.face, cfg.grid, cfg.camera, poses=cell_pose, host=host, port=port,
                 vehicle=d.vehicle, spawn_ned=d.spawn_ned,
             )  # fmt: skip
-            links.append(SafeLink(airsim, cfg.grid, SafetyLimits()))
+            links.append(SafeLink(airsim, cfg.grid, cfg.safety))
         else:
             from dmarl.drones.sim import SimLink
 

@@ -204,6 +204,15 @@ def test_config_takes_an_airsim_drone_and_refuses_a_bad_address() -> None:
     assert abs(capture["FOV_Degrees"] - frames.fov_deg_of(cfg.camera)) < 1e-5
 
 
+def test_a_real_drones_safety_layer_takes_the_missions_safety_limits() -> None:
+    from dmarl.env import sim_links
+
+    drone = {"name": "d", "face": "+x", "link": "airsim", "address": "127.0.0.1:45999"}  # never dialled
+    cfg = from_dict({"preset": "tiny", "drones": [drone], "safety": {"max_altitude_m": 3.0}})
+    (link,) = sim_links(cfg)  # builds the link, connects nothing
+    assert isinstance(link, SafeLink) and link.limits == cfg.safety and link.limits.max_altitude_m == 3.0
+
+
 # ----------------------------------------------------------------------------- against the emulator
 
 

@@ -40,6 +40,7 @@ def test_every_field_has_a_default_and_a_docstring() -> None:
         c.DroneConfig,
         c.RewardConfig,
         c.EpisodeConfig,
+        c.SafetyLimits,
         c.MissionConfig,
     ):
         body = classes[cls.__name__].body
@@ -167,6 +168,34 @@ def test_toml_loading(tmp_path: Path) -> None:
     bad.write_text("grid = [")
     with pytest.raises(ConfigError, match="not valid TOML"):
         c.load_toml(bad)
+
+
+def test_the_safety_limits_are_set_in_the_mission_toml_and_bad_ones_refused(tmp_path: Path) -> None:
+    # they could not be set at all: `[safety]` was an unknown key, every real drone flew the defaults
+    p = tmp_path / "m.toml"
+    p.write_text('preset = "tiny"\n[safety]\nmax_altitude_m = 3\ntakeoff_battery_pct = 70.0\n')
+    cfg = c.load_toml(p)
+    assert cfg.safety.max_altitude_m == 3.0 and cfg.safety.takeoff_battery_pct == 70.0
+    assert cfg.safety.land_battery_pct == c.SafetyLimits().land_battery_pct  # the rest: the defaults
+    assert c.from_recorded_dict(c.to_dict(cfg)) == cfg
+    old = c.to_dict(c.preset("tiny"))
+    del old["safety"]  # a recording made before the section existed
+    assert c.from_recorded_dict(old).safety == c.SafetyLimits()
+    for table, match in (
+        ({"max_altitude_m": 0.3}, "safety.min/max_altitude_m: expected 0 <= min < max"),
+        ({"min_altitude_m": -1.0}, "safety.min/max_altitude_m"),
+        ({"max_speed_m_s": 0.0}, "safety.max_speed_m_s/max_vertical_speed_m_s: expected positive"),
+        ({"max_vertical_speed_m_s": -0.5}, "safety.max_speed_m_s/max_vertical_speed_m_s"),
+        ({"land_battery_pct": 60.0}, "safety.land_battery_pct/takeoff_battery_pct: expected 0 <= land"),
+        ({"takeoff_battery_pct": 120.0}, "safety.land_battery_pct/takeoff_battery_pct"),
+        ({"command_timeout_s": 0.0}, "safety.command_timeout_s: expected a positive number of seconds"),
+        ({"max_altitude_m": float("inf")}, "safety.max_altitude_m"),
+        ({"max_alt": 3.0}, "unknown config key safety.max_alt: allowed keys are min_altitude_m"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            c.from_dict({"preset": "tiny", "safety": table})
+    with pytest.raises(ConfigError, match=r"safety\.land_timeout_s: expected a finite number"):
+        c.SafetyLimits(land_timeout_s=float("inf")).validate()  # an endless watchdog
 
 
 def test_a_recorded_config_without_the_objective_key_was_flown_under_the_papers_reward() -> None:

@@ -961,3 +961,17 @@ def test_a_port_another_dmarl_serve_listens_on_is_refused(tiny: MissionConfig) -
     finally:
         first.finish()
         second.finish()
+
+
+def test_the_agents_safety_layer_takes_the_missions_safety_limits(tiny: MissionConfig) -> None:
+    # the agent built its SafeLink with the defaults, whatever the mission's [safety] said
+    cfg = from_dict({"preset": "tiny", "safety": {"max_altitude_m": 3.0, "takeoff_battery_pct": 80.0}})
+    hub = Hub(cfg, TOKEN, 4.0, 2.0)
+    hub.finish()
+    sent = from_dict(json.loads(hub.config_json))  # what the welcome carries
+    link = _agent_link(sent, "drone_0", None)
+    try:
+        assert isinstance(link, SafeLink)
+        assert link.limits == cfg.safety and link.limits.max_altitude_m == 3.0
+    finally:
+        link.close()

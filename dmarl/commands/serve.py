@@ -195,7 +195,7 @@ def _agent_link(cfg: Any, drone: str, link: str | None) -> Any:
     """The drone's link behind the local safety layer."""
     import dataclasses
 
-    from dmarl.drones.safety import SafeLink, SafetyLimits
+    from dmarl.drones.safety import SafeLink
 
     d = next((x for x in cfg.drones if x.name == drone), None)
     if d is None:
@@ -216,7 +216,7 @@ def _agent_link(cfg: Any, drone: str, link: str | None) -> Any:
         from dmarl.env import sim_links
 
         raw = sim_links(cfg.replace(drones=(d,)))[0]
-    return raw if isinstance(raw, SafeLink) else SafeLink(raw, cfg.grid, SafetyLimits())
+    return raw if isinstance(raw, SafeLink) else SafeLink(raw, cfg.grid, cfg.safety)
 
 
 AGENT_LINKS = ("sim", "bebop", "airsim")

@@ -53,11 +53,11 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from dmarl.config import ACTIONS, CameraConfig, GridConfig
+from dmarl.config import ACTIONS, CameraConfig, GridConfig, SafetyLimits
 from dmarl.core.geometry import Pose
 from dmarl.core.grid import Cell
 from dmarl.drones.link import LinkStatus, Picture
-from dmarl.drones.safety import SafetyLimits, geofence, run_with_deadline
+from dmarl.drones.safety import geofence, run_with_deadline
 from dmarl.errors import LinkError, SafetyViolation
 
 U8 = npt.NDArray[np.uint8]

@@ -30,63 +30,17 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
 from typing import Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
-from dmarl.config import ACTIONS, GridConfig
+from dmarl.config import ACTIONS, GridConfig, SafetyLimits
 from dmarl.core import grid as gridlib
 from dmarl.core.grid import Cell
 from dmarl.drones.link import DroneLink, LinkStatus, Picture
-from dmarl.errors import ConfigError, LinkError, SafetyViolation
+from dmarl.errors import LinkError, SafetyViolation
 
 T = TypeVar("T")
-
-
-@dataclass(frozen=True)
-class SafetyLimits:
-    min_altitude_m: float = 0.5
-    """Lowest viewpoint altitude allowed above the take-off point, metres."""
-    max_altitude_m: float = 5.0
-    """Highest viewpoint altitude allowed, metres; also set as the drone's own max altitude."""
-    max_altitude_error_m: float = 0.5
-    """Land when the measured altitude is further than this from the cell's altitude, metres
-    (0 = do not compare with the cell; the min/max bounds are still checked)."""
-    max_distance_m: float = 10.0
-    """Radius of the drone's own geofence around its take-off point, metres (Bebop: >= 10)."""
-    max_speed_m_s: float = 0.5
-    """Horizontal speed limit of autonomous moves, set on the drone, m/s."""
-    max_vertical_speed_m_s: float = 0.5
-    """Vertical speed limit, set on the drone, m/s (Bebop: 0.5-2.5)."""
-    takeoff_battery_pct: float = 50.0
-    """Refuse take-off below this charge, percent (an unknown charge is refused too)."""
-    land_battery_pct: float = 25.0
-    """Refuse moves and land below this charge, percent."""
-    connect_timeout_s: float = 30.0
-    """Watchdog of connect (and of pushing the limits to the drone), seconds."""
-    takeoff_timeout_s: float = 60.0
-    """Watchdog of take-off including the climb to the start cell, seconds."""
-    command_timeout_s: float = 30.0
-    """Watchdog of one move or one capture, seconds."""
-    land_timeout_s: float = 60.0
-    """Watchdog of landing, seconds."""
-
-    def validate(self) -> SafetyLimits:
-        def need(ok: bool, key: str, allowed: str) -> None:
-            if not ok:
-                raise ConfigError(f"bad value for safety.{key}: expected {allowed}")
-
-        need(0 <= self.min_altitude_m < self.max_altitude_m, "min/max_altitude_m", "0 <= min < max metres")
-        need(self.max_altitude_error_m >= 0, "max_altitude_error_m", ">= 0 metres (0 disables)")
-        need(self.max_distance_m > 0, "max_distance_m", "a positive number of metres")
-        speeds_ok = self.max_speed_m_s > 0 and self.max_vertical_speed_m_s > 0
-        need(speeds_ok, "max_speed_m_s/max_vertical_speed_m_s", "positive speeds in m/s")
-        battery_ok = 0 <= self.land_battery_pct <= self.takeoff_battery_pct <= 100
-        need(battery_ok, "land_battery_pct/takeoff_battery_pct", "0 <= land <= takeoff <= 100 percent")
-        for key in ("connect_timeout_s", "takeoff_timeout_s", "command_timeout_s", "land_timeout_s"):
-            need(getattr(self, key) > 0, key, "a positive number of seconds")
-        return self
 
 
 # ----------------------------------------------------------------------------- pure checks
