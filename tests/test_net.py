@@ -975,3 +975,52 @@ def test_the_agents_safety_layer_takes_the_missions_safety_limits(tiny: MissionC
         assert link.limits == cfg.safety and link.limits.max_altitude_m == 3.0
     finally:
         link.close()
+
+
+def test_a_command_that_fails_on_the_drone_is_said_by_its_agent_too(tiny: MissionConfig) -> None:
+    # the agent said nothing of it: an operator by the drone saw only "mission over: drone
+    # landed" (exit 0) while the server's line named the failed connect
+    class Unreachable(Counting):
+        def connect(self) -> None:
+            raise LinkError("drone_0: no Bebop 2 answered at 127.0.0.1 (Connection refused)")
+
+        def status(self) -> Any:
+            from dmarl.drones.link import LinkStatus
+
+            return LinkStatus(False, False, float("nan"), self.cell)
+
+    hub = Hub(tiny, TOKEN, 4.0, 2.0)
+    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
+    said: list[str] = []
+    ended: list[Any] = []
+    core = AgentCore(Unreachable(3, 3), "drone_0", "test/drone_0")  # type: ignore[arg-type]
+
+    def agent() -> None:
+        try:
+            ended.append(
+                grpc_io.run_agent(
+                    f"{LOOPBACK}:{served.port}",
+                    TOKEN,
+                    core.hello,
+                    lambda cmd: core,
+                    give_up_s=2.0,
+                    say=said.append,
+                )
+            )
+        except BaseException as e:
+            ended.append(e)
+
+    thread = threading.Thread(target=agent, daemon=True)
+    thread.start()
+    try:
+        assert hub.sessions["drone_0"].joined.wait(30)
+        with pytest.raises(LinkError, match="no Bebop 2 answered"):
+            hub.link("drone_0").connect()
+    finally:
+        hub.finish()  # done at once: before the agent's watchdog loop next says its notes
+        thread.join(30)
+        served.stop(0)
+    assert ended == [core], ended
+    assert any(
+        line.startswith("connect failed: drone_0: no Bebop 2 answered at 127.0.0.1") for line in said
+    ), said

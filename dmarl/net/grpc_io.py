@@ -185,15 +185,22 @@ def run_agent(
     done = threading.Event()
     stop = stop if stop is not None else threading.Event()
 
+    said = [0]  # how many of the core's notes were said
+    saying = threading.Lock()
+
+    def say_notes() -> None:
+        core = state["core"]
+        with saying:
+            while core is not None and said[0] < len(core.notes):
+                say(core.notes[said[0]])
+                said[0] += 1
+
     def watchdog() -> None:
-        seen = 0
         while not done.wait(0.05) and not stop.is_set():
             core = state["core"]
             if core is not None:
                 core.check_watchdog(time.monotonic())
-                while seen < len(core.notes):
-                    say(core.notes[seen])
-                    seen += 1
+                say_notes()
 
     threading.Thread(target=watchdog, name="dmarl watchdog", daemon=True).start()
     attempt, last_contact = 0, time.monotonic()
@@ -275,5 +282,4 @@ def run_agent(
         core = state["core"]
         if core is not None and not stop.is_set():
             core.land_now("the agent is stopping")
-            for note in core.notes[-1:]:
-                say(note)
+        say_notes()  # also those the watchdog had not said yet (a failed command just before the end)

@@ -138,7 +138,8 @@ class AgentCore:
         self.finished = False
         self.watchdog_landings = 0
         self.notes: list[str] = []
-        """What happened that the operator should know (landed by the watchdog, ...)."""
+        """What happened that the operator should know (a command that failed on the drone,
+        landed by the watchdog, ...)."""
 
     def hello(self) -> Reply:
         with self._lock:
@@ -211,9 +212,11 @@ class AgentCore:
                 raise LinkError(f"{self.drone}: unknown command {cmd.op!r}")
         except LinkError as e:
             kind = "safety" if isinstance(e, SafetyViolation) else "link"
+            self.notes.append(f"{cmd.op} failed: {e}")  # the operator by the drone sees it too
             self._status()
             return Reply(seq=cmd.seq, op="error", error=str(e), error_kind=kind, flying=self.flying)
         except Exception as e:
+            self.notes.append(f"{cmd.op} failed: {type(e).__name__}: {e}")
             self._status()
             return Reply(
                 seq=cmd.seq, op="error", error=f"{self.drone}: {type(e).__name__}: {e}", error_kind="link"
