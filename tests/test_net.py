@@ -564,6 +564,7 @@ def test_a_killed_server_its_agents_land_and_the_recording_recovers(tmp_path: Pa
     )  # fmt: skip
     cores: dict[str, AgentCore] = {}
     errors: dict[str, BaseException] = {}
+    said: list[str] = []
 
     def agent(drone: str) -> None:
         def welcome(cmd: Command) -> AgentCore:
@@ -578,6 +579,7 @@ def test_a_killed_server_its_agents_land_and_the_recording_recovers(tmp_path: Pa
                 lambda: Reply(op="hello", drone=drone, agent=drone, kind="sim"),
                 welcome,
                 give_up_s=6.0,
+                say=said.append,
             )
         except BaseException as e:
             errors[drone] = e
@@ -596,6 +598,9 @@ def test_a_killed_server_its_agents_land_and_the_recording_recovers(tmp_path: Pa
     finally:
         if server.poll() is None:
             server.kill()
+    # the connection the kill cut is not taken for a TLS problem ("if it listens with TLS, give --ca-cert")
+    assert not any("--ca-cert" in line for line in said), said
+    assert any("the server closed the connection: it stopped, was killed" in line for line in said), said
     for d in cfg.agents:
         assert isinstance(errors.get(d), LinkError) and "out of reach" in str(errors[d])
         core = cores[d]
@@ -870,6 +875,11 @@ def test_what_grpc_says_of_a_failed_connection_becomes_the_fix() -> None:
     ]
     for details, tls, needle in cases:
         assert needle in connection_failure(details, tls), details
+    # a server that had answered and then went away (killed): no TLS advice (it was given)
+    for details in ("Socket closed", "Connection reset by peer"):
+        for tls in (False, True):
+            why = connection_failure(details, tls, heard=True)
+            assert why.startswith("the server closed the connection: it stopped, was killed"), why
     assert connection_failure("something  new\n from gRPC", False) == "something new from gRPC"
     assert connection_failure("", True) == ""
 

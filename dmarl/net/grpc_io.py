@@ -228,13 +228,14 @@ def run_agent(
 
             fly = channel.stream_stream(METHOD)
             call = fly(requests(), metadata=metadata, timeout=call_deadline_s)
+            heard = False  # whether the server answered on this connection
             try:
                 for data in call:
                     if stop.is_set():
                         break
                     if freeze is not None and freeze.is_set():
                         continue
-                    last_contact, attempt, why = time.monotonic(), 0, ""
+                    last_contact, attempt, why, heard = time.monotonic(), 0, "", True
                     cmd = decode_command(data)
                     if isinstance(cmd, Malformed):
                         say(f"ignored a bad message from the server: {cmd.reason}")
@@ -260,7 +261,7 @@ def run_agent(
                     raise AgentRefused(f"the server refused this agent: {e.details()}") from None
                 if code == grpc.StatusCode.RESOURCE_EXHAUSTED:
                     say(f"the server refused a message: {e.details()}")
-                why = connection_failure(str(e.details() or ""), tls=ca_cert is not None) or why
+                why = connection_failure(str(e.details() or ""), tls=ca_cert is not None, heard=heard) or why
             finally:
                 outbox.put(None)
                 call.cancel()

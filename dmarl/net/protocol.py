@@ -72,11 +72,14 @@ def check_address(address: str, what: str, listening: bool = False) -> str:
     return address
 
 
-def connection_failure(details: str, tls: bool) -> str:
+def connection_failure(details: str, tls: bool, heard: bool = False) -> str:
     """Why an agent's connection failed, in words and with the fix where it is known, from
-    the details gRPC gives (its own log is off: ``GRPC_VERBOSITY`` unset); "" when none."""
+    the details gRPC gives (its own log is off: ``GRPC_VERBOSITY`` unset); "" when none.
+    ``heard``: the server had answered on this connection (no TLS or address problem then)."""
     text = " ".join(details.split())
     low = text.lower()
+    if heard and ("socket closed" in low or "connection reset" in low or "broken pipe" in low):
+        return "the server closed the connection: it stopped, was killed, or the network broke"
     if "certificate_verify_failed" in low or "certificate verify failed" in low:
         return (
             "the server's TLS certificate is not signed by --ca-cert: give the certificate (or CA)"
