@@ -1034,3 +1034,38 @@ def test_a_command_that_fails_on_the_drone_is_said_by_its_agent_too(tiny: Missio
     assert any(
         line.startswith("connect failed: drone_0: no Bebop 2 answered at 127.0.0.1") for line in said
     ), said
+
+
+def test_a_drone_lost_while_being_landed_is_no_landed_drone() -> None:
+    # Ctrl-C on the server while an agent hung: land_all's status call found the drone lost,
+    # land() then returned as for a loss the mission had recorded, and the server said
+    # "every drone landed" with no Fault in the recording
+    from dmarl.drones.safety import land_all
+
+    cfg = preset("tiny")
+    hub = Hub(cfg, TOKEN, 1.0, 0.2)
+    link = hub.link("drone_0")
+    session = hub.sessions["drone_0"]
+    hung = threading.Event()
+
+    class Loop:
+        def __init__(self) -> None:
+            self.core = AgentCore(SafeLink(Counting(2, 3), cfg.grid), "drone_0", "a")  # type: ignore[arg-type]
+
+        def send(self, cmd: Command) -> None:
+            reply = self.core.handle(cmd, time.monotonic())
+            if reply is not None and not hung.is_set():
+                session.on_reply(session.conn, reply)  # type: ignore[arg-type]
+
+        def close(self) -> None:
+            pass
+
+    session.conn = Loop()  # type: ignore[assignment]
+    try:
+        link.takeoff((0, 0))
+        hung.set()  # the agent stops answering
+        outcome = land_all([link], timeout_s=10)
+    finally:
+        hub.finish()
+    assert outcome["drone_0"] is not None and "the server could not land it" in outcome["drone_0"], outcome
+    assert "stopped answering (status got no reply" in outcome["drone_0"]

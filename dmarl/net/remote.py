@@ -448,6 +448,8 @@ class RemoteLink:
         self.rng_of: Callable[[], np.random.Generator] | None = None
         """The mission's generator of jitter draws (``Hub.bind``); None: two round trips a step."""
         self._last = LinkStatus(False, False, float("nan"), (0, 0))
+        self._loss_told = False
+        """Whether a DroneLost of this drone reached the mission (which records the loss)."""
 
     def _call(self, op: str, **kw: Any) -> Reply:
         return self._wait(self._send(op, **kw))
@@ -473,7 +475,12 @@ class RemoteLink:
     def _wait(self, sent: tuple[Command, float, float]) -> Reply:
         hub = self.hub
         with self._lock:
-            reply = self.session.wait(sent)
+            try:
+                reply = self.session.wait(sent)
+            except DroneLost:
+                # the mission records a loss in flight; one found by land_all's status is not
+                self._loss_told = self._loss_told or sent[0].op not in ("status", "land")
+                raise
             arrived = self.session.arrived.pop(sent[0].seq, None)
             if reply.has_picture:
                 self._picture_at = arrived if arrived is not None else time.perf_counter()
@@ -554,7 +561,9 @@ class RemoteLink:
 
     def land(self) -> None:
         if self.session.lost:
-            return  # out of reach: its agent's watchdog lands it
+            if self.session.airborne and not self._loss_told:  # lost while being landed (Ctrl-C)
+                raise DroneLost(f"{self.session.lost}; the server could not land it")
+            return  # out of reach: its agent's watchdog lands it (the mission recorded the loss)
         self._call("land")
         self.session.airborne = False
 
