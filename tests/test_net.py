@@ -1069,3 +1069,29 @@ def test_a_drone_lost_while_being_landed_is_no_landed_drone() -> None:
         hub.finish()
     assert outcome["drone_0"] is not None and "the server could not land it" in outcome["drone_0"], outcome
     assert "stopped answering (status got no reply" in outcome["drone_0"]
+
+
+def test_an_agent_stopped_before_its_server_answered_says_it_flew_no_drone(tmp_path: Path) -> None:
+    # it said "interrupted: drone landed" when it had never been given a drone to fly
+    token, err_file = tmp_path / "token", tmp_path / "err"
+    token.write_text(TOKEN + "\n")
+    with socket.socket() as probe:  # a loopback port nothing listens on
+        probe.bind((LOOPBACK, 0))
+        port = probe.getsockname()[1]
+    with err_file.open("w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "dmarl", "agent", "--server", f"{LOOPBACK}:{port}", "--drone", "drone_0",
+             "--token-file", str(token), "--give-up-s", "60"],
+            stderr=err, stdout=subprocess.DEVNULL, text=True,
+        )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and "retrying" not in err_file.read_text():
+                time.sleep(0.05)
+            proc.send_signal(signal.SIGINT)
+            code = proc.wait(30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    last = err_file.read_text().strip().splitlines()[-1]
+    assert code == 130 and last == "dmarl agent drone_0: interrupted: no drone was flown", last

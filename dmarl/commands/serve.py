@@ -296,7 +296,7 @@ def agent(
         stop = as_stop(e)  # a RuntimeError or ImportError: a stop an import wrapped
         if stop is None:
             raise
-        say(f"{stop_reason(stop)}: drone landed")
+        say(f"{stop_reason(stop)}: {'drone landed' if 'link' in built else 'no drone was flown'}")
         raise typer.Exit(EXIT_TERMINATED if isinstance(stop, Terminated) else EXIT_INTERRUPTED) from None
     finally:
         if "link" in built:
