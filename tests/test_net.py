@@ -1095,3 +1095,25 @@ def test_an_agent_stopped_before_its_server_answered_says_it_flew_no_drone(tmp_p
                 proc.kill()
     last = err_file.read_text().strip().splitlines()[-1]
     assert code == 130 and last == "dmarl agent drone_0: interrupted: no drone was flown", last
+
+
+def test_no_agent_in_time_names_the_agents_the_server_refused(tmp_path: Path) -> None:
+    # the line said only "no agent for ...": an agent turned away for its token went unmentioned
+    server, port = _serve(tmp_path, tmp_path / "never.mcap", "--preset", "tiny", "--wait-s", "4")
+    try:
+        with pytest.raises(grpc_io.AgentRefused, match="wrong or missing token"):
+            grpc_io.run_agent(
+                f"{LOOPBACK}:{port}",
+                "another-token-0123456789",
+                lambda: Reply(op="hello", drone="drone_0", agent="x", kind="sim"),
+                lambda cmd: None,  # type: ignore[arg-type, return-value]
+                give_up_s=2.0,
+            )
+        code, _, err = _wait(server, 60)
+    finally:
+        if server.poll() is None:
+            server.kill()
+    assert code == 1 and len(err.strip().splitlines()) == 2, err  # the listening line, then the error
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("error: no agent for drone_0, drone_1 within 4 s"), last
+    assert "; the server refused meanwhile: ipv4:127.0.0.1:" in last and last.endswith(": wrong token"), last

@@ -139,9 +139,22 @@ def serve(
     try:
         missing = hub.wait_for_agents(wait_s)
         if missing:
+            # the agents the server turned away (a wrong token, another drone's name, ...)
+            refused = [
+                f.message.removeprefix("refused ")
+                for f in hub.faults
+                if f.kind in ("auth", "refused", "protocol")
+            ]
+            meanwhile = (
+                f"; the server refused meanwhile: {refused[-1]}"
+                + (f" (and {len(refused) - 1} more)" if len(refused) > 1 else "")
+                if refused
+                else ""
+            )
             raise ConfigError(
                 f"no agent for {', '.join(missing)} within {wait_s:g} s: start `dmarl agent --drone NAME` "
                 "for each drone (an agent that started but cannot connect says why in its own output)"
+                + meanwhile
             )
         env = RemoteMissionEnv(cfg, hub)
         meta = {
