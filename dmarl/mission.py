@@ -482,9 +482,11 @@ class Mission:
                 raise
             finally:
                 self.sink.discard()
-                self._land_all()
+                again = self._land_all()
                 self.finish(status)
                 self.result = MissionResult(results, status, time.perf_counter() - t)
+                if again is not None:  # a second Ctrl-C cut the landings short: the recording is closed
+                    raise again
         return self.result
 
     def _stopped_by(self, exc: BaseException) -> str:
@@ -503,14 +505,18 @@ class Mission:
             self.sink.flush_step()
         return status
 
-    def _land_all(self) -> None:
-        """Land every drone at once; a Fault event for each landing that failed."""
+    def _land_all(self) -> KeyboardInterrupt | None:
+        """Land every drone at once; a Fault event for each landing that failed (or that a
+        Ctrl-C or SIGTERM cut short: that stop is returned, to be raised once the recording
+        is closed)."""
         from dmarl.drones.safety import land_all
 
-        for name, failure in land_all(self.env.links).items():
+        stops: list[KeyboardInterrupt] = []
+        for name, failure in land_all(self.env.links, stops=stops).items():
             if failure is not None:
                 self.landing_failures[name] = failure
                 self._emit(ev.Fault(t_ns=self.t_ns, drone=name, kind="land", message=failure))
+        return stops[0] if stops else None
 
 
 def summary_dict(cfg: MissionConfig, result: MissionResult) -> dict[str, Any]:

@@ -391,3 +391,39 @@ def test_the_command_line_says_terminated_for_a_wrapped_sigterm(monkeypatch: pyt
     with pytest.raises(SystemExit) as exit_info:
         dmarl.cli._main()
     assert exit_info.value.code == 143
+
+
+class StopsAgainWhileLanding:
+    """A simulated link whose landing a second Ctrl-C cuts short (the operator pressed it twice)."""
+
+    def __init__(self, link: Any) -> None:
+        self.link = link
+        self.name, self.face, self.kind = link.name, link.face, link.kind
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.link, name)
+
+    def land(self) -> None:
+        raise KeyboardInterrupt
+
+
+def test_a_second_stop_while_the_drones_land_still_closes_the_recording(tmp_path: Path) -> None:
+    # it left the episode and the mission unclosed (no EpisodeEnd, no MissionEnd: the doctor
+    # refused the file) while the stop line said "every drone landed; ... nothing to recover"
+    cfg = preset("tiny").replace(seed=4)
+    links = sim_links(cfg)
+    links[0] = StopsAgainWhileLanding(links[0])
+    env = MissionEnv(cfg, links=links)
+    path = tmp_path / "stopped-twice.mcap"
+    policy = StopAt(6, KeyboardInterrupt())
+    with RecordingWriter(path, recording_metadata(cfg, policy), fsync=False) as writer:
+        mission = Mission(cfg, policy, sink=writer, env=env)
+        with pytest.raises(KeyboardInterrupt):
+            mission.run(1)
+    events, _ = _sound_and_verified(path)
+    end = events[-1]
+    assert isinstance(end, ev.MissionEnd) and end.status == "interrupted"
+    faults = [(e.drone, e.kind, e.message) for e in events if isinstance(e, ev.Fault)]
+    cut = "landing not confirmed: interrupted again while the drones landed"
+    assert faults == [("drone_0", "land", cut), ("drone_1", "land", cut)]  # drone_1's was never sent
+    assert list(mission.landing_failures) == ["drone_0", "drone_1"]

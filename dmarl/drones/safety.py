@@ -20,7 +20,7 @@
 
 The checks are pure functions (``geofence``, ``check_altitudes``, ``check_battery``, ...)
 testable without any link. Imports: the standard library, dmarl.config, dmarl.core,
-dmarl.drones.link, dmarl.errors.
+dmarl.drones.link, dmarl.errors, dmarl.stopping.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from dmarl.core import grid as gridlib
 from dmarl.core.grid import Cell
 from dmarl.drones.link import DroneLink, LinkStatus, Picture
 from dmarl.errors import LinkError, SafetyViolation
+from dmarl.stopping import stop_reason
 
 T = TypeVar("T")
 
@@ -319,23 +320,62 @@ thread, without a thread each (a training run lands its simulated drones every e
 
 
 def land_all(
-    links: Iterable[DroneLink] | Mapping[str, DroneLink], timeout_s: float = 120.0
+    links: Iterable[DroneLink] | Mapping[str, DroneLink],
+    timeout_s: float = 120.0,
+    stops: list[KeyboardInterrupt] | None = None,
 ) -> dict[str, str | None]:
     """Land every drone that may be airborne, all at once (one thread each).
 
     Returns, per drone name, None when it is down (or was never up) and the error message
     when landing failed or did not finish within ``timeout_s``. Never raises for a link.
+    A Ctrl-C or SIGTERM while it lands is raised, or, with ``stops`` given, appended there
+    and the outcome returned, every landing it cut short named as not confirmed.
     """
     every = _links(links)
-    todo = [i for i, link in enumerate(every) if _maybe_flying(link)]
     errors: dict[int, str] = {}
-    done = {i: threading.Event() for i in todo}
+    done: dict[int, threading.Event] = {}
+    try:
+        _land_each(every, timeout_s, errors, done)
+    except KeyboardInterrupt as e:
+        if stops is None:
+            raise
+        stops.append(e)
+        for i in range(len(every)):
+            if i not in done or not done[i].is_set():
+                errors.setdefault(i, _cut_short(e))
+                done.setdefault(i, threading.Event()).set()
+    outcome: dict[str, str | None] = {}
+    for i, link in enumerate(every):
+        unfinished = i in done and not done[i].is_set()
+        message = f"landing did not finish within {timeout_s:g} s" if unfinished else errors.get(i)
+        name = link.name if link.name not in outcome else f"{link.name}#{i}"
+        outcome[name] = message
+    return outcome
+
+
+def _cut_short(stop: KeyboardInterrupt) -> str:
+    return f"landing not confirmed: {stop_reason(stop)} again while the drones landed"
+
+
+def _land_each(
+    every: list[DroneLink], timeout_s: float, errors: dict[int, str], done: dict[int, threading.Event]
+) -> None:
+    """land_all's landings: ``done[i]`` is set once drone ``i`` is down (or was never up)."""
+    for i, link in enumerate(every):
+        if not _maybe_flying(link):
+            done[i] = threading.Event()
+            done[i].set()
+    todo = [i for i in range(len(every)) if i not in done]
+    done.update({i: threading.Event() for i in todo})
 
     def land(i: int) -> None:
         try:
             every[i].land()
         except Exception as e:
             errors[i] = f"{type(e).__name__}: {e}"
+        except KeyboardInterrupt as e:  # in a landing run in the caller's thread
+            errors[i] = _cut_short(e)
+            raise
         finally:
             done[i].set()
 
@@ -348,13 +388,6 @@ def land_all(
     for i in todo:
         # Event.wait is interruptible: a second Ctrl-C leaves the landings running in their threads.
         done[i].wait(max(0.0, deadline - time.monotonic()))
-    outcome: dict[str, str | None] = {}
-    for i, link in enumerate(every):
-        unfinished = i in done and not done[i].is_set()
-        message = f"landing did not finish within {timeout_s:g} s" if unfinished else errors.get(i)
-        name = link.name if link.name not in outcome else f"{link.name}#{i}"
-        outcome[name] = message
-    return outcome
 
 
 @contextmanager
