@@ -316,6 +316,34 @@ def test_land_all_lands_the_flying_even_when_one_fails() -> None:
     assert up.calls == ["land"] and down.calls == []
 
 
+def test_land_all_lands_the_others_while_one_drone_does_not_answer_its_status() -> None:
+    # the status of every drone was asked first, one after the other: a remote drone whose
+    # agent hung held every other landing back for its reply time-out
+    class Silent(FakeLink):
+        def __init__(self, name: str, release: threading.Event) -> None:
+            super().__init__(name)
+            self.release = release
+
+        def status(self) -> LinkStatus:
+            self.release.wait(10)
+            raise LinkError(f"{self.name}: no reply")
+
+    release, landed = threading.Event(), threading.Event()
+    silent, other = Silent("silent", release), FakeLink("other")
+    other.flying = True
+    other.on_land = landed.set
+    result: dict[str, str | None] = {}
+    thread = threading.Thread(target=lambda: result.update(land_all([silent, other], timeout_s=20)))
+    thread.start()
+    try:
+        assert landed.wait(5), "the other drone waited for the silent one's status"
+    finally:
+        release.set()
+        thread.join(20)
+    assert result == {"silent": None, "other": None}
+    assert silent.calls == ["land"] and other.calls == ["land"]  # no answer: landed to be safe
+
+
 def test_flight_guard_lands_everyone_on_an_error() -> None:
     links = [FakeLink(f"d{i}") for i in range(3)]
     with pytest.raises(RuntimeError, match="controller bug") as err, flight_guard(links):

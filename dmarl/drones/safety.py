@@ -360,17 +360,16 @@ def _cut_short(stop: KeyboardInterrupt) -> str:
 def _land_each(
     every: list[DroneLink], timeout_s: float, errors: dict[int, str], done: dict[int, threading.Event]
 ) -> None:
-    """land_all's landings: ``done[i]`` is set once drone ``i`` is down (or was never up)."""
-    for i, link in enumerate(every):
-        if not _maybe_flying(link):
-            done[i] = threading.Event()
-            done[i].set()
-    todo = [i for i in range(len(every)) if i not in done]
+    """land_all's landings: ``done[i]`` is set once drone ``i`` is down (or was never up).
+    Each drone's status is asked in its own landing, so one that does not answer (a hung
+    remote agent) delays no other drone's landing."""
+    todo = list(range(len(every)))
     done.update({i: threading.Event() for i in todo})
 
     def land(i: int) -> None:
         try:
-            every[i].land()
+            if _maybe_flying(every[i]):
+                every[i].land()
         except Exception as e:
             errors[i] = f"{type(e).__name__}: {e}"
         except KeyboardInterrupt as e:  # in a landing run in the caller's thread
