@@ -851,9 +851,11 @@ def test_sigterm_lands_what_each_process_flies(tmp_path: Path) -> None:
 
 
 def test_what_grpc_says_of_a_failed_connection_becomes_the_fix() -> None:
+    # (an agent dialling AirSim's port instead of the server's was told only to give --ca-cert)
     # gRPC's own log is off, so these details are all a user learns (as gRPC 1.86 words them)
     cases = [
         ("Socket closed", False, "if it listens with TLS, give --ca-cert"),
+        ("Socket closed", False, "else --server may name another service than `dmarl serve`"),
         (
             "Tls handshake failed (TSI_PROTOCOL_FAILURE): SSL_ERROR_SSL: error:1000007d:SSL routines:"
             "OPENSSL_internal:CERTIFICATE_VERIFY_FAILED: self signed certificate",

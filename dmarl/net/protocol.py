@@ -90,7 +90,10 @@ def connection_failure(details: str, tls: bool, heard: bool = False) -> str:
     if "connection refused" in low:
         return "nothing listens there: start `dmarl serve`, or check --server's host and port"
     if not tls and ("socket closed" in low or "handshake" in low or "ssl" in low):
-        return "the server closed the connection: if it listens with TLS, give --ca-cert (and --server-name)"
+        return (
+            "the server closed the connection: if it listens with TLS, give --ca-cert (and --server-name); "
+            "else --server may name another service than `dmarl serve` (AirSim's port?)"
+        )
     if tls and ("handshake" in low or "ssl" in low or "wrong_version_number" in low):
         return "the TLS handshake failed: does the server listen with --tls-cert and --tls-key?"
     return text[:200]
