@@ -30,7 +30,7 @@ from dmarl.config import MissionConfig, from_dict, preset
 from dmarl.core import grid as gridlib
 from dmarl.drones.safety import SafeLink
 from dmarl.drones.sim import SimLink
-from dmarl.errors import ConfigError, LinkError, SafetyViolation
+from dmarl.errors import ConfigError, DroneLost, LinkError, SafetyViolation
 from dmarl.features import cv
 from dmarl.learning.policies import load_policy
 from dmarl.log import events as ev
@@ -1071,6 +1071,40 @@ def test_a_drone_lost_while_being_landed_is_no_landed_drone() -> None:
         hub.finish()
     assert outcome["drone_0"] is not None and "the server could not land it" in outcome["drone_0"], outcome
     assert "stopped answering (status got no reply" in outcome["drone_0"]
+
+
+def test_a_drone_the_mission_found_lost_before_sending_is_not_a_failed_landing() -> None:
+    # lost before its move was even sent (its agent came back with it landed): the mission
+    # records that loss, and the landing afterwards is its agent's, not a failure of the server
+    from dmarl.drones.safety import land_all
+
+    cfg = preset("tiny")
+    hub = Hub(cfg, TOKEN, 1.0, 0.2)
+    link = hub.link("drone_0")
+    session = hub.sessions["drone_0"]
+
+    class Loop:
+        def __init__(self) -> None:
+            self.core = AgentCore(SafeLink(Counting(2, 3), cfg.grid), "drone_0", "a")  # type: ignore[arg-type]
+
+        def send(self, cmd: Command) -> None:
+            reply = self.core.handle(cmd, time.monotonic())
+            if reply is not None:
+                session.on_reply(session.conn, reply)  # type: ignore[arg-type]
+
+        def close(self) -> None:
+            pass
+
+    session.conn = Loop()  # type: ignore[assignment]
+    try:
+        link.takeoff((0, 0))
+        session.lost = "drone_0: agent a came back with its drone landed: drone lost"
+        with pytest.raises(DroneLost):
+            link.move(1)
+        outcome = land_all([link], timeout_s=10)
+    finally:
+        hub.finish()
+    assert outcome == {"drone_0": None}
 
 
 def test_an_agent_stopped_before_its_server_answered_says_it_flew_no_drone(tmp_path: Path) -> None:

@@ -470,7 +470,11 @@ class RemoteLink:
             if op == "move" and self._picture_at is not None:
                 hub.decision_s.append(time.perf_counter() - self._picture_at)
                 self._picture_at = None
-            return self.session.send(cmd, wait_s)
+            try:
+                return self.session.send(cmd, wait_s)
+            except DroneLost:  # lost before it was sent (e.g. its agent came back with it landed)
+                self._loss_told = self._loss_told or op not in ("status", "land")
+                raise
 
     def _wait(self, sent: tuple[Command, float, float]) -> Reply:
         hub = self.hub
