@@ -389,6 +389,47 @@ class SafetyLimits:
             need(getattr(self, key) > 0, key, "a positive number of seconds")
         return self
 
+    def within(self, cap: SafetyLimits) -> tuple[SafetyLimits, tuple[str, ...]]:
+        """These limits held to ``cap``: each the stricter of the two (a higher floor, a lower
+        ceiling, a slower speed, more battery, a shorter watchdog), and a line for each that
+        ``cap`` tightened. An agent's own limits cap those its server sends, so a server's
+        ``[safety]`` can tighten a drone's limits but never loosen them. ConfigError when no
+        altitude is left between the two."""
+        kept: dict[str, float] = {}
+        said: list[str] = []
+        for f in dataclasses.fields(self):
+            mine, theirs = float(getattr(self, f.name)), float(getattr(cap, f.name))
+            unchecked = f.name == "max_altitude_error_m" and 0.0 in (mine, theirs)  # 0: not compared
+            higher = unchecked or f.name in _HIGHER_IS_STRICTER
+            value = max(mine, theirs) if higher else min(mine, theirs)
+            kept[f.name] = value
+            if value != mine:
+                said.append(f"safety.{f.name} {mine:g} held to {value:g}")
+        if not kept["min_altitude_m"] < kept["max_altitude_m"]:
+            raise ConfigError(
+                f"the mission's [safety] and this agent's own limits leave no altitude to fly (at least"
+                f" {kept['min_altitude_m']:g} m, at most {kept['max_altitude_m']:g} m): widen the"
+                " agent's --safety limits or change the mission's"
+            )
+        return SafetyLimits(**kept), tuple(said)
+
+
+_HIGHER_IS_STRICTER = frozenset({"min_altitude_m", "takeoff_battery_pct", "land_battery_pct"})
+"""The safety limits where a higher value is the stricter (for the others a lower one is)."""
+
+
+def load_safety(path: Path) -> SafetyLimits:
+    """The ``[safety]`` table of a TOML file (a mission config's, or a file holding only that
+    table), on top of the defaults; ConfigError naming the file when it has none or a bad one."""
+    data = read_toml(path, "safety file")
+    table = data.get("safety")
+    if not isinstance(table, dict):
+        raise ConfigError(
+            f"{path} has no [safety] table: write the limits there (docs/hardware.md, 'Safety limits')"
+        )
+    limits: SafetyLimits = _build(SafetyLimits, table, "safety")
+    return limits.validate()
+
 
 @dataclass(frozen=True)
 class MissionConfig:

@@ -231,3 +231,29 @@ def test_the_survey_example_is_patchy_without_a_picture_budget() -> None:
     cfg = c.load_toml(Path(__file__).resolve().parent.parent / "docs" / "examples" / "survey.toml")
     assert cfg.preset == "patchy" and cfg.episode.max_pictures == 0
     assert cfg.replace(episode=c.preset("patchy").episode) == c.preset("patchy")
+
+
+def test_safety_limits_within_a_cap_keep_the_stricter_of_each() -> None:
+    from dmarl.config import SafetyLimits
+
+    cap = SafetyLimits()
+    mission = SafetyLimits(
+        min_altitude_m=1.0,  # stricter than the cap's 0.5: kept
+        max_altitude_error_m=0.0,  # 0: not compared, looser than any margin
+        takeoff_battery_pct=40.0,
+        command_timeout_s=90.0,
+        max_distance_m=20.0,
+    )
+    kept, said = mission.within(cap)
+    assert kept == SafetyLimits(min_altitude_m=1.0)
+    assert said == (
+        "safety.max_altitude_error_m 0 held to 0.5",
+        "safety.max_distance_m 20 held to 10",
+        "safety.takeoff_battery_pct 40 held to 50",
+        "safety.command_timeout_s 90 held to 30",
+    )
+    assert SafetyLimits(max_altitude_error_m=0.3).within(SafetyLimits(max_altitude_error_m=0.0)) == (
+        SafetyLimits(max_altitude_error_m=0.3),
+        (),
+    )
+    assert cap.within(cap) == (cap, ())

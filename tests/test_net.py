@@ -8,6 +8,7 @@ Every socket is on 127.0.0.1; every server and agent stops by itself (bounded wa
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -26,7 +27,7 @@ import numpy as np
 import pytest
 
 from dmarl.commands.serve import _agent_link
-from dmarl.config import MissionConfig, from_dict, preset
+from dmarl.config import MissionConfig, SafetyLimits, from_dict, load_safety, preset
 from dmarl.core import grid as gridlib
 from dmarl.drones.safety import SafeLink
 from dmarl.drones.sim import SimLink
@@ -981,12 +982,62 @@ def test_the_agents_safety_layer_takes_the_missions_safety_limits(tiny: MissionC
     hub = Hub(cfg, TOKEN, 4.0, 2.0)
     hub.finish()
     sent = from_dict(json.loads(hub.config_json))  # what the welcome carries
-    link = _agent_link(sent, "drone_0", None)
+    said: list[str] = []
+    link = _agent_link(sent, "drone_0", None, SafetyLimits(), said.append)
     try:
         assert isinstance(link, SafeLink)
         assert link.limits == cfg.safety and link.limits.max_altitude_m == 3.0
+        assert said == []  # both stricter than the agent's defaults: nothing held back
     finally:
         link.close()
+
+
+def test_a_server_can_tighten_an_agents_limits_but_never_loosen_them(tmp_path: Path) -> None:
+    # the agent is the last safety layer before the drone: a server's [safety] (a mistyped
+    # ceiling, a config from another site) must not lift its limits
+    cfg = from_dict(
+        {"preset": "tiny", "safety": {"max_altitude_m": 40.0, "land_battery_pct": 5.0, "max_speed_m_s": 0.3}}
+    )
+    said: list[str] = []
+    link = _agent_link(cfg, "drone_0", None, SafetyLimits(), said.append)
+    try:
+        assert isinstance(link, SafeLink)
+        assert link.limits == dataclasses.replace(SafetyLimits(), max_speed_m_s=0.3)
+        assert said == [
+            "the mission's limits are looser than this agent's own, which it keeps: "
+            "safety.max_altitude_m 40 held to 5; safety.land_battery_pct 5 held to 25"
+        ], said
+    finally:
+        link.close()
+    own = tmp_path / "own.toml"  # the agent's operator allows more, on the agent's side
+    own.write_text("[safety]\nmax_altitude_m = 50.0\nland_battery_pct = 10.0\n")
+    link = _agent_link(cfg, "drone_0", None, load_safety(own), said.append)
+    try:
+        assert isinstance(link, SafeLink)
+        assert (link.limits.max_altitude_m, link.limits.land_battery_pct) == (40.0, 10.0)
+    finally:
+        link.close()
+    high = from_dict({"preset": "tiny", "safety": {"min_altitude_m": 6.0, "max_altitude_m": 9.0}})
+    with pytest.raises(ConfigError, match="leave no altitude to fly"):
+        _agent_link(high, "drone_0", None, SafetyLimits())
+
+
+def test_an_agents_safety_file_is_checked_before_it_connects(tmp_path: Path) -> None:
+    token = tmp_path / "token"
+    token.write_text(TOKEN + "\n")
+    cases = {
+        "none.toml": ("[grid]\nrows = 3\n", "has no [safety] table"),
+        "bad.toml": ("[safety]\nmax_speed_m_s = -1.0\n", "bad value for safety.max_speed_m_s"),
+        "typo.toml": ("[safety]\nmax_altitud_m = 3.0\n", "unknown config key safety.max_altitud_m"),
+    }
+    for name, (text, needle) in cases.items():
+        (tmp_path / name).write_text(text)
+        agent = _dmarl(
+            "agent", "--server", f"{LOOPBACK}:1", "--drone", "drone_0", "--token-file", str(token),
+            "--safety", str(tmp_path / name),
+        )  # fmt: skip
+        code, _, err = _wait(agent, 60)
+        assert code == 1 and len(err.strip().splitlines()) == 1 and needle in err, (name, err)
 
 
 def test_a_command_that_fails_on_the_drone_is_said_by_its_agent_too(tiny: MissionConfig) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -204,8 +205,16 @@ def serve(
         typer.echo(f"  fault {line}")
 
 
-def _agent_link(cfg: Any, drone: str, link: str | None) -> Any:
-    """The drone's link behind the local safety layer."""
+def _agent_link(
+    cfg: Any,
+    drone: str,
+    link: str | None,
+    cap: Any = None,
+    say: Callable[[str], None] = lambda _: None,
+) -> Any:
+    """The drone's link behind the local safety layer, whose limits are the mission's held to
+    the agent's own ``cap`` (a SafetyLimits; None: the defaults): the server can tighten
+    them, never loosen them; ``say`` gets a line for each limit the cap tightened."""
     import dataclasses
 
     from dmarl.drones.safety import SafeLink
@@ -216,6 +225,12 @@ def _agent_link(cfg: Any, drone: str, link: str | None) -> Any:
     if link is not None and link != d.link:
         d = dataclasses.replace(d, link=link)
         cfg = cfg.replace(drones=tuple(d if x.name == drone else x for x in cfg.drones))
+    from dmarl.config import SafetyLimits
+
+    limits, held = cfg.safety.within(cap if cap is not None else SafetyLimits())
+    if held:
+        say(f"the mission's limits are looser than this agent's own, which it keeps: {'; '.join(held)}")
+    cfg = cfg.replace(safety=limits)
     if d.link == "sim":
         from dmarl.drones.sim import SimLink
         from dmarl.world.viewcache import ViewCache
@@ -251,6 +266,13 @@ def agent(
     give_up_s: Annotated[
         float, typer.Option(help="Stop after the server has been out of reach this long.")
     ] = 30.0,
+    safety: Annotated[
+        Path | None,
+        typer.Option(
+            help="A TOML file whose \\[safety] table holds this agent's own limits (default: dmarl's"
+            " defaults, docs/hardware.md): the mission's can tighten them, never loosen them."
+        ),
+    ] = None,
 ) -> None:
     """Fly one drone for `dmarl serve`, through the local safety layer.
 
@@ -273,6 +295,7 @@ def agent(
         raise ConfigError(
             f"bad --link {link!r}: expected sim, bebop or airsim (default: the mission config's)"
         )
+    cap = cfgmod.load_safety(safety) if safety is not None else cfgmod.SafetyLimits()
     token = _token(token_file)
     ca = _read(ca_cert, "CA certificate") if ca_cert is not None else None
     ident = agent_id or f"{socket.gethostname()}/{drone}"
@@ -287,7 +310,7 @@ def agent(
 
     def on_welcome(cmd: Command) -> AgentCore:
         cfg = cfgmod.from_dict(json.loads(cmd.config_json))
-        safe = _agent_link(cfg, drone, link)
+        safe = _agent_link(cfg, drone, link, cap, say)
         built["link"] = safe
         say(f"flying {safe.kind} drone {drone} for the server (agent {ident}, pid {os.getpid()})")
         return AgentCore(
