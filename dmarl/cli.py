@@ -9,10 +9,14 @@ SIGTERM: 143).
 from __future__ import annotations
 
 import atexit
+import contextlib
 import copy
 import gc
+import logging
 import os
 import sys
+from collections.abc import Mapping
+from typing import NoReturn
 
 import typer
 
@@ -105,7 +109,46 @@ def main() -> None:
     # numba's and COLMAP's objects (0.3-0.45 s of `dmarl reconstruct`, measured). Only
     # objects in reference cycles are not visited any more.
     atexit.register(gc.freeze)
-    _main()
+    try:
+        _main()
+    except SystemExit as e:
+        if leaves_at_once(sys.argv[1:], sys.modules):
+            _exit_now(e.code)
+        raise
+    if leaves_at_once(sys.argv[1:], sys.modules):
+        _exit_now(0)
+
+
+HARD_EXIT_COMMANDS = frozenset({"agent", "serve"})
+"""Commands that end the process at once, skipping the interpreter's finalisation: gRPC's
+C++ threads are still running then, and the C++ runtime's exit-time destructors could meet
+them and abort the process (SIGABRT, 'terminate called without an active exception'):
+seen about once in 10 SIGTERM-stopped agents under load, exit -6 instead of 143, after the
+drone had landed and the agent had said so."""
+
+
+def leaves_at_once(argv: list[str], modules: Mapping[str, object]) -> bool:
+    """Whether this command ends with ``os._exit`` (``HARD_EXIT_COMMANDS``), not when Ray is
+    loaded (its exit hooks stop the local instance it started)."""
+    command = next((a for a in argv if not a.startswith("-")), None)
+    return command in HARD_EXIT_COMMANDS and "ray" not in modules
+
+
+def _exit_now(code: object) -> NoReturn:
+    """``sys.exit(code)``'s exit status, after flushing what is left to say, without the
+    interpreter's finalisation (everything the command writes is written and closed by now)."""
+    if code is None:
+        status = 0
+    elif isinstance(code, int):
+        status = code
+    else:  # sys.exit("message"): printed, status 1
+        print(code, file=sys.stderr)
+        status = 1
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    logging.shutdown()
+    os._exit(status)
 
 
 def expand_option_tilde(arg: str) -> str:

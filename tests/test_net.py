@@ -1204,3 +1204,15 @@ def test_no_agent_in_time_names_the_agents_the_server_refused(tmp_path: Path) ->
     last = err.strip().splitlines()[-1]
     assert last.startswith("error: no agent for drone_0, drone_1 within 4 s"), last
     assert "; the server refused meanwhile: ipv4:127.0.0.1:" in last and last.endswith(": wrong token"), last
+
+
+def test_agent_and_serve_end_without_the_interpreters_finalisation() -> None:
+    # gRPC's C++ threads could meet the exit-time destructors and abort a SIGTERM-stopped
+    # agent (exit -6, 'terminate called without an active exception', ~1 in 10 under load)
+    from dmarl.cli import leaves_at_once
+
+    assert leaves_at_once(["agent", "--server", "127.0.0.1:1"], {})
+    assert leaves_at_once(["serve", "--preset", "tiny"], {})
+    assert not leaves_at_once(["fly", "--preset", "tiny"], {})
+    assert not leaves_at_once(["--help"], {})
+    assert not leaves_at_once(["serve"], {"ray": object()})  # Ray's exit hooks stop its instance
