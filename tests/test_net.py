@@ -798,27 +798,30 @@ def test_ipv6_loopback_with_any_free_port_is_listened_on(tiny: MissionConfig) ->
         hub.finish()
 
 
+class _InProcessAgent:
+    """Answers a server session's commands as an agent would (drone_0 behind the safety
+    layer, 2 pictures of 3 features), without a network; silent once ``hung`` is set."""
+
+    def __init__(self, session: Any, cfg: MissionConfig, hung: threading.Event | None = None) -> None:
+        self.session, self.hung = session, hung
+        self.core = AgentCore(SafeLink(Counting(2, 3), cfg.grid), "drone_0", "a")  # type: ignore[arg-type]
+
+    def send(self, cmd: Command) -> None:
+        reply = self.core.handle(cmd, time.monotonic())
+        if reply is not None and not (self.hung is not None and self.hung.is_set()):
+            self.session.on_reply(self.session.conn, reply)
+
+    def close(self) -> None:
+        pass
+
+
 def test_safety_violation_at_the_agent_reaches_the_server_as_one() -> None:
     cfg = preset("tiny")
     hub = Hub(cfg, TOKEN, 4.0, 2.0)
     link = hub.link("drone_0")
     session = hub.sessions["drone_0"]
 
-    class Loop:
-        """Answers the server's commands as an agent would, without a network."""
-
-        def __init__(self) -> None:
-            self.core = AgentCore(SafeLink(Counting(2, 3), cfg.grid), "drone_0", "a")  # type: ignore[arg-type]
-
-        def send(self, cmd: Command) -> None:
-            reply = self.core.handle(cmd, time.monotonic())
-            if reply is not None:
-                session.on_reply(session.conn, reply)  # type: ignore[arg-type]
-
-        def close(self) -> None:
-            pass
-
-    session.conn = Loop()  # type: ignore[assignment]
+    session.conn = _InProcessAgent(session, cfg)  # type: ignore[assignment]
     link.takeoff((0, 0))
     with pytest.raises(SafetyViolation, match="would leave"):
         link.move(0)
@@ -1101,19 +1104,7 @@ def test_a_drone_lost_while_being_landed_is_no_landed_drone() -> None:
     session = hub.sessions["drone_0"]
     hung = threading.Event()
 
-    class Loop:
-        def __init__(self) -> None:
-            self.core = AgentCore(SafeLink(Counting(2, 3), cfg.grid), "drone_0", "a")  # type: ignore[arg-type]
-
-        def send(self, cmd: Command) -> None:
-            reply = self.core.handle(cmd, time.monotonic())
-            if reply is not None and not hung.is_set():
-                session.on_reply(session.conn, reply)  # type: ignore[arg-type]
-
-        def close(self) -> None:
-            pass
-
-    session.conn = Loop()  # type: ignore[assignment]
+    session.conn = _InProcessAgent(session, cfg, hung)  # type: ignore[assignment]
     try:
         link.takeoff((0, 0))
         hung.set()  # the agent stops answering
@@ -1134,19 +1125,7 @@ def test_a_drone_the_mission_found_lost_before_sending_is_not_a_failed_landing()
     link = hub.link("drone_0")
     session = hub.sessions["drone_0"]
 
-    class Loop:
-        def __init__(self) -> None:
-            self.core = AgentCore(SafeLink(Counting(2, 3), cfg.grid), "drone_0", "a")  # type: ignore[arg-type]
-
-        def send(self, cmd: Command) -> None:
-            reply = self.core.handle(cmd, time.monotonic())
-            if reply is not None:
-                session.on_reply(session.conn, reply)  # type: ignore[arg-type]
-
-        def close(self) -> None:
-            pass
-
-    session.conn = Loop()  # type: ignore[assignment]
+    session.conn = _InProcessAgent(session, cfg)  # type: ignore[assignment]
     try:
         link.takeoff((0, 0))
         session.lost = "drone_0: agent a came back with its drone landed: drone lost"
