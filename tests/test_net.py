@@ -1090,6 +1090,9 @@ def test_a_command_that_fails_on_the_drone_is_said_by_its_agent_too(tiny: Missio
     assert any(
         line.startswith("connect failed: drone_0: no Bebop 2 answered at 127.0.0.1") for line in said
     ), said
+    # a drone that never connected was never flown: no landing is sent to it or said of it
+    # (the agent said "drone_0: landed: the mission is over", twice, then "drone landed")
+    assert not core.took_off and not [line for line in said if "landed" in line], said
 
 
 def test_a_drone_lost_while_being_landed_is_no_landed_drone() -> None:

@@ -313,9 +313,17 @@ def agent(
         safe = _agent_link(cfg, drone, link, cap, say)
         built["link"] = safe
         say(f"flying {safe.kind} drone {drone} for the server (agent {ident}, pid {os.getpid()})")
-        return AgentCore(
+        core = AgentCore(
             safe, drone, ident, encode_jpeg=lambda im: cv.encode_jpeg(im, cfg.camera.jpeg_quality)
         )
+        built["core"] = core
+        return core
+
+    def flown() -> str:
+        core = built.get("core")
+        if core is None:
+            return "no drone was flown"
+        return "drone landed" if core.took_off else "the drone never took off"
 
     try:
         core = run_agent(
@@ -332,12 +340,12 @@ def agent(
         stop = as_stop(e)  # a RuntimeError or ImportError: a stop an import wrapped
         if stop is None:
             raise
-        say(f"{stop_reason(stop)}: {'drone landed' if 'link' in built else 'no drone was flown'}")
+        say(f"{stop_reason(stop)}: {flown()}")
         raise typer.Exit(EXIT_TERMINATED if isinstance(stop, Terminated) else EXIT_INTERRUPTED) from None
     finally:
         if "link" in built:
             built["link"].close()
-    say("mission over: drone landed" if core is not None else "stopped")
+    say(f"mission over: {flown()}" if core is not None else "stopped")
 
 
 def register(app: typer.Typer) -> None:

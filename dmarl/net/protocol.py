@@ -143,6 +143,10 @@ class AgentCore:
         self.flying = False
         self.finished = False
         self.watchdog_landings = 0
+        self.connected_once = False
+        """Whether the drone ever connected: one that never did has nothing to land."""
+        self.took_off = False
+        """Whether the drone ever took off (the agent's last line says whether it flew)."""
         self.notes: list[str] = []
         """What happened that the operator should know (a command that failed on the drone,
         landed by the watchdog, ...)."""
@@ -204,8 +208,10 @@ class AgentCore:
                 return picture_reply(cmd.seq, pic, link.status(), jpeg)
             if cmd.op == "connect":
                 link.connect()
+                self.connected_once = True
             elif cmd.op == "takeoff":
                 link.takeoff(cmd.cell)
+                self.took_off = True
             elif cmd.op == "move":
                 link.move(cmd.action)
                 if cmd.then_capture:
@@ -253,8 +259,11 @@ class AgentCore:
             return True
 
     def land_now(self, why: str) -> None:
-        """Land the drone if it may be airborne (never raises; the reason goes to ``notes``)."""
+        """Land the drone if it may be airborne (never raises; the reason goes to ``notes``).
+        A drone that never connected was never flown from here: nothing is sent to it."""
         with self._lock:
+            if not (self.connected_once or self.took_off):
+                return
             try:
                 status = self.link.status()
                 maybe = status.flying or not status.connected
