@@ -1198,3 +1198,23 @@ def test_agent_and_serve_end_without_the_interpreters_finalisation() -> None:
     assert not leaves_at_once(["fly", "--preset", "tiny"], {})
     assert not leaves_at_once(["--help"], {})
     assert not leaves_at_once(["serve"], {"ray": object()})  # Ray's exit hooks stop its instance
+
+
+def test_a_server_can_shorten_an_agents_watchdog_but_never_lengthen_it(tmp_path: Path) -> None:
+    # the welcome's watchdog_s replaced the agent's own: a server started with a huge
+    # --watchdog-s switched off the landing of a drone whose server went quiet
+    core = AgentCore(SafeLink(Counting(2, 3), preset("tiny").grid), "drone_0", "a")  # type: ignore[arg-type]
+    core.max_watchdog_s = 10.0
+    assert core.take_watchdog(4.0) is None and core.watchdog_s == 4.0
+    assert core.take_watchdog(1e9) == "the server's watchdog of 1e+09 s is held to this agent's 10 s"
+    assert core.watchdog_s == 10.0
+    assert core.take_watchdog(float("nan")) is not None and core.watchdog_s == 10.0
+    token = tmp_path / "token"
+    token.write_text(TOKEN + "\n")
+    for bad in ("0", "nan", "-1"):
+        agent = _dmarl(
+            "agent", "--server", f"{LOOPBACK}:1", "--drone", "drone_0", "--token-file", str(token),
+            "--watchdog-s", bad,
+        )  # fmt: skip
+        code, _, err = _wait(agent, 60)
+        assert code == 1 and "bad --watchdog-s" in err and len(err.strip().splitlines()) == 1, (bad, err)

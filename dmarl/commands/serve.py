@@ -266,6 +266,13 @@ def agent(
     give_up_s: Annotated[
         float, typer.Option(help="Stop after the server has been out of reach this long.")
     ] = 30.0,
+    watchdog_s: Annotated[
+        float,
+        typer.Option(
+            help="Land the drone after this long without a command from the server; the server's"
+            " --watchdog-s can shorten it, never lengthen it."
+        ),
+    ] = 10.0,
     safety: Annotated[
         Path | None,
         typer.Option(
@@ -291,6 +298,9 @@ def agent(
 
     check_address(server, "--server")
     _seconds(give_up_s, "--give-up-s")
+    _seconds(watchdog_s, "--watchdog-s")
+    if watchdog_s <= 0:
+        raise ConfigError(f"bad --watchdog-s {watchdog_s:g}: expected a positive number of seconds")
     if link is not None and link not in AGENT_LINKS:
         raise ConfigError(
             f"bad --link {link!r}: expected sim, bebop or airsim (default: the mission config's)"
@@ -316,6 +326,7 @@ def agent(
         core = AgentCore(
             safe, drone, ident, encode_jpeg=lambda im: cv.encode_jpeg(im, cfg.camera.jpeg_quality)
         )
+        core.max_watchdog_s = watchdog_s
         built["core"] = core
         return core
 

@@ -245,7 +245,9 @@ def run_agent(
                     if cmd.op == "welcome":
                         if state["core"] is None:
                             state["core"] = on_welcome(cmd)
-                        state["core"].watchdog_s = cmd.watchdog_s  # type: ignore[union-attr]
+                        held = state["core"].take_watchdog(cmd.watchdog_s)  # type: ignore[union-attr]
+                        if held is not None:
+                            say(held)
                         continue
                     core = state["core"]
                     if core is None:

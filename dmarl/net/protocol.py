@@ -16,6 +16,7 @@ dmarl.
 from __future__ import annotations
 
 import hmac
+import math
 import threading
 from dataclasses import replace
 from typing import Any
@@ -136,6 +137,9 @@ class AgentCore:
         self.link, self.drone, self.agent = link, drone, agent
         self.encode_jpeg = encode_jpeg
         self.watchdog_s = 10.0
+        self.max_watchdog_s = math.inf
+        """The longest ``watchdog_s`` this agent takes from its server (``dmarl agent
+        --watchdog-s``): a server can shorten the watchdog, never lengthen it."""
         self.last_seq = 0
         self._last_reply: Reply | None = None
         self._last_command_at: float | None = None
@@ -146,7 +150,8 @@ class AgentCore:
         self.connected_once = False
         """Whether the drone ever connected: one that never did has nothing to land."""
         self.took_off = False
-        """Whether the drone ever took off (the agent's last line says whether it flew)."""
+        """Whether the drone ever took off, or was seen flying (the agent's last line says
+        whether it flew)."""
         self.notes: list[str] = []
         """What happened that the operator should know (a command that failed on the drone,
         landed by the watchdog, ...)."""
@@ -172,6 +177,7 @@ class AgentCore:
         except Exception:
             return (False, self.flying, float("nan"), (0, 0))
         self.flying = s.flying
+        self.took_off = self.took_off or s.flying  # a failed take-off may have left the ground
         return (s.connected, s.flying, s.battery_pct, s.cell)
 
     def handle(self, cmd: Command, now: float) -> Reply | None:
@@ -243,6 +249,16 @@ class AgentCore:
         return data
 
     # -- the watchdog
+
+    def take_watchdog(self, seconds: float) -> str | None:
+        """Set the watchdog the server's welcome asks for, held to ``max_watchdog_s``; the
+        line to say when it was held (or not a time at all)."""
+        with self._lock:
+            if math.isfinite(seconds) and 0 < seconds <= self.max_watchdog_s:
+                self.watchdog_s = seconds
+                return None
+            self.watchdog_s = self.max_watchdog_s if math.isfinite(self.max_watchdog_s) else 10.0
+            return f"the server's watchdog of {seconds:g} s is held to this agent's {self.watchdog_s:g} s"
 
     def watchdog_due(self, now: float) -> bool:
         """Whether the drone flies and no command came for ``watchdog_s`` seconds."""
