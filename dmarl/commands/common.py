@@ -493,6 +493,16 @@ Preset = Annotated[
     typer.Option("--preset", help="Mission preset: paper-boxes, patchy, house, tiny, paper-boxes-real."),
 ]
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Mission TOML file (instead of --preset).")]
+RecordingOut = Annotated[
+    Path | None,
+    typer.Option(
+        "--out",
+        parser=output_file,
+        metavar="<path>",
+        help="Recording to write (default recordings/<utc>_<preset>.mcap).",
+    ),
+]
+"""``--out`` of the commands that record a mission (fly, serve)."""
 Record = Annotated[
     Path | None, typer.Option("--record", help="Record every rollout as a mission in this folder.")
 ]

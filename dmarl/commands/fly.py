@@ -15,6 +15,7 @@ from typing import Annotated, Any
 import typer
 
 from dmarl.commands.common import (
+    RecordingOut,
     human_size,
     json_dump,
     output_file,
@@ -125,14 +126,7 @@ def fly(
         ),
     ] = None,
     config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
-    out: Annotated[
-        Path | None,
-        typer.Option(
-            parser=output_file,
-            metavar="<path>",
-            help="Recording to write (default recordings/<utc>_<preset>.mcap).",
-        ),
-    ] = None,
+    out: RecordingOut = None,
     seed: Annotated[int | None, typer.Option(help="Seed (overrides the config's).")] = None,
     policy: Annotated[
         str,

@@ -21,7 +21,13 @@ from typing import Annotated, Any
 
 import typer
 
-from dmarl.commands.common import json_dump, output_file, progress_bar, text_console, writable_file
+from dmarl.commands.common import (
+    RecordingOut,
+    json_dump,
+    progress_bar,
+    text_console,
+    writable_file,
+)
 from dmarl.commands.fly import (
     _after_a_stop,
     default_recording_path,
@@ -62,14 +68,7 @@ def serve(
     token_file: Annotated[Path, typer.Option(help="File holding the shared token (one line).")],
     preset: Annotated[str | None, typer.Option(help="Mission preset (default paper-boxes).")] = None,
     config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
-    out: Annotated[
-        Path | None,
-        typer.Option(
-            parser=output_file,
-            metavar="<path>",
-            help="Recording to write (default recordings/<utc>_<preset>.mcap).",
-        ),
-    ] = None,
+    out: RecordingOut = None,
     seed: Annotated[int | None, typer.Option(help="Seed (overrides the config's).")] = None,
     policy: Annotated[str, typer.Option(help="As for dmarl fly.")] = "default",
     episodes: Annotated[int, typer.Option(min=1, help="Episodes to fly.")] = 1,
