@@ -1218,3 +1218,143 @@ def test_a_server_can_shorten_an_agents_watchdog_but_never_lengthen_it(tmp_path:
         )  # fmt: skip
         code, _, err = _wait(agent, 60)
         assert code == 1 and "bad --watchdog-s" in err and len(err.strip().splitlines()) == 1, (bad, err)
+
+
+# ----------------------------------------------------------------------------- a port that never answers
+
+
+class _Relay:
+    """A loopback port that relays TCP to ``port`` until ``go_silent()``: then it cuts every
+    relayed connection and takes new ones without a word (no HTTP/2), as a port of another
+    service, or a server whose host went away behind a firewall that drops the packets,
+    would. Every thread stops within ``life_s``."""
+
+    def __init__(self, port: int | None, life_s: float = 30.0) -> None:
+        self.target, self.end = port, time.monotonic() + life_s
+        self.silent = threading.Event()
+        self.sock = socket.socket()
+        self.sock.bind((LOOPBACK, 0))
+        self.sock.listen(16)
+        self.sock.settimeout(0.1)
+        self.port = self.sock.getsockname()[1]
+        self.held: list[socket.socket] = []
+        self.relayed: list[socket.socket] = []
+        self.lock = threading.Lock()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _alive(self) -> bool:
+        return time.monotonic() < self.end
+
+    def _accept(self) -> None:
+        while self._alive():
+            try:
+                client, _ = self.sock.accept()
+            except OSError:
+                if self.sock.fileno() < 0:
+                    return
+                continue
+            with self.lock:
+                if self.silent.is_set() or self.target is None:
+                    self.held.append(client)
+                    continue
+                server = socket.create_connection((LOOPBACK, self.target), timeout=5)
+                self.relayed += [client, server]
+            for a, b in ((client, server), (server, client)):
+                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    def _pump(self, a: socket.socket, b: socket.socket) -> None:
+        a.settimeout(0.1)
+        while self._alive() and not self.silent.is_set():
+            try:
+                data = a.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            if not data:
+                break
+            with contextlib.suppress(OSError):
+                b.sendall(data)
+
+    def go_silent(self) -> None:
+        with self.lock:
+            self.silent.set()
+            for s in self.relayed:
+                with contextlib.suppress(OSError):
+                    s.shutdown(socket.SHUT_RDWR)
+
+    def close(self) -> None:
+        self.end = 0.0
+        with self.lock:
+            for s in (*self.held, *self.relayed, self.sock):
+                s.close()
+
+
+def test_an_agent_at_a_port_that_never_answers_gives_up_in_time(tmp_path: Path) -> None:
+    # a connection attempt gRPC itself gives some 20 s: `--give-up-s 2` gave up after 13-20 s
+    token = tmp_path / "token"
+    token.write_text(TOKEN + "\n")
+    accepting = _Relay(None)  # takes the TCP connection, never speaks HTTP/2
+    never = socket.socket()  # listens, never accepts (the kernel's queue takes the connection)
+    never.bind((LOOPBACK, 0))
+    never.listen(1)
+    try:
+        began = time.monotonic()
+        ports = (accepting.port, never.getsockname()[1])
+        common = ("--drone", "drone_0", "--token-file", str(token), "--give-up-s", "2")
+        agents = [_dmarl("agent", "--server", f"{LOOPBACK}:{port}", *common) for port in ports]
+        results = [(*_wait(a, 60), time.monotonic() - began) for a in agents]
+    finally:
+        accepting.close()
+        never.close()
+        for a in locals().get("agents", []):
+            if a.poll() is None:
+                a.kill()
+    for code, _, err, took in results:
+        lines = err.strip().splitlines()
+        assert code == 1 and len(lines) == 1, err
+        assert lines[0].startswith("error: the server at 127.0.0.1:") and "out of reach for 2 s" in lines[0]
+        assert "nothing answered the gRPC handshake there within 2.0 s" in lines[0], lines[0]
+        assert took < 2 + 8, took  # the process's own start included (it took 20 s)
+
+
+def test_an_agent_whose_reconnection_hangs_gives_up_in_time_its_watchdog_landing_the_drone(
+    tiny: MissionConfig,
+) -> None:
+    hub = Hub(tiny, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
+    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
+    relay = _Relay(served.port)
+    core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
+    said: list[str] = []
+    ended: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            target = f"{LOOPBACK}:{relay.port}"
+            grpc_io.run_agent(target, TOKEN, core.hello, lambda cmd: core, give_up_s=2.0, say=said.append)
+        except BaseException as e:
+            ended["error"] = e
+        ended["at"] = time.monotonic()
+
+    agent = threading.Thread(target=run, daemon=True)
+    agent.start()
+    try:
+        assert hub.sessions["drone_0"].joined.wait(30)
+        link = hub.link("drone_0")
+        link.connect()
+        link.takeoff(tiny.drones[0].start_cell(tiny.grid))
+        assert core.flying
+        relay.go_silent()  # the server's host vanishes: each reconnection hangs
+        cut = time.monotonic()
+        agent.join(30)
+    finally:
+        hub.finish()
+        served.stop(0)
+        relay.close()
+    assert not agent.is_alive()
+    error = ended.get("error")
+    assert isinstance(error, LinkError) and "out of reach for 2 s" in str(error), error
+    assert "nothing answered the gRPC handshake" in str(error), error
+    assert ended["at"] - cut < 2 + 3, ended["at"] - cut  # it took 20 s
+    assert core.watchdog_landings == 1, core.notes  # its watchdog landed the drone meanwhile
+    assert not core.link.status().flying

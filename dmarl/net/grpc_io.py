@@ -9,7 +9,10 @@ exception inside gRPC. A message over ``MAX_MESSAGE_BYTES`` is refused by gRPC i
 is TLS; the agent then checks the server against ``--ca-cert``.
 
 The agent reconnects with doubling back-off (``protocol.backoff_s``) until the server has
-been out of reach for ``give_up_s``; meanwhile its watchdog lands the drone.
+been out of reach for ``give_up_s``; meanwhile its watchdog lands the drone. A connection
+attempt that has heard nothing from the server is cut at that time too: gRPC's own attempt
+at an address that takes the TCP connection but never speaks HTTP/2 (or never accepts it,
+or drops its packets) lasts some 20 s.
 
 gRPC's own log lines (its C core writes them to stderr, e.g. ``add_port.cc ... Failed to add
 port`` before dmarl's one line) are off unless ``GRPC_VERBOSITY`` is set: dmarl reports
@@ -156,6 +159,18 @@ class AgentRefused(LinkError):
     """The server refused this agent (wrong token, another agent's drone, ...)."""
 
 
+MIN_ATTEMPT_S = 1.0
+"""The least time a connection attempt is given (the last one before giving up, or every
+one with ``give_up_s`` 0), so that a server that answers at once is still reached."""
+
+
+def _unanswered(seconds: float) -> str:
+    return (
+        f"nothing answered the gRPC handshake there within {seconds:.1f} s: is --server the port "
+        "`dmarl serve` listens on (not another service's), and does no firewall drop the packets?"
+    )
+
+
 def run_agent(
     target: str,
     token: str,
@@ -176,7 +191,8 @@ def run_agent(
     ``on_welcome(cmd)`` builds the drone's AgentCore from the mission config the first time.
     Returns the core (its drone landed) when the server said done; raises AgentRefused when
     refused and LinkError when the server stayed out of reach for ``give_up_s`` (the watchdog
-    landed the drone by then). ``stop`` (set from another thread) ends it like a kill would,
+    landed the drone by then), a connection attempt that hung included (cut at that time, or
+    after ``MIN_ATTEMPT_S``). ``stop`` (set from another thread) ends it like a kill would,
     without landing; ``freeze`` (tests) makes it stop answering, its watchdog still running,
     as a hung agent would. Ctrl-C / SIGTERM: the drone is landed, then the exception goes on.
     """
@@ -227,10 +243,23 @@ def run_agent(
                     yield item
 
             fly = channel.stream_stream(METHOD)
+            began = time.monotonic()
             call = fly(requests(), metadata=metadata, timeout=call_deadline_s)
             heard = False  # whether the server answered on this connection
+            # until the server says something, the give-up time holds inside the attempt too:
+            # gRPC's own connection attempt can outlast it by far (a port that never answers)
+            cut = threading.Event()
+
+            def cut_off(call: Any = call, cut: threading.Event = cut) -> None:
+                cut.set()
+                call.cancel()
+
+            timer = threading.Timer(max(MIN_ATTEMPT_S, last_contact + give_up_s - began), cut_off)
+            timer.daemon = True
+            timer.start()
             try:
                 for data in call:
+                    timer.cancel()  # the server is there: the stream's own keep-alive takes over
                     if stop.is_set():
                         break
                     if freeze is not None and freeze.is_set():
@@ -264,7 +293,10 @@ def run_agent(
                 if code == grpc.StatusCode.RESOURCE_EXHAUSTED:
                     say(f"the server refused a message: {e.details()}")
                 why = connection_failure(str(e.details() or ""), tls=ca_cert is not None, heard=heard) or why
+                if cut.is_set() and not heard:
+                    why = _unanswered(time.monotonic() - began)
             finally:
+                timer.cancel()
                 outbox.put(None)
                 call.cancel()
                 channel.close()
@@ -272,9 +304,9 @@ def run_agent(
                 return state["core"]
             away = time.monotonic() - last_contact
             because = f" ({why})" if why else ""
-            if away > give_up_s:
+            if away >= give_up_s:
                 raise LinkError(f"the server at {target} has been out of reach for {away:.0f} s{because}")
-            wait = backoff_s(attempt)
+            wait = min(backoff_s(attempt), give_up_s - away)  # the last attempt comes at the give-up time
             say(f"connection to {target} lost or refused{because}; retrying in {wait:.1f} s")
             if stop.wait(wait):
                 return state["core"]
