@@ -1358,3 +1358,104 @@ def test_an_agent_whose_reconnection_hangs_gives_up_in_time_its_watchdog_landing
     assert ended["at"] - cut < 2 + 3, ended["at"] - cut  # it took 20 s
     assert core.watchdog_landings == 1, core.notes  # its watchdog landed the drone meanwhile
     assert not core.link.status().flying
+
+
+# ----------------------------------------------------------------------------- landing the drones at the end
+
+
+class _FailingLand(Counting):
+    def land(self) -> None:
+        raise LinkError("the drone refused to land")
+
+
+class _Agent:
+    """Answers one server session's commands in process, as ``_InProcessAgent`` does, for
+    any drone: silent once ``hung`` is set; ``seen`` gets (drone, op, the drones the server
+    had found lost by then) of each command."""
+
+    def __init__(
+        self,
+        session: Any,
+        cfg: MissionConfig,
+        seen: list[tuple[str, str, list[str]]],
+        hung: threading.Event | None = None,
+        drone: Counting | None = None,
+    ) -> None:
+        self.session, self.hung, self.seen = session, hung, seen
+        link = drone if drone is not None else Counting(cfg.grid.rows, cfg.grid.cols)
+        link.name = session.drone
+        self.core = AgentCore(SafeLink(link, cfg.grid), session.drone, f"a/{session.drone}")  # type: ignore[arg-type]
+
+    def send(self, cmd: Command) -> None:
+        lost = [d for d, x in self.session.hub.sessions.items() if x.lost]
+        self.seen.append((self.session.drone, cmd.op, lost))
+        reply = self.core.handle(cmd, time.monotonic())
+        if reply is not None and not (self.hung is not None and self.hung.is_set()):
+            self.session.on_reply(self.session.conn, reply)
+
+    def close(self) -> None:
+        pass
+
+
+def _airborne(hub: Hub, cfg: MissionConfig, seen: list[tuple[str, str, list[str]]], **agents: Any) -> None:
+    for d in cfg.agents:
+        session = hub.sessions[d]
+        session.conn = _Agent(session, cfg, seen, **agents.get(d, {}))  # type: ignore[assignment]
+        hub.link(d).takeoff(cfg.drones[cfg.agents.index(d)].start_cell(cfg.grid))
+
+
+def test_simulated_remote_drones_land_at_once_not_after_a_hung_one() -> None:
+    # land_all landed an agent's simulated drones one after the other in the server's thread:
+    # on Ctrl-C the drones after a hung one waited for its reply time-out before their landing
+    from dmarl.drones.safety import land_all
+
+    cfg = preset("tiny")
+    hub = Hub(cfg, TOKEN, 6.0, 3.0)
+    seen: list[tuple[str, str, list[str]]] = []
+    hung = threading.Event()
+    try:
+        _airborne(hub, cfg, seen, drone_0={"hung": hung})
+        links = [hub.link(d) for d in cfg.agents]
+        hung.set()  # drone_0's agent stops answering
+        outcome = land_all(links, timeout_s=30)
+    finally:
+        hub.finish()
+    assert list(outcome) == ["drone_0", "drone_1"]
+    assert outcome["drone_1"] is None
+    assert outcome["drone_0"] is not None and "the server could not land it" in outcome["drone_0"]
+    # drone_1 was landed while the server still waited for drone_0's answer, not after its 3 s
+    assert [lost for d, op, lost in seen if (d, op) == ("drone_1", "land")] == [[]], seen
+    assert not hub.sessions["drone_1"].airborne and hub.sessions["drone_0"].lost
+
+
+def test_the_landing_faults_are_recorded_in_drone_order_whichever_comes_first() -> None:
+    # the landings run at once, each in its own thread: the recording does not follow them
+    cfg = preset("tiny")
+    hub = Hub(cfg, TOKEN, 4.0, 1.0)
+    seen: list[tuple[str, str, list[str]]] = []
+    hung = threading.Event()
+
+    class Events:
+        def __init__(self) -> None:
+            self.events: list[ev.Event] = []
+
+        def write(self, event: ev.Event) -> None:
+            self.events.append(event)
+
+        def flush_step(self) -> None:
+            pass
+
+    sink = Events()
+    try:
+        mission = Mission(cfg, load_policy("random", cfg, seed=0), sink=sink, env=RemoteMissionEnv(cfg, hub))
+        refusing = _FailingLand(cfg.grid.rows, cfg.grid.cols)
+        _airborne(hub, cfg, seen, drone_0={"hung": hung}, drone_1={"drone": refusing})
+        hung.set()  # drone_0's landing fails last (after its reply time-out), drone_1's at once
+        assert mission._land_all() is None
+        mission.sink.flush_step()
+    finally:
+        hub.finish()
+    faults = [(e.drone, e.kind) for e in sink.events if isinstance(e, ev.Fault)]
+    assert faults == [("drone_0", "land"), ("drone_1", "land")]
+    assert "refused to land" in mission.landing_failures["drone_1"]
+    assert "could not land it" in mission.landing_failures["drone_0"]

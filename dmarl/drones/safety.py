@@ -319,6 +319,13 @@ _LANDS_AT_ONCE = frozenset({"sim", "replay"})
 thread, without a thread each (a training run lands its simulated drones every episode)."""
 
 
+def _lands_at_once(link: DroneLink) -> bool:
+    """Whether ``link`` lands at once: a simulated or replayed drone of this process. One
+    flown by a remote agent (``remote``: ``dmarl serve``'s links) waits for its agent's
+    answers, whatever its kind: it lands in its own thread, as a real drone does."""
+    return getattr(link, "kind", "") in _LANDS_AT_ONCE and not getattr(link, "remote", False)
+
+
 def land_all(
     links: Iterable[DroneLink] | Mapping[str, DroneLink],
     timeout_s: float = 120.0,
@@ -379,7 +386,7 @@ def _land_each(
             done[i].set()
 
     for i in todo:
-        if getattr(every[i], "kind", "") in _LANDS_AT_ONCE:
+        if _lands_at_once(every[i]):
             land(i)  # a simulated or replayed drone lands without waiting for anything
         else:
             threading.Thread(target=land, args=(i,), daemon=True, name=f"dmarl land {every[i].name}").start()

@@ -434,6 +434,11 @@ class Hub:
 class RemoteLink:
     """A ``DroneLink`` whose drone is flown by a remote agent (the safety layer runs there)."""
 
+    remote = True
+    """Each call waits for the agent's reply, also for a simulated drone (``kind`` 'sim'):
+    ``land_all`` lands these drones at once, each in its own thread, never one after the
+    other."""
+
     def __init__(self, hub: Hub, session: Session, face: str, variants: int) -> None:
         self.hub, self.session = hub, session
         self.name, self.face, self.kind = session.drone, face, session.kind
