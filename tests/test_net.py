@@ -11,6 +11,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import queue
 import shutil
 import signal
 import socket
@@ -40,7 +41,7 @@ from dmarl.mission import Mission, recording_metadata
 from dmarl.net import grpc_io
 from dmarl.net.messages import METHOD, Command, Malformed, Reply, decode_command, decode_reply, encode
 from dmarl.net.protocol import AgentCore, backoff_s, bearer, check_address, connection_failure, token_ok
-from dmarl.net.remote import Connection, Hub, NetSink, RemoteMissionEnv
+from dmarl.net.remote import Connection, Hub, NetSink, RemoteLink, RemoteMissionEnv
 from dmarl.replay.doctor import diagnose
 from dmarl.replay.replayer import replay
 
@@ -1380,15 +1381,34 @@ class _Agent:
         seen: list[tuple[str, str, list[str]]],
         hung: threading.Event | None = None,
         drone: Counting | None = None,
+        slow: dict[str, float] | None = None,
     ) -> None:
         self.session, self.hung, self.seen = session, hung, seen
         link = drone if drone is not None else Counting(cfg.grid.rows, cfg.grid.cols)
         link.name = session.drone
         self.core = AgentCore(SafeLink(link, cfg.grid), session.drone, f"a/{session.drone}")  # type: ignore[arg-type]
+        self.slow = slow  # seconds per command (one at a time, in order, as an agent runs them)
+        self.inbox: queue.Queue[Command] = queue.Queue()
+        if slow is not None:
+            threading.Thread(target=self._run_slowly, daemon=True).start()
+
+    def _run_slowly(self) -> None:
+        end = time.monotonic() + 30
+        while time.monotonic() < end:
+            with contextlib.suppress(queue.Empty):
+                cmd = self.inbox.get(timeout=0.1)
+                time.sleep(self.slow.get(cmd.op, 0.0))  # type: ignore[union-attr]
+                self._answer(cmd)
 
     def send(self, cmd: Command) -> None:
         lost = [d for d, x in self.session.hub.sessions.items() if x.lost]
         self.seen.append((self.session.drone, cmd.op, lost))
+        if self.slow is not None:
+            self.inbox.put(cmd)
+        else:
+            self._answer(cmd)
+
+    def _answer(self, cmd: Command) -> None:
         reply = self.core.handle(cmd, time.monotonic())
         if reply is not None and not (self.hung is not None and self.hung.is_set()):
             self.session.on_reply(self.session.conn, reply)
@@ -1397,11 +1417,21 @@ class _Agent:
         pass
 
 
-def _airborne(hub: Hub, cfg: MissionConfig, seen: list[tuple[str, str, list[str]]], **agents: Any) -> None:
-    for d in cfg.agents:
+def _airborne(
+    hub: Hub,
+    cfg: MissionConfig,
+    seen: list[tuple[str, str, list[str]]],
+    links: list[Any] | None = None,
+    **agents: Any,
+) -> list[RemoteLink]:
+    """Every drone's link (``links``, or new ones), its drone taken off by its agent
+    ``_Agent(**agents[drone])``."""
+    links = links if links is not None else [hub.link(d) for d in cfg.agents]
+    for d, link in zip(cfg.agents, links, strict=True):
         session = hub.sessions[d]
         session.conn = _Agent(session, cfg, seen, **agents.get(d, {}))  # type: ignore[assignment]
-        hub.link(d).takeoff(cfg.drones[cfg.agents.index(d)].start_cell(cfg.grid))
+        link.takeoff(cfg.drones[cfg.agents.index(d)].start_cell(cfg.grid))
+    return links
 
 
 def test_simulated_remote_drones_land_at_once_not_after_a_hung_one() -> None:
@@ -1414,8 +1444,7 @@ def test_simulated_remote_drones_land_at_once_not_after_a_hung_one() -> None:
     seen: list[tuple[str, str, list[str]]] = []
     hung = threading.Event()
     try:
-        _airborne(hub, cfg, seen, drone_0={"hung": hung})
-        links = [hub.link(d) for d in cfg.agents]
+        links = _airborne(hub, cfg, seen, drone_0={"hung": hung})
         hung.set()  # drone_0's agent stops answering
         outcome = land_all(links, timeout_s=30)
     finally:
@@ -1449,7 +1478,8 @@ def test_the_landing_faults_are_recorded_in_drone_order_whichever_comes_first() 
     try:
         mission = Mission(cfg, load_policy("random", cfg, seed=0), sink=sink, env=RemoteMissionEnv(cfg, hub))
         refusing = _FailingLand(cfg.grid.rows, cfg.grid.cols)
-        _airborne(hub, cfg, seen, drone_0={"hung": hung}, drone_1={"drone": refusing})
+        links = list(mission.env.links.values())
+        _airborne(hub, cfg, seen, links, drone_0={"hung": hung}, drone_1={"drone": refusing})
         hung.set()  # drone_0's landing fails last (after its reply time-out), drone_1's at once
         assert mission._land_all() is None
         mission.sink.flush_step()
@@ -1459,3 +1489,47 @@ def test_the_landing_faults_are_recorded_in_drone_order_whichever_comes_first() 
     assert faults == [("drone_0", "land"), ("drone_1", "land")]
     assert "refused to land" in mission.landing_failures["drone_1"]
     assert "could not land it" in mission.landing_failures["drone_0"]
+
+
+def test_a_drone_hung_before_the_stop_is_not_given_a_fresh_reply_time_out_to_land() -> None:
+    # Ctrl-C while the server waited for a hung agent's move: the landing's status question
+    # got a whole new --reply-timeout-s (5 s more, after the move's own) before the recording closed
+    from dmarl.drones.safety import land_all
+
+    cfg = preset("tiny")
+    hub = Hub(cfg, TOKEN, 6.0, 3.0)
+    seen: list[tuple[str, str, list[str]]] = []
+    hung = threading.Event()
+    try:
+        links = _airborne(hub, cfg, seen, drone_0={"hung": hung})
+        hung.set()
+        links[0].dispatch(1)  # its move: no answer
+        sent = time.monotonic()
+        time.sleep(2.5)  # the mission waits ... then Ctrl-C
+        outcome = land_all(links, timeout_s=30)
+        took = time.monotonic() - sent
+    finally:
+        hub.finish()
+    why = outcome["drone_0"]
+    assert why is not None and "stopped answering (move got no reply within 3 s)" in why, why
+    assert "the server could not land it" in why and outcome["drone_1"] is None
+    assert took < 3.0 + 1.5, took  # lost at the move's own time-out (it took 2.5 + 3 s)
+
+
+def test_an_agent_that_answers_late_but_within_its_time_out_is_not_lost_at_the_stop() -> None:
+    # the status question sent while a move is owed waits for the agent to answer that move
+    # first: a slow agent is no hung one
+    from dmarl.drones.safety import land_all
+
+    cfg = preset("tiny")
+    hub = Hub(cfg, TOKEN, 6.0, 2.0)
+    seen: list[tuple[str, str, list[str]]] = []
+    try:
+        links = _airborne(hub, cfg, seen, drone_0={"slow": {"move": 1.5}})
+        links[0].dispatch(1)  # answered 1.5 s later, then the status question at once
+        time.sleep(1.0)
+        outcome = land_all(links, timeout_s=30)
+    finally:
+        hub.finish()
+    assert outcome == {"drone_0": None, "drone_1": None}
+    assert not hub.sessions["drone_0"].lost and not hub.sessions["drone_0"].airborne

@@ -11,7 +11,9 @@ Rules:
 - a command that gets no reply within ``reply_timeout_s`` (connect: ``connect_timeout_s``,
   the agent prepares its drone; take-off and landing: ``flight_timeout_s``), as when the
   agent died or stopped answering, makes the drone lost (``DroneLost``): the mission goes
-  on with the others; the agent's own watchdog lands it (``dmarl.net.protocol``);
+  on with the others; the agent's own watchdog lands it (``dmarl.net.protocol``); a command
+  sent while an earlier one is still unanswered (the landing's status question, when the
+  mission stopped while it waited for a move) is due no later than that earlier one;
 - an agent that comes back (a new stream, same id) while its command waits: its drone still
   flying, the command is re-sent and the mission resumes (the agent answers a command it
   already ran from memory); its drone landed, the drone is lost;
@@ -182,6 +184,10 @@ class Session:
     arrived: dict[int, float] = field(default_factory=dict)
     """When each reply came (perf_counter), for the decision latency."""
     pending: Command | None = None
+    owed: tuple[Command, float, float] | None = None
+    """The oldest command sent that its agent has not answered yet, when its reply is due
+    and its time-out (``send``): a command sent after it (the landing's status, when the
+    mission stopped while it waited) gets no fresh time-out while it is owed."""
     away_since: float | None = None
     """When its stream ended (None while connected)."""
     cond: threading.Condition = field(default_factory=threading.Condition)
@@ -239,6 +245,8 @@ class Session:
                 return
             self.replies[reply.seq] = reply
             self.arrived[reply.seq] = time.perf_counter()
+            if self.owed is not None and reply.seq >= self.owed[0].seq:
+                self.owed = None  # the agent answers again (in order)
             self.cond.notify_all()
 
     def call(self, cmd: Command, timeout_s: float) -> Reply:
@@ -252,9 +260,12 @@ class Session:
             if self.lost:
                 raise DroneLost(self.lost)
             self.pending = cmd
+            sent = cmd, time.monotonic() + timeout_s, timeout_s
+            if self.owed is None:
+                self.owed = sent
             if self.conn is not None:
                 self.conn.send(cmd)
-            return cmd, time.monotonic() + timeout_s, timeout_s
+            return sent
 
     def wait(self, sent: tuple[Command, float, float]) -> Reply:
         """The reply to a command ``send`` sent (see ``call``)."""
@@ -265,15 +276,20 @@ class Session:
                 if self.conn is None:  # gone: it has reply_timeout_s to come back, whatever the command
                     self.away_since = self.away_since if self.away_since is not None else now
                     deadline = min(deadline, self.away_since + self.hub.reply_timeout_s)
-                left = deadline - now
+                due, late, late_s = deadline, cmd, timeout_s
+                owed = self.owed
+                if owed is not None and owed[0].seq < cmd.seq and owed[1] < due:
+                    # silent since an earlier command: its agent has had that one's time-out
+                    late, due, late_s = owed
+                left = due - now
                 if self.lost:
                     self.pending = None
                     raise DroneLost(self.lost)
                 if left <= 0:
                     self.pending = None
                     self.lost = (
-                        f"{self.drone}: agent {self.agent or '?'} stopped answering ({cmd.op} got no "
-                        f"reply within {timeout_s:g} s); its agent's watchdog lands the drone"
+                        f"{self.drone}: agent {self.agent or '?'} stopped answering ({late.op} got no "
+                        f"reply within {late_s:g} s); its agent's watchdog lands the drone"
                     )
                     self.hub.fault(self.drone, "link_lost", self.lost, record=False)  # the mission records it
                     raise DroneLost(self.lost)
