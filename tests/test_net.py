@@ -1356,6 +1356,7 @@ def test_an_agent_whose_reconnection_hangs_gives_up_in_time_its_watchdog_landing
     error = ended.get("error")
     assert isinstance(error, LinkError) and "out of reach for 2 s" in str(error), error
     assert "nothing answered the gRPC handshake" in str(error), error
+    assert "the server froze, or its host or the network to it went away" in str(error), error
     assert ended["at"] - cut < 2 + 3, ended["at"] - cut  # it took 20 s
     assert core.watchdog_landings == 1, core.notes  # its watchdog landed the drone meanwhile
     assert not core.link.status().flying

@@ -164,7 +164,14 @@ MIN_ATTEMPT_S = 1.0
 one with ``give_up_s`` 0), so that a server that answers at once is still reached."""
 
 
-def _unanswered(seconds: float) -> str:
+def _unanswered(seconds: float, answered_before: bool) -> str:
+    """Why a connection attempt cut after ``seconds`` failed; ``answered_before``: the server
+    had answered this agent on an earlier connection."""
+    if answered_before:
+        return (
+            f"nothing answered the gRPC handshake there within {seconds:.1f} s: the server froze, "
+            "or its host or the network to it went away"
+        )
     return (
         f"nothing answered the gRPC handshake there within {seconds:.1f} s: is --server the port "
         "`dmarl serve` listens on (not another service's), and does no firewall drop the packets?"
@@ -294,7 +301,7 @@ def run_agent(
                     say(f"the server refused a message: {e.details()}")
                 why = connection_failure(str(e.details() or ""), tls=ca_cert is not None, heard=heard) or why
                 if cut.is_set() and not heard:
-                    why = _unanswered(time.monotonic() - began)
+                    why = _unanswered(time.monotonic() - began, answered_before=state["core"] is not None)
             finally:
                 timer.cancel()
                 outbox.put(None)
