@@ -1277,6 +1277,11 @@ class _Relay:
             with contextlib.suppress(OSError):
                 b.sendall(data)
 
+    def freeze(self) -> None:
+        """Relay nothing more, every connection left open (a server that froze, a network
+        that went without a reset)."""
+        self.silent.set()
+
     def go_silent(self) -> None:
         with self.lock:
             self.silent.set()
@@ -1534,3 +1539,43 @@ def test_an_agent_that_answers_late_but_within_its_time_out_is_not_lost_at_the_s
         hub.finish()
     assert outcome == {"drone_0": None, "drone_1": None}
     assert not hub.sessions["drone_0"].lost and not hub.sessions["drone_0"].airborne
+
+
+def test_an_agent_whose_server_froze_gives_up_without_waiting_a_minute_for_a_ping(
+    tiny: MissionConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # the stream of a server that froze (SIGSTOP) or whose network went stayed open 60 s, gRPC's
+    # own ping time-out, whatever keepalive_timeout_ms said: `--give-up-s 2` gave up after 60 s
+    options = [(k, 1_000 if k == "grpc.keepalive_time_ms" else v) for k, v in grpc_io._OPTIONS]
+    monkeypatch.setattr(grpc_io, "_OPTIONS", options)  # the agent pings every second, not 10 s
+    hub = Hub(tiny, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
+    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
+    relay = _Relay(served.port)
+    core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
+    ended: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            grpc_io.run_agent(f"{LOOPBACK}:{relay.port}", TOKEN, core.hello, lambda cmd: core, give_up_s=2.0)
+        except BaseException as e:
+            ended["error"] = e
+        ended["at"] = time.monotonic()
+
+    agent = threading.Thread(target=run, daemon=True)
+    agent.start()
+    try:
+        assert hub.sessions["drone_0"].joined.wait(30)
+        link = hub.link("drone_0")
+        link.connect()
+        link.takeoff(tiny.drones[0].start_cell(tiny.grid))
+        relay.freeze()
+        frozen = time.monotonic()
+        agent.join(30)
+    finally:
+        hub.finish()
+        served.stop(0)
+        relay.close()
+    assert not agent.is_alive()
+    assert isinstance(ended.get("error"), LinkError), ended
+    assert ended["at"] - frozen < 1 + 5 + 3, ended["at"] - frozen  # a ping, its 5 s (it took 60 s)
+    assert core.watchdog_landings == 1, core.notes

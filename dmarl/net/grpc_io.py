@@ -57,6 +57,10 @@ _OPTIONS: list[tuple[str, int | str]] = [
     # allows it: gRPC's default (5 min) would answer the pings with GOAWAY too_many_pings
     ("grpc.keepalive_time_ms", 10_000),
     ("grpc.keepalive_timeout_ms", 5_000),
+    # gRPC 1.86 waits this long for a ping's answer (its default, 60 s, not the keep-alive
+    # time-out above): an agent whose server froze or whose network went (no reset) kept
+    # its stream for 60 s, past its --give-up-s
+    ("grpc.http2.ping_timeout_ms", 5_000),
     ("grpc.keepalive_permit_without_calls", 1),
     ("grpc.http2.max_pings_without_data", 0),
     ("grpc.http2.min_ping_interval_without_data_ms", 5_000),
