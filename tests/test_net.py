@@ -887,6 +887,14 @@ def test_what_grpc_says_of_a_failed_connection_becomes_the_fix() -> None:
         for tls in (False, True):
             why = connection_failure(details, tls, heard=True)
             assert why.startswith("the server closed the connection: it stopped, was killed"), why
+    # a connection that stayed open and answered no ping (a frozen server, a port that never speaks)
+    assert connection_failure("Stream removed (ping timeout)", False, heard=True).startswith(
+        "the server stopped answering (a ping got no answer): it froze"
+    )
+    late = (
+        "UNAVAILABLE: ipv4:127.0.0.1:9: Delayed close due to in-progress write (ping timeout) (goaway sent)"
+    )
+    assert "is --server the port `dmarl serve` listens on" in connection_failure(late, False)
     assert connection_failure("something  new\n from gRPC", False) == "something new from gRPC"
     assert connection_failure("", True) == ""
 

@@ -81,6 +81,16 @@ def connection_failure(details: str, tls: bool, heard: bool = False) -> str:
     low = text.lower()
     if heard and ("socket closed" in low or "connection reset" in low or "broken pipe" in low):
         return "the server closed the connection: it stopped, was killed, or the network broke"
+    if "ping timeout" in low:  # the connection stayed open, nothing came back (5 s: grpc_io)
+        if heard:
+            return (
+                "the server stopped answering (a ping got no answer): it froze, or its host or the "
+                "network to it went away"
+            )
+        return (
+            "nothing answered gRPC there (a ping got no answer): is --server the port `dmarl serve` "
+            "listens on (not another service's), or did the server freeze?"
+        )
     if "certificate_verify_failed" in low or "certificate verify failed" in low:
         return (
             "the server's TLS certificate is not signed by --ca-cert: give the certificate (or CA)"
