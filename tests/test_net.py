@@ -1549,6 +1549,33 @@ def test_an_agent_that_answers_late_but_within_its_time_out_is_not_lost_at_the_s
     assert not hub.sessions["drone_0"].lost and not hub.sessions["drone_0"].airborne
 
 
+def test_a_stop_during_a_take_off_waits_for_it_and_lands_the_drone() -> None:
+    # Ctrl-C while an agent's drone took off: the landing's status question, queued behind the
+    # take-off on the agent, got its own --reply-timeout-s from when it was sent, and the
+    # drone was recorded as 'landing FAILED' while its agent, done taking off, landed it
+    from dmarl.drones.safety import land_all
+
+    cfg = preset("tiny")
+    hub = Hub(cfg, TOKEN, 6.0, 1.0)
+    seen: list[tuple[str, str, list[str]]] = []
+    try:
+        links = [hub.link(d) for d in cfg.agents]
+        for d in cfg.agents:
+            session = hub.sessions[d]
+            slow = {"takeoff": 2.5} if d == "drone_0" else None
+            session.conn = _Agent(session, cfg, seen, slow=slow)  # type: ignore[assignment]
+        links[1].takeoff(cfg.drones[1].start_cell(cfg.grid))
+        links[0]._send("takeoff", cell=cfg.drones[0].start_cell(cfg.grid))  # the wait cut by Ctrl-C
+        time.sleep(0.3)
+        outcome = land_all(links, timeout_s=30)
+    finally:
+        hub.finish()
+    assert outcome == {"drone_0": None, "drone_1": None}, outcome
+    assert not hub.sessions["drone_0"].lost
+    ops = [op for d, op, _ in seen if d == "drone_0" and op != "hold"]
+    assert ops[:4] == ["takeoff", "status", "land", "done"], ops  # landed once it had taken off
+
+
 def test_an_agent_whose_server_froze_gives_up_without_waiting_a_minute_for_a_ping(
     tiny: MissionConfig, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -13,7 +13,9 @@ Rules:
   agent died or stopped answering, makes the drone lost (``DroneLost``): the mission goes
   on with the others; the agent's own watchdog lands it (``dmarl.net.protocol``); a command
   sent while an earlier one is still unanswered (the landing's status question, when the
-  mission stopped while it waited for a move) is due no later than that earlier one;
+  mission stopped while it waited for a move) is due no later than that earlier one, and
+  once that one is answered, its own time-out counts from then (the agent runs commands in
+  order: a status question sent during a take-off waits for the take-off to end);
 - an agent that comes back (a new stream, same id) while its command waits: its drone still
   flying, the command is re-sent and the mission resumes (the agent answers a command it
   already ran from memory); its drone landed, the drone is lost;
@@ -188,6 +190,9 @@ class Session:
     """The oldest command sent that its agent has not answered yet, when its reply is due
     and its time-out (``send``): a command sent after it (the landing's status, when the
     mission stopped while it waited) gets no fresh time-out while it is owed."""
+    answered_at: float = 0.0
+    """When the agent last answered its owed command (monotonic): a command sent behind it
+    has its own time-out from then on (the agent runs commands one at a time, in order)."""
     away_since: float | None = None
     """When its stream ended (None while connected)."""
     cond: threading.Condition = field(default_factory=threading.Condition)
@@ -247,6 +252,7 @@ class Session:
             self.arrived[reply.seq] = time.perf_counter()
             if self.owed is not None and reply.seq >= self.owed[0].seq:
                 self.owed = None  # the agent answers again (in order)
+                self.answered_at = time.monotonic()
             self.cond.notify_all()
 
     def call(self, cmd: Command, timeout_s: float) -> Reply:
@@ -271,16 +277,26 @@ class Session:
         """The reply to a command ``send`` sent (see ``call``)."""
         cmd, deadline, timeout_s = sent
         with self.cond:
+            behind = self.owed is not None and self.owed[0].seq < cmd.seq
             while cmd.seq not in self.replies:
                 now = time.monotonic()
+                if behind and (self.owed is None or self.owed[0].seq >= cmd.seq):
+                    # the earlier command was answered: this one's time-out runs from then, as
+                    # the agent only then turns to it (a status question sent while its drone
+                    # still took off was called lost 5 s later, the take-off not yet done)
+                    behind = False
+                    deadline = max(deadline, self.answered_at + timeout_s)
                 if self.conn is None:  # gone: it has reply_timeout_s to come back, whatever the command
                     self.away_since = self.away_since if self.away_since is not None else now
                     deadline = min(deadline, self.away_since + self.hub.reply_timeout_s)
                 due, late, late_s = deadline, cmd, timeout_s
                 owed = self.owed
-                if owed is not None and owed[0].seq < cmd.seq and owed[1] < due:
-                    # silent since an earlier command: its agent has had that one's time-out
+                if behind and owed is not None:
+                    # the agent answers the earlier command first: until then, that one's
+                    # time-out holds (a hung agent is lost when it ends, not a fresh one later)
                     late, due, late_s = owed
+                    if self.conn is None:
+                        due = min(due, deadline)
                 left = due - now
                 if self.lost:
                     self.pending = None
