@@ -62,7 +62,8 @@ def _verified(path: Path) -> list[ev.Event]:
     report = diagnose(path)
     assert report.ok, report.problems
     res = replay(open_recording(path), verify=True)
-    assert res.verify is not None and res.verify.ok, res.verify.first
+    assert res.verify is not None
+    assert res.verify.ok, res.verify.first
     return list(open_recording(path).events())
 
 
