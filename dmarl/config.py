@@ -50,6 +50,10 @@ MAX_PICTURE_PX = 4096
 """The widest and tallest picture a camera may take, pixels (a Bebop 2's full photo is
 4096 wide): the renderer holds several float arrays of the picture's size (about 2.7 GB at
 4096 x 4096), and a far larger one fills the memory."""
+MAX_VISIT = 10**18
+"""The largest ``reward.max_visit`` (and pretraining's ``--max-visit``): a visit count enters
+the observation as ``count / (max_visit + 1)`` in int64 arithmetic, and a value past int64
+ended the first observation in an OverflowError traceback."""
 
 
 @dataclass(frozen=True)
@@ -295,7 +299,8 @@ class RewardConfig:
     step_cost: float = 0.1
     """Cost of every legal move under the 'features' objective (0..1)."""
     max_visit: int = 10
-    """A cell visited more than this many times before the move gives reward -1 (paper)."""
+    """A cell visited more than this many times before the move gives reward -1 (paper);
+    1 .. ``MAX_VISIT``."""
     hamming_threshold: int = 40
     """A descriptor is new when its Hamming distance to every stored one exceeds this
     (bits of 256). 40 separates revisits from fresh pictures best at 10k-100k stored ORB
@@ -314,7 +319,7 @@ class RewardConfig:
     def validate(self) -> None:
         _check(self.objective in get_args(Objective), "reward.objective", "features, paper")
         _check(0.0 <= self.step_cost <= 1.0, "reward.step_cost", "0..1")
-        _check(self.max_visit >= 1, "reward.max_visit", "an integer >= 1")
+        _check(1 <= self.max_visit <= MAX_VISIT, "reward.max_visit", f"an integer 1 .. {MAX_VISIT}")
         _check(0 <= self.hamming_threshold < 256, "reward.hamming_threshold", "0..255 bits")
         _check(self.existing in get_args(ExistingReading), "reward.existing", "picture, database")
         _check(-1.0 <= self.illegal_penalty <= 0.0, "reward.illegal_penalty", "-1..0")

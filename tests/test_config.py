@@ -3,6 +3,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dmarl import config as c
@@ -142,6 +143,19 @@ def test_a_grid_or_picture_too_large_for_the_memory_is_refused(data: dict[str, o
     with pytest.raises(ConfigError, match=needle):
         c.from_dict(data)
     c.from_dict({"grid": {"rows": 1000, "cols": 1000}, "camera": {"width": 4096, "height": 4096}})
+
+
+@pytest.mark.parametrize("max_visit", [10**23, 2**63, c.MAX_VISIT + 1])
+def test_a_visit_scale_past_its_bound_is_refused_when_the_config_loads(max_visit: int) -> None:
+    # 10**23 passed, and `dmarl fly`, `evaluate` and `train` ended in an OverflowError traceback
+    # at the first observation (numpy's minimum of an int64 array and a Python int past int64)
+    with pytest.raises(ConfigError, match=r"reward\.max_visit: expected an integer 1 \.\. 10{18}$"):
+        c.from_dict({"reward": {"max_visit": max_visit}})
+    cfg = c.from_dict({"reward": {"max_visit": c.MAX_VISIT}})
+    from dmarl.core import grid
+
+    obs = grid.encode_observation((0, 0), np.full((3, 3), 5, dtype=np.int64), cfg.reward.max_visit)
+    assert obs.shape == (18,) and np.isfinite(obs).all()
 
 
 @pytest.mark.parametrize("name", ["dmarl", "a/b", "bad name", "", "-lead", ".hidden", "drone\n0"])

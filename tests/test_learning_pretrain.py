@@ -379,3 +379,22 @@ def test_pretraining_gives_the_same_network_whatever_blas_threads_the_machine_ha
         )
         hashes.add(out.stdout.strip())
     assert len(hashes) == 1
+
+
+@pytest.mark.parametrize("table", [4096, 3])
+def test_a_huge_visit_scale_builds_tables_of_the_reachable_counts_only(
+    monkeypatch: pytest.MonkeyPatch, table: int
+) -> None:
+    # `dmarl pretrain --max-visit 10**23` ended in numpy's "Maximum allowed size exceeded"
+    # traceback, and 10**9 built a table of max_visit + 2 rewards, a Python call each
+    from dmarl.config import MAX_VISIT
+    from dmarl.learning import gridworld
+
+    monkeypatch.setattr(gridworld, "_MAX_COUNT_TABLE", table)  # 3: where counts are clipped
+    world = GridWorldConfig(rows=2, cols=2, max_steps=40, max_visit=MAX_VISIT, end_when_covered=False)
+    env = VecGridWorld(world, 1)
+    assert len(env._reward) <= 2 + (world.max_steps + 1) // 2
+    _check_vectorised_world(world)
+    for bad in (10**23, MAX_VISIT + 1):
+        with pytest.raises(ConfigError, match=r"max_visit: .*expected an integer 1 \.\. 10{18}$"):
+            GridWorldConfig(max_visit=bad).validate()

@@ -28,6 +28,7 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from dmarl.config import MAX_VISIT
 from dmarl.core import grid
 from dmarl.errors import ConfigError
 
@@ -72,7 +73,7 @@ class GridWorldConfig:
             self.rows >= 1 and self.cols >= 1 and self.rows * self.cols >= 2, "rows", "a grid of >= 2 cells"
         )
         check(self.max_steps >= 1, "max_steps", "an integer >= 1")
-        check(self.max_visit >= 1, "max_visit", "an integer >= 1")
+        check(1 <= self.max_visit <= MAX_VISIT, "max_visit", f"an integer 1 .. {MAX_VISIT}")
         if self.start is not None:
             r, c = self.start
             check(
@@ -196,9 +197,11 @@ class VecGridWorld:
         # a move out before the next): tables indexed by every count it can reach let a step
         # look them up without clipping the count first; past _MAX_COUNT_TABLE entries, the
         # tables stop at max_visit + 1 (beyond it the values are the same) and counts are clipped.
+        # Either way no entry past the reachable counts is built (a huge max_visit built a
+        # table of max_visit + 2 rewards, one Python call each: minutes at 10**9).
         reach = 2 + (cfg.max_steps + 1) // 2
         self._clip = reach > _MAX_COUNT_TABLE
-        counts = np.arange(max(cfg.max_visit + 2, 0 if self._clip else reach))
+        counts = np.arange(min(cfg.max_visit + 2, reach) if self._clip else reach)
         # reward of a legal move by the target's visits before it
         self._reward = np.array([pretrain_reward(cfg, int(v), True) for v in counts], dtype=np.float32)
         scale = cfg.max_visit + 1
