@@ -64,6 +64,26 @@ def test_a_tasks_own_error_comes_back_as_its_one_line_on_ray(ray_instance: None)
     assert type(info.value) is ConfigError and "Traceback" not in str(info.value)
 
 
+def test_a_huge_worker_count_starts_a_local_ray_instance_of_one_cpu_a_task(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # `--engine ray --workers 10**20` ended in Ray's "Resource quantities must be at most 1e14"
+    # traceback (10**10: a start-up time-out), whatever the number of tasks
+    from dmarl import parallel
+
+    asked: list[int] = []
+
+    def ray_init(workers: int) -> None:
+        asked.append(workers)
+        raise ConfigError("stop here")
+
+    monkeypatch.setattr(parallel, "ray_init", ray_init)
+    for workers, want in ((10**20, 3), (2, 2)):
+        with pytest.raises(ConfigError, match="stop here"):
+            run_tasks(math.factorial, [1, 2, 3], "ray", workers)
+        assert asked.pop() == want
+
+
 def test_a_ray_address_that_takes_no_connection_is_refused_at_once() -> None:
     import socket
 
