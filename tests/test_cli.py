@@ -155,6 +155,41 @@ def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> N
         assert "is not in the range" in proc.stderr, (args, proc.stderr)
 
 
+HUGE = str(10**12)
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["evaluate", "--preset", "tiny", "--episodes", HUGE, "--no-heatmap"], "fewer --episodes"),
+        (
+            ["train", "--preset", "tiny", "--batch-episodes", HUGE, "--out", "a.safetensors"],
+            "--batch-episodes",
+        ),
+        (
+            ["train-from-log", "GOLDEN", "--fresh-rollouts", HUGE, "--out", "a.safetensors"],
+            "--fresh-rollouts",
+        ),
+    ],
+)
+def test_a_batch_too_large_for_the_memory_is_refused_before_it_is_built(
+    tmp_path: Path, args: list[str], needle: str
+) -> None:
+    # the task list of 10**12 episodes filled the memory before the first one flew, the bar at
+    # 0 and nothing said (a shared machine's memory, until the kernel killed the command)
+    from dmarl.commands.common import available_memory_bytes
+
+    if available_memory_bytes() is None:
+        pytest.skip("the free memory is not known here")
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+    args = [str(golden) if a == "GOLDEN" else a for a in args]
+    proc = dmarl(*args, cwd=tmp_path, check=False, max_memory=8 * 2**30)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "mission episodes at once, holding at least" in proc.stderr and needle in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
 def test_bad_config_value_names_key_and_allowed_values(tmp_path: Path) -> None:
     (tmp_path / "m.toml").write_text('preset = "tiny"\n[reward]\nexisting = "all"\n')
     proc = dmarl("fly", "--config", "m.toml", cwd=tmp_path, check=False)

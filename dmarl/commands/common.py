@@ -315,6 +315,22 @@ def available_memory_bytes() -> int | None:
     return free
 
 
+def check_batch_fits(missions: int, what: str, fix: str) -> None:
+    """Refuse, in one line, ``missions`` mission episodes flown at once (an evaluation, an
+    update's rollouts) whose tasks and results alone would outgrow the free memory: a huge
+    --episodes filled it building the task list, before the first episode and without a word
+    (the bar stayed at 0)."""
+    from dmarl.learning.rollouts import EPISODE_BYTES
+
+    need, free = missions * EPISODE_BYTES, available_memory_bytes()
+    if free is not None and need > 0.8 * free:
+        raise ConfigError(
+            f"{what} flies {missions} mission episodes at once, holding at least {human_size(need)} "
+            f"({human_size(EPISODE_BYTES)} or more each), more than the {human_size(free)} free here "
+            f"can take: {fix}"
+        )
+
+
 def writable_file(
     path: Path,
     what: str,

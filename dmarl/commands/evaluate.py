@@ -15,6 +15,7 @@ from dmarl.commands.common import (
     Preset,
     Threads,
     Workers,
+    check_batch_fits,
     json_dump,
     mission_config,
     parse_world,
@@ -68,6 +69,7 @@ def evaluate_cmd(
     from dmarl.parallel import check_engine
 
     eng = check_engine(engine, workers)
+    check_batch_fits(episodes, "the evaluation", "use fewer --episodes")
     world = parse_world(link)
     from dmarl.learning.evaluate import evaluate
     from dmarl.learning.policies import default_checkpoint, policy_spec

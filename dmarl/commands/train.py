@@ -24,6 +24,7 @@ from dmarl.commands.common import (
     Seed,
     Threads,
     Workers,
+    check_batch_fits,
     initial_network,
     mission_config,
     output_file,
@@ -119,6 +120,7 @@ def train_cmd(
     rows, cols = cfg.grid.rows, cfg.grid.cols
     rl = _reinforce(lr, gamma, baseline, credit, entropy_coef, grad_clip, batch_episodes=batch_episodes)
     tc = SimTrainConfig(updates=updates, reinforce=rl, hidden=parse_hidden(hidden), seed=seed).validate()
+    check_batch_fits(tc.mission_episodes(len(cfg.drones)), "each update", "use fewer --batch-episodes")
     net, source = initial_network(
         init, rows, cols, tc.hidden, seed, cfg.preset, max_visit=cfg.reward.max_visit
     )
@@ -289,6 +291,11 @@ def train_from_log_cmd(
                 logged.extend(data.missions)
             advance(i + 1, len(files))
     assert task is not None
+    check_batch_fits(
+        (oc.replay_rollouts if replay else 0) + oc.fresh_rollouts,
+        "each update",
+        "use fewer --replay-rollouts or --fresh-rollouts",
+    )
     rows, cols = task.grid.rows, task.grid.cols
     net, source = initial_network(
         init, rows, cols, parse_hidden(hidden), seed, task.preset, max_visit=task.reward.max_visit

@@ -37,6 +37,12 @@ from dmarl.parallel import Engine, run_tasks
 WorldKind = Literal["sim", "replay"]
 Forward = Literal["torch", "numpy"]
 
+EPISODE_BYTES = 2048
+"""At least the memory one mission episode of a batch holds while the batch is flown: its
+task (about 0.4 KB with its seed) and its result (measured 7 KB for a tiny episode of 10
+steps a drone, 100 KB for a house one), all of a batch's at once (``fly_episodes`` returns
+them together). Commands refuse a batch whose bound alone outgrows the free memory."""
+
 
 @dataclass(frozen=True)
 class World:
