@@ -18,6 +18,7 @@ from typer.testing import CliRunner
 from dmarl.commands import evaluate as evaluate_cmds
 from dmarl.commands import pretrain, train
 from dmarl.config import preset
+from dmarl.errors import ConfigError
 from dmarl.learning import checkpoint as ck
 from dmarl.learning.evaluate import evaluate
 from dmarl.learning.policies import load_policy
@@ -248,6 +249,22 @@ def test_record_into_a_folder_of_an_earlier_run_is_refused_before_any_rollout(tm
     assert "--record" in str(r.exception) and "train_0003_0000.mcap" in str(r.exception)
     assert sorted(p.name for p in rec.iterdir()) == ["train_0003_0000.mcap"]  # nothing flown
     assert earlier.read_bytes() == b"an earlier run's recording" and not out.exists()
+
+
+def test_record_into_a_file_is_one_line_saying_so(tmp_path: Path) -> None:
+    """`train --record run.mcap` (a recording, not a folder) said "run.mcap: File exists;
+    check the path, its permissions and free space"."""
+    victim = tmp_path / "run.mcap"
+    victim.write_bytes(b"a recording that must survive")
+    out = tmp_path / "t.safetensors"
+    args = ["train", "--preset", "tiny", "--init", "none", "--updates", "1", "--batch-episodes", "2"]
+    for record, needle in ((victim, "is not a folder:"), (victim / "sub", "run.mcap is a file")):
+        r = CliRunner().invoke(app(), [*args, "--record", str(record), "--out", str(out)])
+        assert r.exit_code != 0 and isinstance(r.exception, ConfigError), r.output
+        message = str(r.exception)
+        assert needle in message and "give a folder for the rollouts' recordings" in message
+        assert "permissions" not in message
+    assert victim.read_bytes() == b"a recording that must survive" and not out.exists()
 
 
 def test_train_cli_from_a_pretrained_checkpoint_and_records(tmp_path: Path) -> None:

@@ -448,7 +448,18 @@ def record_paths(record: Path | None, prefix: str) -> Any:
     rollout: recordings are never overwritten, and the run would meet them midway."""
     if record is None:
         return None
-    record.mkdir(parents=True, exist_ok=True)
+    blocker = next((a for a in (record, *record.parents) if a.exists() and not a.is_dir()), None)
+    if blocker is not None:  # said as such, not as "File exists; check ... free space"
+        where = "" if blocker == record else f" ({blocker} is a file)"
+        raise ConfigError(
+            f"--record {record} is not a folder{where}: give a folder for the rollouts' recordings"
+        )
+    try:
+        record.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(
+            f"cannot make the --record folder {record}: {e.strerror or e}; choose another folder"
+        ) from None
     earlier = sorted(record.glob(f"{prefix}_[0-9][0-9][0-9][0-9]_[0-9][0-9][0-9][0-9].mcap"))
     if earlier:
         raise ConfigError(
