@@ -873,3 +873,21 @@ def test_the_summary_gives_every_camera_error_in_mm(capsys: pytest.CaptureFixtur
     out = capsys.readouterr().out
     assert "median 0.23 mm, max 12.5 mm over 18 cameras" in out, out
     assert "position mean 2.10 mm" in out and " m," not in out.replace(" mm,", "")
+
+
+def test_a_file_where_the_model_folder_goes_is_one_line_saying_what_to_do(tmp_path: Path) -> None:
+    """A file of the model folder's name (or --out naming a file) said only 'File exists' /
+    'Not a directory'; both files stay as they were."""
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+    rec = tmp_path / "tiny.mcap"
+    shutil.copy(golden, rec)
+    in_place = tmp_path / "tiny.colmap"
+    in_place.write_bytes(b"someone's file")
+    r = CliRunner().invoke(app, ["reconstruct", str(rec)])
+    assert r.exit_code == 1 and isinstance(r.exception, ReconstructionError), r.output
+    assert f"{in_place} is a file, not a folder: move it away, or give --out another folder" in str(
+        r.exception
+    )
+    r = CliRunner().invoke(app, ["reconstruct", str(rec), "--out", str(rec)])
+    assert r.exit_code == 1 and f"{rec} is a file, not a folder" in str(r.exception), r.output
+    assert in_place.read_bytes() == b"someone's file" and rec.read_bytes() == golden.read_bytes()

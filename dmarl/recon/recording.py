@@ -260,7 +260,14 @@ def _only_writer(outputs: Outputs) -> Iterator[None]:
         outputs.project.mkdir(parents=True, exist_ok=True)
         fd = os.open(outputs.project, os.O_RDONLY)
     except OSError as e:
-        raise ReconstructionError(f"cannot write the model folder {outputs.project}: {e.strerror}") from None
+        project = outputs.project
+        blocker = next((a for a in (project, *project.parents) if a.exists() and not a.is_dir()), None)
+        if blocker is not None:  # "File exists" / "Not a directory" said nothing of what to do
+            raise ReconstructionError(
+                f"cannot write the model folder {project}: {blocker} is a file, not a folder: "
+                "move it away, or give --out another folder"
+            ) from None
+        raise ReconstructionError(f"cannot write the model folder {project}: {e.strerror}") from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
