@@ -891,3 +891,20 @@ def test_a_file_where_the_model_folder_goes_is_one_line_saying_what_to_do(tmp_pa
     r = CliRunner().invoke(app, ["reconstruct", str(rec), "--out", str(rec)])
     assert r.exit_code == 1 and f"{rec} is a file, not a folder" in str(r.exception), r.output
     assert in_place.read_bytes() == b"someone's file" and rec.read_bytes() == golden.read_bytes()
+
+
+@pytest.mark.parametrize("summary", [b"\xff\xfe not UTF-8", b"[1, 2]", b"42"])
+def test_a_damaged_summary_means_not_up_to_date_not_a_traceback(tmp_path: Path, summary: bytes) -> None:
+    """A .recon.json that was not UTF-8 text ended `reconstruct --all` and `view` in a
+    UnicodeDecodeError traceback; one of other JSON (a list) in an AttributeError."""
+    from dmarl.recon.batch import up_to_date
+    from dmarl.recon.recording import built_from
+
+    rec = tmp_path / "tiny.mcap"
+    shutil.copy(Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap", rec)
+    outputs = Outputs.beside(rec)
+    (outputs.project / "sparse" / "0").mkdir(parents=True)
+    outputs.ply.write_bytes(b"ply\n")
+    outputs.summary.write_bytes(summary)
+    assert up_to_date(rec, outputs, ReconOptions(), 0.02) is False
+    assert built_from(rec, outputs.summary) is None

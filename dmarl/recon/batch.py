@@ -98,7 +98,9 @@ def up_to_date(recording: Path, outputs: Outputs, options: ReconOptions, tau_m: 
         return False
     try:
         old = json.loads(outputs.summary.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError):
+    except (OSError, ValueError):  # unreadable, not JSON, or not UTF-8 text (was a traceback)
+        return False
+    if not isinstance(old, dict):  # JSON, but not a summary
         return False
     if old.get("options") != json.loads(json.dumps(options_key(options, tau_m))):
         return False

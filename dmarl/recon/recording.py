@@ -192,7 +192,7 @@ def built_from(recording: Path, summary: Path) -> bool | None:
     summary naming its source."""
     try:
         src = json.loads(summary.read_text(encoding="utf-8")).get("source")
-    except (OSError, json.JSONDecodeError, AttributeError):
+    except (OSError, ValueError, AttributeError):  # ValueError: not JSON, or not UTF-8 text
         return None
     if not isinstance(src, dict):
         return None
