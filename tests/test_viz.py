@@ -125,6 +125,33 @@ def test_a_point_cloud_built_from_another_file_of_the_name_is_not_shown(tmp_path
     assert "/world/reconstruction" not in paths
 
 
+@pytest.mark.parametrize(
+    ("ply", "needle"),
+    [
+        (b"ply\nformat ascii 1.0\nelement vertex abc\nend_header\n", "unreadable PLY header line"),
+        (
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\nend_header\n",
+            "vertices",
+        ),
+        (b"\x00\x01 not a ply at all", "is not a PLY file"),
+    ],
+)
+def test_a_damaged_point_cloud_beside_the_recording_is_a_note_not_the_end_of_the_review(
+    tmp_path: Path, ply: bytes, needle: str
+) -> None:
+    """A damaged <stem>.ply refused the whole `view` ('unreadable PLY vertices', nothing to
+    do said), and a header line 'element vertex abc' ended it in a ValueError traceback."""
+    src = tmp_path / GOLDEN.name
+    shutil.copy(GOLDEN, src)
+    src.with_suffix(".ply").write_bytes(ply)
+    res = runner.invoke(app, ["view", str(src), "--save", str(tmp_path / "b.rrd")])
+    assert res.exit_code == 0, res.output
+    assert needle in res.stderr and f"not shown (`dmarl reconstruct {src}` rebuilds it)" in res.stderr
+    paths, _, _ = entities(tmp_path / "b.rrd")
+    assert "/world/reconstruction" not in paths
+    assert src.with_suffix(".ply").read_bytes() == ply  # left as it was
+
+
 def test_read_ply_ascii_and_errors(tmp_path: Path) -> None:
     p = tmp_path / "a.ply"
     p.write_text(

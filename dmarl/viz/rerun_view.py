@@ -113,19 +113,22 @@ def read_ply_points(path: Path) -> tuple[npt.NDArray[np.float32], npt.NDArray[np
     body = data[data.index(b"\n", end) + 1 :]
     fmt = ""
     elements: list[tuple[str, int, list[tuple[str, str]]]] = []
-    for line in header:
-        parts = line.split()
-        if not parts:
-            continue
-        if parts[0] == "format":
-            fmt = parts[1]
-        elif parts[0] == "element":
-            elements.append((parts[1], int(parts[2]), []))
-        elif parts[0] == "property" and elements:
-            if parts[1] == "list" and elements[-1][0] == "vertex":
-                raise RecordingError(f"{path}: list properties of vertices are not supported")
-            if parts[1] != "list":
-                elements[-1][2].append((parts[2], parts[1]))
+    try:  # a damaged header line ("element vertex abc") was a ValueError traceback
+        for line in header:
+            parts = line.split()
+            if not parts:
+                continue
+            if parts[0] == "format":
+                fmt = parts[1]
+            elif parts[0] == "element":
+                elements.append((parts[1], int(parts[2]), []))
+            elif parts[0] == "property" and elements:
+                if parts[1] == "list" and elements[-1][0] == "vertex":
+                    raise RecordingError(f"{path}: list properties of vertices are not supported")
+                if parts[1] != "list":
+                    elements[-1][2].append((parts[2], parts[1]))
+    except (ValueError, IndexError):
+        raise RecordingError(f"{path}: unreadable PLY header line {line.strip()!r}") from None
     types = {
         "char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "i2", "ushort": "u2",
         "int16": "i2", "uint16": "u2", "int": "i4", "uint": "u4", "int32": "i4", "uint32": "u4",
@@ -490,7 +493,7 @@ def _load_cloud(
     recording: Path,
 ) -> tuple[tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8] | None] | None, str]:
     """(the point cloud beside ``recording``, or None; a note when one is there but is not
-    shown: its summary says it was built from another file of that name)."""
+    shown: its summary says it was built from another file of that name, or it is damaged)."""
     path = cloud_path(recording)
     if not path.is_file():
         return None, ""
@@ -501,7 +504,10 @@ def _load_cloud(
             f"{path.name} beside it was built from another file named {recording.name}: not shown"
             f" (`dmarl reconstruct {recording}` rebuilds it)"
         )
-    return read_ply_points(path), ""
+    try:
+        return read_ply_points(path), ""
+    except RecordingError as e:  # a damaged side file does not stop the review of the recording
+        return None, f"{e}: not shown (`dmarl reconstruct {recording}` rebuilds it)"
 
 
 class LiveViewer:
