@@ -1002,3 +1002,34 @@ def test_sizes_are_given_in_the_unit_people_read() -> None:
         "1.3 EB",
         "867361737988.4 EB",
     ]
+
+
+def test_a_full_disk_during_a_flight_names_the_recording_and_what_saves_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A disk that filled up during `dmarl fly` said only "No space left on device; check
+    the path, its permissions and free space": no file named, the open recording not
+    mentioned (`dmarl recover` closes it)."""
+    import errno
+
+    from typer.testing import CliRunner
+
+    from dmarl.cli import app
+    from dmarl.errors import RecordingError
+
+    real_fsync, calls = os.fsync, [0]
+
+    def fsync(fd: int) -> None:
+        calls[0] += 1
+        if calls[0] > 4:  # the recording's header and first steps are on disk, then it is full
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    rec = tmp_path / "full.mcap"
+    r = CliRunner().invoke(app, ["fly", "--preset", "tiny", "--seed", "1", "--out", str(rec)])
+    assert r.exit_code == 1 and isinstance(r.exception, RecordingError), r.output
+    message = str(r.exception)
+    assert message.startswith(f"cannot write recording {rec}: No space left on device; every drone landed;")
+    assert f"`dmarl recover {rec} --out FIXED.mcap`" in message
+    assert rec.is_file()  # what was written stays

@@ -8,6 +8,7 @@ wrong and what to do (inspect: the recording has a problem, shown after its summ
 from __future__ import annotations
 
 import datetime as dt
+import errno
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -25,7 +26,7 @@ from dmarl.commands.common import (
     text_console,
     writable_file,
 )
-from dmarl.errors import ConfigError
+from dmarl.errors import ConfigError, RecordingError
 
 
 def load_config(
@@ -195,6 +196,7 @@ def fly(
     )
     stopped: KeyboardInterrupt | None = None
     flight_failed = False
+    mission: Mission | None = None
     try:
         with new_recording(out, cfg.preset, meta, attachments) as writer:
             path = writer.path
@@ -208,6 +210,11 @@ def fly(
                 except DmarlError as e:
                     flight_failed = True
                     raise type(e)(f"{e}; {_after_a_stop(mission, path)}") from None
+    except OSError as e:  # the recording's disk is full (its close failed the same way)
+        if e.errno not in _DISK_FULL:
+            raise
+        flight_failed = True
+        raise RecordingError(_after_a_full_disk(mission, path, e)) from None
     finally:
         try:
             env.close()
@@ -242,13 +249,30 @@ def fly(
     )
 
 
+_DISK_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
+def _landed(mission: Any) -> str:
+    if not mission.landing_failures:
+        return "every drone landed"
+    return "landing FAILED for " + ", ".join(mission.landing_failures) + " (see the Fault events)"
+
+
+def _after_a_full_disk(mission: Any, path: Path, e: OSError) -> str:
+    """A recording its disk could not take more of: said as such, with what saves the rest
+    (it said only "No space left on device; check the path, its permissions and free
+    space", naming no file, though the recording was left open and recover could close it)."""
+    landed = "" if mission is None else f"{_landed(mission)}; "
+    return (
+        f"cannot write recording {path}: {e.strerror or e}; {landed}the recording "
+        f"holds what was written before and is not closed: free some space, then `dmarl recover "
+        f"{path} --out FIXED.mcap` writes a closed copy of it"
+    )
+
+
 def _after_a_stop(mission: Any, path: Path) -> str:
     """What a stopped flight left: the drones, and a recording that needs nothing."""
-    landed = (
-        "every drone landed"
-        if not mission.landing_failures
-        else "landing FAILED for " + ", ".join(mission.landing_failures) + " (see the Fault events)"
-    )
+    landed = _landed(mission)
     t = mission.recorded
     stopped = (
         f", episode {t.stopped_episode} closed at the step it had reached"
