@@ -13,8 +13,8 @@ tasks).
   method (no fork of torch or faiss state), kept for the life of the process.
 - ``ray``: Ray tasks. ``ray.init`` joins the cluster named by ``RAY_ADDRESS`` when it is
   set (``RAY_ADDRESS=auto`` for the cluster this machine belongs to, or ``ray://HOST:10001``),
-  else starts a local instance with ``workers`` CPUs (at most one a task of the first call
-  that starts it), without the dashboard, that never
+  else starts a local instance with ``workers`` CPUs (at most the first call's tasks or this
+  machine's CPUs, whichever is more), without the dashboard, that never
   leaves loopback: every Ray process binds 127.0.0.1, usage statistics are off, and Ray's
   cloud-metadata probe (which it makes even then) meets a closed loopback port (checked
   with ``strace -f -e connect``: only 127.0.0.1 is ever connected to). Ray is an
@@ -282,10 +282,11 @@ def ray_shutdown() -> None:
 def _run_ray(
     fn: Callable[[T], R], tasks: Sequence[T], workers: int, on_done: Callable[[int, int], None] | None
 ) -> list[R]:
-    # a local instance gets at most one CPU a task: more start no more work at once, and Ray
-    # refused a huge --workers (over 10**14 CPUs) with its own traceback, or timed out
-    # starting one of 10**10
-    ray_init(min(workers, max(1, len(tasks))))
+    # a local instance gets no more CPUs than the first call's tasks or this machine's CPUs,
+    # whichever is more (the instance lives on, so a later, larger call still gets as many
+    # workers as the machine has cores): Ray refused a huge --workers (over 10**14 CPUs) with
+    # its own traceback, or timed out starting one of 10**10
+    ray_init(min(workers, max(len(tasks), os.cpu_count() or 1)))
     import ray
 
     remote: Any = ray.remote(num_cpus=1)(_apply)

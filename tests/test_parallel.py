@@ -64,12 +64,15 @@ def test_a_tasks_own_error_comes_back_as_its_one_line_on_ray(ray_instance: None)
     assert type(info.value) is ConfigError and "Traceback" not in str(info.value)
 
 
-def test_a_huge_worker_count_starts_a_local_ray_instance_of_one_cpu_a_task(
+def test_a_huge_worker_count_starts_a_local_ray_instance_no_larger_than_its_tasks_or_cpus(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     # `--engine ray --workers 10**20` ended in Ray's "Resource quantities must be at most 1e14"
-    # traceback (10**10: a start-up time-out), whatever the number of tasks
+    # traceback (10**10: a start-up time-out), whatever the number of tasks; a first call of
+    # few tasks still starts as many CPUs as the machine has (the instance serves later calls)
     from dmarl import parallel
+
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 2)
 
     asked: list[int] = []
 
@@ -78,9 +81,9 @@ def test_a_huge_worker_count_starts_a_local_ray_instance_of_one_cpu_a_task(
         raise ConfigError("stop here")
 
     monkeypatch.setattr(parallel, "ray_init", ray_init)
-    for workers, want in ((10**20, 3), (2, 2)):
+    for workers, tasks, want in ((10**20, 3, 3), (2, 3, 2), (10**20, 1, 2), (1, 1, 1), (8, 5, 5)):
         with pytest.raises(ConfigError, match="stop here"):
-            run_tasks(math.factorial, [1, 2, 3], "ray", workers)
+            run_tasks(math.factorial, list(range(1, tasks + 1)), "ray", workers)
         assert asked.pop() == want
 
 
