@@ -30,8 +30,10 @@ def _store() -> ViewStore:
     return ViewStore(default_root(), max_bytes_from_env(), create=False)  # looking makes no folder
 
 
-def _mb(n: int) -> str:
-    return f"{n / 2**20:.1f} MB"
+def _size(n: int) -> str:
+    from dmarl.commands.common import human_size
+
+    return human_size(n)  # 2.0 GB, not 2048.0 MB
 
 
 @cache_app.command("info")
@@ -50,10 +52,10 @@ def info_cmd(
     state = "on" if info["enabled"] else "off (DMARL_CACHE=off): nothing is read or kept"
     lines = [
         f"view store {info['root']} ({state})",
-        f"  {info['total_entries']} entries, {_mb(info['total_bytes'])} of {_mb(info['max_bytes'])}",
+        f"  {info['total_entries']} entries, {_size(info['total_bytes'])} of {_size(info['max_bytes'])}",
     ]
     for kind in sorted(info["entries"]):
-        lines.append(f"  {kind:8s} {info['entries'][kind]:6d} entries  {_mb(info['bytes'][kind]):>10s}")
+        lines.append(f"  {kind:8s} {info['entries'][kind]:6d} entries  {_size(info['bytes'][kind]):>10s}")
     if verify:
         bad = info["corrupt"]
         state = "all intact" if not bad else f"{bad} corrupt (never used: deleted when next read)"
