@@ -47,6 +47,10 @@ LOCAL_IP = "127.0.0.1"
 """A local Ray instance listens on loopback only (it would otherwise bind the host's address)."""
 ENGINES: tuple[str, ...] = ("process", "ray")
 
+WORKER_BYTES = 100 << 20
+"""A lower bound of one local worker process's memory: a spawned worker that has flown a
+paper-boxes rollout holds 150-270 MB (measured with ``dmarl evaluate --workers 2``)."""
+
 T = TypeVar("T")
 R = TypeVar("R")
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -187,6 +188,29 @@ def test_a_batch_too_large_for_the_memory_is_refused_before_it_is_built(
     assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert "mission episodes at once, holding at least" in proc.stderr and needle in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["evaluate", "--preset", "tiny", "--episodes", "100000", "--workers", "100000", "--no-heatmap"],
+        ["train", "--preset", "tiny", "--batch-episodes", "100000", "--workers", "100000", "--updates", "1"],
+    ],
+)
+def test_more_worker_processes_than_the_memory_holds_are_refused_before_one_starts(
+    tmp_path: Path, args: list[str]
+) -> None:
+    # --workers 10**5 started a spawned process for every episode, each 150 MB or more, until
+    # the machine ran out of memory
+    from dmarl.commands.common import available_memory_bytes
+
+    if available_memory_bytes() is None:
+        pytest.skip("the free memory is not known here")
+    proc = dmarl(*args, cwd=tmp_path, check=False)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert re.search(r"--workers 100000 would start [1-9]\d{4,} worker processes", proc.stderr), proc.stderr
+    assert "use fewer --workers" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     assert not any(tmp_path.iterdir())  # nothing written
 
 

@@ -331,6 +331,27 @@ def check_batch_fits(missions: int, what: str, fix: str) -> None:
         )
 
 
+def check_workers_fit(engine: str, workers: int, tasks: int) -> None:
+    """Refuse, in one line, more local worker processes (``--engine process``, one per task
+    up to ``--workers``) than the free memory can hold: ``--workers 10**6`` started a
+    process for every task until the machine ran out of memory."""
+    from dmarl.parallel import WORKER_BYTES
+
+    started = min(workers, tasks)
+    free = available_memory_bytes()
+    if engine != "process" or started <= 1 or free is None:
+        return
+    need = started * WORKER_BYTES
+    if need > 0.8 * free:
+        cores = os.cpu_count() or 1
+        raise ConfigError(
+            f"--workers {workers} would start {started} worker processes of {human_size(WORKER_BYTES)} "
+            f"or more each ({human_size(need)}), more than the {human_size(free)} free here can take: "
+            f"use fewer --workers (this machine has {cores} cores), or --engine ray with RAY_ADDRESS "
+            "for a cluster"
+        )
+
+
 def writable_file(
     path: Path,
     what: str,

@@ -16,6 +16,7 @@ from dmarl.commands.common import (
     Threads,
     Workers,
     check_batch_fits,
+    check_workers_fit,
     json_dump,
     mission_config,
     parse_world,
@@ -70,6 +71,7 @@ def evaluate_cmd(
 
     eng = check_engine(engine, workers)
     check_batch_fits(episodes, "the evaluation", "use fewer --episodes")
+    check_workers_fit(eng, workers, episodes)
     world = parse_world(link)
     from dmarl.learning.evaluate import evaluate
     from dmarl.learning.policies import default_checkpoint, policy_spec

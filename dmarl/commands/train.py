@@ -25,6 +25,7 @@ from dmarl.commands.common import (
     Threads,
     Workers,
     check_batch_fits,
+    check_workers_fit,
     initial_network,
     mission_config,
     output_file,
@@ -121,6 +122,7 @@ def train_cmd(
     rl = _reinforce(lr, gamma, baseline, credit, entropy_coef, grad_clip, batch_episodes=batch_episodes)
     tc = SimTrainConfig(updates=updates, reinforce=rl, hidden=parse_hidden(hidden), seed=seed).validate()
     check_batch_fits(tc.mission_episodes(len(cfg.drones)), "each update", "use fewer --batch-episodes")
+    check_workers_fit(eng, workers, tc.mission_episodes(len(cfg.drones)))
     net, source = initial_network(
         init, rows, cols, tc.hidden, seed, cfg.preset, max_visit=cfg.reward.max_visit
     )
@@ -296,6 +298,7 @@ def train_from_log_cmd(
         "each update",
         "use fewer --replay-rollouts or --fresh-rollouts",
     )
+    check_workers_fit(eng, workers, (oc.replay_rollouts if replay else 0) + oc.fresh_rollouts)
     rows, cols = task.grid.rows, task.grid.cols
     net, source = initial_network(
         init, rows, cols, parse_hidden(hidden), seed, task.preset, max_visit=task.reward.max_visit
