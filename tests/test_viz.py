@@ -134,6 +134,7 @@ def test_a_point_cloud_built_from_another_file_of_the_name_is_not_shown(tmp_path
             "vertices",
         ),
         (b"\x00\x01 not a ply at all", "is not a PLY file"),
+        (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header", "ends at its header"),
     ],
 )
 def test_a_damaged_point_cloud_beside_the_recording_is_a_note_not_the_end_of_the_review(

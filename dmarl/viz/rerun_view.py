@@ -110,7 +110,10 @@ def read_ply_points(path: Path) -> tuple[npt.NDArray[np.float32], npt.NDArray[np
     if not data.startswith(b"ply") or end < 0:
         raise RecordingError(f"{path} is not a PLY file (expected a 'ply' header ending in 'end_header')")
     header = data[:end].decode("ascii", errors="replace").splitlines()
-    body = data[data.index(b"\n", end) + 1 :]
+    line_end = data.find(b"\n", end)
+    if line_end < 0:  # cut right after its header (was a ValueError traceback)
+        raise RecordingError(f"{path}: the PLY file ends at its header, holding no vertices")
+    body = data[line_end + 1 :]
     fmt = ""
     elements: list[tuple[str, int, list[tuple[str, str]]]] = []
     try:  # a damaged header line ("element vertex abc") was a ValueError traceback
