@@ -1057,3 +1057,38 @@ def test_a_full_disk_during_a_flight_names_the_recording_and_what_saves_it(
     assert message.startswith(f"cannot write recording {rec}: No space left on device; every drone landed;")
     assert f"`dmarl recover {rec} --out FIXED.mcap`" in message
     assert rec.is_file()  # what was written stays
+
+
+@pytest.mark.parametrize("synced", [0, 1])
+def test_a_disk_full_before_the_first_step_does_not_send_the_user_to_recover(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, synced: int
+) -> None:
+    """A disk full at the recording's first writes said `dmarl recover REC` writes a closed
+    copy, and recover then said "nothing to recover: REC holds no MissionStart event"."""
+    import errno
+
+    from typer.testing import CliRunner
+
+    from dmarl.cli import app
+    from dmarl.errors import RecordingError
+
+    real_fsync, calls = os.fsync, [0]
+
+    def fsync(fd: int) -> None:
+        calls[0] += 1
+        if calls[0] > synced:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    rec = tmp_path / "full.mcap"
+    r = CliRunner().invoke(app, ["fly", "--preset", "tiny", "--seed", "1", "--out", str(rec)])
+    assert r.exit_code == 1 and isinstance(r.exception, RecordingError), r.output
+    message = str(r.exception)
+    assert message.startswith(f"cannot write recording {rec}: No space left on device;"), message
+    assert "recover" not in message.replace("nothing `dmarl recover` could save", ""), message
+    said = f"it holds no step yet (nothing `dmarl recover` could save): free some space, remove {rec}"
+    assert said in message, message
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    r = CliRunner().invoke(app, ["recover", str(rec), "--out", str(tmp_path / "fixed.mcap")])
+    assert r.exit_code != 0 and "nothing to recover" in str(r.exception) + r.output  # as the line said

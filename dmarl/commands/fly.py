@@ -263,6 +263,13 @@ def _after_a_full_disk(mission: Any, path: Path, e: OSError) -> str:
     (it said only "No space left on device; check the path, its permissions and free
     space", naming no file, though the recording was left open and recover could close it)."""
     landed = "" if mission is None else f"{_landed(mission)}; "
+    t = None if mission is None else mission.recorded
+    if t is None or (t.steps == 0 and t.pictures == 0):
+        # recover refuses a recording of no step and no picture ("nothing to recover")
+        return (
+            f"cannot write recording {path}: {e.strerror or e}; {landed}it holds no step yet "
+            f"(nothing `dmarl recover` could save): free some space, remove {path} and fly again"
+        )
     return (
         f"cannot write recording {path}: {e.strerror or e}; {landed}the recording "
         f"holds what was written before and is not closed: free some space, then `dmarl recover "
