@@ -1333,6 +1333,34 @@ def test_an_agent_at_a_port_that_never_answers_gives_up_in_time(tmp_path: Path) 
         assert took < 2 + 8, took  # the process's own start included (it took 20 s)
 
 
+def test_a_cut_attempt_says_the_time_it_was_given_not_when_the_cut_took_effect(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # the line said how long the attempt had lasted when its cancel took effect: on a loaded
+    # machine 'within 2.1 s' for `--give-up-s 2` (the port test asserts 'within 2.0 s')
+    class LateTimer(threading.Timer):
+        def run(self) -> None:
+            if not self.finished.wait(self.interval):
+                time.sleep(0.3)  # the timer thread gets the CPU late
+                self.function(*self.args, **self.kwargs)
+            self.finished.set()
+
+    monkeypatch.setattr(threading, "Timer", LateTimer)  # as grpc_io calls it
+    silent = _Relay(None)  # takes the TCP connection, never speaks HTTP/2
+    try:
+        with pytest.raises(LinkError) as info:
+            grpc_io.run_agent(
+                f"{LOOPBACK}:{silent.port}",
+                TOKEN,
+                lambda: Reply(op="hello", drone="drone_0", agent="a"),
+                lambda cmd: None,  # type: ignore[arg-type,return-value]
+                give_up_s=2.0,
+            )
+    finally:
+        silent.close()
+    assert "nothing answered the gRPC handshake there within 2.0 s" in str(info.value), info.value
+
+
 def test_an_agent_whose_reconnection_hangs_gives_up_in_time_its_watchdog_landing_the_drone(
     tiny: MissionConfig,
 ) -> None:

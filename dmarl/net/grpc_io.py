@@ -265,7 +265,8 @@ def run_agent(
                 cut.set()
                 call.cancel()
 
-            timer = threading.Timer(max(MIN_ATTEMPT_S, last_contact + give_up_s - began), cut_off)
+            given_s = max(MIN_ATTEMPT_S, last_contact + give_up_s - began)
+            timer = threading.Timer(given_s, cut_off)
             timer.daemon = True
             timer.start()
             try:
@@ -305,7 +306,8 @@ def run_agent(
                     say(f"the server refused a message: {e.details()}")
                 why = connection_failure(str(e.details() or ""), tls=ca_cert is not None, heard=heard) or why
                 if cut.is_set() and not heard:
-                    why = _unanswered(time.monotonic() - began, answered_before=state["core"] is not None)
+                    # the time it was given, not when the cut took effect (later on a loaded machine)
+                    why = _unanswered(given_s, answered_before=state["core"] is not None)
             finally:
                 timer.cancel()
                 outbox.put(None)
