@@ -1643,3 +1643,45 @@ def test_an_agent_whose_server_froze_gives_up_without_waiting_a_minute_for_a_pin
     assert isinstance(ended.get("error"), LinkError), ended
     assert ended["at"] - frozen < 1 + 5 + 3, ended["at"] - frozen  # a ping, its 5 s (it took 60 s)
     assert core.watchdog_landings == 1, core.notes
+
+
+def test_a_reconnection_to_a_server_that_froze_is_not_called_another_services_port(
+    tiny: MissionConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # after the frozen server's stream died, the reconnection (its TCP taken by the kernel, no
+    # HTTP/2 answer) ended in a ping time-out of a connection that had heard nothing: the line
+    # asked whether --server was the port `dmarl serve` listens on, of a server it had flown with
+    options = [(k, 1_000 if k == "grpc.keepalive_time_ms" else v) for k, v in grpc_io._OPTIONS]
+    monkeypatch.setattr(grpc_io, "_OPTIONS", options)  # the agent pings every second, not 10 s
+    hub = Hub(tiny, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
+    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
+    relay = _Relay(served.port)
+    core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
+    said: list[str] = []
+    stop = threading.Event()
+
+    def run() -> None:
+        with contextlib.suppress(BaseException):
+            target = f"{LOOPBACK}:{relay.port}"
+            grpc_io.run_agent(
+                target, TOKEN, core.hello, lambda cmd: core, give_up_s=25.0, say=said.append, stop=stop
+            )
+
+    agent = threading.Thread(target=run, daemon=True)
+    agent.start()
+    try:
+        assert hub.sessions["drone_0"].joined.wait(30)
+        relay.freeze()  # the stream stays open, silent; each new connection is taken, never answered
+        end = time.monotonic() + 20
+        while time.monotonic() < end and sum("lost or refused" in s for s in said) < 2:
+            time.sleep(0.1)
+    finally:
+        stop.set()
+        hub.finish()
+        served.stop(0)
+        relay.close()
+        agent.join(10)
+    lost = [s for s in said if "lost or refused" in s]
+    assert len(lost) >= 2, said
+    assert "the server stopped answering (a ping got no answer)" in lost[0], lost
+    assert "is --server the port" not in lost[1] and "the server stopped answering" in lost[1], lost

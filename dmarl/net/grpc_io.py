@@ -304,7 +304,11 @@ def run_agent(
                     raise AgentRefused(f"the server refused this agent: {e.details()}") from None
                 if code == grpc.StatusCode.RESOURCE_EXHAUSTED:
                     say(f"the server refused a message: {e.details()}")
-                why = connection_failure(str(e.details() or ""), tls=ca_cert is not None, heard=heard) or why
+                # a server that answered this agent before is no address or TLS problem now (a
+                # reconnection to one that froze ended in a ping time-out that had heard nothing)
+                answered = heard or state["core"] is not None
+                details = str(e.details() or "")
+                why = connection_failure(details, tls=ca_cert is not None, heard=answered) or why
                 if cut.is_set() and not heard:
                     # the time it was given, not when the cut took effect (later on a loaded machine)
                     why = _unanswered(given_s, answered_before=state["core"] is not None)
