@@ -196,14 +196,17 @@ def test_a_batch_too_large_for_the_memory_is_refused_before_it_is_built(
     [
         ["evaluate", "--preset", "tiny", "--episodes", "100000", "--workers", "100000", "--no-heatmap"],
         ["train", "--preset", "tiny", "--batch-episodes", "100000", "--workers", "100000", "--updates", "1"],
+        ["evaluate", "--preset", "tiny", "--episodes", "100000", "--workers", "100000", "--engine", "ray"],
     ],
 )
 def test_more_worker_processes_than_the_memory_holds_are_refused_before_one_starts(
-    tmp_path: Path, args: list[str]
+    tmp_path: Path, args: list[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # --workers 10**5 started a spawned process for every episode, each 150 MB or more, until
-    # the machine ran out of memory
+    # the machine ran out of memory (a local Ray instance as well: a worker a CPU)
     from dmarl.commands.common import available_memory_bytes
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
 
     if available_memory_bytes() is None:
         pytest.skip("the free memory is not known here")

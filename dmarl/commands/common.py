@@ -332,14 +332,17 @@ def check_batch_fits(missions: int, what: str, fix: str) -> None:
 
 
 def check_workers_fit(engine: str, workers: int, tasks: int) -> None:
-    """Refuse, in one line, more local worker processes (``--engine process``, one per task
-    up to ``--workers``) than the free memory can hold: ``--workers 10**6`` started a
-    process for every task until the machine ran out of memory."""
+    """Refuse, in one line, more local worker processes (one per task up to ``--workers``:
+    ``--engine process``, or a local Ray instance, which starts a worker for each of its
+    CPUs that has a task) than the free memory can hold: ``--workers 10**6`` started a
+    process for every task until the machine ran out of memory. A Ray cluster
+    (``RAY_ADDRESS``) sizes its own workers."""
     from dmarl.parallel import WORKER_BYTES
 
     started = min(workers, tasks)
     free = available_memory_bytes()
-    if engine != "process" or started <= 1 or free is None:
+    on_cluster = engine == "ray" and bool(os.environ.get("RAY_ADDRESS"))
+    if on_cluster or started <= 1 or free is None:
         return
     need = started * WORKER_BYTES
     if need > 0.8 * free:
