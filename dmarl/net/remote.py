@@ -356,12 +356,21 @@ class Hub:
         self.progress_at = time.monotonic()
         self.busy_until = self.progress_at
         """Until when the mission loop waits for a reply within its deadline (not stuck)."""
+        self._progress = threading.Lock()  # drones' commands are sent from several threads (landings)
         self.decision_s: list[float] = []
         """Seconds from each picture's arrival to the next move sent to that drone."""
         self.decode_jpeg = decode_jpeg
         self._stop = threading.Event()
         self._keepalive = threading.Thread(target=self._hold_loop, name="dmarl hold", daemon=True)
         self._keepalive.start()
+
+    def sent_command(self, wait_s: float) -> None:
+        """The mission loop sent a command whose reply is due within ``wait_s``: it is not stuck
+        until then (one lock: the drones land at once, each link in its own thread, and one's
+        longer wait must not be overwritten by another's shorter one)."""
+        with self._progress:
+            self.progress_at = time.monotonic()
+            self.busy_until = max(self.busy_until, self.progress_at + wait_s)
 
     # -- faults
 
@@ -500,8 +509,7 @@ class RemoteLink:
                 "land": hub.flight_timeout_s,
             }
             wait_s = timeout.get(op, hub.reply_timeout_s)
-            hub.progress_at = time.monotonic()
-            hub.busy_until = max(hub.busy_until, hub.progress_at + wait_s)
+            hub.sent_command(wait_s)
             self._seq += 1
             cmd = Command(seq=self._seq, op=op, **kw)
             if op == "move" and self._picture_at is not None:
