@@ -1031,43 +1031,9 @@ def test_sizes_are_given_in_the_unit_people_read() -> None:
     ]
 
 
-def test_a_full_disk_during_a_flight_names_the_recording_and_what_saves_it(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """A disk that filled up during `dmarl fly` said only "No space left on device; check
-    the path, its permissions and free space": no file named, the open recording not
-    mentioned (`dmarl recover` closes it)."""
-    import errno
-
-    from typer.testing import CliRunner
-
-    from dmarl.cli import app
-    from dmarl.errors import RecordingError
-
-    real_fsync, calls = os.fsync, [0]
-
-    def fsync(fd: int) -> None:
-        calls[0] += 1
-        if calls[0] > 4:  # the recording's header and first steps are on disk, then it is full
-            raise OSError(errno.ENOSPC, "No space left on device")
-        real_fsync(fd)
-
-    monkeypatch.setattr(os, "fsync", fsync)
-    rec = tmp_path / "full.mcap"
-    r = CliRunner().invoke(app, ["fly", "--preset", "tiny", "--seed", "1", "--out", str(rec)])
-    assert r.exit_code == 1 and isinstance(r.exception, RecordingError), r.output
-    message = str(r.exception)
-    assert message.startswith(f"cannot write recording {rec}: No space left on device; every drone landed;")
-    assert f"`dmarl recover {rec} --out FIXED.mcap`" in message
-    assert rec.is_file()  # what was written stays
-
-
-@pytest.mark.parametrize("synced", [0, 1])
-def test_a_disk_full_before_the_first_step_does_not_send_the_user_to_recover(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, synced: int
-) -> None:
-    """A disk full at the recording's first writes said `dmarl recover REC` writes a closed
-    copy, and recover then said "nothing to recover: REC holds no MissionStart event"."""
+def _fly_onto_a_full_disk(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, synced: int) -> tuple[Path, str]:
+    """`dmarl fly --preset tiny` whose disk is full after ``synced`` fsyncs: the recording
+    and the one line the command ended with (fsync is put back afterwards)."""
     import errno
 
     from typer.testing import CliRunner
@@ -1083,15 +1049,41 @@ def test_a_disk_full_before_the_first_step_does_not_send_the_user_to_recover(
             raise OSError(errno.ENOSPC, "No space left on device")
         real_fsync(fd)
 
-    monkeypatch.setattr(os, "fsync", fsync)
     rec = tmp_path / "full.mcap"
-    r = CliRunner().invoke(app, ["fly", "--preset", "tiny", "--seed", "1", "--out", str(rec)])
+    with monkeypatch.context() as m:
+        m.setattr(os, "fsync", fsync)
+        r = CliRunner().invoke(app, ["fly", "--preset", "tiny", "--seed", "1", "--out", str(rec)])
     assert r.exit_code == 1 and isinstance(r.exception, RecordingError), r.output
-    message = str(r.exception)
+    return rec, str(r.exception)
+
+
+def test_a_full_disk_during_a_flight_names_the_recording_and_what_saves_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A disk that filled up during `dmarl fly` said only "No space left on device; check
+    the path, its permissions and free space": no file named, the open recording not
+    mentioned (`dmarl recover` closes it)."""
+    # the recording's header and first steps are on disk, then it is full
+    rec, message = _fly_onto_a_full_disk(tmp_path, monkeypatch, 4)
+    assert message.startswith(f"cannot write recording {rec}: No space left on device; every drone landed;")
+    assert f"`dmarl recover {rec} --out FIXED.mcap`" in message
+    assert rec.is_file()  # what was written stays
+
+
+@pytest.mark.parametrize("synced", [0, 1])
+def test_a_disk_full_before_the_first_step_does_not_send_the_user_to_recover(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, synced: int
+) -> None:
+    """A disk full at the recording's first writes said `dmarl recover REC` writes a closed
+    copy, and recover then said "nothing to recover: REC holds no MissionStart event"."""
+    from typer.testing import CliRunner
+
+    from dmarl.cli import app
+
+    rec, message = _fly_onto_a_full_disk(tmp_path, monkeypatch, synced)
     assert message.startswith(f"cannot write recording {rec}: No space left on device;"), message
     assert "recover" not in message.replace("nothing `dmarl recover` could save", ""), message
     said = f"it holds no step yet (nothing `dmarl recover` could save): free some space, remove {rec}"
     assert said in message, message
-    monkeypatch.setattr(os, "fsync", real_fsync)
     r = CliRunner().invoke(app, ["recover", str(rec), "--out", str(tmp_path / "fixed.mcap")])
     assert r.exit_code != 0 and "nothing to recover" in str(r.exception) + r.output  # as the line said

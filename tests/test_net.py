@@ -1361,6 +1361,22 @@ def test_a_cut_attempt_says_the_time_it_was_given_not_when_the_cut_took_effect(
     assert "nothing answered the gRPC handshake there within 2.0 s" in str(info.value), info.value
 
 
+def _agent_thread(port: int, core: AgentCore, ended: dict[str, Any], **kw: Any) -> threading.Thread:
+    """``run_agent`` for ``core`` against the server at loopback ``port``, in a started daemon
+    thread; ``ended`` gets the error it ended with ("error") and when ("at")."""
+
+    def run() -> None:
+        try:
+            grpc_io.run_agent(f"{LOOPBACK}:{port}", TOKEN, core.hello, lambda cmd: core, **kw)
+        except BaseException as e:
+            ended["error"] = e
+        ended["at"] = time.monotonic()
+
+    agent = threading.Thread(target=run, daemon=True)
+    agent.start()
+    return agent
+
+
 def test_an_agent_whose_reconnection_hangs_gives_up_in_time_its_watchdog_landing_the_drone(
     tiny: MissionConfig,
 ) -> None:
@@ -1370,17 +1386,7 @@ def test_an_agent_whose_reconnection_hangs_gives_up_in_time_its_watchdog_landing
     core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
     said: list[str] = []
     ended: dict[str, Any] = {}
-
-    def run() -> None:
-        try:
-            target = f"{LOOPBACK}:{relay.port}"
-            grpc_io.run_agent(target, TOKEN, core.hello, lambda cmd: core, give_up_s=2.0, say=said.append)
-        except BaseException as e:
-            ended["error"] = e
-        ended["at"] = time.monotonic()
-
-    agent = threading.Thread(target=run, daemon=True)
-    agent.start()
+    agent = _agent_thread(relay.port, core, ended, give_up_s=2.0, say=said.append)
     try:
         assert hub.sessions["drone_0"].joined.wait(30)
         link = hub.link("drone_0")
@@ -1507,17 +1513,9 @@ def test_the_landing_faults_are_recorded_in_drone_order_whichever_comes_first() 
     seen: list[tuple[str, str, list[str]]] = []
     hung = threading.Event()
 
-    class Events:
-        def __init__(self) -> None:
-            self.events: list[ev.Event] = []
+    from dmarl.replay.golden import _ListSink
 
-        def write(self, event: ev.Event) -> None:
-            self.events.append(event)
-
-        def flush_step(self) -> None:
-            pass
-
-    sink = Events()
+    sink = _ListSink()
     try:
         mission = Mission(cfg, load_policy("random", cfg, seed=0), sink=sink, env=RemoteMissionEnv(cfg, hub))
         refusing = _FailingLand(cfg.grid.rows, cfg.grid.cols)
@@ -1617,16 +1615,7 @@ def test_an_agent_whose_server_froze_gives_up_without_waiting_a_minute_for_a_pin
     relay = _Relay(served.port)
     core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
     ended: dict[str, Any] = {}
-
-    def run() -> None:
-        try:
-            grpc_io.run_agent(f"{LOOPBACK}:{relay.port}", TOKEN, core.hello, lambda cmd: core, give_up_s=2.0)
-        except BaseException as e:
-            ended["error"] = e
-        ended["at"] = time.monotonic()
-
-    agent = threading.Thread(target=run, daemon=True)
-    agent.start()
+    agent = _agent_thread(relay.port, core, ended, give_up_s=2.0)
     try:
         assert hub.sessions["drone_0"].joined.wait(30)
         link = hub.link("drone_0")
@@ -1659,16 +1648,7 @@ def test_a_reconnection_to_a_server_that_froze_is_not_called_another_services_po
     core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
     said: list[str] = []
     stop = threading.Event()
-
-    def run() -> None:
-        with contextlib.suppress(BaseException):
-            target = f"{LOOPBACK}:{relay.port}"
-            grpc_io.run_agent(
-                target, TOKEN, core.hello, lambda cmd: core, give_up_s=25.0, say=said.append, stop=stop
-            )
-
-    agent = threading.Thread(target=run, daemon=True)
-    agent.start()
+    agent = _agent_thread(relay.port, core, {}, give_up_s=25.0, say=said.append, stop=stop)
     try:
         assert hub.sessions["drone_0"].joined.wait(30)
         relay.freeze()  # the stream stays open, silent; each new connection is taken, never answered
