@@ -6,7 +6,11 @@ each next to its baseline, and the novelty check against cv2.BFMatcher.
 - mission: each run builds a fresh environment (pictures and features come from the view
   store, as in a second `dmarl fly`), flies the sweep policy, timed without the set-up; runs
   with and without recording alternate (medians), and the time spent inside the recorder
-  is summed.
+  is summed (``recording_share_pct``). Next to it: the same share in missions that render
+  every picture (``recording_share_rendering_pct``, the view store off, as every step was
+  before the store), and the floor under any recorder on this disk: the time plain os.write
+  calls take to write the same bytes, with an fsync after each step, one at the end, or
+  none (``recording_floor_*``), as a share of the mission without a recorder plus that time.
 - ``warm_steps_per_s``: the simulator steps inside ``train_in_sim`` (time spent in its
   rollouts, after the same run once), next to the same rollouts with every picture scanned
   instead of looked up in the views' match tables; the rewards must be the same.
@@ -25,6 +29,7 @@ loop's time as a yardstick for comparing machines. ``warm_steps_per_s`` is the m
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import statistics
@@ -52,6 +57,7 @@ class TimedSink:
     def __init__(self, writer: RecordingWriter) -> None:
         self.writer = writer
         self.seconds = 0.0
+        self.step_ends: list[int] = []  # the file's size after each step's flush
 
     def write(self, event: object) -> None:
         t = time.perf_counter()
@@ -62,10 +68,14 @@ class TimedSink:
         t = time.perf_counter()
         self.writer.flush_step()
         self.seconds += time.perf_counter() - t
+        self.step_ends.append(self.writer.bytes_on_disk)
 
 
-def fly_once(preset_name: str, record: bool, episodes: int, tmp: Path, i: int) -> tuple[float, int, float]:
-    """(wall seconds of the mission, drone-steps, seconds spent inside the recorder)."""
+def fly_once(
+    preset_name: str, record: bool, episodes: int, tmp: Path, i: int, keep: list[bytes] | None = None
+) -> tuple[float, int, float]:
+    """(wall seconds of the mission, drone-steps, seconds spent inside the recorder); with
+    ``keep``, the bytes each step added to the recording are appended to it."""
     cfg = preset(preset_name)
     policy = load_policy("sweep", cfg)
     env = MissionEnv(cfg)
@@ -76,12 +86,69 @@ def fly_once(preset_name: str, record: bool, episodes: int, tmp: Path, i: int) -
             t = time.perf_counter()
             result = Mission(cfg, policy, sink=sink, env=env).run(episodes)
             dt = time.perf_counter() - t
+        if keep is not None:
+            data = path.read_bytes()
+            bounds = [0, *sink.step_ends]
+            keep.extend(data[a:b] for a, b in itertools.pairwise(bounds))
         path.unlink()
         return dt, result.steps, sink.seconds
     t = time.perf_counter()
     result = Mission(cfg, policy, sink=None, env=env).run(episodes)
     dt = time.perf_counter() - t
     return dt, result.steps, 0.0
+
+
+def raw_write_s(parts: list[bytes], tmp: Path, sync_each: bool, sync_end: bool) -> float:
+    """Seconds to write ``parts`` to a new file with plain os.write calls: the floor under any
+    recorder of the same bytes (no encoding, no compression, no CRC), with an fsync after
+    each part (DESIGN.md 3's per-step durability), one at the end, or none."""
+    path = tmp / "raw.bin"
+    t = time.perf_counter()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        for part in parts:
+            view = memoryview(part)
+            while view:
+                view = view[os.write(fd, view) :]
+            if sync_each:
+                os.fsync(fd)
+        if sync_end and not sync_each:
+            os.fsync(fd)
+    finally:
+        os.close(fd)
+    dt = time.perf_counter() - t
+    path.unlink()
+    return dt
+
+
+def recording_floor(parts: list[bytes], tmp: Path, mission_s: float, repeats: int) -> dict[str, float]:
+    """The share of a mission that only writing its recording's bytes would take (the
+    mission's time without a recorder plus the write's), per way of syncing; medians."""
+    out: dict[str, float] = {}
+    ways = (("step_fsync", True, False), ("one_fsync", False, True), ("no_fsync", False, False))
+    for name, each, end in ways:
+        s = statistics.median(raw_write_s(parts, tmp, each, end) for _ in range(max(3, 3 * repeats)))
+        out[f"recording_floor_{name}_ms"] = round(1000 * s, 2)
+        out[f"recording_floor_{name}_pct"] = round(100 * s / (mission_s + s), 2)
+    return out
+
+
+def rendering_share(preset_name: str, episodes: int, tmp: Path, repeats: int) -> float:
+    """``recording_share_pct`` of missions that render and describe every picture (the view
+    store off, a fresh environment each), as every step did before the store; median."""
+    saved = os.environ.get("DMARL_CACHE")
+    os.environ["DMARL_CACHE"] = "off"
+    try:
+        shares = []
+        for i in range(repeats):
+            dt, _, rec_s = fly_once(preset_name, True, episodes, tmp, 1000 + i)
+            shares.append(rec_s / dt)
+    finally:
+        if saved is None:
+            del os.environ["DMARL_CACHE"]
+        else:
+            os.environ["DMARL_CACHE"] = saved
+    return round(100 * statistics.median(shares), 2)
 
 
 def warm_training(preset_name: str, updates: int, lookup: bool) -> tuple[float, int, list[float]]:
@@ -229,13 +296,16 @@ def main() -> None:
     load = os.getloadavg()
     rec_t, norec_t, inside = [], [], []
     steps = 0
+    parts: list[bytes] = []
     with tempfile.TemporaryDirectory() as d:
         for i in range(args.repeats):
             dt, steps, _ = fly_once(args.preset, False, args.episodes, Path(d), i)
             norec_t.append(dt)
-            dt, steps, rec_s = fly_once(args.preset, True, args.episodes, Path(d), i)
+            dt, steps, rec_s = fly_once(args.preset, True, args.episodes, Path(d), i, None if i else parts)
             rec_t.append(dt)
             inside.append(rec_s / dt)
+        floor = recording_floor(parts, Path(d), statistics.median(norec_t), args.repeats)
+        share_rendering = rendering_share(args.preset, args.episodes, Path(d), min(3, args.repeats))
         cmd = commands(args.preset, args.repeats, Path(d))
     warm = [warm_training(args.preset, args.updates, lookup=True) for _ in range(args.repeats)]
     warm_rates = [n / s for s, n, _ in warm]
@@ -277,6 +347,9 @@ def main() -> None:
         "steps_per_s_no_record": round(sps_no, 2),
         "recording_overhead_pct": round(100 * (statistics.median(rec_t) / statistics.median(norec_t) - 1), 2),
         "recording_share_pct": round(100 * statistics.median(inside), 2),
+        "recording_share_rendering_pct": share_rendering,
+        "recording_bytes": sum(map(len, parts)),
+        **floor,
         "novelty_ms_10k": round(n10, 2),
         "bfmatcher_ms_10k": round(b10, 2),
         "novelty_ms_100k": round(n100, 2),
@@ -321,6 +394,17 @@ def main() -> None:
     print(f"  without recording {out['steps_per_s_no_record']:8.2f} drone-steps/s")
     print(f"  recording overhead {out['recording_overhead_pct']:+.2f} % (wall-clock difference, noisy)")
     print(f"  time inside the recorder {out['recording_share_pct']:.2f} % of the mission (target <= 3 %)")
+    print(
+        f"  the same with every picture rendered (view store off, as before the store):"
+        f" {out['recording_share_rendering_pct']:.2f} %"
+    )
+    print(
+        f"  floor: only writing the recording's {out['recording_bytes'] / 1e6:.2f} MB with os.write"
+        f" would take {out['recording_floor_step_fsync_pct']:.2f} % with an fsync a step"
+        f" ({out['recording_floor_step_fsync_ms']:.2f} ms), {out['recording_floor_one_fsync_pct']:.2f} % with"
+        f" one ({out['recording_floor_one_fsync_ms']:.2f} ms), {out['recording_floor_no_fsync_pct']:.2f} %"
+        f" with none ({out['recording_floor_no_fsync_ms']:.2f} ms)"
+    )
     print(
         f"novelty check, 500 descriptors per picture (threshold {threshold}), exact: {out['novelty_exact']}"
     )
