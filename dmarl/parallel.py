@@ -10,11 +10,12 @@ tasks).
 
 - ``process`` with ``workers == 1``: in this process (the default everywhere).
 - ``process`` with ``workers > 1``: a ``ProcessPoolExecutor`` with the ``spawn`` start
-  method (no fork of torch or faiss state), kept for the life of the process.
+  method (no fork of torch or faiss state), kept for the life of the process, of at most as
+  many workers as this process has CPUs (``local_workers``).
 - ``ray``: Ray tasks. ``ray.init`` joins the cluster named by ``RAY_ADDRESS`` when it is
   set (``RAY_ADDRESS=auto`` for the cluster this machine belongs to, or ``ray://HOST:10001``),
-  else starts a local instance with ``workers`` CPUs (at most the first call's tasks or this
-  machine's CPUs, whichever is more), without the dashboard, that never
+  else starts a local instance with ``workers`` CPUs (at most this machine's), without the
+  dashboard, that never
   leaves loopback: every Ray process binds 127.0.0.1, usage statistics are off, and Ray's
   cloud-metadata probe (which it makes even then) meets a closed loopback port (checked
   with ``strace -f -e connect``: only 127.0.0.1 is ever connected to). Ray is an
@@ -64,6 +65,21 @@ def check_engine(engine: str, workers: int) -> Engine:
     return engine  # type: ignore[return-value]  # checked just above
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1  # pragma: no cover - macOS and Windows
+
+
+def local_workers(workers: int) -> int:
+    """The worker processes a local engine runs at ``--workers``: no more than the usable
+    CPUs. The results do not depend on the count; more workers than CPUs only add their
+    start-up (a spawned worker imports torch and builds its scene: about a second each; 32
+    on two cores took 50 s against 2.3 s with one) and their memory."""
+    return max(1, min(workers, usable_cpus()))
+
+
 def run_tasks(
     fn: Callable[[T], R],
     tasks: Sequence[T],
@@ -76,6 +92,7 @@ def run_tasks(
     n = len(tasks)
     if engine == "ray":
         return _run_ray(fn, tasks, workers, on_done)
+    workers = local_workers(workers)
     if workers == 1 or n <= 1:
         out = []
         for i, t in enumerate(tasks):
@@ -286,11 +303,11 @@ def ray_shutdown() -> None:
 def _run_ray(
     fn: Callable[[T], R], tasks: Sequence[T], workers: int, on_done: Callable[[int, int], None] | None
 ) -> list[R]:
-    # a local instance gets no more CPUs than the first call's tasks or this machine's CPUs,
-    # whichever is more (the instance lives on, so a later, larger call still gets as many
-    # workers as the machine has cores): Ray refused a huge --workers (over 10**14 CPUs) with
-    # its own traceback, or timed out starting one of 10**10
-    ray_init(min(workers, max(len(tasks), os.cpu_count() or 1)))
+    # a local instance gets no more CPUs than this machine has (local_workers; the instance
+    # lives on, so a later, larger call gets as many workers as a first, small one): Ray
+    # refused a huge --workers (over 10**14 CPUs) with its own traceback, or timed out
+    # starting one of 10**10. A cluster (RAY_ADDRESS) sizes its own.
+    ray_init(workers if os.environ.get("RAY_ADDRESS") else local_workers(workers))
     import ray
 
     remote: Any = ray.remote(num_cpus=1)(_apply)

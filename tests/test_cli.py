@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import struct
 import subprocess
@@ -191,30 +190,22 @@ def test_a_batch_too_large_for_the_memory_is_refused_before_it_is_built(
     assert not any(tmp_path.iterdir())  # nothing written
 
 
-@pytest.mark.parametrize(
-    "args",
-    [
-        ["evaluate", "--preset", "tiny", "--episodes", "100000", "--workers", "100000", "--no-heatmap"],
-        ["train", "--preset", "tiny", "--batch-episodes", "100000", "--workers", "100000", "--updates", "1"],
-        ["evaluate", "--preset", "tiny", "--episodes", "100000", "--workers", "100000", "--engine", "ray"],
-    ],
-)
-def test_more_worker_processes_than_the_memory_holds_are_refused_before_one_starts(
-    tmp_path: Path, args: list[str], monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # --workers 10**5 started a spawned process for every episode, each 150 MB or more, until
-    # the machine ran out of memory (a local Ray instance as well: a worker a CPU)
-    from dmarl.commands.common import available_memory_bytes
+def test_more_workers_than_cpus_run_one_a_cpu_and_say_so(tmp_path: Path) -> None:
+    # --workers 32 on two cores started 32 spawned workers (50 s against 2.3 s with one): a
+    # local engine runs one a CPU, with the same results, and says so in one note line
+    from dmarl.parallel import usable_cpus
 
-    monkeypatch.delenv("RAY_ADDRESS", raising=False)
-
-    if available_memory_bytes() is None:
-        pytest.skip("the free memory is not known here")
-    proc = dmarl(*args, cwd=tmp_path, check=False)
-    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
-    assert re.search(r"--workers 100000 would start [1-9]\d{4,} worker processes", proc.stderr), proc.stderr
-    assert "use fewer --workers" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
-    assert not any(tmp_path.iterdir())  # nothing written
+    cpus = usable_cpus()
+    args = ["evaluate", "--preset", "tiny", "--episodes", str(cpus + 1), "--json", "--no-heatmap"]
+    one = dmarl(*args, cwd=tmp_path)
+    many = dmarl(*args, "--workers", "100000", cwd=tmp_path)
+    assert json.loads(many.stdout) == json.loads(one.stdout)
+    note = [line for line in many.stderr.splitlines() if line.startswith("note: --workers")]
+    assert note == [
+        f"note: --workers 100000: running {cpus} worker processes, one for each CPU here "
+        "(more would only add their start-up; the results are the same)"
+    ], many.stderr
+    assert "note: --workers" not in one.stderr
 
 
 def test_bad_config_value_names_key_and_allowed_values(tmp_path: Path) -> None:

@@ -64,7 +64,7 @@ def test_a_tasks_own_error_comes_back_as_its_one_line_on_ray(ray_instance: None)
     assert type(info.value) is ConfigError and "Traceback" not in str(info.value)
 
 
-def test_a_huge_worker_count_starts_a_local_ray_instance_no_larger_than_its_tasks_or_cpus(
+def test_a_huge_worker_count_starts_a_local_ray_instance_no_larger_than_the_cpus(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     # `--engine ray --workers 10**20` ended in Ray's "Resource quantities must be at most 1e14"
@@ -72,7 +72,8 @@ def test_a_huge_worker_count_starts_a_local_ray_instance_no_larger_than_its_task
     # few tasks still starts as many CPUs as the machine has (the instance serves later calls)
     from dmarl import parallel
 
-    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(parallel, "usable_cpus", lambda: 2)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
 
     asked: list[int] = []
 
@@ -81,10 +82,52 @@ def test_a_huge_worker_count_starts_a_local_ray_instance_no_larger_than_its_task
         raise ConfigError("stop here")
 
     monkeypatch.setattr(parallel, "ray_init", ray_init)
-    for workers, tasks, want in ((10**20, 3, 3), (2, 3, 2), (10**20, 1, 2), (1, 1, 1), (8, 5, 5)):
+    for workers, tasks, want in ((10**20, 3, 2), (2, 3, 2), (10**20, 1, 2), (1, 1, 1), (8, 5, 2)):
         with pytest.raises(ConfigError, match="stop here"):
             run_tasks(math.factorial, list(range(1, tasks + 1)), "ray", workers)
         assert asked.pop() == want
+
+
+def test_the_process_engine_starts_no_more_workers_than_the_cpus(monkeypatch: pytest.MonkeyPatch) -> None:
+    # --workers 32 on two cores started 32 spawned workers: 50 s against 2.3 s with one, for
+    # the same results
+    from dmarl import parallel
+
+    sized: list[int] = []
+    real_pool = parallel._pool
+
+    def pool(workers: int):  # type: ignore[no-untyped-def]
+        sized.append(workers)
+        return real_pool(workers)
+
+    monkeypatch.setattr(parallel, "_pool", pool)
+    monkeypatch.setattr(parallel, "usable_cpus", lambda: 2)
+    assert run_tasks(math.factorial, list(range(6)), "process", 32) == [math.factorial(i) for i in range(6)]
+    assert sized == [2]
+    monkeypatch.setattr(parallel, "usable_cpus", lambda: 1)
+    assert run_tasks(math.factorial, list(range(6)), "process", 32) == [math.factorial(i) for i in range(6)]
+    assert sized == [2]  # one CPU: in this process, no pool
+
+
+def test_more_worker_processes_than_the_memory_holds_are_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    # --workers 10**5 started a spawned process for every episode, each 150 MB or more, until
+    # the machine ran out of memory (a local Ray instance as well: a worker a CPU); on a
+    # machine of many CPUs the bound still holds
+    from dmarl import parallel
+    from dmarl.commands import common
+
+    monkeypatch.setattr(parallel, "usable_cpus", lambda: 10**6)
+    monkeypatch.setattr(common, "available_memory_bytes", lambda: 2 << 30)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    for engine in ("process", "ray"):
+        with pytest.raises(
+            ConfigError, match=r"--workers 100000 would start 100000 worker processes"
+        ) as info:
+            common.check_workers_fit(engine, 10**5, 10**6)
+        assert "use fewer --workers (this machine has 1000000 CPUs)" in str(info.value)
+    common.check_workers_fit("process", 10**5, 8)  # 8 tasks start 8 workers: they fit
+    monkeypatch.setenv("RAY_ADDRESS", "auto")
+    common.check_workers_fit("ray", 10**5, 10**6)  # a cluster sizes its own
 
 
 def test_a_ray_address_that_takes_no_connection_is_refused_at_once() -> None:

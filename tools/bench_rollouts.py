@@ -10,8 +10,8 @@ worker in this process.
     python tools/bench_rollouts.py                              # paper-boxes, 64 episodes
     python tools/bench_rollouts.py --preset tiny --episodes 200 --workers 1 2 4 --json
 
-On a machine with fewer cores than workers the extra workers only add overhead: the table
-says how many cores there were.
+A local engine runs no more workers than the machine has CPUs (``dmarl.parallel.local_workers``):
+the ``runs`` column gives how many ran, the table's head how many CPUs there were.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dmarl.config import preset
 from dmarl.learning.evaluate import evaluate
 from dmarl.learning.policies import policy_spec
-from dmarl.parallel import Engine, ray_shutdown
+from dmarl.parallel import Engine, local_workers, ray_shutdown
 
 
 def timed(
@@ -58,13 +58,15 @@ def main(argv: list[str] | None = None) -> int:
     cfg = preset(args.preset)
     name, data = policy_spec(args.policy, cfg)
     base_s, base = timed(cfg, name, data, args.episodes, "process", 1, args.repeats)
-    rows = [{"engine": "process", "workers": 1, "seconds": base_s, "same_results": True}]
+    rows = [{"engine": "process", "workers": 1, "runs": 1, "seconds": base_s, "same_results": True}]
     for engine in args.engines:
         for w in args.workers:
             if engine == "process" and w == 1:
                 continue
             s, rep = timed(cfg, name, data, args.episodes, engine, w, args.repeats)  # type: ignore[arg-type]
-            rows.append({"engine": engine, "workers": w, "seconds": s, "same_results": rep == base})
+            runs = w if engine == "ray" and os.environ.get("RAY_ADDRESS") else local_workers(w)
+            same = rep == base
+            rows.append({"engine": engine, "workers": w, "runs": runs, "seconds": s, "same_results": same})
     ray_shutdown()
     for r in rows:
         r["episodes_per_s"] = args.episodes / r["seconds"]
@@ -81,11 +83,13 @@ def main(argv: list[str] | None = None) -> int:
     else:
         cpus, n = os.cpu_count(), args.episodes
         print(f"{args.preset}, {n} episodes of {name}, {cpus} CPUs; median of {args.repeats}")
-        head = ("engine", "workers", "seconds", "episodes/s", "speed-up")
-        print(f"{head[0]:8s} {head[1]:>7s} {head[2]:>8s} {head[3]:>11s} {head[4]:>9s}  same results")
+        head = ("engine", "workers", "runs", "seconds", "episodes/s", "speed-up")
+        print(f"{head[0]:8s} {head[1]:>7s} {head[2]:>4s} {head[3]:>8s} {head[4]:>11s} {head[5]:>9s}", end="")
+        print("  same results")
         for r in rows:
             print(
-                f"{r['engine']:8s} {r['workers']:7d} {r['seconds']:8.2f} {r['episodes_per_s']:11.1f} "
+                f"{r['engine']:8s} {r['workers']:7d} {r['runs']:4d} {r['seconds']:8.2f} "
+                f"{r['episodes_per_s']:11.1f} "
                 f"{r['speedup']:8.2f}x  {r['same_results']}"
             )
     return 0 if all(r["same_results"] for r in rows) else 1

@@ -332,26 +332,34 @@ def check_batch_fits(missions: int, what: str, fix: str) -> None:
 
 
 def check_workers_fit(engine: str, workers: int, tasks: int) -> None:
-    """Refuse, in one line, more local worker processes (one per task up to ``--workers``:
-    ``--engine process``, or a local Ray instance, which starts a worker for each of its
-    CPUs that has a task) than the free memory can hold: ``--workers 10**6`` started a
-    process for every task until the machine ran out of memory. A Ray cluster
-    (``RAY_ADDRESS``) sizes its own workers."""
-    from dmarl.parallel import WORKER_BYTES
+    """Say, in one note line, when ``--workers`` asks for more local worker processes than
+    this machine has CPUs (a local engine runs no more, ``parallel.local_workers``; the
+    results are the same), and refuse, in one line, more than the free memory can hold
+    (one per task up to that count: ``--engine process``, or a local Ray instance, which
+    starts a worker for each of its CPUs that has a task). A Ray cluster (``RAY_ADDRESS``)
+    sizes its own workers."""
+    from dmarl.parallel import WORKER_BYTES, local_workers, usable_cpus
 
-    started = min(workers, tasks)
+    if engine == "ray" and os.environ.get("RAY_ADDRESS"):
+        return
+    runs = local_workers(workers)
+    if runs < workers and tasks > runs:
+        typer.echo(
+            f"note: --workers {workers}: running {runs} worker processes, one for each CPU here "
+            "(more would only add their start-up; the results are the same)",
+            err=True,
+        )
+    started = min(runs, tasks)
     free = available_memory_bytes()
-    on_cluster = engine == "ray" and bool(os.environ.get("RAY_ADDRESS"))
-    if on_cluster or started <= 1 or free is None:
+    if started <= 1 or free is None:
         return
     need = started * WORKER_BYTES
     if need > 0.8 * free:
-        cores = os.cpu_count() or 1
         raise ConfigError(
             f"--workers {workers} would start {started} worker processes of {human_size(WORKER_BYTES)} "
             f"or more each ({human_size(need)}), more than the {human_size(free)} free here can take: "
-            f"use fewer --workers (this machine has {cores} cores), or --engine ray with RAY_ADDRESS "
-            "for a cluster"
+            f"use fewer --workers (this machine has {usable_cpus()} CPUs), or --engine ray with "
+            "RAY_ADDRESS for a cluster"
         )
 
 
@@ -561,7 +569,8 @@ EngineOpt = Annotated[
     str, typer.Option("--engine", help="Where rollouts fly: process (local processes) or ray.")
 ]
 Workers = Annotated[
-    int, typer.Option("--workers", min=1, help="Parallel rollout workers (1 = this process).")
+    int,
+    typer.Option("--workers", min=1, help="Parallel rollout workers (1: this process; one per CPU at most)."),
 ]
 LinkOpt = Annotated[
     str,
