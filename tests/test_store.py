@@ -384,9 +384,22 @@ def test_cache_commands_and_bad_settings_from_the_command_line(tmp_path: Path) -
         env, "fly", "--preset", "tiny", "--policy", "sweep", "--out", str(tmp_path / "a.mcap"), "--json"
     )
     assert fly.returncode == 0, fly.stderr
-    info = json.loads(_dmarl(env, "cache", "info", "--verify", "--json").stdout)
-    assert info["root"] == str(store) and info["enabled"] and info["corrupt"] == 0
+    checked = _dmarl(env, "cache", "info", "--verify", "--json")
+    info = json.loads(checked.stdout)
+    assert checked.returncode == 0 and info["corrupt"] == 0, checked.stderr
+    assert info["root"] == str(store) and info["enabled"]
     assert set(info["entries"]) == {"view", "shot", "blocks"} and info["total_bytes"] > 0
+    # a damaged entry: --verify says so and exits 1 (it exited 0, as for a sound store)
+    entry = sorted(store.rglob("*.bin"))[0]
+    data = bytearray(entry.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    entry.write_bytes(bytes(data))
+    damaged = _dmarl(env, "cache", "info", "--verify", "--json")
+    assert damaged.returncode == 1 and json.loads(damaged.stdout)["corrupt"] == 1, damaged.stderr
+    text = _dmarl(env, "cache", "info", "--verify")
+    assert text.returncode == 1 and "checksums: 1 corrupt (never used" in text.stdout, text.stdout
+    assert "Traceback" not in text.stderr
+    assert _dmarl(env, "cache", "info").returncode == 0  # no --verify, no verdict
     cleared = _dmarl(env, "cache", "clear")
     assert cleared.returncode == 0 and f"removed {info['total_entries']} entries" in cleared.stdout
     assert json.loads(_dmarl(env, "cache", "info", "--json").stdout)["total_entries"] == 0

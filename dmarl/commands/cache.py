@@ -41,13 +41,17 @@ def info_cmd(
     verify: Annotated[bool, typer.Option("--verify", help="Check every entry's checksum too.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
 ) -> None:
-    """Where the view store is, how much it holds, and (--verify) whether it is intact."""
+    """Where the view store is, how much it holds, and (--verify) whether it is intact (exit
+    1 when an entry is not)."""
     from dmarl.world.store import enabled
 
     info = _store().info(verify=verify).to_dict()
     info["enabled"] = enabled()
+    bad = info["corrupt"] if verify else 0
     if as_json:
         typer.echo(json.dumps(info, indent=2, sort_keys=True))
+        if bad:
+            raise typer.Exit(1)  # like a checksum tool's: something did not check out
         return
     state = "on" if info["enabled"] else "off (DMARL_CACHE=off): nothing is read or kept"
     lines = [
@@ -57,10 +61,16 @@ def info_cmd(
     for kind in sorted(info["entries"]):
         lines.append(f"  {kind:8s} {info['entries'][kind]:6d} entries  {_size(info['bytes'][kind]):>10s}")
     if verify:
-        bad = info["corrupt"]
-        state = "all intact" if not bad else f"{bad} corrupt (never used: deleted when next read)"
+        state = (
+            "all intact"
+            if not bad
+            else f"{bad} corrupt (never used: each is computed again and replaced when next asked "
+            "for; `dmarl cache clear` removes every entry now)"
+        )
         lines.append(f"  checksums: {state}")
     typer.echo("\n".join(lines))
+    if bad:
+        raise typer.Exit(1)
 
 
 @cache_app.command("clear")
