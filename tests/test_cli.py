@@ -1078,3 +1078,27 @@ def test_a_disk_full_before_the_first_step_does_not_send_the_user_to_recover(
     assert said in message, message
     r = CliRunner().invoke(app, ["recover", str(rec), "--out", str(tmp_path / "fixed.mcap")])
     assert r.exit_code != 0 and "nothing to recover" in str(r.exception) + r.output  # as the line said
+
+
+def test_train_from_log_names_every_recording_it_refuses(tmp_path: Path) -> None:
+    # a folder with several bad recordings named only the first: fixing it met the next
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    data = golden.read_bytes()
+    (logs / "a_good.mcap").write_bytes(data)
+    (logs / "b_empty.mcap").write_bytes(b"")
+    (logs / "c_cut.mcap").write_bytes(data[: len(data) // 2])
+    out = tmp_path / "policy.safetensors"
+    proc = dmarl("train-from-log", str(logs), "--updates", "1", "--out", str(out), cwd=tmp_path, check=False)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(lines) == 3 and lines[0].startswith(f"error: {logs / 'b_empty.mcap'}"), proc.stderr
+    assert lines[1].startswith(f"error: {logs / 'c_cut.mcap'} is incomplete"), proc.stderr
+    assert lines[2] == (
+        "error: 2 of 3 recordings are not sound (each named above): leave them out (each line says "
+        "whether `dmarl recover` can save it)"
+    )
+    one = dmarl("train-from-log", str(logs / "c_cut.mcap"), "--updates", "1", cwd=tmp_path, check=False)
+    assert one.returncode == 1 and len(one.stderr.strip().splitlines()) == 1, one.stderr  # one: its own line
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["logs"]

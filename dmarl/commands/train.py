@@ -36,6 +36,7 @@ from dmarl.commands.common import (
     sound_recording,
     writable_file,
 )
+from dmarl.errors import DmarlError, RecordingError
 
 if TYPE_CHECKING:
     from dmarl.learning.reinforce import Baseline, Credit
@@ -255,8 +256,21 @@ def train_from_log_cmd(
 
     torch.set_num_threads(max(1, threads))
     files = expand_paths(recordings)
+    refused = []
     for f in files:
-        sound_recording(f)  # refuses, in one line, a recording the doctor rejects
+        try:
+            sound_recording(f)  # refuses, in one line, a recording the doctor rejects
+        except DmarlError as e:
+            refused.append(e)
+    if len(refused) == 1:
+        raise refused[0]
+    if refused:  # one line each (only the first was named, so fixing it met the next)
+        for e in refused:
+            typer.echo(f"error: {e}", err=True)
+        raise RecordingError(
+            f"{len(refused)} of {len(files)} recordings are not sound (each named above): "
+            "leave them out (each line says whether `dmarl recover` can save it)"
+        )
     rl = _reinforce(lr, gamma, baseline, credit, entropy_coef, grad_clip, is_clip=is_clip)
     oc = OfflineConfig(
         updates=updates,
