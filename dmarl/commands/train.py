@@ -265,8 +265,8 @@ def train_from_log_cmd(
     if len(refused) == 1:
         raise refused[0]
     if refused:  # one line each (only the first was named, so fixing it met the next)
-        for e in refused:
-            typer.echo(f"error: {e}", err=True)
+        for why in refused:
+            typer.echo(f"error: {why}", err=True)
         raise RecordingError(
             f"{len(refused)} of {len(files)} recordings are not sound (each named above): "
             "leave them out (each line says whether `dmarl recover` can save it)"
