@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import queue
 import shutil
@@ -1665,3 +1666,74 @@ def test_a_reconnection_to_a_server_that_froze_is_not_called_another_services_po
     assert len(lost) >= 2, said
     assert "the server stopped answering (a ping got no answer)" in lost[0], lost
     assert "is --server the port" not in lost[1] and "the server stopped answering" in lost[1], lost
+
+
+def test_an_agent_whose_servers_mission_loop_is_stuck_gives_up_in_time(tiny: MissionConfig) -> None:
+    # a server that is alive (it answers the stream's pings) but whose mission loop stopped
+    # sends no command and no hold: the watchdog landed the drone, and the agent stayed
+    # connected until the call's 6 h deadline; now the give-up time holds there too
+    hub = Hub(tiny, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
+    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
+    core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
+    ended: dict[str, Any] = {}
+    agent = _agent_thread(served.port, core, ended, give_up_s=2.0)
+    try:
+        assert hub.sessions["drone_0"].joined.wait(30)
+        link = hub.link("drone_0")
+        link.connect()
+        link.takeoff(tiny.drones[0].start_cell(tiny.grid))
+        stuck = time.monotonic()  # the mission loop sends nothing more
+        agent.join(30)
+    finally:
+        hub.finish()
+        served.stop(0)
+    assert not agent.is_alive()
+    error = ended.get("error")
+    assert isinstance(error, LinkError) and "has sent nothing for" in str(error), error
+    assert "its mission loop is stuck" in str(error), error
+    assert ended["at"] - stuck < 1 + 2 + 3, ended["at"] - stuck
+    assert core.watchdog_landings == 1 and not core.link.status().flying, core.notes
+
+
+def test_an_agent_waiting_on_the_ground_does_not_give_up_on_a_quiet_server(tiny: MissionConfig) -> None:
+    # before the mission (the server waiting for the other agents) nothing is sent either:
+    # no drone flies, nothing was landed, and the agent waits
+    hub = Hub(tiny, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
+    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
+    core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
+    ended: dict[str, Any] = {}
+    agent = _agent_thread(served.port, core, ended, give_up_s=1.0)
+    try:
+        assert hub.sessions["drone_0"].joined.wait(30)
+        agent.join(3.5)
+        assert agent.is_alive() and not ended, ended
+    finally:
+        hub.finish()
+        served.stop(0)
+        agent.join(30)
+    assert not agent.is_alive() and "error" not in ended, ended
+
+
+def test_a_command_answered_no_longer_holds_off_the_stuck_loops_verdict() -> None:
+    # the hold loop kept sending holds for a take-off's whole 60 s time-out after it was
+    # answered: a mission loop stuck right after it held its drones up 60 s, not the watchdog's
+    cfg = preset("tiny")
+    hub = Hub(cfg, TOKEN, 4.0, 1.0)
+    seen: list[tuple[str, str, list[str]]] = []
+    slow = {"status": 0.3}
+    try:
+        links = _airborne(hub, cfg, seen)  # connected and taken off: every command answered
+        assert len(links) == 2 and hub.busy_until == -math.inf
+    finally:
+        hub.finish()
+    hub = Hub(cfg, TOKEN, 4.0, 1.0)
+    try:
+        links = _airborne(hub, cfg, seen, drone_0={"slow": slow})
+        waiting = threading.Thread(target=links[0].status)
+        waiting.start()
+        time.sleep(0.1)
+        assert hub.busy_until > time.monotonic()  # a reply due, not yet there: not stuck
+        waiting.join(10)
+        assert not waiting.is_alive() and hub.busy_until == -math.inf
+    finally:
+        hub.finish()

@@ -222,15 +222,33 @@ def run_agent(
                 say(core.notes[said[0]])
                 said[0] += 1
 
+    attempt, last_contact = 0, time.monotonic()
+    heard_at = [last_contact]  # when the server last said anything (the watchdog thread reads it)
+    current: dict[str, Any] = {"call": None, "heard": False}  # the stream open now; heard on it
+    silent = threading.Event()
+
     def watchdog() -> None:
         while not done.wait(0.05) and not stop.is_set():
             core = state["core"]
-            if core is not None:
-                core.check_watchdog(time.monotonic())
-                say_notes()
+            if core is None:
+                continue
+            now = time.monotonic()
+            core.check_watchdog(now)
+            say_notes()
+            # a server that still answers pings but sends nothing (its mission loop stuck)
+            # kept the stream open for good: once the watchdog has landed the drone with
+            # nothing heard since, the give-up time counts as for a server out of reach (a
+            # stream that ended is the reconnection loop's: a server gone is out of reach)
+            landed = core.watchdog_landed_at
+            quiet = landed is not None and landed > heard_at[0] and now - heard_at[0] >= give_up_s
+            quiet = quiet and current["heard"]
+            if quiet and not silent.is_set():
+                silent.set()
+                call = current["call"]
+                if call is not None:
+                    call.cancel()
 
     threading.Thread(target=watchdog, name="dmarl watchdog", daemon=True).start()
-    attempt, last_contact = 0, time.monotonic()
     why = ""  # the last failure gRPC gave a reason for, in words
     metadata = ((TOKEN_HEADER, bearer(token)),)
     options = list(_OPTIONS)
@@ -256,6 +274,9 @@ def run_agent(
             fly = channel.stream_stream(METHOD)
             began = time.monotonic()
             call = fly(requests(), metadata=metadata, timeout=call_deadline_s)
+            current["call"] = call
+            if silent.is_set():
+                call.cancel()
             heard = False  # whether the server answered on this connection
             # until the server says something, the give-up time holds inside the attempt too:
             # gRPC's own connection attempt can outlast it by far (a port that never answers)
@@ -277,6 +298,7 @@ def run_agent(
                     if freeze is not None and freeze.is_set():
                         continue
                     last_contact, attempt, why, heard = time.monotonic(), 0, "", True
+                    heard_at[0], current["heard"] = last_contact, True
                     cmd = decode_command(data)
                     if isinstance(cmd, Malformed):
                         say(f"ignored a bad message from the server: {cmd.reason}")
@@ -313,6 +335,7 @@ def run_agent(
                     # the time it was given, not when the cut took effect (later on a loaded machine)
                     why = _unanswered(given_s, answered_before=state["core"] is not None)
             finally:
+                current["heard"] = False
                 timer.cancel()
                 outbox.put(None)
                 call.cancel()
@@ -320,6 +343,12 @@ def run_agent(
             if stop.is_set():
                 return state["core"]
             away = time.monotonic() - last_contact
+            if silent.is_set():
+                raise LinkError(
+                    f"the server at {target} has sent nothing for {away:.0f} s (no command, no hold: "
+                    "its mission loop is stuck, or it counts this drone as lost) and the watchdog "
+                    "landed the drone; see the server's output"
+                )
             because = f" ({why})" if why else ""
             if away >= give_up_s:
                 raise LinkError(f"the server at {target} has been out of reach for {away:.0f} s{because}")

@@ -157,6 +157,8 @@ class AgentCore:
         self.flying = False
         self.finished = False
         self.watchdog_landings = 0
+        self.watchdog_landed_at: float | None = None
+        """When the watchdog last landed the drone (``check_watchdog``'s clock)."""
         self.connected_once = False
         """Whether the drone ever connected: one that never did has nothing to land."""
         self.took_off = False
@@ -281,6 +283,7 @@ class AgentCore:
             if not self.watchdog_due(now):
                 return False
             self.watchdog_landings += 1
+            self.watchdog_landed_at = now
             self.land_now(f"no command from the server for {self.watchdog_s:g} s (watchdog)")
             return True
 

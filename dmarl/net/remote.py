@@ -30,6 +30,7 @@ Rules:
 from __future__ import annotations
 
 import contextlib
+import math
 import queue
 import threading
 import time
@@ -354,8 +355,8 @@ class Hub:
         self.connect_timeout_s = connect_timeout_s
         self.flight_timeout_s = flight_timeout_s
         self.progress_at = time.monotonic()
-        self.busy_until = self.progress_at
-        """Until when the mission loop waits for a reply within its deadline (not stuck)."""
+        self._waiting: dict[tuple[str, int], float] = {}
+        """(drone, seq) -> when its reply is due, of each command sent and not yet answered."""
         self._progress = threading.Lock()  # drones' commands are sent from several threads (landings)
         self.decision_s: list[float] = []
         """Seconds from each picture's arrival to the next move sent to that drone."""
@@ -364,13 +365,28 @@ class Hub:
         self._keepalive = threading.Thread(target=self._hold_loop, name="dmarl hold", daemon=True)
         self._keepalive.start()
 
-    def sent_command(self, wait_s: float) -> None:
-        """The mission loop sent a command whose reply is due within ``wait_s``: it is not stuck
-        until then (one lock: the drones land at once, each link in its own thread, and one's
-        longer wait must not be overwritten by another's shorter one)."""
+    def sent_command(self, key: tuple[str, int], wait_s: float) -> None:
+        """The mission loop sent a command (``key``: its drone and seq) whose reply is due
+        within ``wait_s``: it is not stuck while it waits for it (one lock: the drones land at
+        once, each link in its own thread)."""
         with self._progress:
             self.progress_at = time.monotonic()
-            self.busy_until = max(self.busy_until, self.progress_at + wait_s)
+            self._waiting[key] = self.progress_at + wait_s
+
+    def done_waiting(self, key: tuple[str, int]) -> None:
+        """The command ``key`` was answered, or its drone lost: the loop waits for it no more."""
+        with self._progress:
+            self.progress_at = time.monotonic()
+            self._waiting.pop(key, None)
+
+    @property
+    def busy_until(self) -> float:
+        """Until when the mission loop waits for a reply within its deadline (not stuck): the
+        latest deadline of the commands not yet answered. Once answered, a command holds off
+        the stuck loop's verdict no more (a take-off's 60 s held the drones up for 60 s of a
+        loop stuck right after it, not the watchdog's 10 s)."""
+        with self._progress:
+            return max(self._waiting.values(), default=-math.inf)
 
     # -- faults
 
@@ -509,8 +525,8 @@ class RemoteLink:
                 "land": hub.flight_timeout_s,
             }
             wait_s = timeout.get(op, hub.reply_timeout_s)
-            hub.sent_command(wait_s)
             self._seq += 1
+            hub.sent_command((self.name, self._seq), wait_s)
             cmd = Command(seq=self._seq, op=op, **kw)
             if op == "move" and self._picture_at is not None:
                 hub.decision_s.append(time.perf_counter() - self._picture_at)
@@ -518,6 +534,7 @@ class RemoteLink:
             try:
                 return self.session.send(cmd, wait_s)
             except DroneLost:  # lost before it was sent (e.g. its agent came back with it landed)
+                hub.done_waiting((self.name, self._seq))
                 self._loss_told = self._loss_told or op not in ("status", "land")
                 raise
 
@@ -530,10 +547,11 @@ class RemoteLink:
                 # the mission records a loss in flight; one found by land_all's status is not
                 self._loss_told = self._loss_told or sent[0].op not in ("status", "land")
                 raise
+            finally:
+                hub.done_waiting((self.name, sent[0].seq))
             arrived = self.session.arrived.pop(sent[0].seq, None)
             if reply.has_picture:
                 self._picture_at = arrived if arrived is not None else time.perf_counter()
-            hub.progress_at = time.monotonic()
             self._last = reply.status()
             if reply.op == "error":
                 err = SafetyViolation if reply.error_kind == "safety" else LinkError
