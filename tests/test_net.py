@@ -1378,18 +1378,42 @@ def _agent_thread(port: int, core: AgentCore, ended: dict[str, Any], **kw: Any) 
     return agent
 
 
+@contextlib.contextmanager
+def _one_agent(
+    cfg: MissionConfig, relay: bool = False, ended: dict[str, Any] | None = None, **kw: Any
+) -> Iterator[tuple[Hub, AgentCore, threading.Thread, Any]]:
+    """A server (watchdog 1 s, replies due in 0.5 s) on loopback, and one agent for drone_0 in
+    a thread (``_agent_thread``, ``kw`` for ``run_agent``), joined; through a ``_Relay``
+    (yielded, else None) with ``relay``. The server stops at the end."""
+    hub = Hub(cfg, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
+    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
+    via = _Relay(served.port) if relay else None
+    core = AgentCore(_agent_link(cfg, "drone_0", None), "drone_0", "a")
+    agent = _agent_thread(via.port if via else served.port, core, {} if ended is None else ended, **kw)
+    try:
+        assert hub.sessions["drone_0"].joined.wait(30)
+        yield hub, core, agent, via
+    finally:
+        stop = kw.get("stop")
+        if stop is not None:
+            stop.set()
+        hub.finish()
+        served.stop(0)
+        if via is not None:
+            via.close()
+
+
 def test_an_agent_whose_reconnection_hangs_gives_up_in_time_its_watchdog_landing_the_drone(
     tiny: MissionConfig,
 ) -> None:
-    hub = Hub(tiny, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
-    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
-    relay = _Relay(served.port)
-    core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
     said: list[str] = []
     ended: dict[str, Any] = {}
-    agent = _agent_thread(relay.port, core, ended, give_up_s=2.0, say=said.append)
-    try:
-        assert hub.sessions["drone_0"].joined.wait(30)
+    with _one_agent(tiny, relay=True, ended=ended, give_up_s=2.0, say=said.append) as (
+        hub,
+        core,
+        agent,
+        relay,
+    ):
         link = hub.link("drone_0")
         link.connect()
         link.takeoff(tiny.drones[0].start_cell(tiny.grid))
@@ -1397,10 +1421,6 @@ def test_an_agent_whose_reconnection_hangs_gives_up_in_time_its_watchdog_landing
         relay.go_silent()  # the server's host vanishes: each reconnection hangs
         cut = time.monotonic()
         agent.join(30)
-    finally:
-        hub.finish()
-        served.stop(0)
-        relay.close()
     assert not agent.is_alive()
     error = ended.get("error")
     assert isinstance(error, LinkError) and "out of reach for 2 s" in str(error), error
@@ -1611,24 +1631,14 @@ def test_an_agent_whose_server_froze_gives_up_without_waiting_a_minute_for_a_pin
     # own ping time-out, whatever keepalive_timeout_ms said: `--give-up-s 2` gave up after 60 s
     options = [(k, 1_000 if k == "grpc.keepalive_time_ms" else v) for k, v in grpc_io._OPTIONS]
     monkeypatch.setattr(grpc_io, "_OPTIONS", options)  # the agent pings every second, not 10 s
-    hub = Hub(tiny, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
-    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
-    relay = _Relay(served.port)
-    core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
     ended: dict[str, Any] = {}
-    agent = _agent_thread(relay.port, core, ended, give_up_s=2.0)
-    try:
-        assert hub.sessions["drone_0"].joined.wait(30)
+    with _one_agent(tiny, relay=True, ended=ended, give_up_s=2.0) as (hub, core, agent, relay):
         link = hub.link("drone_0")
         link.connect()
         link.takeoff(tiny.drones[0].start_cell(tiny.grid))
         relay.freeze()
         frozen = time.monotonic()
         agent.join(30)
-    finally:
-        hub.finish()
-        served.stop(0)
-        relay.close()
     assert not agent.is_alive()
     assert isinstance(ended.get("error"), LinkError), ended
     assert ended["at"] - frozen < 1 + 5 + 3, ended["at"] - frozen  # a ping, its 5 s (it took 60 s)
@@ -1643,25 +1653,14 @@ def test_a_reconnection_to_a_server_that_froze_is_not_called_another_services_po
     # asked whether --server was the port `dmarl serve` listens on, of a server it had flown with
     options = [(k, 1_000 if k == "grpc.keepalive_time_ms" else v) for k, v in grpc_io._OPTIONS]
     monkeypatch.setattr(grpc_io, "_OPTIONS", options)  # the agent pings every second, not 10 s
-    hub = Hub(tiny, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
-    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
-    relay = _Relay(served.port)
-    core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
     said: list[str] = []
     stop = threading.Event()
-    agent = _agent_thread(relay.port, core, {}, give_up_s=25.0, say=said.append, stop=stop)
-    try:
-        assert hub.sessions["drone_0"].joined.wait(30)
+    with _one_agent(tiny, relay=True, give_up_s=25.0, say=said.append, stop=stop) as (_, _, agent, relay):
         relay.freeze()  # the stream stays open, silent; each new connection is taken, never answered
         end = time.monotonic() + 20
         while time.monotonic() < end and sum("lost or refused" in s for s in said) < 2:
             time.sleep(0.1)
-    finally:
-        stop.set()
-        hub.finish()
-        served.stop(0)
-        relay.close()
-        agent.join(10)
+    agent.join(10)
     lost = [s for s in said if "lost or refused" in s]
     assert len(lost) >= 2, said
     assert "the server stopped answering (a ping got no answer)" in lost[0], lost
@@ -1672,21 +1671,13 @@ def test_an_agent_whose_servers_mission_loop_is_stuck_gives_up_in_time(tiny: Mis
     # a server that is alive (it answers the stream's pings) but whose mission loop stopped
     # sends no command and no hold: the watchdog landed the drone, and the agent stayed
     # connected until the call's 6 h deadline; now the give-up time holds there too
-    hub = Hub(tiny, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
-    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
-    core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
     ended: dict[str, Any] = {}
-    agent = _agent_thread(served.port, core, ended, give_up_s=2.0)
-    try:
-        assert hub.sessions["drone_0"].joined.wait(30)
+    with _one_agent(tiny, ended=ended, give_up_s=2.0) as (hub, core, agent, _):
         link = hub.link("drone_0")
         link.connect()
         link.takeoff(tiny.drones[0].start_cell(tiny.grid))
         stuck = time.monotonic()  # the mission loop sends nothing more
         agent.join(30)
-    finally:
-        hub.finish()
-        served.stop(0)
     assert not agent.is_alive()
     error = ended.get("error")
     assert isinstance(error, LinkError) and "has sent nothing for" in str(error), error
@@ -1698,19 +1689,11 @@ def test_an_agent_whose_servers_mission_loop_is_stuck_gives_up_in_time(tiny: Mis
 def test_an_agent_waiting_on_the_ground_does_not_give_up_on_a_quiet_server(tiny: MissionConfig) -> None:
     # before the mission (the server waiting for the other agents) nothing is sent either:
     # no drone flies, nothing was landed, and the agent waits
-    hub = Hub(tiny, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
-    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
-    core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
     ended: dict[str, Any] = {}
-    agent = _agent_thread(served.port, core, ended, give_up_s=1.0)
-    try:
-        assert hub.sessions["drone_0"].joined.wait(30)
+    with _one_agent(tiny, ended=ended, give_up_s=1.0) as (_, _, agent, _):
         agent.join(3.5)
         assert agent.is_alive() and not ended, ended
-    finally:
-        hub.finish()
-        served.stop(0)
-        agent.join(30)
+    agent.join(30)
     assert not agent.is_alive() and "error" not in ended, ended
 
 
