@@ -1655,7 +1655,8 @@ def test_a_reconnection_to_a_server_that_froze_is_not_called_another_services_po
     monkeypatch.setattr(grpc_io, "_OPTIONS", options)  # the agent pings every second, not 10 s
     said: list[str] = []
     stop = threading.Event()
-    with _one_agent(tiny, relay=True, give_up_s=25.0, say=said.append, stop=stop) as (_, _, agent, relay):
+    with _one_agent(tiny, relay=True, give_up_s=25.0, say=said.append, stop=stop) as (hub, _, agent, relay):
+        hub.link("drone_0").connect()  # the agent has its welcome (joined is the server's side only)
         relay.freeze()  # the stream stays open, silent; each new connection is taken, never answered
         end = time.monotonic() + 20
         while time.monotonic() < end and sum("lost or refused" in s for s in said) < 2:
