@@ -1102,3 +1102,13 @@ def test_train_from_log_names_every_recording_it_refuses(tmp_path: Path) -> None
     one = dmarl("train-from-log", str(logs / "c_cut.mcap"), "--updates", "1", cwd=tmp_path, check=False)
     assert one.returncode == 1 and len(one.stderr.strip().splitlines()) == 1, one.stderr  # one: its own line
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["logs"]
+
+
+def test_a_note_is_one_line_also_in_a_log(tmp_path: Path) -> None:
+    # notes were wrapped at 80 columns when stderr was no terminal (a log, a pipe, grep)
+    cfg = tmp_path / "mv.toml"
+    cfg.write_text('preset = "tiny"\n[reward]\nmax_visit = 4\n')
+    proc = dmarl("fly", "--config", str(cfg), "--out", str(tmp_path / "r.mcap"), cwd=tmp_path)
+    notes = [line for line in proc.stderr.splitlines() if "was trained with reward.max_visit" in line]
+    assert len(notes) == 1 and notes[0].endswith(": flying 'sweep'"), proc.stderr
+    assert len(notes[0]) > 80  # it would have been wrapped

@@ -179,7 +179,7 @@ def fly(
             "after putting each drone back below its start cell"
         )
     pol = resolve_policy(policy, cfg)
-    console = text_console(stderr=True)
+    console = text_console(stderr=True, soft_wrap=True)  # a note is one line, also in a log
     if policy == "default" and isinstance(pol, SweepPolicy):
         console.print(f"{default_checkpoint(cfg)[1]}: flying 'sweep'")
     path = out if out is not None else default_recording_path(cfg.preset)

@@ -126,7 +126,7 @@ def serve(
         raise ConfigError(f"{path} already exists: choose another --out (recordings are never overwritten)")
     writable_file(path, "recording", ".mcap", make_folder=False)  # now, not once every agent has joined
     hub = Hub(cfg, token, watchdog_s, reply_timeout_s, decode_jpeg=cv.decode_jpeg)
-    console = text_console(stderr=True)
+    console = text_console(stderr=True, soft_wrap=True)  # a line each, also in a log
     if policy == "default" and isinstance(pol, SweepPolicy):  # as dmarl fly says it
         console.print(f"{default_checkpoint(cfg)[1]}: flying 'sweep'")
     served = listen_on(hub, listen, cert, key)
