@@ -447,17 +447,19 @@ class Mission:
 
     def run(self, episodes: int, progress: Callable[[int, int], None] | None = None) -> MissionResult:
         """Fly ``episodes`` episodes; however it ends, every drone lands and the recording is
-        closed (see the module docstring). ``progress(done, total)`` counts mission steps, an
-        episode as ``max_steps`` of them (so it reaches its total when episodes end early)."""
+        closed (see the module docstring). ``progress(done, total)`` counts mission steps:
+        those flown, of those the mission may still fly (``max_steps`` an episode to come; an
+        episode that ends early takes its unflown steps off the total, so the bar does not sit
+        low and jump at its end)."""
         t = time.perf_counter()
         results: list[EpisodeResult] = []
-        per, total = self.cfg.episode.max_steps, episodes * self.cfg.episode.max_steps
-        done = [0]
+        per = self.cfg.episode.max_steps
+        done, total = [0], [episodes * per]
 
         def on_step() -> None:
             done[0] += 1
             if progress is not None:
-                progress(done[0], total)
+                progress(done[0], total[0])
 
         status = "failed"
         with sigterm_raises():
@@ -465,13 +467,14 @@ class Mission:
                 self.start()
                 self.sink.flush_step()  # the MissionStart is durable before any drone is contacted
                 for e in range(episodes):
+                    before = done[0]
                     results.append(self.run_episode(e, on_step))
                     if self.env.lost:  # an episode that lost a drone is the mission's last
                         status = "link_lost"
                         break
-                    done[0] = (e + 1) * per  # an episode that ended early counts whole
+                    total[0] -= per - (done[0] - before)  # the steps it did not need
                     if progress is not None:
-                        progress(done[0], total)
+                        progress(done[0], total[0])
                 else:
                     status = "completed"
             except BaseException as exc:

@@ -56,15 +56,22 @@ def test_event_stream_structure() -> None:
     assert isinstance(end, ev.MissionEnd) and end.status == "completed" and end.steps == len(steps)
 
 
-def test_progress_reaches_its_total_when_episodes_end_early() -> None:
+def test_progress_counts_the_steps_flown_of_those_still_possible() -> None:
     cfg = preset("tiny").replace(seed=1)
     seen: list[tuple[int, int]] = []
     result = Mission(cfg, load_policy("sweep", cfg)).run(
         2, progress=lambda done, total: seen.append((done, total))
     )
-    assert result.steps < 2 * 2 * cfg.episode.max_steps  # the sweep covers the grid early
-    assert seen[-1] == (2 * cfg.episode.max_steps, 2 * cfg.episode.max_steps)
-    assert [d for d, _ in seen] == sorted(d for d, _ in seen)
+    per_episode = [max(e.lengths.values()) for e in result.episodes]  # mission steps
+    flown = sum(per_episode)
+    assert flown < 2 * cfg.episode.max_steps  # the sweep covers the grid early
+    assert seen[-1] == (flown, flown)
+    # done counts the steps flown (it jumped to the episode's max_steps at its early end), and
+    # the total drops by the steps an episode did not need: never below what is done
+    assert sorted({d for d, _ in seen}) == list(range(1, flown + 1))
+    assert all(d <= t for d, t in seen)
+    assert [t for _, t in seen] == sorted((t for _, t in seen), reverse=True)
+    assert (per_episode[0], per_episode[0] + cfg.episode.max_steps) in seen
 
 
 def test_a_mission_without_a_recorder_builds_no_step_events(monkeypatch: pytest.MonkeyPatch) -> None:
