@@ -327,8 +327,15 @@ def test_view_without_a_display_says_what_to_do_instead_of_hanging(monkeypatch: 
     for var in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
         monkeypatch.delenv(var, raising=False)
     golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
-    proc = dmarl("view", str(golden), check=False)
-    assert proc.returncode == 1 and "--save" in proc.stderr and "Traceback" not in proc.stderr
+    # replay --rate streams to the viewer too; it has no --save, and its line sent users to one
+    for args in (["view", str(golden)], ["replay", str(golden), "--rate", "0"]):
+        proc = dmarl(*args, check=False)
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+        assert proc.stderr.strip().splitlines() == [
+            "error: no display to open the Rerun viewer on (DISPLAY is not set): write the review "
+            f"with `dmarl view {golden} --save FILE.rrd` and open it with `rerun FILE.rrd` on a "
+            "machine with a screen"
+        ], proc.stderr
 
 
 def test_real_drones_fly_one_episode_per_mission(tmp_path: Path) -> None:

@@ -541,7 +541,7 @@ class LiveViewer:
             if save is not None:
                 self.stream.save(save, default_blueprint=bp)
             elif spawn:
-                require_display()
+                require_display(recording)
                 rr.spawn(executable_path=viewer_executable(), default_blueprint=bp, recording=self.stream)
         except DmarlError:
             raise
@@ -594,15 +594,18 @@ def write_rrd(recording: Path, out: Path, on_event: Callable[[ev.Event], None] |
     return _run(Path(recording), Path(out), on_event)
 
 
-def require_display() -> None:
+def require_display(recording: Path) -> None:
     """Refuse to spawn the native viewer where it cannot open a window: without a display
-    the spawned viewer never binds its port and the SDK waits for it forever."""
+    the spawned viewer never binds its port and the SDK waits for it forever. The line
+    names the command that works headless (`dmarl view --save`: `replay --rate` has no
+    --save, and its line sent users to one)."""
     if sys.platform.startswith("linux") and not any(
         os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")
     ):
         raise DmarlError(
-            "no display to open the Rerun viewer on (DISPLAY is not set): use --save FILE.rrd "
-            "and open it with `rerun FILE.rrd` on a machine with a screen"
+            "no display to open the Rerun viewer on (DISPLAY is not set): write the review with "
+            f"`dmarl view {recording} --save FILE.rrd` and open it with `rerun FILE.rrd` on a "
+            "machine with a screen"
         )
 
 
