@@ -1119,3 +1119,21 @@ def test_a_note_is_one_line_also_in_a_log(tmp_path: Path) -> None:
     notes = [line for line in proc.stderr.splitlines() if "was trained with reward.max_visit" in line]
     assert len(notes) == 1 and notes[0].endswith(": flying 'sweep'"), proc.stderr
     assert len(notes[0]) > 80  # it would have been wrapped
+
+
+def test_a_step_range_that_selects_nothing_is_said_to_be_the_range_not_the_recording(tmp_path: Path) -> None:
+    # `replay --verify --start 50` said the recording "holds no steps or pictures"
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+    said = (
+        f"--start 50 selects no step of {golden} (its 1 episode numbers steps from 0, the start picture, "
+        "to at most 5)"
+    )
+    proc = dmarl("replay", str(golden), "--verify", "--start", "50", check=False)
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines() == [
+        f"error: {said}: nothing to verify; choose steps within that range"
+    ], proc.stderr
+    shown = dmarl("replay", str(golden), "--start", "50", "--json")
+    assert f"note: {said}: only the episodes' totals are shown" in shown.stderr
+    assert json.loads(shown.stdout)["episodes"]  # the totals are still there
+    ok = dmarl("replay", str(golden), "--verify", "--start", "5")
+    assert "note:" not in ok.stderr and "verify: OK" not in ok.stderr

@@ -26,7 +26,7 @@ from dmarl.commands.common import (
 from dmarl.errors import ConfigError, RecordingError
 
 if TYPE_CHECKING:
-    from dmarl.replay.replayer import ReplayResult
+    from dmarl.replay.replayer import ReplayResult, Selection
 
 RecordingArg = Annotated[Path, typer.Argument(help="An .mcap recording.")]
 
@@ -126,14 +126,37 @@ def replay(
         )
     if viewer is not None:
         viewer.close()
+    nothing = _selects_nothing(recording, sel, res)
     if res.verify is not None and res.verify.checked["steps"] == 0 and res.verify.checked["pictures"] == 0:
+        if nothing is not None:  # the recording has steps; the selection took none of them
+            raise ConfigError(f"{nothing}: nothing to verify; choose steps within that range")
         raise RecordingError(f"{recording} holds no steps or pictures: there is nothing to verify")
+    if nothing is not None:
+        typer.echo(f"note: {nothing}: only the episodes' totals are shown", err=True)
     if as_json:
         typer.echo(json_dump(_result_dict(recording, res, not sel.everything)))
     else:
         _print(recording, res, not sel.everything)
     if res.verify is not None and not res.verify.ok:
         raise typer.Exit(code=1)
+
+
+def _selects_nothing(recording: Path, sel: Selection, res: ReplayResult) -> str | None:
+    """What to say when --drone/--start/--end select no step of a recording that has some
+    (``--verify --start 50`` said the recording held no steps), else None."""
+    lengths = [max((t.steps for t in e.drones.values()), default=0) for e in res.episodes]
+    if sel.everything or res.steps or not any(lengths):
+        return None
+    given = [
+        f"{flag} {value}"
+        for flag, value in (("--drone", sel.drone), ("--start", sel.start), ("--end", sel.end))
+        if value is not None
+    ]
+    n = len(lengths)
+    return (
+        f"{' '.join(given)} selects no step of {recording} (its {n} episode{'s' if n != 1 else ''} "
+        f"number{'s' if n == 1 else ''} steps from 0, the start picture, to at most {max(lengths)})"
+    )
 
 
 def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
