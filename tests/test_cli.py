@@ -1137,3 +1137,21 @@ def test_a_step_range_that_selects_nothing_is_said_to_be_the_range_not_the_recor
     assert json.loads(shown.stdout)["episodes"]  # the totals are still there
     ok = dmarl("replay", str(golden), "--verify", "--start", "5")
     assert "note:" not in ok.stderr and "verify: OK" not in ok.stderr
+
+
+def test_verify_says_which_views_it_rendered_and_which_it_read_back(tmp_path: Path) -> None:
+    # the line read "N views rendered again or read back from the view store" whatever it did,
+    # and with --no-render it still counted the pictures among what "reproduce"
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+    env = {**os.environ, "DMARL_CACHE_DIR": str(tmp_path / "store")}
+    first = dmarl("replay", str(golden), "--verify", env=env).stdout
+    again = dmarl("replay", str(golden), "--verify", env=env).stdout
+    assert "12 pictures (12 views: 12 rendered and described again, 0 read back from the view store)" in first
+    assert "12 pictures (12 views: 0 rendered and described again, 12 read back from the view store)" in again
+    checked = json.loads(dmarl("replay", str(golden), "--verify", "--json", env=env).stdout)["verify"][
+        "checked"
+    ]
+    assert checked["renders"] == 12 and checked["computed"] == 0
+    bare = dmarl("replay", str(golden), "--verify", "--no-render", env=env).stdout
+    assert "not checked: pictures: not re-rendered (--no-render)" in bare
+    assert "verify: OK - 10 steps and rewards, 10 action probabilities reproduce" in bare

@@ -214,15 +214,17 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
     if v is None:
         return
     c = v.checked
-    how = (  # a flight inside a recording: its pictures are the source's takes, not renders
-        f"{c['source_pictures']} checked against the source recording's takes"
-        if c.get("source_pictures")
-        else f"{c['renders']} views rendered again or read back from the view store"
-    )
-    checked = (
-        f"{c['steps']} steps and rewards, {c['probabilities']} action probabilities, "
-        f"{c['pictures']} pictures ({how})"
-    )
+    if c.get("source_pictures"):  # a flight inside a recording: its pictures are the source's takes
+        pictures = f", {c['pictures']} pictures (checked against the source recording's takes)"
+    elif c["renders"]:
+        stored = c["renders"] - c["computed"]
+        pictures = (
+            f", {c['pictures']} pictures ({c['renders']} views: {c['computed']} rendered and described "
+            f"again, {stored} read back from the view store)"
+        )
+    else:  # --no-render, or pictures no oracle reproduces: said as not checked above
+        pictures = ""
+    checked = f"{c['steps']} steps and rewards, {c['probabilities']} action probabilities{pictures}"
     for why in v.skipped:
         con.print(styled(("not checked", "yellow"), f": {why}"))
     if v.ok:

@@ -93,9 +93,13 @@ class VerifyReport:
             "pictures": 0,
             "probabilities": 0,
             "renders": 0,
+            "computed": 0,
             "source_pictures": 0,
         }
     )
+    """What was checked: ``renders`` the distinct views reproduced, ``computed`` how many of
+    them were rendered and described in this run (the others were read back from the view
+    store), ``source_pictures`` the pictures checked against a source recording's."""
     skipped: list[str] = field(default_factory=list)
 
     @property
@@ -200,6 +204,8 @@ def replay(
                         report.skipped.append(why_not)
                 elif rerender:
                     report.skipped.append("not a simulated recording: pictures not re-rendered")
+            elif report is not None:
+                report.skipped.append("pictures: not re-rendered (--no-render)")
         outcomes = fold.apply(event)
         if alt is not None:
             alt.apply(event)
@@ -224,6 +230,7 @@ def replay(
         report.divergences.extend(d for d in fold.divergences[seen:] if sel.covers(d.drone, d.step))
         if render is not None:
             report.checked["renders"] = render.rendered
+            report.checked["computed"] = min(render.rendered, render.views.extractions)
         if source is not None:
             report.checked["source_pictures"] = source.checked
     whatif = None
