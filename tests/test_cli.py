@@ -1155,3 +1155,20 @@ def test_verify_says_which_views_it_rendered_and_which_it_read_back(tmp_path: Pa
     bare = dmarl("replay", str(golden), "--verify", "--no-render", env=env).stdout
     assert "not checked: pictures: not re-rendered (--no-render)" in bare
     assert "verify: OK - 10 steps and rewards, 10 action probabilities reproduce" in bare
+
+
+def test_a_step_limit_too_short_to_cover_the_grid_is_said_before_the_flight(tmp_path: Path) -> None:
+    # a grid made larger without raising max_steps covered 69 % and said nothing
+    from dmarl.commands.fly import too_few_steps
+    from dmarl.config import PRESETS, preset
+
+    assert all(too_few_steps(preset(name)) is None for name in PRESETS)  # the presets can cover
+    cfg = tmp_path / "big.toml"
+    cfg.write_text('preset = "tiny"\n[grid]\nrows = 4\ncols = 4\n')
+    proc = dmarl("fly", "--config", str(cfg), "--out", str(tmp_path / "r.mcap"), "--json", cwd=tmp_path)
+    notes = [line for line in proc.stderr.splitlines() if "episode.max_steps" in line]
+    assert notes == [
+        "note: episode.max_steps 10 is fewer than the 15 moves drone_0 needs to visit all 16 cells of "
+        "its 4x4 grid: coverage stays below 100 % (raise episode.max_steps to 15 or more)"
+    ], proc.stderr
+    assert json.loads(proc.stdout)["status"] == "completed"

@@ -55,7 +55,28 @@ def load_config(
         cfg = cfg.replace(seed=seed)
     if flown:
         check_reachable(cfg)
+        short = too_few_steps(cfg)
+        if short is not None:
+            typer.echo(f"note: {short}", err=True)
     return cfg
+
+
+def too_few_steps(cfg: Any) -> str | None:
+    """What to say when ``episode.max_steps`` is fewer moves than a drone needs to visit every
+    cell it may (a grid made larger without raising it covered 69 % and said nothing); None
+    when it is enough, or when a picture budget (``episode.max_pictures``) bounds the
+    episode on purpose."""
+    if cfg.episode.max_pictures:
+        return None
+    for d in cfg.drones:
+        cells = cfg.grid.rows * cfg.grid.cols - len(d.no_fly_cells(cfg.grid))
+        if cfg.episode.max_steps < cells - 1:
+            return (
+                f"episode.max_steps {cfg.episode.max_steps} is fewer than the {cells - 1} moves {d.name} "
+                f"needs to visit all {cells} cells of its {cfg.grid.rows}x{cfg.grid.cols} grid: coverage "
+                f"stays below 100 % (raise episode.max_steps to {cells - 1} or more)"
+            )
+    return None
 
 
 def check_reachable(cfg: Any) -> None:
