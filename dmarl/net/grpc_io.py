@@ -9,7 +9,9 @@ exception inside gRPC. A message over ``MAX_MESSAGE_BYTES`` is refused by gRPC i
 is TLS; the agent then checks the server against ``--ca-cert``.
 
 The agent reconnects with doubling back-off (``protocol.backoff_s``) until the server has
-been out of reach for ``give_up_s``; meanwhile its watchdog lands the drone. A connection
+been out of reach for ``give_up_s``; meanwhile its watchdog lands the drone. A stream that
+stays open but brings nothing (no command, no hold) counts the same once the watchdog has
+landed the drone. A connection
 attempt that has heard nothing from the server is cut at that time too: gRPC's own attempt
 at an address that takes the TCP connection but never speaks HTTP/2 (or never accepts it,
 or drops its packets) lasts some 20 s.
@@ -203,7 +205,8 @@ def run_agent(
     Returns the core (its drone landed) when the server said done; raises AgentRefused when
     refused and LinkError when the server stayed out of reach for ``give_up_s`` (the watchdog
     landed the drone by then), a connection attempt that hung included (cut at that time, or
-    after ``MIN_ATTEMPT_S``). ``stop`` (set from another thread) ends it like a kill would,
+    after ``MIN_ATTEMPT_S``), or when it sent nothing for ``give_up_s`` on an open stream
+    after the watchdog had landed the drone (a server alive, its mission loop stuck). ``stop`` (set from another thread) ends it like a kill would,
     without landing; ``freeze`` (tests) makes it stop answering, its watchdog still running,
     as a hung agent would. Ctrl-C / SIGTERM: the drone is landed, then the exception goes on.
     """
