@@ -360,7 +360,10 @@ def test_a_verification_keeps_the_views_match_tables_for_the_next(
     monkeypatch.setattr(DescriptorDatabase, "_scan_rows", _forbidden)  # the tables, not a scan, answer
     second = replay(open_recording(rec), verify=True)
     assert second.verify is not None and second.verify.ok
-    assert second.verify.to_dict() == first.verify.to_dict() == full.verify.to_dict()
+    reports = [r.verify.to_dict() for r in (full, first, second)]
+    # what was verified is the same; how many views had to be computed again is not
+    assert [r["checked"].pop("computed") for r in reports] == [12, 0, 0]
+    assert reports[0] == reports[1] == reports[2]
 
 
 def _forbidden(*args: object, **kwargs: object) -> None:
