@@ -1,5 +1,5 @@
-"""Shared fixtures: the tiny mission config, a long flight of it to stop in the middle, and a
-view store of the test session's own.
+"""Shared fixtures: the tiny mission config, a long flight of it to stop in the middle, a
+view store of the test session's own, and a full disk under a view store's folder.
 
 Every test runs with ``DMARL_CACHE_DIR`` pointing at a fresh folder of this session (never
 the user's cache); renders made by one test are reused by the next, as in real use. Tests
@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -70,3 +71,29 @@ def long_flight() -> Callable[..., subprocess.Popen[str]]:
         return proc
 
     return start
+
+
+@pytest.fixture
+def full_disk_under(monkeypatch: pytest.MonkeyPatch) -> Callable[[Path], None]:
+    """full_disk_under(folder): for the rest of the test, every temporary file made inside
+    ``folder`` (each view store entry is written to one, then renamed) writes to the
+    kernel's /dev/full, so each of its writes fails with ENOSPC as on a full disk; the file
+    itself is made, as on a full disk it would be. Nothing else is touched: a recording
+    written elsewhere meanwhile writes as ever."""
+    if not os.path.exists("/dev/full"):
+        pytest.skip("needs /dev/full (Linux)")
+    real = tempfile.mkstemp
+    roots: list[Path] = []
+
+    def mkstemp(
+        suffix: str | None = None, prefix: str | None = None, dir: str | None = None, text: bool = False
+    ) -> tuple[int, str]:
+        fd, name = real(suffix, prefix, dir, text)
+        if dir is not None and any(Path(dir).resolve().is_relative_to(r) for r in roots):
+            full = os.open("/dev/full", os.O_WRONLY)
+            os.dup2(full, fd)
+            os.close(full)
+        return fd, name
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+    return lambda folder: roots.append(Path(folder).resolve())

@@ -1172,3 +1172,51 @@ def test_a_step_limit_too_short_to_cover_the_grid_is_said_before_the_flight(tmp_
         "its 4x4 grid: coverage stays below 100 % (raise episode.max_steps to 15 or more)"
     ], proc.stderr
     assert json.loads(proc.stdout)["status"] == "completed"
+
+
+@pytest.mark.parametrize("where", ["link", "store"])
+def test_a_full_disk_that_is_not_the_recordings_is_not_said_to_be(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, where: str
+) -> None:
+    """Any ENOSPC met during `dmarl fly` was said as "cannot write recording REC: No space
+    left on device; ... the recording holds what was written before and is not closed: free
+    some space, then `dmarl recover REC`", also one of a drone link or of the view store's
+    folder, after which the recording was closed and complete. Only the recording's own
+    file is said to be the recording's."""
+    import errno
+
+    from typer.testing import CliRunner
+
+    from dmarl.cli import app
+    from dmarl.drones.sim import SimLink
+    from dmarl.errors import DmarlError, RecordingError
+    from dmarl.world.store import ViewStore
+
+    calls = [0]
+
+    def full(*args: object, **kwargs: object) -> object:
+        calls[0] += 1
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    def capture(self: SimLink, rng: object) -> object:
+        if calls[0] >= 3:  # the start pictures and a first move's go through
+            full()
+        calls[0] += 1
+        return real_capture(self, rng)  # type: ignore[arg-type]
+
+    real_capture = SimLink.capture
+    monkeypatch.setenv("DMARL_CACHE_DIR", str(tmp_path / "store"))  # a cold store: it writes
+    if where == "link":
+        monkeypatch.setattr(SimLink, "capture", capture)
+    else:  # an OSError the store let through (it raises none for a write it cannot make)
+        monkeypatch.setattr(ViewStore, "put", full)
+    rec = tmp_path / "r.mcap"
+    r = CliRunner().invoke(app, ["fly", "--preset", "tiny", "--seed", "1", "--out", str(rec)])
+    assert r.exit_code == 1 and isinstance(r.exception, DmarlError), r.output
+    assert not isinstance(r.exception, RecordingError), r.exception
+    message = str(r.exception)
+    assert message.startswith("No space left on device; every drone landed; "), message
+    assert f"{rec} is closed and complete" in message and "nothing to recover" in message, message
+    assert open_recording(rec).state == "complete"
+    faults = [e for e in open_recording(rec).events() if isinstance(e, ev.Fault)]
+    assert [f.message for f in faults] == ["OSError: [Errno 28] No space left on device"], faults

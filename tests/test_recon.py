@@ -14,6 +14,7 @@ import os
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -658,7 +659,10 @@ def test_sift_is_keyed_by_the_picture_bytes_and_the_settings(tiny_rec: tuple[Pat
 
 
 def test_a_rebuild_goes_on_without_a_usable_store(
-    tiny_rec: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tiny_rec: tuple[Path, dict[str, Any]],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    full_disk_under: Callable[[Path], None],
 ) -> None:
     from dmarl.errors import CacheError
     from dmarl.recon import known
@@ -675,19 +679,22 @@ def test_a_rebuild_goes_on_without_a_usable_store(
     assert result.exit_code == 0, result.output
     assert "note: SIFT not kept between rebuilds: view store folder" in result.output
     assert "Traceback" not in result.output
-    # a store that fails its writes (a full disk): the same features, nothing kept
+    # a store that fails its writes (a full disk): the same features, nothing kept, one note
     store = ViewStore(tmp_path / "store")
-
-    def full(*args: object) -> None:
-        raise CacheError("disk full")
-
-    monkeypatch.setattr(store, "put", full)
+    full_disk_under(store.root)
     images = load_pictures(rec).images
     notes: list[str] = []
     got, n = known.opencv_sift(images, ReconOptions(), store, notes)
     want, _ = known.opencv_sift(images, ReconOptions(), None)
     assert n == 0 and all(np.array_equal(a[1], b[1]) for a, b in zip(got, want, strict=True))
-    assert store.info().entries == {} and notes == ["SIFT not kept between rebuilds: disk full"]
+    assert store.info().entries == {} and store.stats.unwritable == 1, store.stats
+    assert len(notes) == 1, notes
+    assert notes[0].startswith(f"SIFT not kept between rebuilds: view store folder {store.root} cannot take")
+    assert "No space left on device" in notes[0], notes
+
+    def full(*args: object) -> None:
+        raise CacheError("disk full")
+
     # a store that fails its reads (an unreadable folder): every picture described again
     kept = ViewStore(tmp_path / "kept")
     known.opencv_sift(images, ReconOptions(), kept)

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -587,6 +588,77 @@ def test_dmarl_fly_writes_the_same_bytes_with_the_store_off_cold_and_warm(tmp_pa
     )
     assert bad.returncode == 1 and bad.stderr.startswith("error: bad SOURCE_DATE_EPOCH='yesterday'")
     assert not (tmp_path / "bad.mcap").exists()
+
+
+def test_a_store_write_on_a_full_disk_keeps_nothing_and_raises_nothing(
+    tmp_path: Path, full_disk_under: Callable[[Path], None]
+) -> None:
+    """A write the store's folder could not take (ENOSPC) raised CacheError "view store
+    folder ... is unusable" from inside whatever computed the entry. The entry is not kept
+    (nothing half-written is left), the store says why once and writes nothing more."""
+    store = ViewStore(tmp_path)
+    assert store.put("view", KEY, {"x": np.zeros(10, np.uint8)}) and store.write_failure is None
+    full_disk_under(tmp_path)
+    other = digest({"test": 2})
+    assert not store.put("shot", other, {"x": np.ones(100_000, np.uint8)})
+    why = store.write_failure
+    assert why is not None and why.startswith(f"view store folder {tmp_path} cannot take entries (writing ")
+    assert f"{other}.bin: No space left on device)" in why, why
+    assert not store.put("shot", digest({"test": 3}), {"x": np.ones(10, np.uint8)})  # not tried again
+    assert store.stats.unwritable == 2 and store.stats.writes == 1
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == [f"{KEY}.bin"]
+    assert store.get("shot", other) is None and store.get("view", KEY) is not None  # reads go on
+    with pytest.raises(ValueError, match="bad store address"):
+        store.put("view", "not a digest", {"x": np.zeros(1, np.uint8)})
+
+
+def test_a_full_disk_under_the_store_costs_its_entries_never_a_flight(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, full_disk_under: Callable[[Path], None]
+) -> None:
+    """`dmarl fly` with the view store's disk full stopped at the first picture: "view store
+    folder ... is unusable (writing ....bin: No space left on device) ...; every drone landed;
+    ... (0 episode(s), 0 steps, 0 pictures)" (and verification, training and evaluation
+    the same way). The store only saves time: the flight and its recording are byte for
+    byte those of DMARL_CACHE=off, with one note saying why nothing was kept, and so are
+    a verification, a training run and an evaluation."""
+    from typer.testing import CliRunner
+
+    from dmarl.cli import app
+    from dmarl.learning import rollouts
+    from dmarl.learning.evaluate import evaluate
+    from dmarl.learning.reinforce import ReinforceConfig
+    from dmarl.learning.simtrain import SimTrainConfig, train_in_sim
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
+    fly = ["fly", "--preset", "tiny", "--policy", "random", "--seed", "4", "--json", "--out"]
+    tc = SimTrainConfig(updates=1, reinforce=ReinforceConfig(batch_episodes=2), seed=2)
+
+    def run(out: Path) -> tuple[dict[str, object], str, list[object]]:
+        r = CliRunner().invoke(app, [*fly, str(out)])
+        assert r.exit_code == 0, (r.output, r.exception)
+        summary = json.loads(r.stdout)
+        summary.pop("wall_s"), summary.pop("recording")
+        rollouts._ENVS.clear()  # a new process: nothing in memory
+        trained = list(train_in_sim(preset("tiny"), tc).curves.return_mean)
+        rollouts._ENVS.clear()
+        return summary, r.stderr, [trained, evaluate(preset("tiny"), "sweep", None, 2, seed=5).to_dict()]
+
+    monkeypatch.setenv("DMARL_CACHE", "off")
+    off = run(tmp_path / "off.mcap")
+    monkeypatch.delenv("DMARL_CACHE")
+    store = tmp_path / "store"
+    monkeypatch.setenv("DMARL_CACHE_DIR", str(store))
+    full_disk_under(store)
+    full = run(tmp_path / "full.mcap")
+    rollouts._ENVS.clear()
+    assert (tmp_path / "full.mcap").read_bytes() == (tmp_path / "off.mcap").read_bytes()
+    assert (full[0], full[2]) == (off[0], off[2])
+    notes = full[1].splitlines()
+    assert len(notes) == 1 and notes[0].startswith(f"note: view store folder {store} cannot take entries")
+    assert "No space left on device" in notes[0] and not off[1], (notes, off[1])
+    verified = replay(open_recording(tmp_path / "full.mcap"), verify=True)
+    assert verified.verify is not None and verified.verify.ok, verified.verify.first
+    assert [p for p in store.rglob("*") if p.is_file()] == []  # no entry, no temporary file
 
 
 def test_an_entry_that_cannot_be_read_or_replaced_is_recomputed_and_the_flight_goes_on(

@@ -178,6 +178,7 @@ def fly(
     from dmarl.env import MissionEnv
     from dmarl.errors import DmarlError
     from dmarl.learning.policies import SweepPolicy, default_checkpoint
+    from dmarl.log.writer import RecordingWriteError
     from dmarl.mission import Mission, recording_metadata, summary_dict
     from dmarl.stopping import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, stop_reason
 
@@ -231,7 +232,14 @@ def fly(
                 except DmarlError as e:
                     flight_failed = True
                     raise type(e)(f"{e}; {_after_a_stop(mission, path)}") from None
-    except OSError as e:  # the recording's disk is full (its close failed the same way)
+                except RecordingWriteError:
+                    flight_failed = True
+                    raise
+                except OSError as e:  # not the recording's (a link's, a library's file): it is closed
+                    flight_failed = True
+                    where = f"{e.filename}: " if e.filename else ""
+                    raise DmarlError(f"{where}{e.strerror or e}; {_after_a_stop(mission, path)}") from e
+    except RecordingWriteError as e:  # the recording's own file (its close failed the same way)
         if e.errno not in _DISK_FULL:
             raise
         flight_failed = True
@@ -245,6 +253,9 @@ def fly(
             # while closing must not replace that line.
             if not flight_failed and stopped is None:
                 raise
+    unkept = _store_failure(env)
+    if unkept is not None:  # the flight is the same without the store: a note, once
+        typer.echo(f"note: {unkept}", err=True)
     if stopped is not None:
         reason = stop_reason(stopped)
         typer.echo(f"{reason}: {_after_a_stop(mission, path)}", err=True)
@@ -271,6 +282,19 @@ def fly(
 
 
 _DISK_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
+def _store_failure(env: Any) -> str | None:
+    """Why the view store of ``env``'s simulated drones stopped keeping entries (a full
+    disk: ``ViewStore.write_failure``), or None."""
+    from dmarl.world.viewcache import ViewCache
+
+    for link in env.links.values():
+        views = getattr(link, "views", None)
+        store = views.store if isinstance(views, ViewCache) else None
+        if store is not None and store.write_failure is not None:
+            return store.write_failure
+    return None
 
 
 def _landed(mission: Any) -> str:

@@ -1,7 +1,8 @@
 """The recording I/O of dmarl under one name (kept for importers; the code lives in modules
 split the way mcap's own package is):
 
-- ``dmarl.log.writer``: the crash-safe recorder (``RecordingWriter``, ``metadata_for``);
+- ``dmarl.log.writer``: the crash-safe recorder (``RecordingWriter``, ``RecordingWriteError``,
+  ``metadata_for``);
 - ``dmarl.log.stream_reader``: streams and checks the records of a file (every CRC), gives its
   verdict (complete, incomplete, damaged);
 - ``dmarl.log.reader``: ``open_recording``, ``Recording`` and its typed events, the errors;
@@ -35,7 +36,7 @@ if TYPE_CHECKING:
     from dmarl.log.recover import NothingToRecover, RecoverReport, part_path, recover
     from dmarl.log.stream_reader import MAGIC
     from dmarl.log.summary import summarize
-    from dmarl.log.writer import RecordingWriter, metadata_for
+    from dmarl.log.writer import RecordingWriteError, RecordingWriter, metadata_for
 
 _HOME = {
     "CorruptRecording": "reader",
@@ -53,6 +54,7 @@ _HOME = {
     "MAGIC": "stream_reader",
     "summarize": "summary",
     "RecordingWriter": "writer",
+    "RecordingWriteError": "writer",
     "metadata_for": "writer",
 }
 """Name -> the module of dmarl.log it lives in, imported on first use: a command that only
@@ -80,6 +82,7 @@ __all__ = [
     "NothingToRecover",
     "Recording",
     "RecordingNotFound",
+    "RecordingWriteError",
     "RecordingWriter",
     "RecoverReport",
     "TruncatedRecording",

@@ -23,6 +23,7 @@ dmarl.errors.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import os
 from collections.abc import Mapping, Sequence
@@ -96,6 +97,13 @@ def fsync_folder(path: Path) -> None:
         os.close(fd)
 
 
+class RecordingWriteError(OSError):
+    """An OSError of a recording's own file (its disk full, its device gone): the writer
+    raises it in place of the one it met, with the same errno and strerror and the
+    recording as its filename, so that a caller tells the recording's failures from any
+    other OSError met meanwhile (``dmarl fly`` words only these as the recording's)."""
+
+
 class RecordingWriter:
     """Writes events to a new MCAP recording, one chunk per mission step.
 
@@ -106,7 +114,8 @@ class RecordingWriter:
     into several chunks (the reader then drops a partial trailing step after a crash).
     ``close()`` (or leaving the ``with`` block, also on an exception) writes the summary.
 
-    Refuses to overwrite an existing file unless ``overwrite=True``.
+    Refuses to overwrite an existing file unless ``overwrite=True``. An OSError of the file
+    (after it was created) is raised as a :class:`RecordingWriteError`.
     """
 
     def __init__(
@@ -159,8 +168,11 @@ class RecordingWriter:
             self._sync()
             if fsync:
                 fsync_folder(self.path)  # the file's name survives a power loss too
-        except BaseException:
-            self._file.close()
+        except BaseException as e:
+            with contextlib.suppress(OSError):  # what was not written is the error raised
+                self._file.close()
+            if isinstance(e, OSError):
+                raise self._own(e) from e
             raise
 
     def __enter__(self) -> RecordingWriter:
@@ -196,13 +208,17 @@ class RecordingWriter:
             self._drones.add(event.drone)
         self._last_t = t
         self._seq = self._seq % 0xFFFFFFFF + 1  # MCAP sequence is u32; it is only a local join key
-        for topic, msg in wire.encode(event):
-            cid = self._channels.get(topic)
-            if cid is None:
-                cid = self._register(topic, msg)
-            self._mcap.add_message(
-                channel_id=cid, log_time=t, data=msg.SerializeToString(), publish_time=t, sequence=self._seq
-            )
+        try:
+            for topic, msg in wire.encode(event):
+                cid = self._channels.get(topic)
+                if cid is None:
+                    cid = self._register(topic, msg)
+                data = msg.SerializeToString()
+                self._mcap.add_message(  # a chunk that outgrows its limit is written here
+                    channel_id=cid, log_time=t, data=data, publish_time=t, sequence=self._seq
+                )
+        except OSError as e:
+            raise self._own(e) from e
         self._events += 1
 
     @property
@@ -214,10 +230,13 @@ class RecordingWriter:
         """Make everything written so far durable: the crash point, call it after each step."""
         if self._closed:
             raise RecordingError(f"recording {self.path} is closed")
-        self._mcap.flush()  # type: ignore[no-untyped-call]  # finishes the chunk, flushes the stream
-        if self._fsync:
-            os.fsync(self._file.fileno())
-        self._on_disk = self._file.tell()
+        try:
+            self._mcap.flush()  # type: ignore[no-untyped-call]  # finishes the chunk, flushes the stream
+            if self._fsync:
+                os.fsync(self._file.fileno())
+            self._on_disk = self._file.tell()
+        except OSError as e:
+            raise self._own(e) from e
 
     def close(self) -> None:
         """Write the summary and footer and close the file (idempotent)."""
@@ -225,10 +244,13 @@ class RecordingWriter:
             return
         self._closed = True
         try:
-            self._mcap.finish()  # type: ignore[no-untyped-call]
-            self._sync()
-        finally:
-            self._file.close()
+            try:
+                self._mcap.finish()  # type: ignore[no-untyped-call]
+                self._sync()
+            finally:
+                self._file.close()
+        except OSError as e:
+            raise self._own(e) from e
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Add another named metadata record (the ``dmarl`` record is written at creation)."""
@@ -238,7 +260,14 @@ class RecordingWriter:
             raise RecordingError(
                 f"the {METADATA_NAME!r} metadata record is written once, when the recording is created"
             )
-        self._mcap.add_metadata(name, dict(_checked_strings(data)))
+        try:
+            self._mcap.add_metadata(name, dict(_checked_strings(data)))
+        except OSError as e:
+            raise self._own(e) from e
+
+    def _own(self, e: OSError) -> RecordingWriteError:
+        """``e``, an error of this recording's file, as a RecordingWriteError naming it."""
+        return RecordingWriteError(e.errno, e.strerror or str(e), str(self.path))
 
     def _register(self, topic: str, msg: Any) -> int:
         name = type(msg).DESCRIPTOR.full_name

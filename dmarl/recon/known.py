@@ -96,7 +96,7 @@ def _stored_sift(store: ViewStore, key: str) -> Sift | None:
     return np.array(kps, dtype=np.float32), np.array(desc, dtype=np.float32)
 
 
-def _store_sift(store: ViewStore, key: str, sift: Sift) -> None:
+def _store_sift(store: ViewStore, key: str, sift: Sift) -> bool:
     kps, desc = sift
     # OpenCV's SIFT descriptors are whole numbers in 0..255 (it rounds them): a quarter of
     # the bytes as uint8, read back bit for bit; anything else is kept as it is
@@ -109,7 +109,7 @@ def _store_sift(store: ViewStore, key: str, sift: Sift) -> None:
             and np.array_equal(small.astype(np.float32).view(np.uint32), desc.view(np.uint32))
         )
     )
-    store.put("sift", key, {"keypoints": kps, "descriptors": small if exact else desc})
+    return store.put("sift", key, {"keypoints": kps, "descriptors": small if exact else desc})
 
 
 def opencv_sift(
@@ -148,13 +148,10 @@ def opencv_sift(
         with cv.own_threads_only(), ThreadPoolExecutor(max(1, min(threads, len(todo)))) as pool:
             for k, sift in zip(todo, pool.map(one, todo), strict=True):
                 found[k] = sift
-                if store is not None:
-                    try:
-                        _store_sift(store, keys[k], sift)
-                    except CacheError as e:
-                        store = None  # a full or read-only disk: the rebuild does not need it
-                        if notes is not None:
-                            notes.append(f"SIFT not kept between rebuilds: {e}")
+                if store is not None and not _store_sift(store, keys[k], sift) and store.write_failure:
+                    if notes is not None:  # a full or read-only disk: the rebuild does not need it
+                        notes.append(f"SIFT not kept between rebuilds: {store.write_failure}")
+                    store = None
     out = [f for f in found if f is not None]
     assert len(out) == len(images)
     return out, len(images) - len(todo)

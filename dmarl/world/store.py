@@ -27,8 +27,9 @@ used SHA-256). An entry whose checksum, magic, header or sizes do not match is *
 it is never used, the caller recomputes it and the new result replaces it. Writes go to a
 temporary file in the same folder, then ``os.replace`` renames it into place, so
 concurrent processes only ever see whole entries (two processes computing one entry write
-the same bytes; the last rename wins). An unusable folder raises
-:class:`~dmarl.errors.CacheError` naming the fix.
+the same bytes; the last rename wins). A folder found unusable when the store is opened
+raises :class:`~dmarl.errors.CacheError` naming the fix; a write it cannot take later (a
+full disk) raises nothing: the entry is not kept, and ``write_failure`` says why.
 
 Imports: numpy, stdlib (hashlib, json, os, zlib; importlib.metadata only where a version is not
 in a dist-info folder), dmarl.errors.
@@ -319,7 +320,8 @@ class StoreStats:
     in their place, another user's file) and not used."""
     writes: int = 0
     unwritable: int = 0
-    """Entries not stored because something that cannot be replaced holds their place."""
+    """Entries not stored: something that cannot be replaced holds their place, or the folder
+    could not take them (a full disk, a read-only folder: ``ViewStore.write_failure``)."""
     evicted: int = 0
 
 
@@ -361,6 +363,8 @@ class ViewStore:
         self._written_since_scan = 0
         self._scanned = False
         self._touched: set[Path] = set()
+        self.write_failure: str | None = None
+        """Why an entry could not be written (the first such write; ``put``), else None."""
         if not create and not os.path.lexists(self.base):
             # nothing to read yet (no folder, or one without this format's entries: nothing
             # is made in it); but say so now if the folder could not be made either (a
@@ -426,35 +430,50 @@ class ViewStore:
                 os.utime(path)
         return arrays
 
-    def put(self, kind: str, key: str, arrays: Mapping[str, npt.ArrayLike]) -> None:
-        """Store ``arrays`` under ``(kind, key)`` (temporary file + atomic rename)."""
+    def put(self, kind: str, key: str, arrays: Mapping[str, npt.ArrayLike]) -> bool:
+        """Store ``arrays`` under ``(kind, key)`` (temporary file + atomic rename); whether it
+        was stored. A write the folder cannot take (a full disk, a quota, a folder made
+        read-only meanwhile) is no error: the store only saves time, so the entry is not kept
+        (a miss next time, nothing half-written left), ``write_failure`` says why, and this
+        store writes nothing more (a full disk stays full; its last blocks are the
+        recording's). Only a bad address or array raises."""
         path = self.path(kind, key)
         data = encode(kind, key, arrays)
+        if self.write_failure is not None:
+            self.stats.unwritable += 1
+            return False
+        tmp = None
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
-            try:
-                with os.fdopen(fd, "wb") as f:
-                    f.write(data)
-            except BaseException:
-                Path(tmp).unlink(missing_ok=True)
-                raise
-        except OSError as e:  # the folder cannot take a file: the whole store is unusable
-            raise CacheError(self._unusable(f"writing {path.name}: {e.strerror or e}")) from None
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+        except OSError as e:  # the folder cannot take a file: nothing more is written to it
+            _discard(tmp)
+            self.stats.unwritable += 1
+            self.write_failure = (
+                f"view store folder {self.root} cannot take entries (writing {path.name}: "
+                f"{e.strerror or e}); they are computed again next time"
+            )
+            return False
+        except BaseException:
+            _discard(tmp)
+            raise
         try:
             os.replace(tmp, path)
         except OSError:  # only this entry's place is taken (a folder, another user's file)
-            Path(tmp).unlink(missing_ok=True)
+            _discard(tmp)
             self.stats.unwritable += 1
-            return
+            return False
         except BaseException:
-            Path(tmp).unlink(missing_ok=True)
+            _discard(tmp)
             raise
         self.stats.writes += 1
         self._touched.add(path)
         self._written_since_scan += len(data)
         if not self._scanned or self._written_since_scan > self.max_bytes // 20:
             self.evict()
+        return True
 
     # ------------------------------------------------------------------ housekeeping
 
@@ -549,6 +568,13 @@ class ViewStore:
 _VERSION_DIR = re.compile(r"v[0-9]+")
 _ENTRY_FILE = re.compile(r"[0-9a-f]{64}\.bin|\.tmp-[A-Za-z0-9_]+")
 """The names the store writes (``path`` and ``put``'s temporary files): all it ever touches."""
+
+
+def _discard(tmp: str | None) -> None:
+    """Remove a temporary file ``put`` made (if any); one that cannot go is left to eviction."""
+    if tmp is not None:
+        with contextlib.suppress(OSError):
+            Path(tmp).unlink(missing_ok=True)
 
 
 def _listing(folder: str | Path) -> list[os.DirEntry[str]]:
