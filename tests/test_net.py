@@ -1431,6 +1431,50 @@ def test_an_agent_whose_reconnection_hangs_gives_up_in_time_its_watchdog_landing
     assert not core.link.status().flying
 
 
+def test_a_drone_whose_stream_ended_with_a_command_queued_is_lost_for_that_not_a_time_out(
+    tiny: MissionConfig,
+) -> None:
+    # an agent's stream ended while its take-off was unanswered and the landing's status
+    # question waited behind it: the drone was lost "stopped answering (takeoff got no reply
+    # within 60 s)", half a second after the stream ended, the take-off's time-out far off
+    hub = Hub(tiny, TOKEN, watchdog_s=2.0, reply_timeout_s=0.5)
+    served = grpc_io.serve(hub, f"{LOOPBACK}:0")
+    relay = _Relay(served.port)
+    core = AgentCore(_agent_link(tiny, "drone_0", None), "drone_0", "a")
+    freeze = threading.Event()
+    ended: dict[str, Any] = {}
+    agent = _agent_thread(relay.port, core, ended, give_up_s=2.0, freeze=freeze)
+    session = hub.sessions["drone_0"]
+    try:
+        assert session.joined.wait(30)
+        link = hub.link("drone_0")
+        link.connect()
+        freeze.set()  # the agent answers nothing more (its take-off, say, is still running)
+        link._send("takeoff", cell=tiny.drones[0].start_cell(tiny.grid))
+        status = link._send("status")  # queued behind the take-off (as land_all's after a stop)
+        assert session.owed is not None and session.owed[0].op == "takeoff"
+        relay.go_silent()  # its stream ends, and a new one never gets through
+        cut = time.monotonic()
+        with pytest.raises(DroneLost) as lost:
+            link._wait(status)
+        took = time.monotonic() - cut
+        agent.join(30)
+    finally:
+        hub.finish()
+        served.stop(0)
+        relay.close()
+    assert not agent.is_alive()
+    why = str(lost.value)
+    assert why.startswith("drone_0: agent a stopped answering (its stream ended with takeoff pending, "), why
+    assert "status queued behind it, and it did not come back within 0.5 s)" in why, why
+    assert "no reply within" not in why, why
+    assert session.away_since is not None and session.away_since - cut < 5, session.away_since - cut
+    assert took < 0.5 + 5, took  # lost once it had not come back, not after the take-off's 60 s
+    assert [(f.drone, f.kind, f.message) for f in hub.faults if f.kind == "link_lost"] == [
+        ("drone_0", "link_lost", why)
+    ]
+
+
 # ----------------------------------------------------------------------------- landing the drones at the end
 
 

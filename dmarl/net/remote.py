@@ -11,7 +11,10 @@ Rules:
 - a command that gets no reply within ``reply_timeout_s`` (connect: ``connect_timeout_s``,
   the agent prepares its drone; take-off and landing: ``flight_timeout_s``), as when the
   agent died or stopped answering, makes the drone lost (``DroneLost``): the mission goes
-  on with the others; the agent's own watchdog lands it (``dmarl.net.protocol``); a command
+  on with the others; the agent's own watchdog lands it (``dmarl.net.protocol``); an agent
+  whose stream ended has ``reply_timeout_s`` to come back, whatever the command, and a loss
+  for that is said as such (its stream ended with the command pending), not as the
+  command's time-out; a command
   sent while an earlier one is still unanswered (the landing's status question, when the
   mission stopped while it waited for a move) is due no later than that earlier one, and
   once that one is answered, its own time-out counts from then (the agent runs commands in
@@ -287,26 +290,38 @@ class Session:
                     # still took off was called lost 5 s later, the take-off not yet done)
                     behind = False
                     deadline = max(deadline, self.answered_at + timeout_s)
+                back_by = None
                 if self.conn is None:  # gone: it has reply_timeout_s to come back, whatever the command
                     self.away_since = self.away_since if self.away_since is not None else now
-                    deadline = min(deadline, self.away_since + self.hub.reply_timeout_s)
+                    back_by = self.away_since + self.hub.reply_timeout_s
+                    deadline = min(deadline, back_by)
                 due, late, late_s = deadline, cmd, timeout_s
                 owed = self.owed
                 if behind and owed is not None:
                     # the agent answers the earlier command first: until then, that one's
-                    # time-out holds (a hung agent is lost when it ends, not a fresh one later)
+                    # time-out holds (a hung agent is lost when it ends, not a fresh one later),
+                    # or, its stream gone, the time it has to come back (this one's own time-out
+                    # runs only once the earlier one is answered)
                     late, due, late_s = owed
-                    if self.conn is None:
-                        due = min(due, deadline)
+                    if back_by is not None:
+                        due = min(due, back_by)
                 left = due - now
                 if self.lost:
                     self.pending = None
                     raise DroneLost(self.lost)
                 if left <= 0:
                     self.pending = None
+                    if back_by is not None and due == back_by:  # said as such, not as a time-out
+                        queued = f", {cmd.op} queued behind it," if late is not cmd else ""
+                        why = (
+                            f"its stream ended with {late.op} pending{queued} and it did not come "
+                            f"back within {self.hub.reply_timeout_s:g} s"
+                        )
+                    else:
+                        why = f"{late.op} got no reply within {late_s:g} s"
                     self.lost = (
-                        f"{self.drone}: agent {self.agent or '?'} stopped answering ({late.op} got no "
-                        f"reply within {late_s:g} s); its agent's watchdog lands the drone"
+                        f"{self.drone}: agent {self.agent or '?'} stopped answering ({why}); its agent's "
+                        "watchdog lands the drone"
                     )
                     self.hub.fault(self.drone, "link_lost", self.lost, record=False)  # the mission records it
                     raise DroneLost(self.lost)
