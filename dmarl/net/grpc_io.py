@@ -206,9 +206,10 @@ def run_agent(
     refused and LinkError when the server stayed out of reach for ``give_up_s`` (the watchdog
     landed the drone by then), a connection attempt that hung included (cut at that time, or
     after ``MIN_ATTEMPT_S``), or when it sent nothing for ``give_up_s`` on an open stream
-    after the watchdog had landed the drone (a server alive, its mission loop stuck). ``stop`` (set from another thread) ends it like a kill would,
-    without landing; ``freeze`` (tests) makes it stop answering, its watchdog still running,
-    as a hung agent would. Ctrl-C / SIGTERM: the drone is landed, then the exception goes on.
+    after the watchdog had landed the drone (a server alive, its mission loop stuck).
+    ``stop`` (set from another thread) ends it like a kill would, without landing; ``freeze``
+    (tests) makes it stop answering, its watchdog still running, as a hung agent would.
+    Ctrl-C / SIGTERM: the drone is landed, then the exception goes on.
     """
     check_address(target, "server address")
     state: dict[str, AgentCore | None] = {"core": None}
