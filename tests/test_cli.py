@@ -830,6 +830,32 @@ def test_an_out_without_suffix_whose_checkpoint_is_a_folder_is_refused_before_an
     assert [p.name for p in tmp_path.iterdir()] == ["run.safetensors"]
 
 
+GOLDEN_TINY = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap"
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["pretrain", "--grid", "2x3", "--episodes", "200", "--eval-episodes", "10"],
+        ["train", "--preset", "tiny", "--init", "none", "--updates", "1"],
+        ["train-from-log", str(GOLDEN_TINY), "--init", "none", "--updates", "1"],
+    ],
+)
+@pytest.mark.parametrize("name", ["p.txt", "tt.pt"])
+def test_a_checkpoint_out_with_another_suffix_is_refused_before_any_work(
+    tmp_path: Path, args: list[str], name: str
+) -> None:
+    """--out p.txt trained, then wrote p.txt.safetensors, p.txt.curves.json and p.txt.png, as
+    --out tt.pt wrote tt.pt.safetensors; fly --out x.txt has always been refused."""
+    out = tmp_path / name
+    proc = dmarl(*args, "--out", str(out), check=False)
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr.splitlines() == [
+        f"error: checkpoint {out} does not end in .safetensors: give a .safetensors file name"
+    ]
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_an_output_under_a_file_is_refused_naming_the_file_before_any_work(tmp_path: Path) -> None:
     golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap"
     (tmp_path / "f").write_text("a file")

@@ -400,6 +400,16 @@ def writable_file(
     return path
 
 
+def checkpoint_output(out: Path) -> Path:
+    """The checkpoint a training command writes for ``--out OUT`` (``NAME.safetensors``, or
+    ``NAME``, which gets the suffix), checked by ``writable_file`` with the curves and picture
+    beside it and their temporary files; another suffix is refused (``--out p.txt`` wrote
+    ``p.txt.safetensors`` and ``p.txt.png``). Call it before the training."""
+    from dmarl.learning.artifacts import checkpoint_path, run_paths
+
+    return writable_file(checkpoint_path(out), "checkpoint", ".safetensors", also=run_paths(out))
+
+
 def _check_name_length(path: Path, what: str, also: Sequence[Path]) -> None:
     """A ConfigError when the name of ``path`` or of one of ``also`` is longer than its
     folder's file system allows (the OS would refuse it only when the work writes it)."""

@@ -21,6 +21,7 @@ from dmarl.commands.common import (
     Seed,
     Threads,
     available_memory_bytes,
+    checkpoint_output,
     default_max_steps,
     human_size,
     initial_network,
@@ -30,7 +31,6 @@ from dmarl.commands.common import (
     parse_hidden,
     print_table,
     progress_bar,
-    writable_file,
 )
 
 if TYPE_CHECKING:
@@ -93,7 +93,7 @@ def pretrain_cmd(
     import torch
 
     from dmarl.errors import ConfigError
-    from dmarl.learning.artifacts import checkpoint_path, run_paths, save_run
+    from dmarl.learning.artifacts import save_run
     from dmarl.learning.gridworld import GridWorldConfig
     from dmarl.learning.pretrain import (
         PretrainConfig,
@@ -150,7 +150,7 @@ def pretrain_cmd(
             "--eval-episodes"
         )
     out = out or Path("runs") / f"pretrain_{rows}x{cols}.safetensors"
-    writable_file(checkpoint_path(out), "checkpoint", also=run_paths(out))  # before the training
+    checkpoint_output(out)  # before the training
     with progress_bar(f"pretraining {rows}x{cols}", episodes) as advance:
         t0 = time.perf_counter()  # the pretraining's time, not the bar's set-up (0.1 s on a terminal)
         result = pretrain(cfg, net, progress=advance)

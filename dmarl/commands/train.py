@@ -26,6 +26,7 @@ from dmarl.commands.common import (
     Workers,
     check_batch_fits,
     check_workers_fit,
+    checkpoint_output,
     initial_network,
     mission_config,
     output_file,
@@ -34,7 +35,6 @@ from dmarl.commands.common import (
     progress_bar,
     record_paths,
     sound_recording,
-    writable_file,
 )
 from dmarl.errors import DmarlError, RecordingError
 
@@ -114,7 +114,7 @@ def train_cmd(
     import torch
 
     from dmarl.config import to_dict
-    from dmarl.learning.artifacts import checkpoint_path, run_paths, save_run
+    from dmarl.learning.artifacts import save_run
     from dmarl.learning.simtrain import SimTrainConfig, train_in_sim
 
     torch.set_num_threads(max(1, threads))
@@ -134,7 +134,7 @@ def train_cmd(
         "reward": to_dict(cfg.reward),  # the visit scale the network learns (weights.visit_scale)
     }
     out = out or Path("runs") / f"train_{cfg.preset}.safetensors"
-    writable_file(checkpoint_path(out), "checkpoint", also=run_paths(out))  # before the training
+    checkpoint_output(out)  # before the training
     record_to = record_paths(record, "train")
     t0 = time.perf_counter()
     with progress_bar(f"training on {cfg.preset}", updates) as advance:
@@ -238,12 +238,14 @@ def train_from_log_cmd(
     eng = check_engine(engine, workers)
     if estimator not in ESTIMATOR_CHOICES:
         raise ConfigError(f"bad --estimator {estimator!r}: expected one of {', '.join(ESTIMATOR_CHOICES)}")
+    if out is not None:  # before the recordings are read (a folder of them takes a while), as
+        checkpoint_output(out)  # the default one, which their grid names, is checked below
     import time
 
     import torch
 
     from dmarl.config import to_dict
-    from dmarl.learning.artifacts import checkpoint_path, run_paths, save_run
+    from dmarl.learning.artifacts import save_run
     from dmarl.learning.offline import (
         OfflineConfig,
         check_compatible,
@@ -326,7 +328,7 @@ def train_from_log_cmd(
         "episode": to_dict(task.episode),
     }
     out = out or Path("runs") / f"offline_{rows}x{cols}.safetensors"
-    writable_file(checkpoint_path(out), "checkpoint", also=run_paths(out))  # before the training
+    checkpoint_output(out)  # before the training
     record_to = record_paths(record, "offline")
     t0 = time.perf_counter()
     with progress_bar("learning from the recordings", updates) as advance:

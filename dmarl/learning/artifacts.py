@@ -40,8 +40,10 @@ def plot_path(checkpoint: Path) -> Path:
 
 
 def checkpoint_path(out: Path) -> Path:
-    """The checkpoint ``save_run`` writes for ``--out OUT`` (``.safetensors`` added when missing)."""
-    return out if out.suffix == ".safetensors" else out.with_name(out.name + ".safetensors")
+    """The checkpoint ``save_run`` writes for ``--out OUT``: ``OUT`` itself, with ``.safetensors``
+    added when it has no suffix (``--out runs/pre`` writes ``runs/pre.safetensors``). Another
+    suffix stays, for the command to refuse (``--out p.txt`` wrote ``p.txt.safetensors``)."""
+    return out if out.suffix else out.with_name(out.name + ".safetensors")
 
 
 def _moves(out: Path) -> list[tuple[Path, Path]]:
