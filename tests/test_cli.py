@@ -856,6 +856,40 @@ def test_a_checkpoint_out_with_another_suffix_is_refused_before_any_work(
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, which takes no new file")
+def test_an_output_in_a_folder_that_takes_no_file_is_refused_naming_it_before_any_work(
+    tmp_path: Path,
+) -> None:
+    """/proc is a folder that root may write to, by its permissions, and that creates no file:
+    the check passed, the work ran, and its end said `/proc/p.safetensors.13415.tmp: No such
+    file or directory` (the temporary file's name), `cannot create recording
+    /proc/h.mcap.25166.part` (recover's) or, for fly, came after the scene was built."""
+    tiny = ["--preset", "tiny", "--init", "none", "--updates", "1"]
+    cases = [
+        (["pretrain", "--grid", "2x3", "--episodes", "200", "--eval-episodes", "10", "--out"], "checkpoint"),
+        (["train", *tiny, "--out"], "checkpoint"),
+        (["train-from-log", str(GOLDEN_TINY), "--init", "none", "--updates", "1", "--out"], "checkpoint"),
+        (["fly", "--preset", "tiny", "--policy", "sweep", "--out"], "recording"),
+        (["recover", str(GOLDEN_TINY), "--out"], "recovered recording"),
+        (["evaluate", "--preset", "tiny", "--policy", "sweep", "--episodes", "1", "--heatmap"], "heatmap"),
+        (["view", str(GOLDEN_TINY), "--save"], "Rerun file"),
+    ]
+    suffix = {"checkpoint": ".safetensors", "heatmap": ".png", "Rerun file": ".rrd"}
+    for args, what in cases:
+        out = f"/proc/dmarl-test{suffix.get(what, '.mcap')}"
+        proc = dmarl(*args, out, cwd=tmp_path, check=False)
+        assert proc.returncode == 1, (args, proc.stderr)
+        lines = proc.stderr.splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"error: cannot write {what} {out}: "), (args, lines)
+        assert lines[0].endswith("; choose another path"), lines
+    proc = dmarl("reconstruct", str(GOLDEN_TINY), "--out", "/proc/dmarl-test", check=False)
+    assert proc.returncode == 1 and proc.stderr.splitlines() == [
+        "error: cannot write the model folder /proc/dmarl-test/tiny_random_s2.colmap: No such file or "
+        "directory; give --out another folder"
+    ]
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_an_output_under_a_file_is_refused_naming_the_file_before_any_work(tmp_path: Path) -> None:
     golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap"
     (tmp_path / "f").write_text("a file")

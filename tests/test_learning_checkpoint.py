@@ -201,6 +201,28 @@ def test_a_save_that_fails_on_a_full_disk_names_the_file(
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_save_that_fails_on_a_temporary_file_names_the_file_it_stands_for(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A failed rename named the temporary file (`p.safetensors.13415.tmp`), a name the user
+    never gave."""
+    import errno
+
+    from dmarl.learning import artifacts
+    from dmarl.learning.network import PolicyNetwork
+
+    def refused(src: object, dst: object) -> None:
+        raise OSError(errno.EXDEV, "Invalid cross-device link", str(src), str(dst))
+
+    monkeypatch.setattr(artifacts.os, "replace", refused)
+    net = PolicyNetwork(18, (8,), generator=torch.Generator().manual_seed(0))
+    out = tmp_path / "p.safetensors"
+    with pytest.raises(OSError, match="cross-device") as info:
+        artifacts.save_run(out, net, (3, 3), {}, {"return_mean": [1.0], "length_mean": [5.0]}, "t")
+    assert info.value.filename == str(out)
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize("value", [float("nan"), float("inf")])
 def test_weights_that_are_not_finite_are_refused_when_loaded_naming_the_file(
     tmp_path: Path, value: float

@@ -17,6 +17,7 @@ Imports: typer, rich (lazily), dmarl; torch and the recorder only inside the hel
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -377,7 +378,8 @@ def writable_file(
     otherwise overwrite a recording with a picture). ``make_folder`` False checks that the
     missing folders could be made, and makes none (the work makes them if it writes).
     ``also``: the other files the work writes beside it (its temporary files), whose names
-    must fit in the folder too."""
+    must fit in the folder too. A folder that exists is tried with an empty file, removed at
+    once (``_check_creates_files``)."""
     _check_name_length(path, what, also)
     if path.is_dir():
         raise ConfigError(f"{what} {path} is a folder: give a file name")
@@ -397,7 +399,28 @@ def writable_file(
     if not os.access(existing, os.W_OK | os.X_OK):
         where = "its folder is" if existing == path.parent else f"{existing} is"
         raise ConfigError(f"cannot write {what} {path}: {where} not writable; choose another path")
+    if existing == path.parent:
+        _check_creates_files(path, what)
     return path
+
+
+def _check_creates_files(path: Path, what: str) -> None:
+    """A ConfigError when no file can be created in the folder of ``path``, which exists:
+    tried with an empty file, removed at once. Its permissions do not tell (root may write
+    anywhere: ``/proc``, a read-only mount), and the work's own refusal came after it, naming
+    its temporary file (``/proc/p.safetensors.13415.tmp: No such file or directory``)."""
+    import tempfile
+
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".dmarl-", suffix=".probe", dir=path.parent)
+    except OSError as e:
+        raise ConfigError(
+            f"cannot write {what} {path}: no file can be created in {path.parent} "
+            f"({e.strerror or e}); choose another path"
+        ) from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(probe)
 
 
 def checkpoint_output(out: Path) -> Path:

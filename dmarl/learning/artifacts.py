@@ -101,10 +101,13 @@ def save_run(
             for tmp, final in moves:
                 os.replace(tmp, final)
     except OSError as e:
-        if e.filename is not None:
+        stands_for = {str(tmp): dest for tmp, dest in moves}
+        if e.filename is not None and str(e.filename) not in stands_for:
             raise
-        # a full disk's error carries no name (a write's, matplotlib's): the file it was
-        raise OSError(e.errno, e.strerror or str(e), str(writing)) from None
+        # a full disk's error carries no name (a write's, matplotlib's): the file it was; a
+        # temporary file's name is the file it stands for (the user never named the former)
+        named = writing if e.filename is None else stands_for[str(e.filename)]
+        raise OSError(e.errno, e.strerror or str(e), str(named)) from None
     finally:
         for tmp, _ in moves:
             tmp.unlink(missing_ok=True)

@@ -267,7 +267,9 @@ def _only_writer(outputs: Outputs) -> Iterator[None]:
                 f"cannot write the model folder {project}: {blocker} is a file, not a folder: "
                 "move it away, or give --out another folder"
             ) from None
-        raise ReconstructionError(f"cannot write the model folder {project}: {e.strerror}") from None
+        raise ReconstructionError(
+            f"cannot write the model folder {project}: {e.strerror}; give --out another folder"
+        ) from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
