@@ -411,6 +411,34 @@ def test_a_chunk_failing_its_crc_is_not_called_complete(tmp_path: Path) -> None:
     assert dmarl("doctor", str(bad), check=False).returncode == 1
 
 
+@pytest.mark.parametrize("name", ["", "  "])
+def test_an_empty_preset_is_refused_as_an_unknown_one_by_every_command(tmp_path: Path, name: str) -> None:
+    """`fly --preset ""` flew paper-boxes and exited 0 (an empty name was taken as none), and
+    a recording world or train-from-log took the recording's own task instead."""
+    golden = str(Path(__file__).parent.parent / "recordings" / "golden" / "tiny_random_s2.mcap")
+    token = tmp_path / "token"
+    token.write_text("a-token-of-at-least-16-characters\n")
+    commands = [
+        ["fly", "--out", "o.mcap"],
+        ["fly", "--link", f"replay:{golden}", "--out", "o.mcap"],
+        ["train", "--updates", "1", "--out", "t.safetensors"],
+        ["train-from-log", golden, "--updates", "1", "--out", "t.safetensors"],
+        ["evaluate", "--episodes", "1", "--no-heatmap"],
+        ["evaluate", "--link", f"replay:{golden}", "--episodes", "1", "--no-heatmap"],
+        ["serve", "--token-file", str(token), "--wait-s", "1", "--out", "o.mcap"],
+        ["emulate", "airsim", "--print-settings"],
+    ]
+    for args in commands:
+        proc = dmarl(*args, "--preset", name, cwd=tmp_path, check=False)
+        assert proc.returncode == 1, (args, proc.stdout, proc.stderr)
+        assert proc.stderr.splitlines() == [
+            f"error: unknown preset {name!r}: expected one of paper-boxes, patchy, house, tiny, "
+            "paper-boxes-real"
+        ], args
+        assert proc.stdout == "", args
+    assert [p.name for p in tmp_path.iterdir()] == ["token"]
+
+
 def test_fly_help_names_the_default_preset() -> None:
     text = " ".join(dmarl("fly", "--help").stdout.replace("│", " ").split())
     assert "Mission preset: paper-boxes (the default), patchy, house, tiny, paper-boxes-real." in text

@@ -79,7 +79,8 @@ def evaluate_cmd(
 
     set_torch_threads(threads)  # only if something imported torch (evaluation flies numpy)
     sim = world.kind == "sim"  # else the recording's drones fly: the config sets the task only
-    task = mission_config(preset, config, seed, flown=sim) if sim or preset or config else None
+    given = preset is not None or config is not None  # --preset '' is refused, not dropped
+    task = mission_config(preset, config, seed, flown=sim) if sim or given else None
     if seed is None:  # the config's seed, as `dmarl fly --config` and `dmarl train --config` fly it
         seed = task.seed if task is not None else 0
     cfg = world_config(world, task, seed)

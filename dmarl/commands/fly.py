@@ -50,7 +50,7 @@ def load_config(
             typer.echo(f"note: {config} sets nothing; using the defaults of preset paper-boxes", err=True)
         cfg = cfgmod.from_dict(raw)
     else:
-        cfg = cfgmod.preset(preset_name or "paper-boxes")
+        cfg = cfgmod.preset("paper-boxes" if preset_name is None else preset_name)  # '' is refused
     if seed is not None:
         cfg = cfg.replace(seed=seed)
     if flown:
@@ -188,7 +188,8 @@ def fly(
     if world.kind == "replay":
         from dmarl.learning.rollouts import environment, replay_metadata, world_config
 
-        task = load_config(preset, config, seed, flown=False) if preset or config else None
+        given = preset is not None or config is not None  # --preset '' is refused, not dropped
+        task = load_config(preset, config, seed, flown=False) if given else None
         cfg = world_config(world, task, seed)
         env = environment(world, cfg)
         extra_meta = replay_metadata(world)

@@ -294,7 +294,7 @@ def train_from_log_cmd(
                     # scene the fresh rollouts fly, as `dmarl train` keeps the config's (--seed
                     # seeds the network and every episode)
                     mission_config(preset, config, None, flown=fresh_rollouts > 0)
-                    if preset or config
+                    if preset is not None or config is not None  # --preset '' is refused
                     else views.cfg
                 )
             rows, cols = task.grid.rows, task.grid.cols
