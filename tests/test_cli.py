@@ -287,6 +287,29 @@ def test_usage_errors_and_failed_checks_exit_non_zero_without_a_traceback(tmp_pa
     assert proc.returncode == 1 and "1 problem" in proc.stdout
 
 
+def test_doctor_on_a_path_it_cannot_open_says_so_in_one_line(tmp_path: Path) -> None:
+    """A missing file got a report ("0 steps, 0 pictures, 0 episodes, 0 channels", the problem,
+    "1 problem(s)") on stdout, where every other command says one line; a file that opens keeps
+    its report, whatever is wrong in it."""
+    cases = [
+        (tmp_path / "nope.mcap", f"error: recording {tmp_path / 'nope.mcap'} not found: check the path"),
+        (tmp_path, f"error: {tmp_path} is not a file: give the path of a .mcap recording"),
+    ]
+    if os.geteuid() != 0:  # root reads any file
+        locked = tmp_path / "locked.mcap"
+        locked.write_bytes(b"x")
+        locked.chmod(0)
+        cases.append((locked, f"error: cannot read {locked}: Permission denied; check its permissions"))
+    for path, line in cases:
+        for json_flag in ([], ["--json"]):
+            proc = dmarl("doctor", str(path), *json_flag, check=False)
+            assert proc.returncode == 1, proc.stderr
+            assert (proc.stdout, proc.stderr.splitlines()) == ("", [line]), (path, json_flag)
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    proc = dmarl("doctor", str(tmp_path / "empty.mcap"), check=False)
+    assert proc.returncode == 1 and "is empty (0 bytes)" in proc.stdout and proc.stderr == ""
+
+
 def test_outputs_that_cannot_be_written_are_refused_in_one_line_before_the_work(tmp_path: Path) -> None:
     blocker = tmp_path / "a_file"
     blocker.write_text("x")  # a folder cannot be made inside a file

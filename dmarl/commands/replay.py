@@ -276,8 +276,10 @@ def doctor(
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
     """Validate a recording (schemas, time, steps, pictures, metadata, episodes); list every problem."""
+    from dmarl.log.mcap_io import recording_file
     from dmarl.replay.doctor import diagnose
 
+    recording_file(recording)  # missing, a folder, unreadable: one line, no report of nothing
     report = diagnose(recording, decode_pictures=not no_decode)
     if as_json:
         typer.echo(json_dump(report.to_dict()))

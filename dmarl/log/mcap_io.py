@@ -5,7 +5,8 @@ split the way mcap's own package is):
   ``metadata_for``);
 - ``dmarl.log.stream_reader``: streams and checks the records of a file (every CRC), gives its
   verdict (complete, incomplete, damaged);
-- ``dmarl.log.reader``: ``open_recording``, ``Recording`` and its typed events, the errors;
+- ``dmarl.log.reader``: ``open_recording``, ``recording_file`` (that a file opens at all),
+  ``Recording`` and its typed events, the errors;
 - ``dmarl.log.closing``: the EpisodeEnd and MissionEnd a stopped mission's events imply;
 - ``dmarl.log.recover``: a complete recording from a crashed, stopped or damaged one;
 - ``dmarl.log.summary``: what ``dmarl inspect`` shows.
@@ -32,6 +33,7 @@ if TYPE_CHECKING:
         TruncatedRecording,
         UnsupportedSchemaVersion,
         open_recording,
+        recording_file,
     )
     from dmarl.log.recover import NothingToRecover, RecoverReport, part_path, recover
     from dmarl.log.stream_reader import MAGIC
@@ -47,6 +49,7 @@ _HOME = {
     "TruncatedRecording": "reader",
     "UnsupportedSchemaVersion": "reader",
     "open_recording": "reader",
+    "recording_file": "reader",
     "NothingToRecover": "recover",
     "RecoverReport": "recover",
     "part_path": "recover",
@@ -90,6 +93,7 @@ __all__ = [
     "metadata_for",
     "open_recording",
     "part_path",
+    "recording_file",
     "recover",
     "summarize",
 ]

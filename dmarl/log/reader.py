@@ -229,13 +229,26 @@ def _decode(stream: FileStream) -> Iterator[tuple[Event, int]]:
                 yield ev, chunk
 
 
-def open_recording(path: Path | str) -> Recording:
-    """Open a dmarl recording, finished or not; RecordingError saying what is wrong."""
+def recording_file(path: Path | str) -> Path:
+    """``path`` when it names a file this process can open; otherwise RecordingError (missing,
+    a folder or anything else that is not a file, unreadable): what nothing in the file can
+    tell, so ``dmarl doctor`` says it in one line, as every command does, not as a report."""
     p = Path(path)
     if not p.exists():
         raise RecordingNotFound(f"recording {p} not found: check the path")
     if not p.is_file():
         raise RecordingError(f"{p} is not a file: give the path of a .mcap recording")
+    try:
+        with open(p, "rb"):
+            pass
+    except OSError as e:
+        raise RecordingError(f"cannot read {p}: {e.strerror}; check its permissions") from None
+    return p
+
+
+def open_recording(path: Path | str) -> Recording:
+    """Open a dmarl recording, finished or not; RecordingError saying what is wrong."""
+    p = recording_file(path)
     try:
         size = p.stat().st_size
         with open(p, "rb") as f:
