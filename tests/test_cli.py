@@ -202,8 +202,8 @@ def test_more_workers_than_cpus_run_one_a_cpu_and_say_so(tmp_path: Path) -> None
     assert json.loads(many.stdout) == json.loads(one.stdout)
     note = [line for line in many.stderr.splitlines() if line.startswith("note: --workers")]
     assert note == [
-        f"note: --workers 100000: running {cpus} worker processes, one for each CPU here "
-        "(more would only add their start-up; the results are the same)"
+        f"note: --workers 100000: running {cpus} worker process{'es' if cpus != 1 else ''}, one for each "
+        "CPU here (more would only add their start-up; the results are the same)"
     ], many.stderr
     assert "note: --workers" not in one.stderr
 
@@ -308,6 +308,30 @@ def test_doctor_on_a_path_it_cannot_open_says_so_in_one_line(tmp_path: Path) -> 
     (tmp_path / "empty.mcap").write_bytes(b"")
     proc = dmarl("doctor", str(tmp_path / "empty.mcap"), check=False)
     assert proc.returncode == 1 and "is empty (0 bytes)" in proc.stdout and proc.stderr == ""
+
+
+def test_counts_of_one_are_said_in_the_singular(tmp_path: Path) -> None:
+    """A mission of one drone and one step printed `1 drones (drone_0)`, `1 steps and rewards,
+    1 action probabilities`, `1 episodes x 1 drones` and `1 problem(s)`."""
+    (tmp_path / "one.toml").write_text(
+        'preset = "tiny"\n[episode]\nmax_steps = 1\n[[drones]]\nname = "drone_0"\nface = "+x"\n'
+    )
+    rec = tmp_path / "one.mcap"
+    fly = dmarl("fly", "--config", "one.toml", "--policy", "sweep", "--out", str(rec), cwd=tmp_path).stdout
+    assert fly.startswith("dmarl fly tiny: 1 drone (drone_0), policy sweep\n"), fly
+    verify = dmarl("replay", str(rec), "--verify").stdout.splitlines()[-1]
+    assert verify.startswith("verify: OK - 1 step and rewards, 1 action probability, 2 pictures (2 views "), (
+        verify
+    )
+    doctor = dmarl("doctor", str(rec)).stdout
+    assert doctor.startswith(f"dmarl doctor {rec}: 1 step, 2 pictures, 1 episode, "), doctor
+    args = ["evaluate", "--config", "one.toml", "--policy", "sweep", "--episodes", "1", "--no-heatmap"]
+    assert "sweep on tiny: 1 episode x 1 drone, seed 0" in dmarl(*args, cwd=tmp_path).stdout
+    fixed = dmarl("recover", str(rec), "--out", str(tmp_path / "r.mcap")).stdout
+    assert fixed.startswith("recovered 1 step and 2 pictures into "), fixed
+    (tmp_path / "x.mcap").write_text("hello, not a recording")
+    proc = dmarl("doctor", str(tmp_path / "x.mcap"), check=False)
+    assert proc.returncode == 1 and proc.stdout.endswith("\n1 problem\n"), proc.stdout
 
 
 def test_outputs_that_cannot_be_written_are_refused_in_one_line_before_the_work(tmp_path: Path) -> None:
@@ -1059,7 +1083,7 @@ def test_no_fly_cells_that_wall_off_part_of_the_face_are_refused_before_take_off
     proc = dmarl("fly", "--config", str(toml), "--out", str(tmp_path / "f.mcap"), check=False)
     assert proc.returncode == 1, proc.stderr
     assert proc.stderr.splitlines() == [
-        "error: drones[a].no_fly walls off 2 cell(s) from its start [1, 0]: [0, 2], [1, 2]; no move "
+        "error: drones[a].no_fly walls off 2 cells from its start [1, 0]: [0, 2], [1, 2]; no move "
         "reaches them, so they are never photographed: free a path to them, or list them in no_fly too"
     ]
     assert [p.name for p in tmp_path.iterdir()] == ["m.toml"]

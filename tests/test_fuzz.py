@@ -50,7 +50,7 @@ def test_the_oracle_reports_what_it_is_meant_to() -> None:
     f.check("m", fz.Run("view --save", None, "", 1.0), False)
     f.check("m", fz.Run("reconstruct", -9, "", 0.1), False)
     f.check("m", fz.Run("train-from-log", 2, "usage", 0.1), False)
-    f.check("m", fz.Run("doctor", 1, "1 problem(s)", 0.1), None)  # the doctor itself: no verdict to match
+    f.check("m", fz.Run("doctor", 1, "1 problem", 0.1), None)  # the doctor itself: no verdict to match
     f.check("m", fz.Run("replay --verify", 1, "error: m is damaged", 0.1), False)  # right verdict
     assert [(x.kind, x.command) for x in f.findings] == [
         ("traceback", "inspect"),

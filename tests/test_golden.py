@@ -223,7 +223,7 @@ def test_first_difference_names_event_and_field() -> None:
     )
     assert "reward" in diff
     assert golden.first_difference(a, a) is None
-    assert golden.first_difference(a, a + a) == "1 events expected, 2 got"
+    assert golden.first_difference(a, a + a) == "1 event expected, 2 got"
 
 
 def test_verify_judges_novelty_through_the_known_views_and_still_catches_a_changed_mask(

@@ -227,7 +227,7 @@ def test_doctor_lists_every_problem(tmp_path: Path) -> None:
     assert any(c == "episodes" and "MissionEnd counts 2 episodes" in m for c, m in checks)
     res = runner.invoke(app, ["doctor", str(path)])
     assert res.exit_code == 1
-    assert f"{len(report.problems)} problem(s)" in res.output
+    assert len(report.problems) > 1 and res.output.endswith(f"\n{len(report.problems)} problems\n")
 
 
 def test_doctor_reports_a_crashed_recording(tmp_path: Path) -> None:

@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from dmarl.words import counted
+
 if TYPE_CHECKING:
     from dmarl.world.store import ViewStore
 
@@ -56,7 +58,8 @@ def info_cmd(
     state = "on" if info["enabled"] else "off (DMARL_CACHE=off): nothing is read or kept"
     lines = [
         f"view store {info['root']} ({state})",
-        f"  {info['total_entries']} entries, {_size(info['total_bytes'])} of {_size(info['max_bytes'])}",
+        f"  {counted(info['total_entries'], 'entry', 'entries')}, {_size(info['total_bytes'])} of "
+        f"{_size(info['max_bytes'])}",
     ]
     for kind in sorted(info["entries"]):
         lines.append(f"  {kind:8s} {info['entries'][kind]:6d} entries  {_size(info['bytes'][kind]):>10s}")
@@ -78,7 +81,7 @@ def clear_cmd() -> None:
     """Delete every entry of the view store (it fills again as missions fly)."""
     store = _store()
     n = store.clear()
-    typer.echo(f"removed {n} entries from {store.root}")
+    typer.echo(f"removed {counted(n, 'entry', 'entries')} from {store.root}")
 
 
 def register(app: typer.Typer) -> None:

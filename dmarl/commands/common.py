@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from dmarl.errors import ConfigError
+from dmarl.words import counted
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -326,9 +327,9 @@ def check_batch_fits(missions: int, what: str, fix: str) -> None:
     need, free = missions * EPISODE_BYTES, available_memory_bytes()
     if free is not None and need > 0.8 * free:
         raise ConfigError(
-            f"{what} flies {missions} mission episodes at once, holding at least {human_size(need)} "
-            f"({human_size(EPISODE_BYTES)} or more each), more than the {human_size(free)} free here "
-            f"can take: {fix}"
+            f"{what} flies {counted(missions, 'mission episode')} at once, holding at least "
+            f"{human_size(need)} ({human_size(EPISODE_BYTES)} or more each), more than the "
+            f"{human_size(free)} free here can take: {fix}"
         )
 
 
@@ -346,8 +347,8 @@ def check_workers_fit(engine: str, workers: int, tasks: int) -> None:
     runs = local_workers(workers)
     if runs < workers and tasks > runs:
         typer.echo(
-            f"note: --workers {workers}: running {runs} worker processes, one for each CPU here "
-            "(more would only add their start-up; the results are the same)",
+            f"note: --workers {workers}: running {counted(runs, 'worker process', 'worker processes')}, "
+            "one for each CPU here (more would only add their start-up; the results are the same)",
             err=True,
         )
     started = min(runs, tasks)
@@ -528,7 +529,7 @@ def record_paths(record: Path | None, prefix: str) -> Any:
     earlier = sorted(record.glob(f"{prefix}_[0-9][0-9][0-9][0-9]_[0-9][0-9][0-9][0-9].mcap"))
     if earlier:
         raise ConfigError(
-            f"--record {record} already holds {len(earlier)} recording(s) of an earlier run "
+            f"--record {record} already holds {counted(len(earlier), 'recording')} of an earlier run "
             f"({earlier[0].name}, ...): give a new or empty folder (recordings are never overwritten)"
         )
 

@@ -26,6 +26,7 @@ from dmarl.commands.common import (
     writable_file,
 )
 from dmarl.errors import ConfigError
+from dmarl.words import counted
 
 ConfigSeed = Annotated[
     int | None,
@@ -107,7 +108,7 @@ def evaluate_cmd(
         report = evaluate(
             cfg, name, data, episodes, seed, world=world, engine=eng, workers=workers, on_episode=advance
         )
-    title = f"{name} on {cfg.preset}: {episodes} episodes"
+    title = f"{name} on {cfg.preset}: {counted(episodes, 'episode')}"
     if world.kind != "sim":
         title += f" in {Path(world.source).name}"
     if heatmap is not None:
@@ -131,12 +132,13 @@ def evaluate_cmd(
         ),
     ]
     if world.kind != "sim":
-        rows.append(("into cells the recording never saw", f"{r.no_fly_total} move(s)"))
+        rows.append(("into cells the recording never saw", counted(r.no_fly_total, "move")))
     rows += [
         ("flown in", r.world),
         ("coverage heatmap", "none (--no-heatmap)" if heatmap is None else str(heatmap)),
     ]
-    print_table(f"{name} on {cfg.preset}: {episodes} episodes x {len(cfg.drones)} drones, seed {seed}", rows)
+    drones = counted(len(cfg.drones), "drone")
+    print_table(f"{name} on {cfg.preset}: {counted(episodes, 'episode')} x {drones}, seed {seed}", rows)
 
 
 def register(app: typer.Typer) -> None:

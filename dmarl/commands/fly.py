@@ -27,6 +27,7 @@ from dmarl.commands.common import (
     writable_file,
 )
 from dmarl.errors import ConfigError, RecordingError
+from dmarl.words import counted
 
 
 def load_config(
@@ -92,7 +93,7 @@ def check_reachable(cfg: Any) -> None:
         if cut:
             cells = ", ".join(f"[{r}, {c}]" for r, c in cut[:6]) + (", ..." if len(cut) > 6 else "")
             raise ConfigError(
-                f"drones[{d.name}].no_fly walls off {len(cut)} cell(s) from its start "
+                f"drones[{d.name}].no_fly walls off {counted(len(cut), 'cell')} from its start "
                 f"{list(d.start_cell(cfg.grid))}: {cells}; no move reaches them, so they are never "
                 "photographed: free a path to them, or list them in no_fly too"
             )
@@ -273,7 +274,8 @@ def fly(
     out_console.print(
         styled(
             ("dmarl fly", "bold"),
-            f" {cfg.preset}: {len(cfg.drones)} drones ({', '.join(cfg.agents)}), policy {pol.name}\n"
+            f" {cfg.preset}: {counted(len(cfg.drones), 'drone')} ({', '.join(cfg.agents)}), "
+            f"policy {pol.name}\n"
             f"  episodes {summary['episodes']}, steps {summary['steps']}, pictures {summary['pictures']}, "
             f"new features {summary['new_features']}\n"
             f"  coverage per face (last episode): {cov}\n"
@@ -333,8 +335,8 @@ def _after_a_stop(mission: Any, path: Path) -> str:
         else ""
     )
     return (
-        f"{landed}; {path} is closed and complete ({t.episodes_closed} episode(s), {t.steps} steps, "
-        f"{t.pictures} pictures{stopped}): nothing to recover"
+        f"{landed}; {path} is closed and complete ({counted(t.episodes_closed, 'episode')}, "
+        f"{counted(t.steps, 'step')}, {counted(t.pictures, 'picture')}{stopped}): nothing to recover"
     )
 
 
@@ -413,15 +415,17 @@ def recover(
     if as_json:
         typer.echo(json_dump(asdict(report)))
         return
-    done = [f"recovered {report.steps} steps and {report.captures} pictures into {out}"]
+    done = [f"recovered {counted(report.steps, 'step')} and {counted(report.captures, 'picture')} into {out}"]
     if report.episode_closed is not None:
         done.append(f"closed the open episode ({report.episode_closed})")
     if report.mission_end_added:
         done.append(f"added the MissionEnd ({report.status})")
     if report.dropped_events:
-        done.append(f"dropped the partial step in flight ({report.dropped_events} events)")
+        done.append(f"dropped the partial step in flight ({counted(report.dropped_events, 'event')})")
     if report.lost_bytes:
-        done.append(f"{report.lost_bytes} bytes at the end of {recording} could not be read (not copied)")
+        done.append(
+            f"{counted(report.lost_bytes, 'byte')} at the end of {recording} could not be read (not copied)"
+        )
     typer.echo("; ".join(done) + f". `dmarl doctor` accepts {out}.")
 
 

@@ -32,6 +32,7 @@ from dmarl.commands.common import (
     print_table,
     progress_bar,
 )
+from dmarl.words import counted
 
 if TYPE_CHECKING:
     from dmarl.config import IllegalRule
@@ -145,7 +146,7 @@ def pretrain_cmd(
     need = evaluation_bytes(world, cfg.hidden, eval_episodes)
     if free is not None and need > 0.8 * free:  # the check after the pretraining, refused before it
         raise ConfigError(
-            f"checking {eval_episodes} episodes of a {rows}x{cols} grid at once holds about "
+            f"checking {counted(eval_episodes, 'episode')} of a {rows}x{cols} grid at once holds about "
             f"{human_size(need)}, more than the {human_size(free)} free here can take: use fewer "
             "--eval-episodes"
         )
@@ -173,7 +174,10 @@ def pretrain_cmd(
         f"pretrained {rows}x{cols}",
         [
             ("episodes / updates", f"{episodes} / {cfg.updates} in {seconds:.2f} s"),
-            ("full coverage, no illegal move", f"{ev.clean_full_rate:.1%} of {ev.episodes} sampled episodes"),
+            (
+                "full coverage, no illegal move",
+                f"{ev.clean_full_rate:.1%} of {counted(ev.episodes, 'sampled episode')}",
+            ),
             ("coverage mean", f"{ev.coverage_mean:.3f}"),
             ("illegal moves per episode", f"{ev.illegal_per_episode:.3f}"),
             ("episode length mean", f"{ev.length_mean:.1f} of {world.max_steps}"),

@@ -22,6 +22,7 @@ from dmarl.commands.common import (
     text_console,
 )
 from dmarl.errors import ReconstructionError
+from dmarl.words import counted
 
 _STAGE_TEXT = {
     "read": "reading the recording",
@@ -194,7 +195,7 @@ def _print_summary(s: dict[str, Any]) -> None:
     for ce in s.get("center_error") or []:
         con.print(
             f"  model {ce['model']}: camera centres after similarity alignment: "
-            f"median {_mm(ce['median_m'])}, max {_mm(ce['max_m'])} over {ce['cameras']} cameras"
+            f"median {_mm(ce['median_m'])}, max {_mm(ce['max_m'])} over {counted(ce['cameras'], 'camera')}"
         )
     pe, le = s.get("pose_error"), s.get("logged_pose_error")
     if pe and le and pe.get("cameras"):
@@ -205,7 +206,8 @@ def _print_summary(s: dict[str, Any]) -> None:
         )
     if s.get("sift_from_store"):
         con.print(
-            f"  SIFT of {s['sift_from_store']} of {s['pictures']} pictures read back from the view store "
+            f"  SIFT of {s['sift_from_store']} of {counted(s['pictures'], 'picture')} read back from "
+            "the view store "
             "(described by an earlier rebuild; dmarl cache info)"
         )
     secs = ", ".join(f"{k} {v:.1f}" for k, v in s["seconds"].items())
@@ -236,8 +238,8 @@ def _print_summary(s: dict[str, Any]) -> None:
     for note in s.get("notes") or []:
         con.print(f"  note: {note}")
     if s["dense"] == "cpu":
-        con.print(f"  {CPU_DENSE_NOTE}: {s['dense_points']} dense points")
-    con.print(f"  model {s['project']}  point cloud {s['ply']} ({s['cloud_points']} points)")
+        con.print(f"  {CPU_DENSE_NOTE}: {counted(s['dense_points'], 'dense point')}")
+    con.print(f"  model {s['project']}  point cloud {s['ply']} ({counted(s['cloud_points'], 'point')})")
 
 
 def _reconstruct_all(

@@ -24,6 +24,7 @@ from dmarl.commands.common import (
     writable_file,
 )
 from dmarl.errors import ConfigError, RecordingError
+from dmarl.words import counted
 
 if TYPE_CHECKING:
     from dmarl.replay.replayer import ReplayResult, Selection
@@ -167,7 +168,8 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
         styled(
             ("dmarl replay", "bold"),
             f" {path}: preset {res.cfg.preset}, drones {', '.join(res.cfg.agents)}, "
-            f"{res.events} events refolded in {res.wall_s:.2f} s (flight: {res.log_s:.0f} s of log time)",
+            f"{counted(res.events, 'event')} refolded in {res.wall_s:.2f} s "
+            f"(flight: {res.log_s:.0f} s of log time)",
         )
     )
     if with_steps and res.steps:
@@ -215,16 +217,19 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
         return
     c = v.checked
     if c.get("source_pictures"):  # a flight inside a recording: its pictures are the source's takes
-        pictures = f", {c['pictures']} pictures (checked against the source recording's takes)"
+        pictures = f", {counted(c['pictures'], 'picture')} (checked against the source recording's takes)"
     elif c["renders"]:
         stored = c["renders"] - c["computed"]
         pictures = (
-            f", {c['pictures']} pictures ({c['renders']} views: {c['computed']} rendered and described "
-            f"again, {stored} read back from the view store)"
+            f", {counted(c['pictures'], 'picture')} ({counted(c['renders'], 'view')}: {c['computed']} "
+            f"rendered and described again, {stored} read back from the view store)"
         )
     else:  # --no-render, or pictures no oracle reproduces: said as not checked above
         pictures = ""
-    checked = f"{c['steps']} steps and rewards, {c['probabilities']} action probabilities{pictures}"
+    checked = (
+        f"{counted(c['steps'], 'step')} and rewards, "
+        f"{counted(c['probabilities'], 'action probability', 'action probabilities')}{pictures}"
+    )
     for why in v.skipped:
         con.print(styled(("not checked", "yellow"), f": {why}"))
     if v.ok:
@@ -263,9 +268,9 @@ def view(
             res = rerun_view.write_rrd(recording, save, on_event=on_event)
         else:
             res = rerun_view.spawn_viewer(recording, on_event=on_event)
-    cloud = f", reconstruction {res.cloud_points} points" if res.cloud_points else ""
+    cloud = f", reconstruction {counted(res.cloud_points, 'point')}" if res.cloud_points else ""
     where = f"wrote {res.path}" if res.path is not None else "sent to the Rerun viewer"
-    typer.echo(f"{where}: {res.events} events in {res.seconds:.2f} s{cloud}")
+    typer.echo(f"{where}: {counted(res.events, 'event')} in {res.seconds:.2f} s{cloud}")
     if res.cloud_note:
         typer.echo(f"note: {res.cloud_note}", err=True)
 
@@ -289,9 +294,9 @@ def doctor(
         con.print(
             styled(
                 ("dmarl doctor", "bold"),
-                f" {recording}: {_count(c.get('Step', 0), 'step')}, "
-                f"{_count(c.get('Capture', 0), 'picture')}, {_count(c.get('EpisodeStart', 0), 'episode')}, "
-                f"{_count(c.get('channels', 0), 'channel')}",
+                f" {recording}: {counted(c.get('Step', 0), 'step')}, "
+                f"{counted(c.get('Capture', 0), 'picture')}, {counted(c.get('EpisodeStart', 0), 'episode')}, "
+                f"{counted(c.get('channels', 0), 'channel')}",
             )
         )
         for note in report.notes:
@@ -301,7 +306,7 @@ def doctor(
         if report.ok:
             con.print(styled(("no problems found", "green")))
         else:
-            con.print(styled((f"{len(report.problems)} problem(s)", "red")))
+            con.print(styled((counted(len(report.problems), "problem"), "red")))
     if not report.ok:
         raise typer.Exit(code=1)
 
@@ -311,8 +316,3 @@ def register(app: typer.Typer) -> None:
     app.command()(replay)
     app.command()(view)
     app.command()(doctor)
-
-
-def _count(n: int, noun: str) -> str:
-    """'1 episode', '2 episodes'."""
-    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"

@@ -36,6 +36,7 @@ from dmarl.commands.fly import (
     resolve_policy,
 )
 from dmarl.errors import ConfigError
+from dmarl.words import counted
 
 
 def _read(path: Path, what: str) -> bytes:
@@ -197,8 +198,8 @@ def serve(
         typer.echo(json_dump(summary))
         return
     typer.echo(
-        f"dmarl serve {cfg.preset}: {summary['status']}, {summary['steps']} steps, "
-        f"{summary['pictures']} pictures, recording {path}"
+        f"dmarl serve {cfg.preset}: {summary['status']}, {counted(summary['steps'], 'step')}, "
+        f"{counted(summary['pictures'], 'picture')}, recording {path}"
     )
     for line in summary["faults"]:
         typer.echo(f"  fault {line}")

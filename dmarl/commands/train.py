@@ -37,6 +37,7 @@ from dmarl.commands.common import (
     sound_recording,
 )
 from dmarl.errors import DmarlError, RecordingError
+from dmarl.words import counted
 
 if TYPE_CHECKING:
     from dmarl.learning.reinforce import Baseline, Credit
@@ -347,7 +348,12 @@ def train_from_log_cmd(
     seconds = time.perf_counter() - t0
     c = result.curves
     files_out = save_run(
-        out, result.net, (rows, cols), train_config, c.to_dict(), f"learning from {len(files)} recording(s)"
+        out,
+        result.net,
+        (rows, cols),
+        train_config,
+        c.to_dict(),
+        f"learning from {counted(len(files), 'recording')}",
     )
     rows_out = [(f"{Path(p.source).name}: {p.estimator}", p.reason) for p, _ in plans]
     dropped = sum(d.dropped_incomplete for _, d in plans)

@@ -50,6 +50,7 @@ from dmarl.learning.rollouts import SIM, World
 from dmarl.learning.simtrain import RecordPath, checkpoint_bytes, episodes_batch, fly_update, summarise
 from dmarl.log import events as ev
 from dmarl.parallel import Engine
+from dmarl.words import counted
 
 EstimatorChoice = Literal["auto", "replay", "importance"]
 ESTIMATOR_CHOICES: tuple[str, ...] = ("auto", "replay", "importance")
@@ -256,13 +257,13 @@ def plan(
         return RecordingPlan(source, "replay", why, n, unseen)
     if stochastic and missions:
         why = (
-            f"{unseen} cell(s) never photographed and a stochastic behaviour policy: its {n} mission "
-            "episode(s) are re-weighted"
+            f"{counted(unseen, 'cell')} never photographed and a stochastic behaviour policy: its "
+            f"{counted(n, 'mission episode')} {'is' if n == 1 else 'are'} re-weighted"
         )
         return RecordingPlan(source, "importance", why, n, unseen)
     why = (
-        f"{unseen} cell(s) never photographed, but a deterministic behaviour policy (importance weights "
-        "would teach nothing): flown in the recording with those cells no-fly"
+        f"{counted(unseen, 'cell')} never photographed, but a deterministic behaviour policy "
+        "(importance weights would teach nothing): flown in the recording with those cells no-fly"
     )
     return RecordingPlan(source, "replay", why, n, unseen)
 

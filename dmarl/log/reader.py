@@ -32,6 +32,7 @@ from dmarl.errors import RecordingError
 from dmarl.log import schema as wire
 from dmarl.log.events import METADATA_NAME, READABLE_SCHEMA_VERSIONS, Capture, Event, Step, VisitGrid
 from dmarl.log.stream_reader import MAGIC, FileStream, Verdict, read_magic
+from dmarl.words import counted
 
 FIRST_DATA_CRC_VERSION = 2
 """Schema version from which every recording carries a data-section CRC."""
@@ -298,7 +299,7 @@ def _no_metadata(p: Path, size: int, stream: FileStream, scan: _Scan) -> Recordi
         if stream.stopped_at is None:  # read to the end, a CRC or the summary wrong
             where, why = "", stream.problems[0]
         else:
-            where, why = f" at byte {stream.stopped_at} (of {size} bytes)", stream.stop_reason
+            where, why = f" at byte {stream.stopped_at} (of {counted(size, 'byte')})", stream.stop_reason
         return CorruptRecording(
             f"{p} is damaged{where}, before its dmarl metadata ({why}): nothing before the damage "
             "holds dmarl data, so there is nothing to read or recover; use another copy of the "
@@ -306,8 +307,9 @@ def _no_metadata(p: Path, size: int, stream: FileStream, scan: _Scan) -> Recordi
         )
     if not scan.header or not (scan.metadata or scan.channels or scan.attachments):
         return TruncatedRecording(
-            f"{p} ends after {size} bytes, {_cut_inside(size, stream, scan)}, before any dmarl data "
-            "(no metadata, no messages): the mission stopped at once; there is nothing to read or recover"
+            f"{p} ends after {counted(size, 'byte')}, {_cut_inside(size, stream, scan)}, before any "
+            "dmarl data (no metadata, no messages): the mission stopped at once; there is nothing to "
+            "read or recover"
         )
     topics = ", ".join(sorted(scan.channels)) or "none"
     return NotDmarlRecording(

@@ -60,6 +60,8 @@ from mcap.records import (
 )
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 
+from dmarl.words import counted
+
 MAGIC = b"\x89MCAP0\r\n"
 MAX_RECORD_BYTES = 4 * 2**30
 """mcap's own limit on a record (and here on a chunk's decompressed content), bytes."""
@@ -233,7 +235,7 @@ class FileStream:
             start = end
         self.good_bytes = reader.tell()
         if self.good_bytes != self.size:
-            self.problems.append(f"{self.size - self.good_bytes} bytes follow the closing magic")
+            self.problems.append(f"{counted(self.size - self.good_bytes, 'byte')} follow the closing magic")
 
     def _data_end(self, rec: DataEnd) -> None:
         self.data_crc, self.data_whole = rec.data_section_crc, True
@@ -329,7 +331,8 @@ class FileStream:
         where = (
             f"the file ends after its last whole record (byte {min(start, self.size)})"
             if left <= 0
-            else f"the file ends inside a record that starts at byte {start} ({left} bytes of it are there)"
+            else f"the file ends inside a record that starts at byte {start} ({counted(left, 'byte')} of it "
+            f"{'is' if left == 1 else 'are'} there)"
         )
         self.problems.append(
             where + (": closing the file was cut off" if self.data_whole else ", without a summary: "

@@ -32,6 +32,7 @@ import numpy.typing as npt
 from dmarl.errors import ReconstructionError
 from dmarl.recon.data import Intrinsics, Mapper, ModelStats, SparseModel
 from dmarl.stopping import handlers_kept, signals_held
+from dmarl.words import counted
 
 # pycolmap's import puts glog's handler over SIGTERM's (kept back), and a Ctrl-C during it
 # came out as pycolmap's "Cannot import the C++ backend" (held until the import is done)
@@ -118,7 +119,9 @@ def extract_features(
         db.close()
     missing = sorted(set(names) - set(out))
     if missing:
-        raise ReconstructionError(f"COLMAP could not read {len(missing)} picture(s), e.g. {missing[0]}")
+        raise ReconstructionError(
+            f"COLMAP could not read {counted(len(missing), 'picture')}, e.g. {missing[0]}"
+        )
     if len(cams) != 1 or cams[0].model_name != "PINHOLE":
         raise ReconstructionError(f"expected one shared PINHOLE camera in the database, found {len(cams)}")
     return out
@@ -146,7 +149,9 @@ def write_features(
         ids = {im.name: im.image_id for im in db.read_all_images()}
         missing = sorted(set(names) - set(ids))
         if missing:
-            raise ReconstructionError(f"COLMAP could not read {len(missing)} picture(s), e.g. {missing[0]}")
+            raise ReconstructionError(
+                f"COLMAP could not read {counted(len(missing), 'picture')}, e.g. {missing[0]}"
+            )
         for name, (kps, desc) in zip(names, features, strict=True):
             k = np.zeros((len(kps), 4), dtype=np.float32)
             k[:, :2] = kps[:, :2] + 0.5

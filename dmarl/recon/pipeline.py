@@ -54,6 +54,7 @@ from dmarl.recon.data import (
 from dmarl.recon.plan import choose_modes, select_pairs
 from dmarl.recon.ply import write_ply
 from dmarl.recon.scoring import Similarity, align_to_priors, center_error, residual_error
+from dmarl.words import counted
 
 if TYPE_CHECKING:
     from dmarl.world.store import ViewStore
@@ -181,7 +182,9 @@ def reconstruct(
                 "expected textured surfaces (is the scene featureless?)"
             )
         if len(usable) < len(names):
-            notes.append(f"{len(names) - len(usable)} picture(s) with fewer than {MIN_FEATURES} features")
+            notes.append(
+                f"{counted(len(names) - len(usable), 'picture')} with fewer than {MIN_FEATURES} features"
+            )
         with timer.stage("match"):
             index_pairs = select_pairs(images, pair_mode, opts, intrinsics)
             ok = set(usable)
@@ -221,8 +224,8 @@ def reconstruct(
                 )
         if not model_dirs:
             raise ReconstructionError(
-                f"COLMAP's {opts.mapper} mapper made no model from {len(names)} pictures "
-                f"({verified} verified pairs): too little overlap, or try --poses known"
+                f"COLMAP's {opts.mapper} mapper made no model from {counted(len(names), 'picture')} "
+                f"({counted(verified, 'verified pair')}): too little overlap, or try --poses known"
             )
         with timer.stage("export"):
             models = [colmap.read_model(d, index) for d in model_dirs]

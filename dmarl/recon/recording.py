@@ -38,6 +38,7 @@ from dmarl import __version__
 from dmarl.config import MissionConfig, from_recorded_dict
 from dmarl.errors import ConfigError, ReconstructionError
 from dmarl.recon.data import ImageInput, Intrinsics, ReconOptions, ReconResult
+from dmarl.words import counted
 
 if TYPE_CHECKING:
     from dmarl.log.mcap_io import Recording
@@ -153,12 +154,13 @@ def pictures_of(rec: Recording) -> RecordingPictures:
     if intrinsics is None:
         state = "" if rec.complete else " (the recording was cut short)"
         raise ReconstructionError(
-            f"{path} holds no pictures (0 Capture events among {events} events{state}): "
+            f"{path} holds no pictures (0 Capture events among {counted(events, 'event')}{state}): "
             "nothing to reconstruct; record a mission with `dmarl fly`"
         )
     if len(images) < 2:
         raise ReconstructionError(
-            f"no usable pictures in {path}: its {captures} captures hold {len(images)} distinct picture(s), "
+            f"no usable pictures in {path}: its {counted(captures, 'capture')} hold "
+            f"{counted(len(images), 'distinct picture')}, "
             "so nothing can be triangulated (a featureless scene looks the same from everywhere); "
             "expected pictures of textured surfaces from several viewpoints"
         )

@@ -15,6 +15,7 @@ from typing import Protocol
 
 from dmarl.errors import DmarlError
 from dmarl.log import events as ev
+from dmarl.words import counted
 
 
 class Report(Protocol):
@@ -106,7 +107,8 @@ class EventChecker:
         if len(e.cells) != 2 * len(self.agents):
             self.r.add(
                 "episodes",
-                f"episode {e.episode}: {len(e.cells) // 2} start cells for {len(self.agents)} drones",
+                f"episode {e.episode}: {counted(len(e.cells) // 2, 'start cell')} for "
+                f"{counted(len(self.agents), 'drone')}",
             )
         self.step = {a: 0 for a in self.agents}
         self.done = {a: False for a in self.agents}
@@ -167,14 +169,15 @@ class EventChecker:
             elif s.n_descriptors != c.n:
                 self.r.add(
                     "pictures",
-                    f"{_where(c)}: the Step counts {s.n_descriptors} descriptors, the Capture has {c.n}",
+                    f"{_where(c)}: the Step counts {counted(s.n_descriptors, 'descriptor')}, "
+                    f"the Capture has {c.n}",
                 )
         n = len(c.descriptors)
         if not (len(c.keypoints) == len(c.new_mask) == n):
             self.r.add(
                 "pictures",
-                f"{_where(c)}: {len(c.keypoints)} keypoints, {n} descriptors, "
-                f"{len(c.new_mask)} novelty flags: expected one each per feature",
+                f"{_where(c)}: {counted(len(c.keypoints), 'keypoint')}, {counted(n, 'descriptor')}, "
+                f"{counted(len(c.new_mask), 'novelty flag')}: expected one each per feature",
             )
         if self.decode:
             from dmarl.features import cv
@@ -257,7 +260,8 @@ class EventChecker:
                 end = self.ended
                 r.notes.append(
                     f"the mission stopped ({end.status}) and was closed: "
-                    f"{end.episodes} episode(s), {end.steps} steps, {end.pictures} pictures"
+                    f"{counted(end.episodes, 'episode')}, {counted(end.steps, 'step')}, "
+                    f"{counted(end.pictures, 'picture')}"
                 )
             elif self.stopped is not None:
                 r.add(
@@ -266,17 +270,17 @@ class EventChecker:
                     f"({self.stopped.reason})",
                 )
             for name, got, want in (
-                ("episodes", self.ended.episodes, len(self.episodes_closed)),
-                ("steps", self.ended.steps, self.total["Step"]),
-                ("pictures", self.ended.pictures, self.total["Capture"]),
+                ("episode", self.ended.episodes, len(self.episodes_closed)),
+                ("step", self.ended.steps, self.total["Step"]),
+                ("picture", self.ended.pictures, self.total["Capture"]),
             ):
                 if got != want:
-                    r.add("episodes", f"MissionEnd counts {got} {name}, the recording holds {want}")
+                    r.add("episodes", f"MissionEnd counts {counted(got, name)}, the recording holds {want}")
         r.counts.update({k: v for k, v in self.total.items()})
 
 
 def _steps(n: int) -> str:
-    return "1 step" if n == 1 else f"{n} steps"
+    return counted(n, "step")
 
 
 __all__ = ["EventChecker", "Report"]

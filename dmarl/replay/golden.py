@@ -26,6 +26,7 @@ from typing import Any
 from dmarl.config import MissionConfig, preset
 from dmarl.log import events as ev
 from dmarl.replay.verify import LOGP_TOLERANCE, NETWORK_TOLERANCE, POSE_TOLERANCE
+from dmarl.words import counted
 
 DUMP_FORMAT = "dmarl-golden-dump/1"
 VOLATILE_METADATA = ("created_utc",)
@@ -197,5 +198,5 @@ def first_difference(
             f" (and {', '.join(keys[1:])})" if len(keys) > 1 else ""
         )
     if len(expected) != len(got):
-        return f"{len(expected)} events expected, {len(got)} got"
+        return f"{counted(len(expected), 'event')} expected, {len(got)} got"
     return None

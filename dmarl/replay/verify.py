@@ -36,6 +36,7 @@ from dmarl.core import grid
 from dmarl.errors import DmarlError
 from dmarl.log import events as ev
 from dmarl.replay.fold import Divergence, short
+from dmarl.words import counted
 
 if TYPE_CHECKING:
     from dmarl.core.policy import Policy
@@ -268,11 +269,15 @@ class RenderOracle:
         if not same_pose(c.pose, logged):
             out.append(_div(c, "pose", c.pose.translation, logged.translation))
         if c.jpeg != r.jpeg:
-            out.append(_div(c, "jpeg", f"{len(c.jpeg)} bytes", f"{len(r.jpeg)} bytes, different"))
+            out.append(
+                _div(c, "jpeg", counted(len(c.jpeg), "byte"), f"{counted(len(r.jpeg), 'byte')}, different")
+            )
         if c.keypoints.shape != r.keypoints.shape or not np.array_equal(c.keypoints, r.keypoints):
             out.append(_div(c, "keypoints", c.keypoints, r.keypoints))
         if c.descriptors.shape != r.descriptors.shape or not np.array_equal(c.descriptors, r.descriptors):
-            out.append(_div(c, "descriptors", f"{c.n} descriptors", f"{len(r.descriptors)}, not all equal"))
+            out.append(
+                _div(c, "descriptors", counted(c.n, "descriptor"), f"{len(r.descriptors)}, not all equal")
+            )
         return out
 
 
@@ -304,12 +309,18 @@ class SourceOracle:
     def check(self, c: ev.Capture) -> list[Divergence]:
         takes = self.views.takes.get((c.face, (c.row, c.col)), [])
         if not 0 <= c.variant < len(takes):
-            return [_div(c, "variant", c.variant, f"one of the source's {len(takes)} take(s) of this cell")]
+            return [
+                _div(
+                    c, "variant", c.variant, f"one of the source's {counted(len(takes), 'take')} of this cell"
+                )
+            ]
         t = takes[c.variant]
         self.checked += 1
         out: list[Divergence] = []
         if c.jpeg != t.jpeg:
-            out.append(_div(c, "jpeg", f"{len(c.jpeg)} bytes", f"{len(t.jpeg)} bytes, different"))
+            out.append(
+                _div(c, "jpeg", counted(len(c.jpeg), "byte"), f"{counted(len(t.jpeg), 'byte')}, different")
+            )
         if not (  # copied from the source, not recomputed: bit for bit
             np.array_equal(c.pose.rotation, t.pose.rotation)
             and np.array_equal(c.pose.translation, t.pose.translation)
@@ -318,5 +329,7 @@ class SourceOracle:
         if not np.array_equal(c.keypoints, t.keypoints):
             out.append(_div(c, "keypoints", c.keypoints, t.keypoints))
         if not np.array_equal(c.descriptors, t.descriptors):
-            out.append(_div(c, "descriptors", f"{c.n} descriptors", f"{len(t.descriptors)}, not all equal"))
+            out.append(
+                _div(c, "descriptors", counted(c.n, "descriptor"), f"{len(t.descriptors)}, not all equal")
+            )
         return out

@@ -46,6 +46,7 @@ from dmarl.config import MissionConfig
 from dmarl.errors import ConfigError, DmarlError, RecordingError
 from dmarl.log import events as ev
 from dmarl.replay.fold import MissionFold, StepOutcome
+from dmarl.words import counted
 
 APP_ID = "dmarl"
 STEP_TIMELINE = "step"
@@ -352,7 +353,7 @@ class MissionLogger:
             self.rr.log(
                 "events",
                 rr.TextLog(
-                    f"episode {event.episode} ends: returns {rets}; {event.pictures} pictures, "
+                    f"episode {event.episode} ends: returns {rets}; {counted(event.pictures, 'picture')}, "
                     f"database {event.database_size}",
                     level="INFO",
                 ),
@@ -365,7 +366,10 @@ class MissionLogger:
             self._time(max(fold.mission_step, 0), event.t_ns)
             self.rr.log(
                 "events",
-                rr.TextLog(f"mission {event.status}: {event.steps} steps, {event.pictures} pictures"),
+                rr.TextLog(
+                    f"mission {event.status}: {counted(event.steps, 'step')}, "
+                    f"{counted(event.pictures, 'picture')}"
+                ),
             )
 
     def log_step(self, o: StepOutcome) -> None:
