@@ -91,6 +91,54 @@ def _with_metadata(data: bytes, **changes: str) -> bytes:
     return len(new_header).to_bytes(8, "little") + new_header + data[8 + n :]
 
 
+SOUND = "give a checkpoint that dmarl pretrain, train or train-from-log wrote"
+
+
+@pytest.mark.parametrize(
+    ("changes", "said"),
+    [
+        ({"hidden": "[16]"}, "weights do not match the network its metadata describes"),
+        ({"obs_dim": "abc"}, "unreadable checkpoint metadata"),
+        ({"grid": "3"}, "unreadable checkpoint metadata"),
+    ],
+)
+def test_every_refusal_of_a_damaged_checkpoint_says_what_to_do(
+    tmp_path: Path, changes: dict[str, str], said: str
+) -> None:
+    """`...: weights do not match the network its metadata describes` and `... has unreadable
+    checkpoint metadata (...)` said what was wrong and nothing of what to do, where the other
+    refusals name the commands that write a sound checkpoint."""
+    path = tmp_path / "bad.safetensors"
+    path.write_bytes(_with_metadata(ck.to_bytes(make_net(), (2, 3)), **changes))
+    loaders = [  # the file read by the torch loader and by the numpy one, and bytes given as such
+        lambda: ck.load(path),
+        lambda: load_policy(str(path), preset("tiny")),
+        lambda: ck.from_bytes(path.read_bytes(), str(path)),
+    ]
+    for load in loaders:
+        with pytest.raises(CheckpointError) as info:
+            load()
+        message = str(info.value)
+        assert message.startswith(str(path)) and said in message, message
+        assert SOUND in message and "\n" not in message, message
+
+
+def test_a_network_that_does_not_fit_the_grid_says_what_to_do() -> None:
+    """Both refusals said only the sizes: `the initial network takes observations of size 12
+    but a 3x3 grid needs 18`."""
+    from dmarl.learning.pretrain import PretrainConfig, pretrain
+    from dmarl.learning.simtrain import check_network_fits
+
+    with pytest.raises(CheckpointError) as info:
+        check_network_fits(make_net(), preset("paper-boxes"), "init.safetensors")
+    assert str(info.value).endswith("grid gives 18: train one for this grid (dmarl pretrain --grid 3x3)")
+    with pytest.raises(CheckpointError) as info:
+        pretrain(PretrainConfig(episodes=10), make_net())
+    assert str(info.value).endswith(
+        "grid needs 18: give --init a checkpoint trained for a 3x3 grid, or --init none"
+    )
+
+
 @pytest.mark.parametrize(
     "changes",
     [

@@ -18,7 +18,6 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from dmarl.errors import CheckpointError
 from dmarl.learning.network import PolicyNetwork
 from dmarl.learning.weights import (
     FORMAT_VERSION,
@@ -27,6 +26,7 @@ from dmarl.learning.weights import (
     check_shapes,
     load_checked,
     read_checkpoint_file,
+    weights_mismatch,
 )
 
 
@@ -89,7 +89,7 @@ def from_bytes(data: bytes, source: str = "checkpoint", *, finite: bool = True) 
     try:
         net.load_state_dict(tensors, strict=True)
     except RuntimeError:
-        raise CheckpointError(f"{source}: weights do not match the network its metadata describes") from None
+        raise weights_mismatch(source) from None
     net.eval()
     return Checkpoint(net, meta.grid, meta.train_config, data)
 

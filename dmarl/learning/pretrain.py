@@ -476,7 +476,8 @@ def _check_fits(net: PolicyNetwork, cfg: PretrainConfig) -> None:
     if net.obs_dim != cfg.world.obs_dim:
         raise CheckpointError(
             f"the initial network takes observations of size {net.obs_dim} but a "
-            f"{cfg.world.rows}x{cfg.world.cols} grid needs {cfg.world.obs_dim}"
+            f"{cfg.world.rows}x{cfg.world.cols} grid needs {cfg.world.obs_dim}: give --init a "
+            f"checkpoint trained for a {cfg.world.rows}x{cfg.world.cols} grid, or --init none"
         )
 
 

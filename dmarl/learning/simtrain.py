@@ -167,7 +167,8 @@ def check_network_fits(net: PolicyNetwork, mission_cfg: MissionConfig, source: s
     if net.obs_dim != want:
         raise CheckpointError(
             f"{source} takes observations of size {net.obs_dim}, but the mission's "
-            f"{mission_cfg.grid.rows}x{mission_cfg.grid.cols} grid gives {want}"
+            f"{mission_cfg.grid.rows}x{mission_cfg.grid.cols} grid gives {want}: train one for this "
+            f"grid (dmarl pretrain --grid {mission_cfg.grid.rows}x{mission_cfg.grid.cols})"
         )
 
 

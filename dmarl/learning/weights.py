@@ -37,6 +37,9 @@ from dmarl.errors import CheckpointError
 FORMAT_VERSION = "1"
 """``dmarl_checkpoint`` in a checkpoint's metadata."""
 
+SOUND_CHECKPOINT = "give a checkpoint that dmarl pretrain, train or train-from-log wrote"
+"""What to do, at the end of every refusal of a file that is not a sound dmarl checkpoint."""
+
 F64 = npt.NDArray[np.float64]
 
 
@@ -87,8 +90,7 @@ def parse_metadata(data: bytes, source: str) -> CheckpointMeta:
             else "without dmarl's checkpoint metadata"
         )
         raise CheckpointError(
-            f"{source} is a safetensors file but not a dmarl policy checkpoint ({what}): give a "
-            "checkpoint that dmarl pretrain, train or train-from-log wrote"
+            f"{source} is a safetensors file but not a dmarl policy checkpoint ({what}): {SOUND_CHECKPOINT}"
         )
     try:
         obs_dim = int(meta["obs_dim"])
@@ -96,7 +98,10 @@ def parse_metadata(data: bytes, source: str) -> CheckpointMeta:
         r, c = (int(x) for x in meta["grid"].split("x"))
         train_config = json.loads(meta.get("train_config", "{}"))
     except (KeyError, ValueError, TypeError) as e:
-        raise CheckpointError(f"{source} has unreadable checkpoint metadata ({e})") from None
+        raise CheckpointError(
+            f"{source} has unreadable checkpoint metadata ({e}): the file was damaged or changed after "
+            f"dmarl wrote it; {SOUND_CHECKPOINT}"
+        ) from None
     return CheckpointMeta(obs_dim, hidden, (r, c), train_config)
 
 
@@ -130,14 +135,13 @@ def load_checked(
     if other:
         raise CheckpointError(
             f"{source} holds weights of dtype {', '.join(other)}; a checkpoint's are "
-            f"{', '.join(FLOAT_DTYPES)}: give a checkpoint that dmarl pretrain, train or train-from-log wrote"
+            f"{', '.join(FLOAT_DTYPES)}: {SOUND_CHECKPOINT}"
         )
     try:
         tensors = load(data)
     except (SafetensorError, ValueError, RuntimeError) as e:
         raise CheckpointError(
-            f"{source} is not a dmarl policy checkpoint (not a safetensors file: {e}): give a "
-            "checkpoint that dmarl pretrain, train or train-from-log wrote"
+            f"{source} is not a dmarl policy checkpoint (not a safetensors file: {e}): {SOUND_CHECKPOINT}"
         ) from None
     return tensors, parse_metadata(data, source)
 
@@ -157,7 +161,15 @@ def check_shapes(shapes: Mapping[str, tuple[int, ...]], meta: CheckpointMeta, so
     describes; checked before a network is built from ``meta`` (a forged width would
     otherwise be allocated, or refused by torch in a traceback)."""
     if dict(shapes) != expected_shapes(meta):
-        raise CheckpointError(f"{source}: weights do not match the network its metadata describes")
+        raise weights_mismatch(source)
+
+
+def weights_mismatch(source: str) -> CheckpointError:
+    """The refusal of a checkpoint whose weights are not the network its metadata describes."""
+    return CheckpointError(
+        f"{source}: weights do not match the network its metadata describes (the file was damaged "
+        f"or changed after dmarl wrote it): {SOUND_CHECKPOINT}, or train the policy again"
+    )
 
 
 def check_finite(finite: bool, source: str) -> None:
@@ -208,9 +220,7 @@ def read_checkpoint_file(path: Path) -> bytes:
                     shapes = expected_shapes(parse_metadata(data, str(path))).values()
                     limit = len(data) + 8 * sum(math.prod(s) for s in shapes)  # float64 at most
                     if min(min(s) for s in shapes) < 1 or os.fstat(f.fileno()).st_size > limit:
-                        raise CheckpointError(
-                            f"{path}: weights do not match the network its metadata describes"
-                        )
+                        raise weights_mismatch(str(path))
                     data += f.read()
     except FileNotFoundError:
         raise CheckpointError(f"checkpoint {path} not found: check the path") from None
@@ -219,7 +229,9 @@ def read_checkpoint_file(path: Path) -> bytes:
             f"checkpoint {path} is a folder: give a checkpoint file (.safetensors)"
         ) from None
     except OSError as e:
-        raise CheckpointError(f"cannot read checkpoint {path}: {e.strerror}") from None
+        raise CheckpointError(
+            f"cannot read checkpoint {path}: {e.strerror}; check its permissions, or give another checkpoint"
+        ) from None
     return data
 
 
