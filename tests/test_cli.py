@@ -1046,6 +1046,35 @@ def test_an_empty_policy_or_init_and_a_folder_as_checkpoint_are_one_line(tmp_pat
         )
 
 
+def test_a_checkpoint_whose_grid_does_not_fit_its_network_is_refused_before_flying(tmp_path: Path) -> None:
+    """A 2x3 network whose metadata was changed to say 3x3 passed every check of the grid and
+    flew: `dmarl evaluate` and `dmarl fly` ended in a numpy traceback (matmul: size 18 is
+    different from 12)."""
+    shipped = Path(__file__).parents[1] / "dmarl" / "data" / "policy_2x3.safetensors"
+    data = shipped.read_bytes()
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8 : 8 + n])
+    header["__metadata__"].update(grid="3x3", train_config="{}")
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)
+    forged = tmp_path / "forged.safetensors"
+    forged.write_bytes(len(text).to_bytes(8, "little") + text + data[8 + n :])
+    line = (
+        f"error: {forged}: its network takes observations of size 12, but the 3x3 grid its metadata "
+        "names gives 18 (the file was damaged or changed after dmarl wrote it): give a checkpoint "
+        "that dmarl pretrain, train or train-from-log wrote"
+    )
+    for args in (
+        ["evaluate", "--preset", "paper-boxes", "--policy", str(forged), "--episodes", "1", "--no-heatmap"],
+        ["fly", "--preset", "paper-boxes", "--policy", str(forged), "--out", str(tmp_path / "f.mcap")],
+        ["train", "--preset", "paper-boxes", "--init", str(forged), "--updates", "1", "--out", "t"],
+    ):
+        proc = dmarl(*args, cwd=tmp_path, check=False)
+        assert proc.returncode == 1, (args, proc.stderr)
+        assert proc.stderr.splitlines() == [line], args
+    assert [p.name for p in tmp_path.iterdir()] == ["forged.safetensors"]
+
+
 def test_a_policy_trained_with_another_max_visit_is_refused_by_train_and_fly(tmp_path: Path) -> None:
     """dmarl train now writes the mission's reward (its visit scale) into the checkpoint;
     a mission with another reward.max_visit refuses it in one line, before any work, and

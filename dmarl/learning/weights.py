@@ -31,7 +31,7 @@ import numpy.typing as npt
 from safetensors import SafetensorError
 from safetensors.numpy import load as st_load
 
-from dmarl.core.grid import N_ACTIONS
+from dmarl.core.grid import N_ACTIONS, observation_size
 from dmarl.errors import CheckpointError
 
 FORMAT_VERSION = "1"
@@ -158,10 +158,18 @@ def expected_shapes(meta: CheckpointMeta) -> dict[str, tuple[int, ...]]:
 
 def check_shapes(shapes: Mapping[str, tuple[int, ...]], meta: CheckpointMeta, source: str) -> None:
     """CheckpointError unless the tensors (name -> shape) are exactly the network ``meta``
-    describes; checked before a network is built from ``meta`` (a forged width would
-    otherwise be allocated, or refused by torch in a traceback)."""
+    describes, and that network takes the observations of the grid ``meta`` names; checked
+    before a network is built from ``meta`` (a forged width would otherwise be allocated, or
+    refused by torch in a traceback)."""
     if dict(shapes) != expected_shapes(meta):
         raise weights_mismatch(source)
+    rows, cols = meta.grid
+    if meta.obs_dim != observation_size(rows, cols):  # a numpy traceback once a mission flew it
+        raise CheckpointError(
+            f"{source}: its network takes observations of size {meta.obs_dim}, but the {rows}x{cols} "
+            f"grid its metadata names gives {observation_size(rows, cols)} (the file was damaged or "
+            f"changed after dmarl wrote it): {SOUND_CHECKPOINT}"
+        )
 
 
 def weights_mismatch(source: str) -> CheckpointError:
