@@ -217,7 +217,10 @@ def _print(path: Path, res: ReplayResult, with_steps: bool) -> None:
         return
     c = v.checked
     if c.get("source_pictures"):  # a flight inside a recording: its pictures are the source's takes
-        pictures = f", {counted(c['pictures'], 'picture')} (checked against the source recording's takes)"
+        pictures = (
+            f", {counted(c['pictures'], 'picture')} ({c['source_pictures']} checked against the source "
+            "recording's takes)"
+        )
     elif c["renders"]:
         stored = c["renders"] - c["computed"]
         pictures = (
