@@ -320,9 +320,8 @@ def test_counts_of_one_are_said_in_the_singular(tmp_path: Path) -> None:
     fly = dmarl("fly", "--config", "one.toml", "--policy", "sweep", "--out", str(rec), cwd=tmp_path).stdout
     assert fly.startswith("dmarl fly tiny: 1 drone (drone_0), policy sweep\n"), fly
     verify = dmarl("replay", str(rec), "--verify").stdout.splitlines()[-1]
-    assert verify.startswith("verify: OK - 1 step and rewards, 1 action probability, 2 pictures (2 views: "), (
-        verify
-    )
+    said = "verify: OK - 1 step and rewards, 1 action probability, 2 pictures (2 views: "
+    assert verify.startswith(said), verify
     doctor = dmarl("doctor", str(rec)).stdout
     assert doctor.startswith(f"dmarl doctor {rec}: 1 step, 2 pictures, 1 episode, "), doctor
     args = ["evaluate", "--config", "one.toml", "--policy", "sweep", "--episodes", "1", "--no-heatmap"]
