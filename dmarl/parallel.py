@@ -75,8 +75,9 @@ def usable_cpus() -> int:
 def local_workers(workers: int) -> int:
     """The worker processes a local engine runs at ``--workers``: no more than the usable
     CPUs. The results do not depend on the count; more workers than CPUs only add their
-    start-up (a spawned worker imports torch and builds its scene: about a second each; 32
-    on two cores took 50 s against 2.3 s with one) and their memory."""
+    start-up (a spawned worker imports torch and builds its scene: 32 paper-boxes episodes of
+    `evaluate` took 10.8 s on 32 workers on two cores, 0.67 s on one, 1.5 s capped at two)
+    and their memory."""
     return max(1, min(workers, usable_cpus()))
 
 

@@ -191,7 +191,7 @@ def test_a_batch_too_large_for_the_memory_is_refused_before_it_is_built(
 
 
 def test_more_workers_than_cpus_run_one_a_cpu_and_say_so(tmp_path: Path) -> None:
-    # --workers 32 on two cores started 32 spawned workers (50 s against 2.3 s with one): a
+    # --workers 32 on two cores started 32 spawned workers (10.8 s against 0.67 s with one): a
     # local engine runs one a CPU, with the same results, and says so in one note line
     from dmarl.parallel import usable_cpus
 

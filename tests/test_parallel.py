@@ -89,7 +89,7 @@ def test_a_huge_worker_count_starts_a_local_ray_instance_no_larger_than_the_cpus
 
 
 def test_the_process_engine_starts_no_more_workers_than_the_cpus(monkeypatch: pytest.MonkeyPatch) -> None:
-    # --workers 32 on two cores started 32 spawned workers: 50 s against 2.3 s with one, for
+    # --workers 32 on two cores started 32 spawned workers: 10.8 s against 0.67 s with one, for
     # the same results
     from dmarl import parallel
 
