@@ -777,6 +777,8 @@ def read_toml(path: Path, what: str = "config file") -> dict[str, Any]:
             text = f.read(MAX_TEXT_FILE_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"{what} {path} not found: check the path") from None
+    except IsADirectoryError:  # also an empty --config "", which the command line reads as "."
+        raise ConfigError(f"{what} {path} is a folder, not a file: give the TOML file's path") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{what} {path} is not a text file (not UTF-8): expected a TOML file") from None
     except OSError as e:

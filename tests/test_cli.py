@@ -109,6 +109,7 @@ def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> N
     victim.write_bytes(b"a recording that must survive")
     cases = [
         (["fly", "--config", "picture.toml"], "picture.toml is not a text file (not UTF-8)"),
+        (["fly", "--config", ""], "config file . is a folder, not a file: give the TOML file's path"),
         (
             ["fly", "--config", "negative.toml"],
             "bad value for seed: expected an integer 0 .. 9223372036854775807",
