@@ -797,6 +797,33 @@ def test_only_a_leading_tilde_of_an_option_value_is_expanded() -> None:
         assert expand_option_tilde(arg) == arg
 
 
+def test_recover_onto_a_full_disk_names_its_destination_and_keeps_the_source(tmp_path: Path) -> None:
+    """A write that failed mid-way named recover's working file ("r.mcap.1726.part: File too
+    large"), a name the user never gave; the file size limit stands in for a full disk."""
+    golden = Path(__file__).parent.parent / "recordings" / "golden" / "tiny_sweep_s1.mcap"
+    src = tmp_path / "src.mcap"
+    src.write_bytes(golden.read_bytes())
+
+    def small_files() -> None:
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_FSIZE, (src.stat().st_size // 3,) * 2)
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "dmarl", "recover", "src.mcap", "--out", "fixed.mcap"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+        preexec_fn=small_files,
+    )
+    assert proc.returncode == 1 and proc.stderr.count("\n") == 1, proc.stderr
+    assert proc.stderr.startswith("error: cannot write the recovered recording fixed.mcap: File too large; ")
+    assert "src.mcap is untouched" in proc.stderr and ".part" not in proc.stderr, proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["src.mcap"]  # no half-written file left
+    assert src.read_bytes() == golden.read_bytes()
+
+
 def test_recover_makes_the_folder_of_its_out_as_fly_does(tmp_path: Path) -> None:
     rec = tmp_path / "r.mcap"
     dmarl("fly", "--preset", "tiny", "--seed", "1", "--out", str(rec))

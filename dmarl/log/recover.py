@@ -44,7 +44,7 @@ from dmarl.log.events import (
     Step,
 )
 from dmarl.log.reader import EventStream, Recording, open_recording
-from dmarl.log.writer import RecordingWriter, fsync_folder, metadata_for, utc_now
+from dmarl.log.writer import RecordingWriteError, RecordingWriter, fsync_folder, metadata_for, utc_now
 
 KILLED = "killed"
 """Status and episode reason of a mission whose writer stopped without closing the file."""
@@ -196,6 +196,12 @@ def recover(
         _into_place(part, out, overwrite)
         fsync_folder(out)
         recovered = True
+    except RecordingWriteError as e:  # named after the destination, not its working file
+        raise RecordingError(
+            f"cannot write the recovered recording {out}: {e.strerror}; nothing was written and "
+            f"{rec.path} is untouched (check the free space and permissions of "
+            f"{'the current folder' if str(out.parent) == '.' else out.parent})"
+        ) from None
     finally:
         part.unlink(missing_ok=True)
         for d in made if not recovered else ():  # nothing written: the folders made for it go too
