@@ -958,6 +958,36 @@ def test_a_checkpoint_out_with_another_suffix_is_refused_before_any_work(
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["pretrain", "--grid", "2x3", "--episodes", "200", "--eval-episodes", "10"],
+        ["train", "--preset", "tiny", "--init", "none", "--updates", "1"],
+        ["train-from-log", str(GOLDEN_TINY), "--init", "none", "--updates", "1"],
+    ],
+)
+def test_a_checkpoint_out_naming_a_folder_is_refused_and_one_in_place_is_said_to_be_replaced(
+    tmp_path: Path, args: list[str]
+) -> None:
+    """--out runs, an existing folder, wrote runs.safetensors, runs.png and runs.curves.json
+    beside it, not in it; a second run onto the same --out replaced the first's checkpoint
+    without a word (recordings are never overwritten, checkpoints are)."""
+    (tmp_path / "runs").mkdir()
+    proc = dmarl(*args, "--out", "runs", cwd=tmp_path, check=False)
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr.splitlines() == [
+        "error: --out runs is a folder: give the checkpoint's name, such as runs/policy.safetensors"
+    ]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"] and not any((tmp_path / "runs").iterdir())
+    first = dmarl(*args, "--out", "runs/p", cwd=tmp_path)
+    assert "exists" not in first.stderr, first.stderr
+    ckpt = tmp_path / "runs" / "p.safetensors"
+    before = ckpt.stat().st_mtime_ns
+    again = dmarl(*args, "--out", "runs/p", cwd=tmp_path)
+    assert "note: runs/p.safetensors exists: a finished training replaces it and its curves" in again.stderr
+    assert ckpt.stat().st_mtime_ns != before
+
+
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, which takes no new file")
 def test_an_output_in_a_folder_that_takes_no_file_is_refused_naming_it_before_any_work(
     tmp_path: Path,

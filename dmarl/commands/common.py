@@ -431,7 +431,14 @@ def checkpoint_output(out: Path) -> Path:
     ``p.txt.safetensors`` and ``p.txt.png``). Call it before the training."""
     from dmarl.learning.artifacts import checkpoint_path, run_paths
 
-    return writable_file(checkpoint_path(out), "checkpoint", ".safetensors", also=run_paths(out))
+    if out.is_dir():  # --out runs wrote runs.safetensors beside the folder, not into it
+        raise ConfigError(
+            f"--out {out} is a folder: give the checkpoint's name, such as {out / 'policy.safetensors'}"
+        )
+    path = writable_file(checkpoint_path(out), "checkpoint", ".safetensors", also=run_paths(out))
+    if path.exists():  # checkpoints are replaced (recordings never are): say so before the work
+        typer.echo(f"note: {path} exists: a finished training replaces it and its curves", err=True)
+    return path
 
 
 def _check_name_length(path: Path, what: str, also: Sequence[Path]) -> None:

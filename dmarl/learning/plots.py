@@ -103,8 +103,10 @@ def plot_curves(curves: CurveData, path: Path, title: str) -> Path:
     for ax, (key, label) in zip(flat[: len(panels)], panels, strict=True):
         y = np.asarray(curves[key], dtype=np.float64)
         x = np.arange(1, y.size + 1)
-        ax.plot(x, y, color="C0", alpha=0.3, linewidth=0.8)
-        ax.plot(x, smooth(y, _window(y.size)), color="C0", linewidth=1.8)
+        # not clipped, over the frame: a curve on its bound (coverage 1, no illegal move) sits
+        # on the axis' edge, where the clip left half a line hidden under the frame's
+        ax.plot(x, y, color="C0", alpha=0.3, linewidth=0.8, clip_on=False, zorder=3)
+        ax.plot(x, smooth(y, _window(y.size)), color="C0", linewidth=1.8, clip_on=False, zorder=3)
         ax.set_xlabel("update")
         _whole_updates(ax)
         ax.set_ylabel(label)
