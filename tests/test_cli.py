@@ -218,10 +218,14 @@ def test_bad_config_value_names_key_and_allowed_values(tmp_path: Path) -> None:
 def test_corrupt_files_are_refused_cleanly(tmp_path: Path) -> None:
     (tmp_path / "junk.mcap").write_bytes(b"this is not mcap at all" * 10)
     proc = dmarl("inspect", "junk.mcap", cwd=tmp_path, check=False)
-    assert proc.returncode == 1 and "Traceback" not in proc.stderr and "MCAP" in proc.stderr
+    assert proc.returncode == 1 and proc.stderr.splitlines() == [
+        "error: junk.mcap is not an MCAP file (it starts with b'this is ', expected b'\\x89MCAP0\\r\\n'): "
+        "give a .mcap recording written by dmarl"
+    ]
     (tmp_path / "bad.safetensors").write_bytes(b"\x00" * 64)
     proc = dmarl("fly", "--preset", "tiny", "--policy", "bad.safetensors", cwd=tmp_path, check=False)
-    assert proc.returncode == 1 and "Traceback" not in proc.stderr and "checkpoint" in proc.stderr
+    assert proc.returncode == 1 and len(proc.stderr.splitlines()) == 1, proc.stderr
+    assert proc.stderr.startswith("error: bad.safetensors is not a dmarl policy checkpoint"), proc.stderr
     assert not (tmp_path / "recordings").exists()  # nothing half-written
 
 
@@ -412,7 +416,9 @@ def test_verify_of_a_recording_cut_before_any_step_is_not_reported_ok(tmp_path: 
     later.write_bytes(golden.read_bytes()[: golden.stat().st_size * 3 // 4])  # whole steps survive
     proc = dmarl("replay", str(later), "--verify", check=False)
     assert proc.returncode == 1 and "`dmarl recover` writes a complete, closed copy" in proc.stderr
-    assert "more problem" in proc.stderr or "(and" not in proc.stderr
+    # one line, counting the doctor's other problems (an episode never closed, no MissionEnd)
+    assert len(proc.stderr.splitlines()) == 1 and " (and 2 more problems); `dmarl doctor " in proc.stderr
+    assert dmarl("doctor", str(later), check=False).stdout.rstrip().endswith("\n3 problems")
     assert dmarl("recover", str(later), "--out", str(tmp_path / "fixed.mcap")).returncode == 0
     # a sound recording of a mission that never flew a step: nothing to verify, never "OK"
     rec = open_recording(golden)
@@ -433,9 +439,15 @@ def test_every_command_gives_a_cut_recording_the_same_verdict(tmp_path: Path, ke
     cut = tmp_path / "cut.mcap"
     data = golden.read_bytes()
     cut.write_bytes(data[: int(len(data) * keep)])
+    doctor = dmarl("doctor", str(cut), check=False)
+    found = [x.strip().removeprefix("problem ") for x in doctor.stdout.splitlines() if "  problem " in x]
+    assert doctor.returncode == 1 and found[0].startswith("file: the file ends inside a record"), (
+        doctor.stdout
+    )
+    verdict = found[0]  # the doctor's first problem: what every other command says, in one line
+    inspect = dmarl("inspect", str(cut), check=False)
+    assert inspect.returncode == 1 and f"\nnot sound: {verdict}" in inspect.stdout, inspect.stdout
     for args in (
-        ["inspect", str(cut)],
-        ["doctor", str(cut)],
         ["replay", str(cut), "--verify"],
         ["view", str(cut), "--save", str(tmp_path / "cut.rrd")],
         ["reconstruct", str(cut)],
@@ -443,7 +455,8 @@ def test_every_command_gives_a_cut_recording_the_same_verdict(tmp_path: Path, ke
     ):
         proc = dmarl(*args, check=False)
         assert proc.returncode == 1, (args, proc.stdout, proc.stderr)
-        assert "Traceback" not in proc.stderr
+        assert len(proc.stderr.splitlines()) == 1, (args, proc.stderr)
+        assert proc.stderr.startswith(f"error: {cut} is incomplete: {verdict}"), (args, proc.stderr)
     assert not (tmp_path / "cut.rrd").exists() and not (tmp_path / "p.safetensors").exists()
 
 
@@ -582,9 +595,20 @@ def test_the_damage_that_made_inspect_crash_is_one_verdict(tmp_path: Path, damag
         data[60:60] = data[5000:5100]
     path = tmp_path / "bad.mcap"
     path.write_bytes(bytes(data))
-    for command in ("inspect", "doctor"):
-        proc = dmarl(command, str(path), check=False)
-        assert proc.returncode == 1 and "Traceback" not in proc.stderr + proc.stdout
+    doctor = dmarl("doctor", str(path), check=False)
+    found = [
+        x.strip().removeprefix("problem file: ") for x in doctor.stdout.splitlines() if "  problem " in x
+    ]
+    assert doctor.returncode == 1 and len(found) == 1 and doctor.stdout.rstrip().endswith("\n1 problem")
+    inspect = dmarl("inspect", str(path), check=False)
+    # the same verdict, one line: on stderr when nothing could be read, else under the summary
+    said = inspect.stderr.splitlines() or [
+        x for x in inspect.stdout.splitlines() if x.startswith("not sound: ")
+    ]
+    assert inspect.returncode == 1 and len(said) == 1 and found[0] in said[0], (
+        inspect.stdout,
+        inspect.stderr,
+    )
 
 
 @pytest.mark.parametrize("value", ["abc", "0", "-5", "nan"])

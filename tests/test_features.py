@@ -201,15 +201,57 @@ def test_bf_min_distances_matches_bit_counting() -> None:
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("threshold", [0, 40, 64, 100, 128])
+@pytest.mark.parametrize("threshold", [0, 40, 64])
 def test_novelty_equals_brute_force_on_random_descriptors(backend: str, threshold: int) -> None:
     rng = np.random.default_rng(threshold)
     db_desc = random_desc(rng, 9000)  # several blocks of either backend: the probe runs
     q = random_desc(rng, 300)
     q[:100] = flip_bits(db_desc[rng.choice(9000, 100)], threshold, rng)  # witnesses at the threshold
+    ref = reference_new(q, db_desc, threshold)
+    # the planted rows are the nearest, at the threshold itself (not new); the random rest are new
+    assert (cv.bf_min_distances(q[:100], db_desc) == threshold).all() and ref[100:].all()
     db = DescriptorDatabase(threshold, backend=backend)  # type: ignore[arg-type]
     db.add(db_desc)
-    np.testing.assert_array_equal(db.is_new(q), reference_new(q, db_desc, threshold))
+    np.testing.assert_array_equal(db.is_new(q), ref)
+
+
+def flip_high_bits(desc: U8, k: int, rng: np.random.Generator) -> U8:
+    """Each row with exactly k of its last 128 bits flipped."""
+    out = desc.copy()
+    for row in out:
+        bits = 128 + rng.choice(128, size=k, replace=False)
+        np.bitwise_xor.at(row, bits // 8, (1 << (bits % 8)).astype(np.uint8))
+    return out
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("threshold", [0, 40, 64, 100, 127])
+def test_novelty_equals_brute_force_at_high_thresholds(backend: str, threshold: int) -> None:
+    """Against 9,000 uniform random rows every query is within about 90 bits of one, so at
+    a threshold of 100 or 128 all are "seen" and a database that called everything seen
+    passed. Here the stored rows are random in their first 128 bits and zero in the last:
+    a query that differs from a stored row by k of those bits is k from it and farther from
+    every other, so each threshold gets queries exactly at it (seen), one bit past it (new),
+    and random rows (either, as brute force says). Zero halves are adversarial for the
+    multi-index too: every row falls in the same buckets of half its tables."""
+    rng = np.random.default_rng(1000 + threshold)
+    db_desc = random_desc(rng, 9000)
+    db_desc[:, 16:] = 0
+    src = db_desc[rng.choice(9000, 200, replace=False)]
+    q = np.concatenate(
+        [
+            flip_high_bits(src[:100], threshold, rng),
+            flip_high_bits(src[100:], threshold + 1, rng),
+            random_desc(rng, 100),
+        ]
+    )
+    d = cv.bf_min_distances(q, db_desc)
+    assert (d[:100] == threshold).all() and (d[100:200] == threshold + 1).all()
+    ref = d > threshold
+    assert not ref[:100].any() and ref[100:200].all()
+    db = DescriptorDatabase(threshold, backend=backend)  # type: ignore[arg-type]
+    db.add(db_desc)
+    np.testing.assert_array_equal(db.is_new(q), ref)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -52,6 +52,10 @@ def test_the_oracle_reports_what_it_is_meant_to() -> None:
     f.check("m", fz.Run("train-from-log", 2, "usage", 0.1), False)
     f.check("m", fz.Run("doctor", 1, "1 problem", 0.1), None)  # the doctor itself: no verdict to match
     f.check("m", fz.Run("replay --verify", 1, "error: m is damaged", 0.1), False)  # right verdict
+    for stderr in ("error: m is damaged\nerror: and more\n", "error: m is damaged, a line\nwrapped\n"):
+        f.check("m", fz.Run("recover", 1, stderr, 0.1, "", stderr), False)  # a refusal of two lines
+    note = "note: m holds no step\nerror: m is damaged\n"  # a note before the refusal is fine
+    f.check("m", fz.Run("recover", 1, note, 0.1, "", note), False)
     assert [(x.kind, x.command) for x in f.findings] == [
         ("traceback", "inspect"),
         ("verdict", "inspect"),
@@ -59,6 +63,8 @@ def test_the_oracle_reports_what_it_is_meant_to() -> None:
         ("hang", "view --save"),
         ("signal", "reconstruct"),
         ("exit", "train-from-log"),
+        ("lines", "recover"),
+        ("lines", "recover"),
     ]
 
 

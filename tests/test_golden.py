@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -138,10 +139,15 @@ def _verify_fails(path: Path) -> dict[str, object]:
     return first
 
 
-def test_an_altered_reward_fails_naming_its_step(tmp_path: Path) -> None:
+@pytest.mark.parametrize("nudge", [0.25, "one ulp"])
+def test_an_altered_reward_fails_naming_its_step(tmp_path: Path, nudge: float | str) -> None:
+    """Rewards are compared exactly (the same float arithmetic): a reward one unit in the
+    last place off is a divergence too, so no tolerance can creep into the check."""
+
     def change(e: ev.Event) -> ev.Event:
         if isinstance(e, ev.Step) and (e.episode, e.step, e.drone) == (1, 4, "drone_1"):
-            return dataclasses.replace(e, reward=e.reward - 0.25)
+            r = e.reward - nudge if isinstance(nudge, float) else math.nextafter(e.reward, -math.inf)
+            return dataclasses.replace(e, reward=r)
         return e
 
     path = rewrite(golden_path("tiny_random_s2"), tmp_path / "altered.mcap", change)

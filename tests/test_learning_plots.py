@@ -41,7 +41,9 @@ def _drawn(curves: dict[str, list[float]], tmp_path: Path, monkeypatch: pytest.M
 
 def test_update_axis_ticks_whole_updates(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """`dmarl train --updates 3` drew its curves with ticks at updates 1.5 and 2.5."""
-    for ax in _drawn(_curves(3), tmp_path, monkeypatch):
+    panels = _drawn(_curves(3), tmp_path, monkeypatch)
+    assert len(panels) >= 4  # return, length, coverage, illegal moves at least
+    for ax in panels:
         ticks = [t for t in ax.get_xticks() if ax.get_xlim()[0] <= t <= ax.get_xlim()[1]]
         assert ticks and all(float(t).is_integer() for t in ticks), (ax.get_ylabel(), ticks)
 
@@ -69,3 +71,15 @@ def test_axes_stay_within_what_a_curve_can_take(tmp_path: Path, monkeypatch: pyt
     curves["return_mean"] = [0.0] * 4
     limits = {ax.get_ylabel(): ax.get_ylim() for ax in _drawn(curves, tmp_path, monkeypatch)}
     assert limits["episode return"][0] < 0.0
+
+
+def test_a_curve_on_its_bound_is_drawn_over_the_frame(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A coverage of 1 throughout (every run that covers its grid) or no illegal move at all
+    lay on the axis' edge, and the clip hid half the line under the frame: a reviewer saw no
+    curve. The lines are drawn unclipped, above the frame."""
+    for ax in _drawn(_curves(4), tmp_path, monkeypatch):
+        lines = ax.get_lines()
+        assert lines and all(not line.get_clip_on() for line in lines), ax.get_ylabel()
+        assert all(line.get_zorder() > spine.get_zorder() for line in lines for spine in ax.spines.values())

@@ -235,3 +235,37 @@ def test_workers_end_with_a_command_killed_outright(tmp_path: Path, death_signal
             for p in workers:
                 with contextlib.suppress(OSError):
                     os.kill(p, signal.SIGKILL)
+
+
+def _recording(path: Path) -> tuple[dict[str, str], list[tuple[object, ...]], list[object]]:
+    """What a recording holds, but the wall clock it was written at: its metadata (less
+    ``created_utc``), its attachments and its events."""
+    from dmarl.log.reader import open_recording
+
+    rec = open_recording(path)
+    meta = {k: v for k, v in rec.metadata.items() if k != "created_utc"}
+    return meta, [tuple(a) for a in rec.attachments], list(rec.events())
+
+
+def test_recorded_training_rollouts_are_the_same_on_every_engine(ray_instance: None, tmp_path: Path) -> None:
+    """A rollout flown in a worker is recorded as in this process: the same events, the same
+    metadata and the checkpoint that flew it attached (without it `replay --verify` refuses
+    the recording), whichever engine and worker count flew it."""
+    from dmarl.learning.reinforce import ReinforceConfig
+    from dmarl.learning.simtrain import SimTrainConfig, train_in_sim
+
+    cfg = preset("tiny")
+    tc = SimTrainConfig(updates=2, reinforce=ReinforceConfig(lr=0.05, batch_episodes=4), seed=6)
+    runs = {"here": ("process", 1), "processes": ("process", 2), "ray": ("ray", 2)}
+    for name, (engine, workers) in runs.items():
+        folder = tmp_path / name
+        train_in_sim(
+            cfg, tc, engine=engine, workers=workers, record=lambda u, i, f=folder: str(f / f"u{u}_{i}.mcap")
+        )
+    names = sorted(p.name for p in (tmp_path / "here").iterdir())
+    assert names == ["u0_0.mcap", "u0_1.mcap", "u1_0.mcap", "u1_1.mcap"]
+    for name in names:
+        want = _recording(tmp_path / "here" / name)
+        assert len(want[1]) == 1 and want[1][0][0] == "policy.safetensors", want[1]  # the checkpoint
+        for other in ("processes", "ray"):
+            assert _recording(tmp_path / other / name) == want, (other, name)

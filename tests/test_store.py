@@ -230,7 +230,8 @@ def test_stale_temporary_files_go_and_concurrent_writers_leave_whole_entries(tmp
     procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)]) for _ in range(2)]
     assert [p.wait(timeout=120) for p in procs] == [0, 0]
     assert store.info(verify=True).corrupt == 0
-    assert not list((tmp_path / "v1" / "view").glob(".tmp-*"))
+    assert store.info().entries.get("view") == 8  # the writers' entries are where the store reads them
+    assert not list(tmp_path.rglob(".tmp-*"))  # no writer left a temporary file, in any format's folder
 
 
 def test_clear_leaves_the_writes_in_flight_of_other_processes_alone(tmp_path: Path) -> None:

@@ -23,6 +23,8 @@ Findings (each listed with the mutant, the command and what happened):
 - ``hang``: the command ran past its time-out;
 - ``signal``: the command died of a signal;
 - ``exit``: an exit code other than 0 and 1;
+- ``lines``: a refusal of more than one line (more than one ``error:`` line on stderr, or
+  anything after it: a message wrapped or followed by a second one);
 - ``verdict``: exit 0 on a mutant the doctor rejects, or ``inspect`` disagreeing with the
   doctor either way;
 - ``recover``: a recover output the doctor rejects or ``replay --verify`` does not verify,
@@ -127,6 +129,15 @@ class Run:
     """stdout and stderr."""
     seconds: float
     stdout: str = ""
+    stderr: str = ""
+
+
+def _one_error_line(stderr: str) -> bool:
+    """Whether a refusal is one line: at most one ``error:`` line, and nothing after it (a
+    message wrapped or followed by more)."""
+    lines = stderr.rstrip().splitlines()
+    errors = [i for i, x in enumerate(lines) if x.startswith("error:")]
+    return not errors or (len(errors) == 1 and errors[0] == len(lines) - 1)
 
 
 @dataclass
@@ -160,7 +171,14 @@ class Fuzz:
                 cwd=cwd,
                 timeout=timeout_s or self.timeout_s,
             )
-            run = Run(command, proc.returncode, proc.stdout + proc.stderr, time.monotonic() - t0, proc.stdout)
+            run = Run(
+                command,
+                proc.returncode,
+                proc.stdout + proc.stderr,
+                time.monotonic() - t0,
+                proc.stdout,
+                proc.stderr,
+            )
         except subprocess.TimeoutExpired as e:
             out = (e.stdout or b"") + (e.stderr or b"")
             run = Run(
@@ -176,6 +194,8 @@ class Fuzz:
         """Findings of one run (``accepted``: the doctor's verdict on its input)."""
         if "Traceback (most recent call last)" in run.out:
             self.findings.append(Finding(name, "traceback", run.command, _tail(run.out)))
+        if not _one_error_line(run.stderr):
+            self.findings.append(Finding(name, "lines", run.command, _tail(run.stderr)))
         if run.code is None:
             self.findings.append(Finding(name, "hang", run.command, f"no answer in {run.seconds:.0f} s"))
         elif run.code < 0:
