@@ -109,7 +109,9 @@ def test_bad_files_and_values_as_a_careless_user_gives_them(tmp_path: Path) -> N
     victim.write_bytes(b"a recording that must survive")
     cases = [
         (["fly", "--config", "picture.toml"], "picture.toml is not a text file (not UTF-8)"),
-        (["fly", "--config", ""], "config file . is a folder, not a file: give the TOML file's path"),
+        (["fly", "--config", ""], "--config is empty: give a mission TOML file's path"),
+        (["train", "--config", "", "--updates", "1"], "--config is empty: give a mission TOML file's path"),
+        (["fly", "--config", "."], "config file . is a folder, not a file: give the TOML file's path"),
         (
             ["fly", "--config", "negative.toml"],
             "bad value for seed: expected an integer 0 .. 9223372036854775807",
@@ -950,8 +952,10 @@ def test_an_out_without_suffix_whose_checkpoint_is_a_folder_is_refused_before_an
     (tmp_path / "run.safetensors").mkdir()
     proc = dmarl(*args, "--out", str(tmp_path / "run"), check=False)
     assert proc.returncode == 1, proc.stderr
+    folder = tmp_path / "run.safetensors"
     assert proc.stderr.splitlines() == [
-        f"error: checkpoint {tmp_path / 'run.safetensors'} is a folder: give a file name"
+        f"error: --out {folder} is a folder: give the checkpoint's name, such as "
+        f"{folder / 'policy.safetensors'}"
     ]
     assert [p.name for p in tmp_path.iterdir()] == ["run.safetensors"]
 
@@ -997,19 +1001,24 @@ def test_a_checkpoint_out_naming_a_folder_is_refused_and_one_in_place_is_said_to
     beside it, not in it; a second run onto the same --out replaced the first's checkpoint
     without a word (recordings are never overwritten, checkpoints are)."""
     (tmp_path / "runs").mkdir()
-    proc = dmarl(*args, "--out", "runs", cwd=tmp_path, check=False)
-    assert proc.returncode == 1, proc.stderr
-    assert proc.stderr.splitlines() == [
-        "error: --out runs is a folder: give the checkpoint's name, such as runs/policy.safetensors"
-    ]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"] and not any((tmp_path / "runs").iterdir())
-    first = dmarl(*args, "--out", "runs/p", cwd=tmp_path)
-    assert "exists" not in first.stderr, first.stderr
+    (tmp_path / "runs" / "q.safetensors").mkdir()  # --out runs/q names this folder too
+    for out in ("runs", "runs/q", "runs/q.safetensors"):
+        proc = dmarl(*args, "--out", out, cwd=tmp_path, check=False)
+        assert proc.returncode == 1, proc.stderr
+        folder = out if out == "runs" else "runs/q.safetensors"
+        assert proc.stderr.splitlines() == [
+            f"error: --out {folder} is a folder: give the checkpoint's name, such as "
+            f"{folder}/policy.safetensors"
+        ]
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["q.safetensors"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"]
     ckpt = tmp_path / "runs" / "p.safetensors"
-    before = ckpt.stat().st_mtime_ns
+    ckpt.write_bytes(b"an earlier run's checkpoint")
+    before = ckpt.stat().st_ino
     again = dmarl(*args, "--out", "runs/p", cwd=tmp_path)
-    assert "note: runs/p.safetensors exists: a finished training replaces it and its curves" in again.stderr
-    assert ckpt.stat().st_mtime_ns != before
+    note = "note: runs/p.safetensors exists: a finished training replaces it, its curves and their picture"
+    assert again.stderr.count(note) == 1, again.stderr  # said once, before the work
+    assert ckpt.stat().st_ino != before and ckpt.read_bytes() != b"an earlier run's checkpoint"
 
 
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, which takes no new file")

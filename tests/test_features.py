@@ -216,27 +216,27 @@ def test_novelty_equals_brute_force_on_random_descriptors(backend: str, threshol
 
 
 def flip_high_bits(desc: U8, k: int, rng: np.random.Generator) -> U8:
-    """Each row with exactly k of its last 128 bits flipped."""
+    """Each row with exactly k of its last 192 bits flipped."""
     out = desc.copy()
     for row in out:
-        bits = 128 + rng.choice(128, size=k, replace=False)
+        bits = 64 + rng.choice(192, size=k, replace=False)
         np.bitwise_xor.at(row, bits // 8, (1 << (bits % 8)).astype(np.uint8))
     return out
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("threshold", [0, 40, 64, 100, 127])
+@pytest.mark.parametrize("threshold", [0, 40, 64, 100, 128, 160, 191])
 def test_novelty_equals_brute_force_at_high_thresholds(backend: str, threshold: int) -> None:
     """Against 9,000 uniform random rows every query is within about 90 bits of one, so at
     a threshold of 100 or 128 all are "seen" and a database that called everything seen
-    passed. Here the stored rows are random in their first 128 bits and zero in the last:
-    a query that differs from a stored row by k of those bits is k from it and farther from
-    every other, so each threshold gets queries exactly at it (seen), one bit past it (new),
-    and random rows (either, as brute force says). Zero halves are adversarial for the
-    multi-index too: every row falls in the same buckets of half its tables."""
+    passed. Here the stored rows are random in their first 64 bits and zero in the other
+    192: a query that differs from a stored row by k of those bits is k from it and farther
+    from every other, so each threshold gets queries exactly at it (seen), one bit past it
+    (new), and random rows (either, as brute force says). Zero bits are adversarial for the
+    multi-index too: every row falls in the same bucket of most of its tables."""
     rng = np.random.default_rng(1000 + threshold)
     db_desc = random_desc(rng, 9000)
-    db_desc[:, 16:] = 0
+    db_desc[:, 8:] = 0
     src = db_desc[rng.choice(9000, 200, replace=False)]
     q = np.concatenate(
         [

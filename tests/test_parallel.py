@@ -247,13 +247,17 @@ def _recording(path: Path) -> tuple[dict[str, str], list[tuple[object, ...]], li
     return meta, [tuple(a) for a in rec.attachments], list(rec.events())
 
 
-def test_recorded_training_rollouts_are_the_same_on_every_engine(ray_instance: None, tmp_path: Path) -> None:
+def test_recorded_training_rollouts_are_the_same_on_every_engine(
+    ray_instance: None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A rollout flown in a worker is recorded as in this process: the same events, the same
     metadata and the checkpoint that flew it attached (without it `replay --verify` refuses
     the recording), whichever engine and worker count flew it."""
+    import dmarl.parallel
     from dmarl.learning.reinforce import ReinforceConfig
     from dmarl.learning.simtrain import SimTrainConfig, train_in_sim
 
+    monkeypatch.setattr(dmarl.parallel, "usable_cpus", lambda: 2)  # two workers even on one CPU
     cfg = preset("tiny")
     tc = SimTrainConfig(updates=2, reinforce=ReinforceConfig(lr=0.05, batch_episodes=4), seed=6)
     runs = {"here": ("process", 1), "processes": ("process", 2), "ray": ("ray", 2)}

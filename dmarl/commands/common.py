@@ -424,20 +424,25 @@ def _check_creates_files(path: Path, what: str) -> None:
         os.unlink(probe)
 
 
-def checkpoint_output(out: Path) -> Path:
+def checkpoint_output(out: Path, *, note: bool = True) -> Path:
     """The checkpoint a training command writes for ``--out OUT`` (``NAME.safetensors``, or
     ``NAME``, which gets the suffix), checked by ``writable_file`` with the curves and picture
     beside it and their temporary files; another suffix is refused (``--out p.txt`` wrote
-    ``p.txt.safetensors`` and ``p.txt.png``). Call it before the training."""
+    ``p.txt.safetensors`` and ``p.txt.png``). Call it before the training; ``note`` False
+    for a second check of the same --out (no second note)."""
     from dmarl.learning.artifacts import checkpoint_path, run_paths
 
-    if out.is_dir():  # --out runs wrote runs.safetensors beside the folder, not into it
-        raise ConfigError(
-            f"--out {out} is a folder: give the checkpoint's name, such as {out / 'policy.safetensors'}"
-        )
+    for folder in (out, checkpoint_path(out)):  # --out runs wrote runs.safetensors beside it
+        if folder.is_dir():
+            raise ConfigError(
+                f"--out {folder} is a folder: give the checkpoint's name, such as "
+                f"{folder / 'policy.safetensors'}"
+            )
     path = writable_file(checkpoint_path(out), "checkpoint", ".safetensors", also=run_paths(out))
-    if path.exists():  # checkpoints are replaced (recordings never are): say so before the work
-        typer.echo(f"note: {path} exists: a finished training replaces it and its curves", err=True)
+    if note and path.exists():  # checkpoints are replaced (recordings never are): said before the work
+        typer.echo(
+            f"note: {path} exists: a finished training replaces it, its curves and their picture", err=True
+        )
     return path
 
 
@@ -559,6 +564,14 @@ def output_file(text: str) -> Path:
     return Path(text)
 
 
+def config_file(text: str) -> Path:
+    """``--config FILE`` as typed; an empty one is refused (Path("") is ".", which the
+    reader called a folder: "config file . is a folder")."""
+    if not text.strip():
+        raise ConfigError("--config is empty: give a mission TOML file's path")
+    return Path(text)
+
+
 def user_path(text: str) -> Path:
     """A path as typed, with a leading ``~`` or ``~user`` expanded as a shell would have done
     where it stands at the start of a word; ConfigError when it names no home folder."""
@@ -592,7 +605,10 @@ Preset = Annotated[
     str | None,
     typer.Option("--preset", help="Mission preset: paper-boxes, patchy, house, tiny, paper-boxes-real."),
 ]
-ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Mission TOML file (instead of --preset).")]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", parser=config_file, help="Mission TOML file (instead of --preset)."),
+]
 RecordingOut = Annotated[
     Path | None,
     typer.Option(

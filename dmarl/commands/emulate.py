@@ -14,6 +14,7 @@ from typing import Annotated
 
 import typer
 
+from dmarl.commands.common import config_file
 from dmarl.errors import ConfigError
 
 BEBOP_NOT_SEPARATE = (
@@ -41,7 +42,8 @@ def emulate(
         str | None, typer.Option(help="Mission preset whose scene and camera it serves.")
     ] = None,
     config: Annotated[
-        Path | None, typer.Option(help="Mission TOML whose scene, drones and camera it serves.")
+        Path | None,
+        typer.Option(parser=config_file, help="Mission TOML whose scene, drones and camera it serves."),
     ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed (overrides the config's; sets the scene).")] = None,
     hang_moves_after: Annotated[

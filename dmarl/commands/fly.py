@@ -17,6 +17,7 @@ import typer
 
 from dmarl.commands.common import (
     RecordingOut,
+    config_file,
     human_size,
     json_dump,
     output_file,
@@ -148,7 +149,9 @@ def fly(
             help="Mission preset: paper-boxes (the default), patchy, house, tiny, paper-boxes-real."
         ),
     ] = None,
-    config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
+    config: Annotated[
+        Path | None, typer.Option(parser=config_file, help="Mission TOML file (instead of --preset).")
+    ] = None,
     out: RecordingOut = None,
     seed: Annotated[int | None, typer.Option(help="Seed (overrides the config's).")] = None,
     policy: Annotated[

@@ -23,6 +23,7 @@ import typer
 
 from dmarl.commands.common import (
     RecordingOut,
+    config_file,
     json_dump,
     progress_bar,
     text_console,
@@ -68,7 +69,9 @@ def _token(path: Path) -> str:
 def serve(
     token_file: Annotated[Path, typer.Option(help="File holding the shared token (one line).")],
     preset: Annotated[str | None, typer.Option(help="Mission preset (default paper-boxes).")] = None,
-    config: Annotated[Path | None, typer.Option(help="Mission TOML file (instead of --preset).")] = None,
+    config: Annotated[
+        Path | None, typer.Option(parser=config_file, help="Mission TOML file (instead of --preset).")
+    ] = None,
     out: RecordingOut = None,
     seed: Annotated[int | None, typer.Option(help="Seed (overrides the config's).")] = None,
     policy: Annotated[str, typer.Option(help="As for dmarl fly.")] = "default",

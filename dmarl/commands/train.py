@@ -328,8 +328,9 @@ def train_from_log_cmd(
         "reward": to_dict(task.reward),
         "episode": to_dict(task.episode),
     }
+    given = out is not None  # checked, and its note said, before the recordings were read
     out = out or Path("runs") / f"offline_{rows}x{cols}.safetensors"
-    checkpoint_output(out)  # before the training
+    checkpoint_output(out, note=not given)  # before the training
     record_to = record_paths(record, "offline")
     t0 = time.perf_counter()
     with progress_bar("learning from the recordings", updates) as advance:
