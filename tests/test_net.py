@@ -1384,7 +1384,8 @@ def _one_agent(
 ) -> Iterator[tuple[Hub, AgentCore, threading.Thread, Any]]:
     """A server (watchdog 1 s, replies due in 0.5 s) on loopback, and one agent for drone_0 in
     a thread (``_agent_thread``, ``kw`` for ``run_agent``), joined; through a ``_Relay``
-    (yielded, else None) with ``relay``. The server stops at the end."""
+    (yielded, else None) with ``relay``. The server stops at the end with a grace time, as
+    ``dmarl serve`` does (without it a stream could be cut before its "done" went out)."""
     hub = Hub(cfg, TOKEN, watchdog_s=1.0, reply_timeout_s=0.5)
     served = grpc_io.serve(hub, f"{LOOPBACK}:0")
     via = _Relay(served.port) if relay else None
@@ -1398,7 +1399,7 @@ def _one_agent(
         if stop is not None:
             stop.set()
         hub.finish()
-        served.stop(0)
+        served.stop(1.0)  # as `dmarl serve` does: the agent's stream gets its "done" first
         if via is not None:
             via.close()
 
