@@ -845,7 +845,8 @@ def test_recover_onto_a_full_disk_names_its_destination_and_keeps_the_source(tmp
     )
     assert proc.returncode == 1 and proc.stderr.count("\n") == 1, proc.stderr
     assert proc.stderr.startswith("error: cannot write the recovered recording fixed.mcap: File too large; ")
-    assert "src.mcap is untouched" in proc.stderr and ".part" not in proc.stderr, proc.stderr
+    assert "src.mcap is untouched (the file outgrew the largest size allowed here (ulimit -f" in proc.stderr
+    assert ".part" not in proc.stderr, proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["src.mcap"]  # no half-written file left
     assert src.read_bytes() == golden.read_bytes()
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import errno
 import hashlib
 import json
 import os
@@ -659,6 +660,47 @@ def test_recover_never_writes_over_a_file_another_process_made(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fixed.mcap", "fixed.mcap.part"]
     recover(path, tmp_path / "again.mcap")
     assert open_recording(tmp_path / "again.mcap").complete and theirs.read_bytes() == b"their file"
+
+
+@pytest.mark.parametrize(
+    ("code", "advice"),
+    [
+        (errno.ENOSPC, "free some space on the disk of {top}, or give an --out on another disk"),
+        (
+            errno.EFBIG,
+            "the file outgrew the largest size allowed here (ulimit -f, or the disk of {top}): "
+            "give an --out on another disk",
+        ),
+        (errno.EROFS, "{top} cannot be written to: check its permissions, or give an --out elsewhere"),
+        (errno.EIO, "check the free space and permissions of {top}"),
+    ],
+)
+def test_a_recover_whose_write_fails_says_what_to_do_about_that_failure(
+    mission: tuple[Path, list[list[Event]], list[int]],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    code: int,
+    advice: str,
+) -> None:
+    # the advice is the errno's, and names a folder that is still there: the folders recover
+    # made for its --out are removed with the half-written copy
+    from dmarl.log.writer import RecordingWriteError, RecordingWriter
+
+    path, _, _ = mission
+    before = path.read_bytes()
+
+    def failing(self: RecordingWriter) -> None:
+        raise RecordingWriteError(code, os.strerror(code), str(self.path))
+
+    monkeypatch.setattr(RecordingWriter, "flush_step", failing)
+    top = tmp_path / "out"
+    top.mkdir()
+    with pytest.raises(RecordingError) as err:
+        recover(path, top / "new" / "deeper" / "fixed.mcap")
+    message = str(err.value)
+    assert f": {os.strerror(code)}; nothing was written and {path} is untouched (" in message, message
+    assert message.endswith(f"untouched ({advice.format(top=top)})"), message
+    assert list(top.iterdir()) == [] and path.read_bytes() == before
 
 
 # ----------------------------------------------------------------------------- bad files

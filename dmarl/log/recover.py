@@ -26,6 +26,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import dataclasses
+import errno
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -197,10 +198,10 @@ def recover(
         fsync_folder(out)
         recovered = True
     except RecordingWriteError as e:  # named after the destination, not its working file
+        # the folders made for it are removed below: the advice names the one that stays
         raise RecordingError(
             f"cannot write the recovered recording {out}: {e.strerror}; nothing was written and "
-            f"{rec.path} is untouched (check the free space and permissions of "
-            f"{'the current folder' if str(out.parent) == '.' else out.parent})"
+            f"{rec.path} is untouched ({_write_advice(e.errno, made[-1].parent if made else out.parent)})"
         ) from None
     finally:
         part.unlink(missing_ok=True)
@@ -222,6 +223,25 @@ def recover(
         episode_closed=closing.reason if closing is not None else None,
         status=end.status,
     )
+
+
+_FULL = (errno.ENOSPC, errno.EDQUOT)
+_DENIED = (errno.EACCES, errno.EPERM, errno.EROFS)
+
+
+def _write_advice(code: int | None, folder: Path) -> str:
+    """What to do about a write into ``folder`` that failed with ``code`` (an errno)."""
+    where = "the current folder" if str(folder) == "." else str(folder)
+    if code in _FULL:
+        return f"free some space on the disk of {where}, or give an --out on another disk"
+    if code == errno.EFBIG:
+        return (
+            f"the file outgrew the largest size allowed here (ulimit -f, or the disk of {where}): "
+            "give an --out on another disk"
+        )
+    if code in _DENIED:
+        return f"{where} cannot be written to: check its permissions, or give an --out elsewhere"
+    return f"check the free space and permissions of {where}"
 
 
 def _metadata(rec: Recording, start: MissionStart) -> dict[str, str]:
