@@ -430,3 +430,16 @@ def test_curves_json_is_standard_json(tmp_path: Path) -> None:
     assert data["new_features"] == [None, None] and data["episodes"] == [10, 20]
     back = artifacts.load_curves(files.checkpoint)
     assert back["return_mean"] == [1.0, 2.0] and all(np.isnan(back["new_features"]))
+    assert back["episodes"] == [10.0, 20.0] and all(type(x) is float for x in back["episodes"])
+    for bad, why in (
+        ("[1, 2]", "not a JSON object"),
+        ('{"return_mean": [1, "two"]}', "'return_mean' in .* holds something other than numbers"),
+        ('{"return_mean": [true]}', "holds something other than numbers"),
+        ('{"return_mean": [1', "cannot read learning curves"),
+    ):
+        files.curves.write_text(bad, encoding="utf-8")
+        with pytest.raises(CheckpointError, match=why):
+            artifacts.load_curves(files.checkpoint)
+    files.curves.unlink()
+    with pytest.raises(CheckpointError, match="no learning curves at"):
+        artifacts.load_curves(files.checkpoint)

@@ -124,5 +124,17 @@ def load_curves(path: Path) -> dict[str, list[float]]:
             f"no learning curves at {p} (expected the .curves.json a training run writes)"
         ) from None
     except (OSError, ValueError) as e:
-        raise CheckpointError(f"cannot read learning curves {p}: {e}") from None
-    return {k: [math.nan if x is None else x for x in v] for k, v in data.items() if isinstance(v, list)}
+        raise CheckpointError(f"cannot read learning curves {p}: {e}{_RETRAIN}") from None
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{p} holds no learning curves (not a JSON object){_RETRAIN}")
+    out: dict[str, list[float]] = {}
+    for k, v in data.items():
+        if not isinstance(v, list):
+            continue  # not a curve (the file's other entries)
+        if not all(x is None or (isinstance(x, int | float) and not isinstance(x, bool)) for x in v):
+            raise CheckpointError(f"curve {k!r} in {p} holds something other than numbers{_RETRAIN}")
+        out[k] = [math.nan if x is None else float(x) for x in v]
+    return out
+
+
+_RETRAIN = "; the training that wrote it writes it again (same --seed)"
