@@ -845,7 +845,10 @@ def test_recover_onto_a_full_disk_names_its_destination_and_keeps_the_source(tmp
     )
     assert proc.returncode == 1 and proc.stderr.count("\n") == 1, proc.stderr
     assert proc.stderr.startswith("error: cannot write the recovered recording fixed.mcap: File too large; ")
-    assert "src.mcap is untouched (the file outgrew the largest size allowed here (ulimit -f" in proc.stderr
+    assert proc.stderr.endswith(
+        "; nothing was written and src.mcap is untouched (the file outgrew this shell's file size "
+        "limit (ulimit -f): raise it and recover again)\n"
+    ), proc.stderr
     assert ".part" not in proc.stderr, proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["src.mcap"]  # no half-written file left
     assert src.read_bytes() == golden.read_bytes()

@@ -435,7 +435,8 @@ def test_curves_json_is_standard_json(tmp_path: Path) -> None:
         ("[1, 2]", "not a JSON object"),
         ('{"return_mean": [1, "two"]}', "'return_mean' in .* holds something other than numbers"),
         ('{"return_mean": [true]}', "holds something other than numbers"),
-        ('{"return_mean": [1', "cannot read learning curves"),
+        ('{"return_mean": [1', "cannot read learning curves .*: Expecting .*same --seed"),
+        ('{"return_mean": [1' + "0" * 400 + "]}", "'return_mean' in .* holds a number too large"),
     ):
         files.curves.write_text(bad, encoding="utf-8")
         with pytest.raises(CheckpointError, match=why):
@@ -443,3 +444,7 @@ def test_curves_json_is_standard_json(tmp_path: Path) -> None:
     files.curves.unlink()
     with pytest.raises(CheckpointError, match="no learning curves at"):
         artifacts.load_curves(files.checkpoint)
+    files.curves.mkdir()  # unreadable: the advice is not to train again, and the path is said once
+    with pytest.raises(CheckpointError) as err:
+        artifacts.load_curves(files.checkpoint)
+    assert str(err.value) == f"cannot read learning curves {files.curves}: Is a directory", err.value

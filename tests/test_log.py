@@ -7,6 +7,7 @@ import errno
 import hashlib
 import json
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import tempfile
 import textwrap
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -662,45 +664,121 @@ def test_recover_never_writes_over_a_file_another_process_made(
     assert open_recording(tmp_path / "again.mcap").complete and theirs.read_bytes() == b"their file"
 
 
+_UNLIMITED = resource.RLIM_INFINITY
+
+
 @pytest.mark.parametrize(
-    ("code", "advice"),
+    ("code", "limit", "advice"),
     [
-        (errno.ENOSPC, "free some space on the disk of {top}, or give an --out on another disk"),
-        (
-            errno.EFBIG,
-            "the file outgrew the largest size allowed here (ulimit -f, or the disk of {top}): "
-            "give an --out on another disk",
+        pytest.param(
+            errno.ENOSPC,
+            _UNLIMITED,
+            "free some space on the disk of {top}, or give an --out on another disk",
+            id="ENOSPC",
         ),
-        (errno.EROFS, "{top} cannot be written to: check its permissions, or give an --out elsewhere"),
-        (errno.EIO, "check the free space and permissions of {top}"),
+        pytest.param(
+            errno.EDQUOT,
+            _UNLIMITED,
+            "free some space on the disk of {top}, or give an --out on another disk",
+            id="EDQUOT",
+        ),
+        pytest.param(
+            errno.EFBIG,
+            _UNLIMITED,
+            "the file system of {top} holds no file this large: give an --out on another disk",
+            id="EFBIG",
+        ),
+        pytest.param(
+            errno.EFBIG,
+            2**20,
+            "the file outgrew this shell's file size limit (ulimit -f): raise it and recover again",
+            id="EFBIG-ulimit",
+        ),
+        pytest.param(
+            errno.EROFS,
+            _UNLIMITED,
+            "the file system of {top} is read-only (mounted so, or remounted after a disk error): "
+            "give an --out elsewhere",
+            id="EROFS",
+        ),
+        pytest.param(
+            errno.EACCES,
+            _UNLIMITED,
+            "{top} may not be written to: check its permissions, or give an --out elsewhere",
+            id="EACCES",
+        ),
+        pytest.param(errno.EIO, _UNLIMITED, "check the free space and permissions of {top}", id="EIO"),
     ],
 )
+@pytest.mark.parametrize("when", ["create", "write"])
 def test_a_recover_whose_write_fails_says_what_to_do_about_that_failure(
     mission: tuple[Path, list[list[Event]], list[int]],
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
     code: int,
+    limit: int,
     advice: str,
+    when: str,
 ) -> None:
     # the advice is the errno's, and names a folder that is still there: the folders recover
-    # made for its --out are removed with the half-written copy
+    # made for its --out are removed with the half-written copy; the same when the copy's
+    # file cannot even be created (where a missing permission shows)
+    from dmarl.log import recover as recover_module
+    from dmarl.log import writer
     from dmarl.log.writer import RecordingWriteError, RecordingWriter
 
     path, _, _ = mission
     before = path.read_bytes()
 
-    def failing(self: RecordingWriter) -> None:
-        raise RecordingWriteError(code, os.strerror(code), str(self.path))
+    if when == "write":
 
-    monkeypatch.setattr(RecordingWriter, "flush_step", failing)
+        def failing(self: RecordingWriter) -> None:
+            raise RecordingWriteError(code, os.strerror(code), str(self.path))
+
+        monkeypatch.setattr(RecordingWriter, "flush_step", failing)
+    else:
+
+        def refusing_open(file: Any, *args: Any, **kwargs: Any) -> Any:
+            if str(file).endswith(".part"):
+                raise OSError(code, os.strerror(code), str(file))
+            return open(file, *args, **kwargs)
+
+        monkeypatch.setattr(writer, "open", refusing_open, raising=False)
+    soft = (limit, _UNLIMITED)
+    monkeypatch.setattr(recover_module.resource, "getrlimit", lambda which: soft)
     top = tmp_path / "out"
     top.mkdir()
+    out = top / "new" / "deeper" / "fixed.mcap"
     with pytest.raises(RecordingError) as err:
-        recover(path, top / "new" / "deeper" / "fixed.mcap")
+        recover(path, out)
     message = str(err.value)
-    assert f": {os.strerror(code)}; nothing was written and {path} is untouched (" in message, message
-    assert message.endswith(f"untouched ({advice.format(top=top)})"), message
+    assert message.startswith(f"cannot write the recovered recording {out}: {os.strerror(code)}; "), message
+    assert message.endswith(f"nothing was written and {path} is untouched ({advice.format(top=top)})"), (
+        message
+    )
     assert list(top.iterdir()) == [] and path.read_bytes() == before
+
+
+def test_a_recover_into_a_relative_out_that_fails_names_the_current_folder(
+    mission: tuple[Path, list[list[Event]], list[int]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dmarl.log.writer import RecordingWriteError, RecordingWriter
+
+    path, _, _ = mission
+
+    def full(self: RecordingWriter) -> None:
+        raise RecordingWriteError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.path))
+
+    monkeypatch.setattr(RecordingWriter, "flush_step", full)
+    monkeypatch.chdir(tmp_path)
+    before = sorted(tmp_path.iterdir())
+    for out in ("fixed.mcap", "new/deeper/fixed.mcap"):
+        with pytest.raises(RecordingError) as err:
+            recover(path, Path(out))
+        assert str(err.value).endswith(
+            "(free some space on the disk of the current folder, or give an --out on another disk)"
+        ), err.value
+        assert sorted(tmp_path.iterdir()) == before
 
 
 # ----------------------------------------------------------------------------- bad files

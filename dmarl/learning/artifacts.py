@@ -123,7 +123,9 @@ def load_curves(path: Path) -> dict[str, list[float]]:
         raise CheckpointError(
             f"no learning curves at {p} (expected the .curves.json a training run writes)"
         ) from None
-    except (OSError, ValueError) as e:
+    except OSError as e:  # the file is there but cannot be read: its permissions, a folder
+        raise CheckpointError(f"cannot read learning curves {p}: {e.strerror or e}") from None
+    except ValueError as e:  # not JSON (a cut or edited file)
         raise CheckpointError(f"cannot read learning curves {p}: {e}{_RETRAIN}") from None
     if not isinstance(data, dict):
         raise CheckpointError(f"{p} holds no learning curves (not a JSON object){_RETRAIN}")
@@ -133,7 +135,10 @@ def load_curves(path: Path) -> dict[str, list[float]]:
             continue  # not a curve (the file's other entries)
         if not all(x is None or (isinstance(x, int | float) and not isinstance(x, bool)) for x in v):
             raise CheckpointError(f"curve {k!r} in {p} holds something other than numbers{_RETRAIN}")
-        out[k] = [math.nan if x is None else float(x) for x in v]
+        try:
+            out[k] = [math.nan if x is None else float(x) for x in v]
+        except OverflowError:  # an integer past any float
+            raise CheckpointError(f"curve {k!r} in {p} holds a number too large{_RETRAIN}") from None
     return out
 
 

@@ -28,6 +28,7 @@ import contextlib
 import dataclasses
 import errno
 import os
+import resource
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +46,14 @@ from dmarl.log.events import (
     Step,
 )
 from dmarl.log.reader import EventStream, Recording, open_recording
-from dmarl.log.writer import RecordingWriteError, RecordingWriter, fsync_folder, metadata_for, utc_now
+from dmarl.log.writer import (
+    RecordingCreateError,
+    RecordingWriteError,
+    RecordingWriter,
+    fsync_folder,
+    metadata_for,
+    utc_now,
+)
 
 KILLED = "killed"
 """Status and episode reason of a mission whose writer stopped without closing the file."""
@@ -197,8 +205,9 @@ def recover(
         _into_place(part, out, overwrite)
         fsync_folder(out)
         recovered = True
-    except RecordingWriteError as e:  # named after the destination, not its working file
-        # the folders made for it are removed below: the advice names the one that stays
+    except (RecordingCreateError, RecordingWriteError) as e:
+        # named after the destination, not its working file; the folders made for it are
+        # removed below: the advice names the one that stays
         raise RecordingError(
             f"cannot write the recovered recording {out}: {e.strerror}; nothing was written and "
             f"{rec.path} is untouched ({_write_advice(e.errno, made[-1].parent if made else out.parent)})"
@@ -226,7 +235,7 @@ def recover(
 
 
 _FULL = (errno.ENOSPC, errno.EDQUOT)
-_DENIED = (errno.EACCES, errno.EPERM, errno.EROFS)
+_DENIED = (errno.EACCES, errno.EPERM)
 
 
 def _write_advice(code: int | None, folder: Path) -> str:
@@ -235,12 +244,16 @@ def _write_advice(code: int | None, folder: Path) -> str:
     if code in _FULL:
         return f"free some space on the disk of {where}, or give an --out on another disk"
     if code == errno.EFBIG:
+        if resource.getrlimit(resource.RLIMIT_FSIZE)[0] != resource.RLIM_INFINITY:
+            return "the file outgrew this shell's file size limit (ulimit -f): raise it and recover again"
+        return f"the file system of {where} holds no file this large: give an --out on another disk"
+    if code == errno.EROFS:
         return (
-            f"the file outgrew the largest size allowed here (ulimit -f, or the disk of {where}): "
-            "give an --out on another disk"
+            f"the file system of {where} is read-only (mounted so, or remounted after a disk error): "
+            "give an --out elsewhere"
         )
     if code in _DENIED:
-        return f"{where} cannot be written to: check its permissions, or give an --out elsewhere"
+        return f"{where} may not be written to: check its permissions, or give an --out elsewhere"
     return f"check the free space and permissions of {where}"
 
 

@@ -104,6 +104,15 @@ class RecordingWriteError(OSError):
     other OSError met meanwhile (``dmarl fly`` words only these as the recording's)."""
 
 
+class RecordingCreateError(RecordingError):
+    """A recording's file could not be created; ``errno`` and ``strerror`` are the OSError's
+    (``recover`` words its advice by them)."""
+
+    def __init__(self, message: str, errno: int | None, strerror: str | None) -> None:
+        super().__init__(message)
+        self.errno, self.strerror = errno, strerror
+
+
 class RecordingWriter:
     """Writes events to a new MCAP recording, one chunk per mission step.
 
@@ -148,7 +157,9 @@ class RecordingWriter:
                 f"{self.path} already exists: choose a new path (recordings are never overwritten)"
             ) from None
         except OSError as e:
-            raise RecordingError(f"cannot create recording {self.path}: {e.strerror}") from None
+            raise RecordingCreateError(
+                f"cannot create recording {self.path}: {e.strerror}", e.errno, e.strerror
+            ) from None
         try:
             self._mcap = Writer(
                 self._file,
