@@ -12,7 +12,6 @@ import atexit
 import contextlib
 import copy
 import gc
-import logging
 import os
 import sys
 from collections.abc import Mapping
@@ -147,7 +146,9 @@ def _exit_now(code: object) -> NoReturn:
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()
-    logging.shutdown()
+    logging = sys.modules.get("logging")  # not imported by dmarl itself: 10 ms of every command
+    if logging is not None:  # a library's handlers (gRPC's, Ray's) flushed and closed
+        logging.shutdown()
     os._exit(status)
 
 
