@@ -146,7 +146,7 @@ def _exit_now(code: object) -> NoReturn:
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()
-    logging = sys.modules.get("logging")  # not imported by dmarl itself: 10 ms of every command
+    logging = sys.modules.get("logging")  # not imported by dmarl itself: about 4 ms a command
     if logging is not None:  # a library's handlers (gRPC's, Ray's) flushed and closed
         logging.shutdown()
     os._exit(status)
